@@ -1,0 +1,133 @@
+# AffordTissue pipeline parameters: the one config. Each dvc.yaml stage lists the keys it reads.
+
+# Decoder family of the main model: adaln (paper) | cross_attn (ablation).
+decoder: adaln
+# Compute device for every stage: auto (CUDA when present, else CPU) | cpu | cuda | cuda:N.
+device: auto
+seed: 0
+
+data:
+  source: synthetic            # synthetic | manifest
+  manifest: data/synthetic/manifest.csv   # used when source is manifest
+
+synth:
+  seed: 0
+  cases: 24                    # synthetic patients (the split unit)
+  events_per_case: 6
+  width: 426
+  height: 240
+  fps: 25
+  pre_action_s: 3.0            # seconds of usable pre-action video per event
+  lead_in_s: 2.0               # video before the first usable pre-action frame
+  post_action_s: 0.4
+  pair_floor: 0.08             # minimum share of every tool-action pair
+  occlusion_rate: 0.35         # events whose target is hidden at late pre-action frames
+  splits: {train: 0.6, val: 0.2, test: 0.2}
+
+split:                         # used when a manifest has no split column
+  seed: 0
+  fractions: {train: 0.6, val: 0.2, test: 0.2}
+
+clip:
+  frames: 8                    # context frames ending at t0 (paper: 32)
+  stride: 6                    # frames between context frames (paper: 8)
+  size: [112, 112]             # encoder input (height, width)
+
+targets:
+  sigma_scale: 0.5             # Gaussian sigma = sigma_scale * polygon radius (RMS distance of corners to centroid)
+  sigma_min_px: 4.0            # floor on sigma, in original-frame pixels
+  size: [56, 56]               # heatmap size the decoder is trained at (height, width)
+
+sampling:
+  train_frames: 4              # K target frames per training clip, drawn in the pre-action range
+  val_frames: 4
+  eval_frames: 8               # per test clip, biased towards early pre-action frames
+  eval_bias: 2.0               # >1 prefers early frames: quantiles q**eval_bias of the range
+  min_pre_action: 8            # events with fewer usable pre-action frames fail (or are skipped)
+  on_short: error              # error | skip
+
+augment:
+  enabled: true
+  views: 1                     # augmented views per training sample (0 or enabled false: none)
+  seed: 0
+  hflip: 0.5                   # probability
+  scale: [0.9, 1.15]
+  rotate_deg: 10.0
+  translate: 0.06              # fraction of the frame size
+  brightness: 0.15
+  contrast: 0.15
+
+decode:
+  on_bad_video: error          # error | skip
+
+# Text encoders with a store (one embed_text stage each) and video stores (one embed_video each).
+stores:
+  text: [minilm, none]
+  video:
+    swin3d_t_clip: {encoder: swin3d_t, context: clip}
+    swin3d_t_frame: {encoder: swin3d_t, context: frame}
+    r3d_18_clip: {encoder: r3d_18, context: clip}
+    pixels_clip: {encoder: pixels, context: clip}
+
+text_encoder:
+  name: minilm                 # siglip2 | minilm | none (SigLIP 2 weights are not on this machine)
+  siglip2_model: google/siglip2-so400m-patch14-384   # hub id or local folder
+  surgery: laparoscopic cholecystectomy
+  template: "{surgery}: the {tool} will {action} tissue. predict where the {tool} will {action} on the tissue."
+  batch_size: 16
+
+vision_encoder:
+  name: swin3d_t               # swin3d_t | r3d_18 | pixels (control: downsampled frames)
+  context: clip                # clip (past frames) | frame (the target frame alone)
+  weights: none                # KINETICS400_V1 | path to a state-dict file | none (seeded random init)
+  seed: 0
+  stages:                      # feature stages stored per encoder (finest first)
+    swin3d_t: [2, 3]
+    r3d_18: [3, 4]
+    pixels: [0]
+  batch_size: 8
+  amp: bf16                    # bf16 | none (autocast dtype on the encoder)
+
+prompt:
+  drop: []                     # [] | [tool] | [action]
+
+model:
+  dim: 128
+  depth: 3
+  heads: 4
+  mlp_ratio: 2.0
+  text_hidden: 256
+  patch: 4                     # output pixels per feature cell (14x14 grid -> 56x56 heatmap)
+
+loss:
+  bce: 1.0
+  soft_iou: 1.0
+
+train:
+  epochs: 30
+  batch_size: 32
+  lr: 1.0e-4
+  weight_decay: 0.05
+  warmup_epochs: 1
+  use_views: true              # train on the cached augmented views
+  select_metric: pck@0.1       # validation metric that picks the best checkpoint
+  seed: 0
+
+eval:
+  threshold: 0.5               # region = heatmap >= threshold * its max
+  batch_size: 64
+
+ablations:
+  seeds: [0, 1, 2]
+  base: {decoder: adaln}
+  variants:
+    full: {}
+    text_minilm: {text_encoder.name: minilm}
+    vision_r3d_18: {vision_encoder.name: r3d_18}
+    cross_attn: {decoder: cross_attn}
+    no_language: {text_encoder.name: none}
+    no_augmentation: {train.use_views: false}
+    no_action: {prompt.drop: [action]}
+    no_previous_frames: {vision_encoder.context: frame}
+    no_tool: {prompt.drop: [tool]}
+    pixels_control: {vision_encoder.name: pixels}

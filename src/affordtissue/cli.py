@@ -1,0 +1,64 @@
+"""`affordtissue` console command: one subcommand per DVC stage, plus prediction and importers.
+
+Each command lives in a library module that exposes `add_arguments(parser)` and `run(args)`;
+modules are imported only when their command runs, so `--help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# name -> (module, one-line help)
+COMMANDS = {
+    "synthesize": ("affordtissue.synth.cli", "render the seeded synthetic cholecystectomy benchmark: mp4 videos, a manifest and a contact sheet"),
+    "decode": ("affordtissue.decode", "decode a manifest's clips into model-ready samples, targets and augmented views (one HDF5 store)"),
+    "embed-text": ("affordtissue.embed", "run a frozen text encoder once over every prompt into a Zarr store"),
+    "embed-video": ("affordtissue.embed", "run a frozen video encoder once over every decoded sample into a sharded Zarr store"),
+    "train": ("affordtissue.train", "train the decoder on the cached embeddings; best checkpoint as safetensors"),
+    "evaluate": ("affordtissue.evaluate", "score a checkpoint on the test split: metrics JSON, per-frame results, figure grid"),
+    "baselines": ("affordtissue.baselines", "score the per-pair prior and the centre prior with the same metrics"),
+    "score-external": ("affordtissue.baselines", "score an external model's polygons, masks or points (paper protocol for Molmo/Qwen/SAM3)"),
+    "ablate": ("affordtissue.ablate", "train and score one ablation variant and seed on the shared caches"),
+    "report": ("affordtissue.report", "write reports/results.md and reports/ablations.md next to the paper's tables"),
+    "predict": ("affordtissue.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
+    "monitor-demo": ("affordtissue.safety", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
+    "import-cholect50": ("affordtissue.importers.cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="affordtissue",
+        description="AffordTissue: predict where on the tissue a tool will act, before the action starts.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (_, help_) in COMMANDS.items():
+        sub.add_parser(name, help=help_, description=help_, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    # Parse the command name first, then let the command's module define its own arguments.
+    known, rest = parser.parse_known_args(argv)
+    module_name, help_ = COMMANDS[known.command]
+    module = importlib.import_module(module_name)
+    sub = argparse.ArgumentParser(prog=f"affordtissue {known.command}", description=help_)
+    adder = getattr(module, f"add_{known.command.replace('-', '_')}_arguments", None) or module.add_arguments
+    runner = getattr(module, f"run_{known.command.replace('-', '_')}", None) or module.run
+    adder(sub)
+    args = sub.parse_args(rest)
+    logging.basicConfig(
+        level=logging.DEBUG if known.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    return int(runner(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The event manifest (DESIGN.md section 3): one row per annotated tool-action event.
+
+A manifest is a CSV or JSONL file. Paths inside it are relative to the manifest's folder.
+Fields (CSV keypoints and tracks are JSON text):
+
+| field | meaning |
+|---|---|
+| event_id | unique id of the event |
+| case_id | the procedure; the split unit |
+| source | dataset name (synthetic, cholect50, ...) |
+| video | a video file or a folder of frames (sorted by name) |
+| fps | frames per second of the video (or of the frame folder) |
+| width, height | frame size in pixels |
+| tool, action | one of the six pairs of `constants.PAIRS` |
+| onset_frame | first frame of the action |
+| first_frame | first usable pre-action frame (target frames are in [first_frame, onset_frame)) |
+| annot_frame | the frame the keypoints were annotated on |
+| keypoints | 4 points [[x, y], ...] in pixels of the annotated frame |
+| track | optional: a .npy (n_frames, 4, 2) of the keypoints in every frame's coordinates |
+| split | optional: train / val / test; assigned by case when the column is absent |
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from .constants import ACTIONS, PAIRS, SPLITS, TOOLS
+
+FIELDS = (
+    "event_id", "case_id", "source", "video", "fps", "width", "height", "tool", "action",
+    "onset_frame", "first_frame", "annot_frame", "keypoints", "track", "split",
+)
+OPTIONAL = ("track", "split")
+
+
+class ManifestError(ValueError):
+    """A manifest row is invalid; the message names the file, the row and the field."""
+
+
+@dataclass(frozen=True)
+class Event:
+    event_id: str
+    case_id: str
+    source: str
+    video: str          # absolute path
+    fps: float
+    width: int
+    height: int
+    tool: str
+    action: str
+    onset_frame: int
+    first_frame: int
+    annot_frame: int
+    keypoints: tuple    # ((x, y),) * 4, pixels of the annotated frame
+    track: str = ""     # absolute path or ""
+    split: str = ""
+
+    @property
+    def pair(self) -> int:
+        return PAIRS.index((self.action, self.tool))
+
+
+def _err(path, row, fieldname, msg) -> ManifestError:
+    return ManifestError(f"{path}: row {row}: field {fieldname!r}: {msg}")
+
+
+def _read_rows(path: Path) -> list[dict]:
+    if path.suffix.lower() in (".jsonl", ".json"):
+        rows = []
+        with open(path) as f:
+            for i, line in enumerate(f, start=1):
+                if not line.strip():
+                    continue
+                try:
+                    rows.append((i, json.loads(line)))
+                except json.JSONDecodeError as e:
+                    raise ManifestError(f"{path}: row {i}: not valid JSON ({e})") from None
+        return rows
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        # Row numbers count the header as row 1, as a spreadsheet shows them.
+        return [(i, dict(r)) for i, r in enumerate(reader, start=2)]
+
+
+def _parse_row(path: Path, i: int, raw: dict) -> Event:
+    base = path.parent
+    missing = [k for k in FIELDS if k not in OPTIONAL and (k not in raw or raw[k] in (None, ""))]
+    if missing:
+        raise _err(path, i, missing[0], "missing value")
+    unknown = sorted(set(raw) - set(FIELDS))
+    if unknown:
+        raise _err(path, i, unknown[0], f"unknown field; known fields: {', '.join(FIELDS)}")
+
+    def num(name, kind):
+        try:
+            v = kind(float(raw[name])) if kind is int else kind(raw[name])
+        except (TypeError, ValueError):
+            raise _err(path, i, name, f"not a number: {raw[name]!r}") from None
+        if kind is int and float(raw[name]) != int(float(raw[name])):
+            raise _err(path, i, name, f"not an integer: {raw[name]!r}")
+        return v
+
+    tool, action = str(raw["tool"]), str(raw["action"])
+    if tool not in TOOLS:
+        raise _err(path, i, "tool", f"unknown tool {tool!r}; valid: {', '.join(TOOLS)}")
+    if action not in ACTIONS:
+        raise _err(path, i, "action", f"unknown action {action!r}; valid: {', '.join(ACTIONS)}")
+    if (action, tool) not in PAIRS:
+        valid = ", ".join(f"{t}/{a}" for a, t in PAIRS)
+        raise _err(path, i, "action", f"{tool}/{action} is not one of the six pairs ({valid})")
+    fps, width, height = num("fps", float), num("width", int), num("height", int)
+    if fps <= 0:
+        raise _err(path, i, "fps", f"must be positive, got {fps}")
+    if width <= 0 or height <= 0:
+        raise _err(path, i, "width", f"frame size must be positive, got {width}x{height}")
+    onset, first, annot = num("onset_frame", int), num("first_frame", int), num("annot_frame", int)
+    if first < 0:
+        raise _err(path, i, "first_frame", f"must be >= 0, got {first}")
+    if onset <= first:
+        raise _err(path, i, "onset_frame",
+                   f"onset {onset} is not after the first pre-action frame {first}")
+    if annot < 0:
+        raise _err(path, i, "annot_frame", f"must be >= 0, got {annot}")
+
+    kp = raw["keypoints"]
+    if isinstance(kp, str):
+        try:
+            kp = json.loads(kp)
+        except json.JSONDecodeError:
+            raise _err(path, i, "keypoints", f"not JSON: {kp!r}") from None
+    try:
+        pts = tuple((float(p[0]), float(p[1])) for p in kp)
+        ok = len(pts) == 4 and all(len(p) == 2 for p in kp)
+    except (TypeError, ValueError, IndexError):
+        ok = False
+    if not ok:
+        raise _err(path, i, "keypoints", f"expected 4 points [[x, y], ...], got {raw['keypoints']!r}")
+    for x, y in pts:
+        if not (0 <= x <= width and 0 <= y <= height):
+            raise _err(path, i, "keypoints",
+                       f"point ({x}, {y}) lies outside the {width}x{height} frame")
+
+    video = (base / str(raw["video"])).resolve()
+    if not video.exists():
+        raise _err(path, i, "video", f"not found: {video}")
+    track = ""
+    if raw.get("track"):
+        t = (base / str(raw["track"])).resolve()
+        if not t.exists():
+            raise _err(path, i, "track", f"not found: {t}")
+        track = str(t)
+    split = str(raw.get("split") or "")
+    if split and split not in SPLITS:
+        raise _err(path, i, "split", f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
+    return Event(
+        event_id=str(raw["event_id"]), case_id=str(raw["case_id"]), source=str(raw["source"]),
+        video=str(video), fps=fps, width=width, height=height, tool=tool, action=action,
+        onset_frame=onset, first_frame=first, annot_frame=annot, keypoints=pts, track=track,
+        split=split,
+    )
+
+
+def assign_splits(case_ids, seed: int, fractions: dict) -> dict[str, str]:
+    """Deterministic case -> split: cases ordered by a seeded hash, cut by the fractions."""
+    cases = sorted(set(case_ids), key=lambda c: hashlib.sha256(f"{seed}:{c}".encode()).hexdigest())
+    total = sum(fractions.get(s, 0.0) for s in SPLITS)
+    n = len(cases)
+    n_train = round(n * fractions.get("train", 0.0) / total)
+    n_val = round(n * fractions.get("val", 0.0) / total)
+    if n >= 3:  # every split gets at least one case when there are enough
+        n_train = min(max(n_train, 1), n - 2)
+        n_val = min(max(n_val, 1), n - n_train - 1)
+    out = {}
+    for k, c in enumerate(cases):
+        out[c] = "train" if k < n_train else "val" if k < n_train + n_val else "test"
+    return out
+
+
+def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict | None = None) -> list[Event]:
+    """Read and validate every row; assign splits by case where the manifest has none."""
+    path = Path(path)
+    if not path.exists():
+        raise ManifestError(f"{path}: manifest not found")
+    rows = _read_rows(path)
+    if not rows:
+        raise ManifestError(f"{path}: manifest has no rows")
+    events, seen, case_split = [], {}, {}
+    for i, raw in rows:
+        ev = _parse_row(path, i, raw)
+        if ev.event_id in seen:
+            raise _err(path, i, "event_id", f"duplicate event id {ev.event_id!r} (first on row {seen[ev.event_id]})")
+        seen[ev.event_id] = i
+        if ev.split:
+            prev = case_split.setdefault(ev.case_id, (ev.split, i))
+            if prev[0] != ev.split:
+                raise _err(path, i, "split",
+                           f"case {ev.case_id!r} is in split {ev.split!r} here and in {prev[0]!r} on row {prev[1]}")
+        events.append(ev)
+    with_split = [e for e in events if e.split]
+    if with_split and len(with_split) != len(events):
+        row = next(i for (i, _), e in zip(rows, events) if not e.split)
+        raise _err(path, row, "split", "some rows have a split and this one has none")
+    if not with_split:
+        fr = split_fractions or {"train": 0.6, "val": 0.2, "test": 0.2}
+        mapping = assign_splits([e.case_id for e in events], split_seed, fr)
+        events = [replace(e, split=mapping[e.case_id]) for e in events]
+    return events
+
+
+def write_manifest(events: list[Event], path: str | Path) -> None:
+    """Write events as CSV with paths relative to the manifest's folder, atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    base = path.parent.resolve()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".manifest-", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=FIELDS, lineterminator="\n")
+            w.writeheader()
+            for e in events:
+                row = asdict(e)
+                row["video"] = os.path.relpath(e.video, base)
+                row["track"] = os.path.relpath(e.track, base) if e.track else ""
+                row["keypoints"] = json.dumps([[round(x, 2), round(y, 2)] for x, y in e.keypoints])
+                row["fps"] = f"{e.fps:g}"
+                w.writerow(row)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
