@@ -4,11 +4,11 @@
 decoder: adaln
 # Compute device for every stage: auto (CUDA when present, else CPU) | cpu | cuda | cuda:N.
 device: auto
-seed: 0
 
 data:
-  source: synthetic            # synthetic | manifest
-  manifest: data/synthetic/manifest.csv   # used when source is manifest
+  source: synthetic            # synthetic (the embedded benchmark) | manifest (your own data)
+  manifest: data/synthetic/manifest.csv   # the manifest decode reads
+  root: data/synthetic         # the folder holding the manifest's videos (a DVC dependency)
 
 synth:
   seed: 0
@@ -119,7 +119,15 @@ eval:
 
 ablations:
   seeds: [0, 1, 2]
-  base: {decoder: adaln}
+  # The full model every variant departs from; it pins what the variants change, so changing the
+  # main model's choices (`dvc exp run -S decoder=cross_attn`) reruns train/evaluate, not this.
+  base:
+    decoder: adaln
+    text_encoder.name: minilm
+    vision_encoder.name: swin3d_t
+    vision_encoder.context: clip
+    prompt.drop: []
+    train.use_views: true
   variants:
     full: {}
     text_minilm: {text_encoder.name: minilm}

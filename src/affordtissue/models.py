@@ -1,0 +1,227 @@
+"""Decoders that turn cached video features + a text embedding into per-pixel affordance logits.
+
+`adaln` follows DiT's adaLN-Zero block (facebookresearch/DiT models.py): the projected text
+embedding regresses per-block shift, scale and gate; modulation and output layers start at zero,
+so every block is the identity at initialisation. `cross_attn` is the paper's ablation: video
+tokens attend to a few tokens made from the text embedding.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def modulate(x, shift, scale):
+    return x * (1 + scale.unsqueeze(1)) + shift.unsqueeze(1)
+
+
+def sincos_2d(h: int, w: int, dim: int, device=None) -> torch.Tensor:
+    """(h*w, dim) fixed 2D sine-cosine position embedding (DiT/MAE style)."""
+    assert dim % 4 == 0, f"dim ({dim}) must be divisible by 4"
+    omega = 1.0 / (10000 ** (torch.arange(dim // 4, dtype=torch.float32, device=device) / (dim // 4)))
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=torch.float32, device=device),
+        torch.arange(w, dtype=torch.float32, device=device), indexing="ij",
+    )
+    out = [torch.sin(ys.reshape(-1, 1) * omega), torch.cos(ys.reshape(-1, 1) * omega),
+           torch.sin(xs.reshape(-1, 1) * omega), torch.cos(xs.reshape(-1, 1) * omega)]
+    return torch.cat(out, dim=1)
+
+
+class Mlp(nn.Module):
+    """Linear-GELU-Linear."""
+
+    def __init__(self, dim: int, hidden: int, out: int | None = None):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, out or dim)
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class FeatureEmbed(nn.Module):
+    """Project every feature stage to `dim`, upsample to the finest grid, sum, add positions."""
+
+    def __init__(self, channels: list[int], dim: int):
+        super().__init__()
+        self.proj = nn.ModuleList(nn.Conv2d(c, dim, 1) for c in channels)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        h, w = feats[0].shape[-2:]
+        x = 0
+        for proj, f in zip(self.proj, feats):
+            y = proj(f)  # (N, D, h_k, w_k)
+            if y.shape[-2:] != (h, w):
+                y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
+            x = x + y
+        x = x.flatten(2).transpose(1, 2)  # (N, h*w, D)
+        return self.norm(x) + sincos_2d(h, w, x.shape[-1], x.device)
+
+
+class TextProjection(nn.Module):
+    """MLP from the text encoder's width (1152 SigLIP 2, 384 MiniLM, 1 none) to the decoder's."""
+
+    def __init__(self, text_dim: int, hidden: int, dim: int):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(text_dim, hidden), nn.SiLU(), nn.Linear(hidden, dim))
+
+    def forward(self, t):
+        return self.mlp(t)  # (N, D)
+
+
+class AdaLNBlock(nn.Module):
+    """DiT block with adaptive layer norm zero (adaLN-Zero) conditioning."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
+
+    def forward(self, x, c):
+        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = self.adaLN_modulation(c).chunk(6, dim=1)
+        h = modulate(self.norm1(x), shift_msa, scale_msa)
+        x = x + gate_msa.unsqueeze(1) * self.attn(h, h, h, need_weights=False)[0]  # (N, L, D)
+        x = x + gate_mlp.unsqueeze(1) * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
+        return x
+
+
+class AdaLNFinal(nn.Module):
+    """DiT final layer: adaLN then a linear map to patch*patch logits per token."""
+
+    def __init__(self, dim: int, patch: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.linear = nn.Linear(dim, patch * patch)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
+
+    def forward(self, x, c):
+        shift, scale = self.adaLN_modulation(c).chunk(2, dim=1)
+        return self.linear(modulate(self.norm(x), shift, scale))
+
+
+class CrossAttnBlock(nn.Module):
+    """Pre-norm transformer block: self-attention, cross-attention to text tokens, MLP."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        self.cross = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm3 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio))
+
+    def forward(self, x, ctx):
+        h = self.norm1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        x = x + self.cross(self.norm2(x), ctx, ctx, need_weights=False)[0]  # (N, L, D)
+        return x + self.mlp(self.norm3(x))
+
+
+class _Decoder(nn.Module):
+    def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
+                 text_hidden=256, patch=4):
+        super().__init__()
+        self.patch = patch
+        self.embed = FeatureEmbed(list(feat_channels), dim)
+        self.text = TextProjection(text_dim, text_hidden, dim)
+
+    def unpatchify(self, x, h, w):
+        p = self.patch
+        x = x.reshape(x.shape[0], h, w, p, p).permute(0, 1, 3, 2, 4)
+        return x.reshape(x.shape[0], h * p, w * p)  # (N, h*p, w*p)
+
+
+class AdaLNDecoder(_Decoder):
+    """The paper's decoder: text-conditioned adaLN-Zero transformer over video feature tokens."""
+
+    def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
+                 text_hidden=256, patch=4):
+        super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch)
+        self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, mlp_ratio) for _ in range(depth))
+        self.final = AdaLNFinal(dim, patch)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        # adaLN-Zero (DiT models.py): zero the modulation and output layers.
+        for block in self.blocks:
+            nn.init.zeros_(block.adaLN_modulation[-1].weight)
+            nn.init.zeros_(block.adaLN_modulation[-1].bias)
+        nn.init.zeros_(self.final.adaLN_modulation[-1].weight)
+        nn.init.zeros_(self.final.adaLN_modulation[-1].bias)
+        nn.init.zeros_(self.final.linear.weight)
+        nn.init.zeros_(self.final.linear.bias)
+
+    def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
+        h, w = feats[0].shape[-2:]
+        x = self.embed(feats)          # (N, h*w, D)
+        c = self.text(text)            # (N, D)
+        for block in self.blocks:
+            x = block(x, c)            # (N, h*w, D)
+        x = self.final(x, c)           # (N, h*w, p*p)
+        return self.unpatchify(x, h, w)  # (N, h*p, w*p) logits
+
+
+class CrossAttnDecoder(_Decoder):
+    """Ablation: video tokens cross-attend to `text_tokens` tokens made from the text embedding."""
+
+    def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
+                 text_hidden=256, patch=4, text_tokens=4):
+        super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch)
+        self.text_tokens = text_tokens
+        self.text = TextProjection(text_dim, text_hidden, dim * text_tokens)
+        self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim)
+        self.head = nn.Linear(dim, patch * patch)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
+        h, w = feats[0].shape[-2:]
+        x = self.embed(feats)                                          # (N, h*w, D)
+        ctx = self.text(text).reshape(text.shape[0], self.text_tokens, -1)  # (N, K, D)
+        for block in self.blocks:
+            x = block(x, ctx)
+        x = self.head(self.norm(x))                                    # (N, h*w, p*p)
+        return self.unpatchify(x, h, w)
+
+
+DECODERS = {
+    "adaln": AdaLNDecoder,
+    "cross_attn": CrossAttnDecoder,
+}
+
+
+def build_decoder(decoder: str, **kwargs) -> nn.Module:
+    if decoder not in DECODERS:
+        raise ValueError(f"unknown decoder {decoder!r}; choose one of {sorted(DECODERS)}")
+    return DECODERS[decoder](**kwargs)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def soft_iou_loss(logits, target, eps: float = 1e-6):
+    """1 - soft IoU between sigmoid(logits) and the target heatmap, per sample, averaged."""
+    p = torch.sigmoid(logits).flatten(1)
+    g = target.flatten(1)
+    inter = (p * g).sum(1)
+    union = p.sum(1) + g.sum(1) - inter
+    return (1 - (inter + eps) / (union + eps)).mean()
+
+
+def heatmap_loss(logits, target, bce: float, soft_iou: float):
+    """The paper's BCE + soft-IoU loss (weights from params `loss`)."""
+    return bce * F.binary_cross_entropy_with_logits(logits, target) + soft_iou * soft_iou_loss(logits, target)
+

@@ -1,0 +1,202 @@
+"""reports/results.md and reports/ablations.md: this run next to the paper's tables."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from .config import load_params
+from .constants import PAIR_NAMES
+
+METRICS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd")
+HEADER = "| Dice | PCK@0.05 | PCK@0.1 | HD px | ASSD px |"
+LOWER_IS_BETTER = {"hd", "assd", "hd_norm", "assd_norm"}
+
+# AffordTissue paper, real data (103 videos): Table 2 and the ablation Tables 3-5.
+PAPER = {
+    "full model": (0.124, 0.517, 0.667, 79.763, 20.557),
+    "SAM3 baseline": (0.18, 0.128, 0.221, 150.320, 81.138),
+    "Molmo-VLM baseline": (0.026, 0.095, 0.320, 129.494, 60.184),
+    "Qwen-VLM 8B baseline": (0.014, 0.031, 0.022, 203.214, 111.271),
+    "BERT-based text encoder": (0.106, 0.502, 0.651, 84.403, 23.891),
+    "3D ResNet-18 vision encoder": (0.086, 0.422, 0.609, 113.613, 24.329),
+    "cross-attention decoder": (0.085, 0.443, 0.571, 108.039, 28.736),
+    "w/o augmentation": (0.094, 0.491, 0.625, 127.101, 29.181),
+    "w/o language": (0.068, 0.205, 0.348, 170.482, 43.135),
+    "w/o action in prompt": (0.112, 0.350, 0.542, 104.733, 22.087),
+    "w/o previous frames": (0.103, 0.490, 0.635, 85.932, 24.973),
+    "w/o tool in prompt": (0.101, 0.320, 0.495, 93.702, 27.302),
+}
+
+# variant -> paper row; tables group the rows as the paper's Tables 3-5 do.
+VARIANT_ROW = {
+    "full": "full model",
+    "text_minilm": "BERT-based text encoder",
+    "vision_r3d_18": "3D ResNet-18 vision encoder",
+    "cross_attn": "cross-attention decoder",
+    "no_augmentation": "w/o augmentation",
+    "no_language": "w/o language",
+    "no_action": "w/o action in prompt",
+    "no_previous_frames": "w/o previous frames",
+    "no_tool": "w/o tool in prompt",
+    "pixels_control": None,
+}
+TABLES = (
+    ("Table 3: encoders and decoder", ("text_minilm", "vision_r3d_18", "cross_attn", "pixels_control")),
+    ("Table 4: augmentation and language", ("no_augmentation", "no_language")),
+    ("Table 5: prompt content and temporal context", ("no_action", "no_tool", "no_previous_frames")),
+)
+
+
+def _read(path):
+    p = Path(path)
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def _rel(v, ref):
+    if ref in (None, 0) or v is None:
+        return ""
+    return f" ({(v - ref) / abs(ref) * 100:+.1f}%)"
+
+
+def _fmt(v, m):
+    return f"{v:.1f}" if m in ("hd", "assd") else f"{v:.3f}"
+
+
+def row_cells(values: dict, ref: dict | None = None, std: dict | None = None) -> str:
+    cells = []
+    for m in METRICS:
+        v = values.get(m)
+        if v is None:
+            cells.append("–")
+            continue
+        s = _fmt(v, m)
+        if std is not None:
+            s += f" ± {_fmt(std.get(m, 0.0), m)}"
+        cells.append(s + (_rel(v, ref.get(m)) if ref else ""))
+    return "| " + " | ".join(cells) + " |"
+
+
+def paper_values(row: str) -> dict:
+    return dict(zip(METRICS, PAPER[row]))
+
+
+def beyond_noise(var: dict, full: dict, metric: str) -> str:
+    """'yes' when the variant differs from the full model by more than both seed spreads added."""
+    d = var["mean"][metric] - full["mean"][metric]
+    spread = var["std"][metric] + full["std"][metric]
+    worse = d > 0 if metric in LOWER_IS_BETTER else d < 0
+    if abs(d) <= spread:
+        return "no (within spread)"
+    return "yes, worse" if worse else "yes, better"
+
+
+def describe_run(doc: dict) -> str:
+    m = doc.get("model") or doc.get("run") or {}
+    return (f"text encoder `{m.get('text_encoder')}` (weights: {m.get('text_weights')}), "
+            f"vision encoder `{m.get('vision_encoder')}` (weights: {m.get('vision_weights')}), "
+            f"decoder `{m.get('decoder')}`")
+
+
+def results_md(full: dict, baselines: dict | None, ablations: dict, externals: dict, figures: str) -> str:
+    o = full["overall"]
+    lines = ["# Results", "",
+             "Paper: AffordTissue, Table 2, **real data** (103 videos). This run: **the data this",
+             "pipeline ran on** (by default the synthetic benchmark of DESIGN.md section 6, not real",
+             "surgery), with " + describe_run(full) + ".",
+             "The numbers answer the same questions; they are not comparable in absolute value.", "",
+             "| model | source " + HEADER, "|---|---|---|---|---|---|---|"]
+    for row in ("full model", "SAM3 baseline", "Molmo-VLM baseline", "Qwen-VLM 8B baseline"):
+        lines.append(f"| {row} | paper " + row_cells(paper_values(row)))
+    lines.append(f"| full model (seed of `train.seed`) | this run " + row_cells(o))
+    if "full" in ablations:
+        a = ablations["full"]
+        lines.append(f"| full model, {len(a['seeds'])} seeds mean ± sd | this run " + row_cells(a["mean"], std=a["std"]))
+    for name, doc in (baselines or {}).items():
+        lines.append(f"| {name.replace('_', ' ')} baseline | this run " + row_cells(doc["overall"]))
+    for name, doc in externals.items():
+        lines.append(f"| external: {name} | this run " + row_cells(doc["overall"]))
+    lines += ["", f"Test frames: {o['n']}; empty predicted regions: {o.get('empty', 0):.3f} of frames "
+              "(each scored the image diagonal). Normalised by the image diagonal: "
+              f"HD {o.get('hd_norm', float('nan')):.4f}, ASSD {o.get('assd_norm', float('nan')):.4f}.", "",
+              "## Per tool-action pair (full model)", "",
+              "| pair | n " + HEADER + " HD / diag | ASSD / diag |", "|---|---|---|---|---|---|---|---|---|"]
+    for pair in PAIR_NAMES:
+        p = full["per_pair"].get(pair)
+        if p:
+            lines.append(f"| {pair} | {p['n']} " + row_cells(p) + f" {p.get('hd_norm', 0):.4f} | {p.get('assd_norm', 0):.4f} |")
+    lines += ["", "## Figures", "",
+              f"- Data: ![contact sheet]({figures}/contact_sheet.png)",
+              f"- Predictions (ground truth: green polygon; prediction: heat overlay): ![predictions]({figures}/predictions.png)", ""]
+    return "\n".join(lines)
+
+
+def ablations_md(ablations: dict) -> str:
+    full = ablations.get("full")
+    lines = ["# Ablations", "",
+             "Each row: the paper's numbers (real data) with the relative change against the paper's",
+             "full model, and this run's (mean ± sd over seeds) with the relative change against this",
+             "run's full model. 'Beyond spread' compares the PCK@0.1 difference with the sum of both",
+             "seed spreads.", ""]
+    if full is None:
+        return "\n".join(lines + ["No `full` variant was run.", ""])
+    lines += [f"Full model here: {describe_run(full['runs'][next(iter(full['runs']))])}; "
+              f"seeds {full['seeds']}.", ""]
+    paper_full = paper_values("full model")
+    for title, variants in TABLES:
+        lines += [f"## {title}", "", "| variant | source " + HEADER + " PCK@0.1 beyond spread |",
+                  "|---|---|---|---|---|---|---|---|"]
+        lines.append("| full model | paper " + row_cells(paper_full) + " |")
+        lines.append("| full model | this run " + row_cells(full["mean"], std=full["std"]) + " |")
+        for v in variants:
+            doc = ablations.get(v)
+            prow = VARIANT_ROW.get(v)
+            label = prow or f"{v} (not in the paper)"
+            if prow:
+                lines.append(f"| {label} | paper " + row_cells(paper_values(prow), paper_full) + " |")
+            if doc is None:
+                lines.append(f"| {label} | this run | not run | | | | | |")
+                continue
+            cells = row_cells(doc["mean"], full["mean"], doc["std"])
+            lines.append(f"| {label} | this run " + cells + f" {beyond_noise(doc, full, 'pck@0.1')} |")
+        lines.append("")
+    lines += ["## Variants", "", "| variant | overrides | decoder params | text | vision |", "|---|---|---|---|---|"]
+    for v, doc in ablations.items():
+        run = doc["runs"][next(iter(doc["runs"]))]["run"]
+        lines.append(f"| {v} | `{json.dumps(doc['overrides'])}` | {run['parameters']:,} | "
+                     f"{run['text_encoder']} ({run['text_weights']}) | {run['vision_encoder']}/{run['context']} ({run['vision_weights']}) |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_text(path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default="params.yaml")
+    p.add_argument("--metrics", default="metrics")
+    p.add_argument("--figures", default="reports/figures")
+    p.add_argument("--results", default="reports/results.md")
+    p.add_argument("--ablations", default="reports/ablations.md")
+
+
+def run(args) -> int:
+    params = load_params(args.params)
+    m = Path(args.metrics)
+    full = _read(m / "full.json")
+    if full is None:
+        raise FileNotFoundError(f"{m / 'full.json'} not found: run the evaluate stage first")
+    names = list(params.get("ablations", {}).get("variants", {}))
+    ablations = {v: d for v in names if (d := _read(m / "ablations" / f"{v}.json")) is not None}
+    externals = {p.stem.removeprefix("external_"): _read(p) for p in sorted(m.glob("external_*.json"))}
+    figures = os.path.relpath(args.figures, Path(args.results).parent)
+    write_text(args.results, results_md(full, _read(m / "baselines.json"), ablations, externals, figures))
+    write_text(args.ablations, ablations_md(ablations))
+    return 0
