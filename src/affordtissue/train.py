@@ -44,6 +44,10 @@ class CachedData:
     def feat_channels(self) -> list[int]:
         return [int(f.shape[1]) for f in self.feats]
 
+    @property
+    def feat_grid(self) -> tuple[int, int]:
+        return tuple(int(v) for v in self.feats[0].shape[-2:])
+
     def batch(self, rows, device):
         rows_t = torch.as_tensor(rows, dtype=torch.long)
         feats = [f[rows_t].to(device, torch.float32) for f in self.feats]
@@ -129,6 +133,12 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
         raise ValueError(f"{data.index.path}: no training samples")
     model_args = dict(decoder=decoder, feat_channels=data.feat_channels,
                       text_dim=int(data.text_table.shape[1]), **asdict(model_cfg))
+    grid = tuple(data.feat_grid)
+    out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
+    if tuple(data.heatmaps.shape[1:]) != out_size:
+        raise ValueError(
+            f"{data.index.path}: targets.size {tuple(data.heatmaps.shape[1:])} does not match the decoder output "
+            f"{out_size} (feature grid {grid} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
     log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val",
              decoder, count_parameters(model), len(rows_tr), train_cfg.use_views, len(rows_va))
@@ -151,7 +161,7 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
             loss.backward()
             opt.step()
             sched.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"],
                "epoch_s": time.perf_counter() - t0}
         if len(rows_va):

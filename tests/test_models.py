@@ -1,0 +1,124 @@
+"""Decoder shapes, adaLN-Zero identity, gradients, overfitting, determinism, checkpoints."""
+
+import numpy as np
+import pytest
+import torch
+
+from affordtissue.config import LossConfig, ModelConfig, TrainConfig
+from affordtissue.models import DECODERS, build_decoder, count_parameters, heatmap_loss
+from affordtissue.samples import SampleIndex
+from affordtissue.targets import gaussian_heatmap
+from affordtissue.train import CachedData, load_checkpoint, predict_logits, save_checkpoint, train_decoder
+
+torch.set_num_threads(1)
+TINY = dict(dim=32, depth=2, heads=2, mlp_ratio=2.0, text_hidden=32, patch=4)
+# (channels, grids) of the stores' feature stages at 112x112: swin3d_t [2, 3], r3d_18 [3, 4], pixels [0].
+VISION = {"swin3d_t": ([192, 384], [14, 7]), "r3d_18": ([256, 512], [14, 7]), "pixels": ([24], [14])}
+TEXT = {"siglip2": 1152, "minilm": 384, "none": 1}
+
+
+def feats_for(channels, grids, n=2):
+    return [torch.randn(n, c, g, g) for c, g in zip(channels, grids)]
+
+
+@pytest.mark.parametrize("decoder", sorted(DECODERS))
+@pytest.mark.parametrize("vision", sorted(VISION))
+@pytest.mark.parametrize("text", sorted(TEXT))
+def test_output_shape_every_encoder_combination(decoder, vision, text):
+    channels, grids = VISION[vision]
+    model = build_decoder(decoder, feat_channels=channels, text_dim=TEXT[text], **TINY)
+    out = model(feats_for(channels, grids), torch.randn(2, TEXT[text]))
+    assert out.shape == (2, grids[0] * TINY["patch"], grids[0] * TINY["patch"])
+    assert torch.isfinite(out).all()
+
+
+def test_adaln_zero_blocks_start_as_identity():
+    model = build_decoder("adaln", feat_channels=[16], text_dim=8, **TINY)
+    x = torch.randn(3, 49, TINY["dim"])
+    c = torch.randn(3, TINY["dim"])
+    for block in model.blocks:
+        assert torch.equal(block(x, c), x)
+    # and the output layer starts at zero logits
+    assert torch.count_nonzero(model([torch.randn(3, 16, 7, 7)], torch.randn(3, 8))) == 0
+
+
+@pytest.mark.parametrize("decoder", sorted(DECODERS))
+def test_every_trainable_parameter_gets_a_gradient(decoder):
+    model = build_decoder(decoder, feat_channels=[16, 32], text_dim=8, **TINY)
+    feats = [torch.randn(2, 16, 8, 8), torch.randn(2, 32, 4, 4)]
+    target = torch.rand(2, 32, 32)
+    heatmap_loss(model(feats, torch.randn(2, 8)), target, 1.0, 1.0).backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing
+
+
+def test_parameter_counts_are_comparable():
+    counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], text_dim=384, **ModelConfig().__dict__))
+              for d in DECODERS}
+    ratio = counts["cross_attn"] / counts["adaln"]
+    assert 0.6 < ratio < 1.4, counts
+
+
+def tiny_data(n_train=16, n_val=6, grid=7, seed=0) -> CachedData:
+    """Features whose one hot cell marks the target: a task a decoder can learn in seconds."""
+    rng = np.random.default_rng(seed)
+    n = n_train + n_val
+    H, W, h = 56, 56, grid * 4
+    cells = rng.integers(0, grid, size=(n, 2))
+    feats = np.zeros((n, 8, grid, grid), np.float16)
+    feats[np.arange(n), 0, cells[:, 1], cells[:, 0]] = 1
+    centroids = (cells + 0.5) * (W / grid)
+    heat = np.stack([gaussian_heatmap(c * h / W, 2.0, h, h) for c in centroids]).astype(np.float32)
+    cols = {
+        "sample_id": np.array([f"s{i}" for i in range(n)]), "split": np.array(["train"] * n_train + ["val"] * n_val),
+        "view": np.zeros(n, np.int64), "pair": rng.integers(0, 6, n), "event_id": np.array([f"e{i}" for i in range(n)]),
+        "t0": np.zeros(n, np.int64), "onset": np.ones(n, np.int64),
+    }
+    index = SampleIndex(path="mem", columns=cols, heatmaps=heat, polygons=np.zeros((n, 4, 2), np.float32),
+                        centroids=centroids.astype(np.float32), sigmas=np.full(n, 8.0, np.float32),
+                        frame_size=np.tile([H, W], (n, 1)).astype(np.int32),
+                        frame_indices=np.zeros((n, 1), np.int32), attrs={"fingerprint": "x"})
+    return CachedData(index=index, feats=[torch.from_numpy(feats)], text_table=torch.eye(6),
+                      text_rows=cols["pair"], heatmaps=torch.from_numpy(heat),
+                      video_attrs={"encoder": "test"}, text_attrs={"encoder": "test"})
+
+
+FAST = TrainConfig(epochs=40, batch_size=8, lr=3e-3, warmup_epochs=1, weight_decay=0.0)
+
+
+def test_tiny_batch_overfits():
+    data = tiny_data()
+    model, _, hist = train_decoder(data, "adaln", ModelConfig(**TINY), LossConfig(), FAST, "cpu")
+    first, last = hist[0]["train_loss"], min(h["train_loss"] for h in hist)
+    # Soft IoU against a Gaussian target cannot reach 0 (at p == g it is 2/3), so the bound is
+    # relative: the loss at zero logits (0.69 BCE + ~0.96 soft IoU) must at least halve.
+    assert last < 0.5 * first, (first, last)
+    assert max(h.get("val_pck@0.1", 0) for h in hist) >= 0.8
+
+
+def test_same_seed_gives_same_weights():
+    data = tiny_data()
+    cfg = TrainConfig(epochs=2, batch_size=8, lr=1e-3)
+    a, _, _ = train_decoder(data, "cross_attn", ModelConfig(**TINY), LossConfig(), cfg, "cpu")
+    b, _, _ = train_decoder(data, "cross_attn", ModelConfig(**TINY), LossConfig(), cfg, "cpu")
+    c, _, _ = train_decoder(data, "cross_attn", ModelConfig(**TINY), LossConfig(), cfg, "cpu", seed=1)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_checkpoint_rebuilds_and_predicts_identically(tmp_path):
+    data = tiny_data()
+    model, args, _ = train_decoder(data, "adaln", ModelConfig(**TINY), LossConfig(),
+                                   TrainConfig(epochs=2, batch_size=8, lr=1e-3), "cpu")
+    path = tmp_path / "m.safetensors"
+    save_checkpoint(path, model, args, {"note": "test"})
+    loaded, args2, meta = load_checkpoint(path)
+    rows = np.arange(len(data.index))
+    assert args2 == args and meta == {"note": "test"}
+    assert torch.equal(predict_logits(model, data, rows, "cpu"), predict_logits(loaded, data, rows, "cpu"))
+
+
+def test_missing_checkpoint_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.safetensors"):
+        load_checkpoint(tmp_path / "nope.safetensors")
