@@ -1,0 +1,194 @@
+"""The one metric definition of the project (DESIGN.md 4), per frame at the frame's own resolution.
+
+Per frame (pred and target are (H, W) maps in [0, 1]):
+
+- `dice`: soft Dice 2 sum(p g) / (sum p + sum g) on the heatmaps themselves (no threshold).
+- `pck@0.05`, `pck@0.1`: 1.0 when the predicted point, the pixel centre of argmax(pred), lies
+  within a * max(H, W) of the target centroid (x, y), else 0.0.
+- `hd`, `assd` (px): between the predicted region `pred >= threshold` and the target region
+  `target >= threshold`. The threshold is absolute, not relative to each map's maximum: pred is
+  a probability (sigmoid of the logits) and the target a Gaussian with peak 1, so at 0.5 the
+  target region is the disc of radius sigma * sqrt(2 ln 2) about the centroid, and an unsure
+  prediction (max < threshold) is an empty prediction rather than being stretched to look sure.
+  Boundaries are mask XOR binary erosion (3x3 cross), with everything outside the image counting
+  as background, so region pixels on the image border are boundary pixels: this is what MONAI's
+  `get_mask_edges` does (it crops the union's bounding box with a 1 px margin and zero-pads past
+  the image, monai/metrics/utils.py), and scipy's erosion gives the same with `border_value=0`.
+  Distances are exact Euclidean distance transforms (scipy `distance_transform_edt`) of one
+  boundary read at the other's pixels. HD is the larger of the two directed Hausdorff distances;
+  ASSD pools both directions' distances and takes one mean (MONAI's
+  `compute_average_surface_distance(symmetric=True)`).
+- An empty predicted region (or an empty target region) scores `hd = assd =` the image diagonal
+  sqrt(H^2 + W^2); `empty` is 1.0 when the predicted region is empty, so it is counted.
+- `hd_norm`, `assd_norm`: hd and assd divided by the image diagonal, so that results at
+  different resolutions compare.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import ndimage
+
+from .constants import PAIR_NAMES
+from .targets import gaussian_heatmap, polygon_centroid, resize_heatmap
+
+log = logging.getLogger(__name__)
+
+PCK_ALPHAS = (0.05, 0.1)
+METRIC_KEYS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd", "hd_norm", "assd_norm", "empty")
+_EPS = 1e-12
+
+
+def soft_dice(pred: np.ndarray, target: np.ndarray) -> float:
+    """2 sum(p g) / (sum p + sum g); 0.0 when both maps are all zero (eps only avoids 0/0)."""
+    # Products in (at least) float32, sums accumulated in float64 (3x faster than float64 copies).
+    pred, target = np.asarray(pred), np.asarray(target)
+    pred = pred.astype(np.result_type(pred.dtype, np.float32), copy=False)
+    target = target.astype(np.result_type(target.dtype, np.float32), copy=False)
+    inter = np.multiply(pred, target).sum(dtype=np.float64)
+    total = pred.sum(dtype=np.float64) + target.sum(dtype=np.float64)
+    return float(2.0 * inter / max(total, _EPS))
+
+
+def argmax_point(heatmap: np.ndarray) -> np.ndarray:
+    """(x, y) pixel centre of the heatmap's maximum (the first one in raster order on ties)."""
+    i, j = np.unravel_index(int(np.argmax(heatmap)), heatmap.shape)
+    return np.array([j + 0.5, i + 0.5])
+
+
+def _boundary(mask: np.ndarray) -> np.ndarray:
+    # border_value=0: outside the image is background, as MONAI's zero-padded crop (module doc).
+    return mask ^ ndimage.binary_erosion(mask, border_value=0)
+
+
+def boundary_distances(pred_region: np.ndarray, target_region: np.ndarray) -> tuple[float, float]:
+    """(HD, ASSD) in px between two non-empty (H, W) bool regions' boundaries.
+
+    Works on the union's bounding box plus a 1 px zero margin: both boundaries lie inside it, so
+    the distance transforms there are exact and cost the box's size, not the frame's.
+    """
+    if pred_region.shape != target_region.shape:
+        raise ValueError(f"region shapes differ: pred {pred_region.shape}, target {target_region.shape}")
+    union = pred_region | target_region
+    rows = np.flatnonzero(union.any(axis=1))
+    cols = np.flatnonzero(union.any(axis=0))
+    if rows.size == 0 or not pred_region.any() or not target_region.any():
+        raise ValueError("boundary_distances needs two non-empty regions")
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    p = np.pad(pred_region[box], 1)
+    g = np.pad(target_region[box], 1)
+    edge_p, edge_g = _boundary(p), _boundary(g)
+    d_pg = ndimage.distance_transform_edt(~edge_g)[edge_p]  # pred boundary -> nearest target boundary
+    d_gp = ndimage.distance_transform_edt(~edge_p)[edge_g]  # target boundary -> nearest pred boundary
+    hd = max(float(d_pg.max()), float(d_gp.max()))
+    assd = float((d_pg.sum() + d_gp.sum()) / (d_pg.size + d_gp.size))
+    return hd, assd
+
+
+def score_frame(pred: np.ndarray, target: np.ndarray, centroid, threshold: float = 0.5) -> dict:
+    """Metrics of one frame (module doc): pred, target (H, W) in [0, 1]; centroid (x, y) px."""
+    pred = np.asarray(pred)
+    target = np.asarray(target)
+    if pred.ndim != 2 or pred.shape != target.shape:
+        raise ValueError(f"pred {pred.shape} and target {target.shape} must be the same (H, W)")
+    for name, m in (("pred", pred), ("target", target)):
+        if not np.isfinite(m).all():
+            raise ValueError(f"{name} has {int((~np.isfinite(m)).sum())} non-finite values of {m.size}")
+    height, width = pred.shape
+    diag = math.hypot(height, width)
+    out = {"dice": soft_dice(pred, target)}
+    dist = float(np.hypot(*(argmax_point(pred) - np.asarray(centroid, np.float64))))
+    for a in PCK_ALPHAS:
+        out[f"pck@{a:g}"] = float(dist <= a * max(height, width))
+    pred_region = pred >= threshold
+    target_region = target >= threshold
+    empty = not pred_region.any()
+    if empty or not target_region.any():
+        hd = assd = diag
+    else:
+        hd, assd = boundary_distances(pred_region, target_region)
+    out.update(hd=hd, assd=assd, hd_norm=hd / diag, assd_norm=assd / diag, empty=float(empty))
+    return out
+
+
+def score_frames(
+    preds_lowres: np.ndarray,
+    polygons: np.ndarray | None,
+    centroids: np.ndarray,
+    sigmas: np.ndarray,
+    frame_sizes: np.ndarray,
+    threshold: float = 0.5,
+) -> list[dict]:
+    """Score N low-resolution predictions at their frames' resolution (the evaluate stage's path).
+
+    preds_lowres: (N, h, w) probabilities at the decoder's output size, each resized to its
+    frame's (H, W) by `targets.resize_heatmap` (bilinear when upsampling);
+    polygons: (N, K, 2) target polygons or None, only checked against the centroids (a warning
+    names rows whose centroid is more than 0.5 px from its polygon's: misaligned arrays);
+    centroids: (N, 2) (x, y) and sigmas: (N,) in original-frame px define each target, the
+    Gaussian `targets.gaussian_heatmap(centroid, sigma, H, W)` exactly as training builds it;
+    frame_sizes: (N, 2) (H, W). Returns one `score_frame` dict per row.
+    """
+    preds_lowres = np.asarray(preds_lowres)
+    centroids = np.asarray(centroids, np.float64)
+    sigmas = np.asarray(sigmas, np.float64)
+    frame_sizes = np.asarray(frame_sizes)
+    n = len(preds_lowres)
+    if preds_lowres.ndim != 3:
+        raise ValueError(f"preds_lowres must be (N, h, w), got {preds_lowres.shape}")
+    for name, arr, shape in (("centroids", centroids, (n, 2)), ("sigmas", sigmas, (n,)), ("frame_sizes", frame_sizes, (n, 2))):
+        if arr.shape != shape:
+            raise ValueError(f"{name} must be {shape} for {n} predictions, got {arr.shape}")
+    if polygons is not None:
+        polygons = np.asarray(polygons, np.float64)
+        if polygons.ndim != 3 or len(polygons) != n or polygons.shape[2] != 2:
+            raise ValueError(f"polygons must be (N={n}, K, 2), got {polygons.shape}")
+        off = [i for i in range(n) if np.hypot(*(polygon_centroid(polygons[i]) - centroids[i])) > 0.5]
+        if off:
+            log.warning("%d of %d centroids are > 0.5 px from their polygon's centroid (rows %s...)", len(off), n, off[:5])
+    records = []
+    for i in range(n):
+        height, width = (int(v) for v in frame_sizes[i])
+        pred = preds_lowres[i].astype(np.float32, copy=False)
+        if pred.shape != (height, width):
+            pred = resize_heatmap(pred, height, width)
+        target = gaussian_heatmap(centroids[i], float(sigmas[i]), height, width)
+        records.append(score_frame(pred, target, centroids[i], threshold))
+    return records
+
+
+def _mean_block(recs: list[dict]) -> dict:
+    block = {k: (round(float(np.mean([r[k] for r in recs])), 6) if recs else None) for k in METRIC_KEYS}
+    block["n"] = len(recs)
+    return block
+
+
+def summarize(records: Sequence[dict], pairs: Sequence) -> dict:
+    """Means over frames, overall and per tool-action pair.
+
+    pairs: per record, a pair index into constants.PAIRS or a name from PAIR_NAMES. Returns
+    {"overall": {metric: mean, ..., "n": N}, "per_pair": {"dissect-hook": {...}, ...}} with every
+    pair listed (metrics None when it has no frames). The mean of `empty` is the fraction of
+    frames with an empty predicted region. Floats are rounded to 6 decimals.
+    """
+    if len(records) != len(pairs):
+        raise ValueError(f"{len(records)} records but {len(pairs)} pair labels")
+    names = []
+    for p in pairs:
+        if isinstance(p, str):
+            if p not in PAIR_NAMES:
+                raise ValueError(f"unknown pair name {p!r}; valid: {', '.join(PAIR_NAMES)}")
+            names.append(p)
+        else:
+            k = int(p)
+            if not 0 <= k < len(PAIR_NAMES):
+                raise ValueError(f"pair index {k} out of range 0..{len(PAIR_NAMES) - 1}")
+            names.append(PAIR_NAMES[k])
+    return {
+        "overall": _mean_block(list(records)),
+        "per_pair": {name: _mean_block([r for r, q in zip(records, names) if q == name]) for name in PAIR_NAMES},
+    }
