@@ -114,7 +114,9 @@ train:
   seed: 0
 
 eval:
-  threshold: 0.5               # region = heatmap >= threshold * its max
+  # region = heatmap >= threshold (absolute: the prediction is a sigmoid probability, the target a
+  # Gaussian with peak 1); a map whose max is below it is an empty prediction (scored the diagonal).
+  threshold: 0.5
   batch_size: 64
 
 ablations:
