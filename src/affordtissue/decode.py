@@ -1,0 +1,535 @@
+"""The `decode` stage: manifest events -> one HDF5 store of model-ready samples and targets.
+
+The store layout is `samples.py`'s. Per event (DESIGN.md 3):
+- target frames t0 in the pre-action range [first_frame, onset): `sampling.train_frames`
+  random draws for train events (the cache turns "random target frames" into K draws), and
+  deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
+- the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
+  frame, resized by `video_io.preprocess_frames` (the predictor's resize);
+- targets: the polygon in t0's coordinates (the event's track at t0, else the annotated
+  keypoints), its Gaussian heatmap at the original frame size, area-resized to `targets.size`;
+- training samples only: `augment.views` seeded, recorded augmented views (`augment.py`).
+
+Each video is opened once and decoded in one forward pass; a sample is written as soon as its
+t0 is decoded and frames are dropped after their last use, so memory holds one context span.
+Rows are ordered by (split, manifest order, t0, view) whatever order videos finish in. The store
+is built in a temporary file beside the output and renamed into place only when complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import queue
+import tempfile
+import threading
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import __version__
+from . import augment as aug
+from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, SplitConfig,
+                     TargetConfig, load_params, section)
+from .constants import SPLITS
+from .manifest import Event, _read_rows, load_manifest
+from .samples import INT_COLUMNS, STR_COLUMNS, fingerprint
+from .targets import polygon_centroid, polygon_heatmap, polygon_sigma, resize_heatmap
+from .video_io import FrameSource, VideoReadError, first_index, preprocess_frames
+
+log = logging.getLogger(__name__)
+
+# params.yaml sections this stage reads (dvc.yaml lists the same keys).
+READS = ("clip", "targets", "sampling", "augment", "decode", "split")
+
+
+class DecodeError(ValueError):
+    """An event cannot be sampled as the manifest says; the message names the manifest row."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Frame sampling
+
+
+def context_indices(t0: int, frames: int, stride: int, first: int = 0) -> list[int]:
+    """[t0 - (frames-1)*stride, ..., t0 - stride, t0], indices before `first` set to `first`."""
+    return [max(int(t0) - k * int(stride), int(first)) for k in range(int(frames) - 1, -1, -1)]
+
+
+def train_target_frames(first: int, onset: int, k: int, rng: np.random.Generator) -> list[int]:
+    """k distinct frames drawn uniformly in [first, onset), sorted; all of them when fewer."""
+    n = int(onset) - int(first)
+    k = min(int(k), n)
+    return sorted(int(first) + int(i) for i in rng.choice(n, size=k, replace=False))
+
+
+def eval_target_frames(first: int, onset: int, n: int, bias: float) -> list[int]:
+    """n distinct frames of [first, onset) at quantiles ((i + 0.5) / n) ** bias; deterministic.
+
+    bias > 1 prefers early frames (the paper evaluates on early pre-action frames). Where
+    quantiles collide, a frame moves to the next free one; a range shorter than n gives all of
+    its frames (`sampling.min_pre_action` decides which events are long enough to keep).
+    """
+    length = int(onset) - int(first)
+    n = min(int(n), length)
+    picks, prev = [], -1
+    for i in range(n):
+        q = ((i + 0.5) / n) ** float(bias)
+        r = min(max(int(np.floor(q * length)), prev + 1), length - (n - i))
+        picks.append(int(first) + r)
+        prev = r
+    return picks
+
+
+def _event_rng(seed: int, purpose: str, event_id: str) -> np.random.Generator:
+    h = int.from_bytes(hashlib.sha256(f"{purpose}:{event_id}".encode()).digest()[:8], "little")
+    return np.random.default_rng([int(seed), h])
+
+
+# ---------------------------------------------------------------------------------------------
+# Planning: every output row, before any frame is decoded
+
+
+@dataclass(frozen=True)
+class Row:
+    """One planned sample: an event, a target frame t0, a view (0 original, >= 1 augmented)."""
+
+    split: str
+    event_pos: int       # position of the event in the manifest
+    event: Event
+    t0: int
+    view: int
+    frames: tuple        # context frame indices (start-padded)
+
+    @property
+    def sample_id(self) -> str:
+        return f"{self.event.event_id}@{self.t0}v{self.view}"
+
+
+def _where(manifest: str, rows: dict, ev: Event) -> str:
+    r = rows.get(ev.event_id)
+    return f"{manifest or 'manifest'}: row {r if r is not None else '?'} (event {ev.event_id!r})"
+
+
+def _manifest_rows(path) -> dict:
+    """event_id -> row number as the manifest validator counts rows."""
+    if not path:
+        return {}
+    try:
+        return {str(raw.get("event_id")): i for i, raw in _read_rows(Path(path))}
+    except Exception:  # the manifest already validated; row numbers are only for messages
+        return {}
+
+
+def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_frames: int,
+              val_frames: int, eval_frames: int, eval_bias: float, min_pre_action: int,
+              on_short: str, seed: int, views: int, first_of: dict, manifest: str = "",
+              row_numbers: dict | None = None) -> tuple[list[Row], list[dict]]:
+    """Rows in store order and the skipped events. `first_of`: video -> first frame index."""
+    row_numbers = row_numbers or {}
+    rows, skipped = [], []
+    per_split = {"train": train_frames, "val": val_frames, "test": eval_frames}
+    for pos, ev in enumerate(events):
+        length = ev.onset_frame - ev.first_frame
+        if length < min_pre_action:
+            msg = (f"{_where(manifest, row_numbers, ev)}: pre-action range [{ev.first_frame}, "
+                   f"{ev.onset_frame}) has {length} frames, fewer than sampling.min_pre_action="
+                   f"{min_pre_action}")
+            if on_short != "skip":
+                raise DecodeError(msg + " (set sampling.on_short: skip to skip such events)")
+            log.warning("skip: %s", msg)
+            skipped.append({"event_id": ev.event_id, "reason": "short_pre_action", "detail": msg})
+            continue
+        if ev.split == "train":
+            t0s = train_target_frames(ev.first_frame, ev.onset_frame, train_frames,
+                                      _event_rng(seed, "train_frames", ev.event_id))
+        elif ev.split in per_split:
+            t0s = eval_target_frames(ev.first_frame, ev.onset_frame, per_split[ev.split], eval_bias)
+        else:
+            raise DecodeError(f"{_where(manifest, row_numbers, ev)}: no split assigned")
+        n_views = 1 + (views if ev.split == "train" else 0)
+        for t0 in t0s:
+            ctx = tuple(context_indices(t0, clip_frames, clip_stride, first_of[ev.video]))
+            rows += [Row(ev.split, pos, ev, t0, v, ctx) for v in range(n_views)]
+    rows.sort(key=lambda r: (SPLITS.index(r.split), r.event_pos, r.t0, r.view))
+    return rows, skipped
+
+
+# ---------------------------------------------------------------------------------------------
+# Targets
+
+
+def _load_track(ev: Event, where: str) -> np.ndarray | None:
+    if not ev.track:
+        return None
+    try:
+        track = np.load(ev.track)
+    except Exception as e:
+        raise DecodeError(f"{where}: track {ev.track}: unreadable ({e})") from None
+    if track.ndim != 3 or track.shape[1:] != (4, 2):
+        raise DecodeError(f"{where}: track {ev.track}: shape {track.shape}, expected (n_frames, 4, 2)")
+    if track.shape[0] < ev.onset_frame:
+        raise DecodeError(f"{where}: track {ev.track}: {track.shape[0]} frames, but target frames "
+                          f"reach {ev.onset_frame - 1}")
+    return track.astype(np.float64)
+
+
+def target_polygon(ev: Event, t0: int, track: np.ndarray | None) -> np.ndarray:
+    """(4, 2) polygon in t0's pixels: the track at t0 when there is one, else the keypoints."""
+    return np.array(track[t0] if track is not None else ev.keypoints, np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding
+
+
+class _Store:
+    """The temporary HDF5 file being filled: clips on disk, small per-row arrays in memory."""
+
+    def __init__(self, path: Path, n: int, clip_frames: int, clip_size: tuple, target_size: tuple):
+        self.path = path
+        self.f = h5py.File(path, "w", track_order=True)
+        h, w = clip_size
+        self.clips = self.f.create_dataset(
+            "clips", shape=(n, clip_frames, h, w, 3), dtype=np.uint8, chunks=(1, clip_frames, h, w, 3))
+        self.heatmaps = np.zeros((n, *target_size), np.float16)
+        self.polygons = np.zeros((n, 4, 2), np.float32)
+        self.centroids = np.zeros((n, 2), np.float32)
+        self.sigmas = np.zeros(n, np.float32)
+        self.frame_size = np.zeros((n, 2), np.int32)
+        self.aug = [""] * n
+        self.written = np.zeros(n, bool)
+
+
+class _Prefetch:
+    """Decode frames on a worker thread (cv2 releases the GIL) while the caller builds samples."""
+
+    _END = object()
+
+    def __init__(self, iterator, depth: int = 32):
+        self._it, self._q, self._stop = iterator, queue.Queue(maxsize=depth), threading.Event()
+        self._thread = threading.Thread(target=self._work, name="decode-prefetch", daemon=True)
+
+    def _work(self):
+        try:
+            for item in self._it:
+                while not self._put(item):
+                    if self._stop.is_set():
+                        return
+            self._put(self._END, block=True)
+        except BaseException as e:  # re-raised in the consumer
+            self._put(e, block=True)
+
+    def _put(self, item, block=False) -> bool:
+        while True:
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                if self._stop.is_set() or not block:
+                    return False
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __iter__(self):
+        while True:
+            item = self._q.get()
+            if item is self._END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        while self._thread.is_alive():  # unblock a worker waiting on a full queue, then join
+            try:
+                self._q.get_nowait()
+            except queue.Empty:
+                pass
+            self._thread.join(timeout=0.05)
+
+
+def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *, clip_size,
+                  targets: TargetConfig, augment: AugmentConfig) -> int:
+    """Decode one video's rows (`items`: (store row, Row)) in one forward pass; frames decoded.
+
+    Frames are area-resized once as they arrive (shared by overlapping contexts and by the
+    augmented views, which warp the resized frames: see augment.py) and dropped after the last
+    t0 that uses them.
+    """
+    last_use: dict[int, int] = {}
+    for _, r in items:
+        for f in r.frames:
+            last_use[f] = max(last_use.get(f, -1), r.t0)
+    items = sorted(items, key=lambda it: (it[1].t0, it[0]))
+    height, width = src.size
+    small, k = {}, 0
+    with _Prefetch(src.iter_frames(last_use)) as frames_in:
+        for idx, frame in frames_in:
+            small[idx] = preprocess_frames(frame[None], clip_size)[0]
+            while k < len(items) and items[k][1].t0 == idx:
+                i, r = items[k]
+                k += 1
+                poly = target_polygon(r.event, r.t0, tracks.get(r.event.event_id))
+                clip = np.stack([small[f] for f in r.frames])
+                if r.view > 0:
+                    rec = aug.sample_view(
+                        aug.view_rng(augment.seed, r.event.event_id, r.t0, r.view), height, width,
+                        polygon_centroid(poly), hflip=augment.hflip, scale=augment.scale,
+                        rotate_deg=augment.rotate_deg, translate=augment.translate,
+                        brightness=augment.brightness, contrast=augment.contrast)
+                    clip, poly = aug.apply_view(clip, poly, rec, frame_size=(height, width))
+                    store.aug[i] = aug.record_json(rec)
+                heat = polygon_heatmap(poly, height, width, targets.sigma_scale, targets.sigma_min_px)
+                store.clips[i] = clip
+                store.heatmaps[i] = resize_heatmap(heat, *targets.size)
+                store.polygons[i] = poly
+                store.centroids[i] = polygon_centroid(poly)
+                store.sigmas[i] = polygon_sigma(poly, targets.sigma_scale, targets.sigma_min_px)
+                store.frame_size[i] = (height, width)
+                store.written[i] = True
+            for f in [f for f in small if last_use[f] <= idx]:
+                del small[f]
+    assert k == len(items), f"{src.path}: {len(items) - k} samples were not decoded"
+    return max(last_use) + 1 - src.first_index
+
+
+def _code_version() -> str:
+    """Package version plus a hash of the code that shapes the store's pixels and targets."""
+    from . import samples, targets, video_io
+
+    h = hashlib.sha256()
+    for mod in (video_io, aug, targets, samples):
+        h.update(Path(mod.__file__).read_bytes())
+    h.update(Path(__file__).read_bytes())
+    return f"{__version__}+{h.hexdigest()[:12]}"
+
+
+def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store) -> None:
+    kept = [r for r, k in zip(rows, keep) if k]
+    cols = {
+        "sample_id": [r.sample_id for r in kept], "event_id": [r.event.event_id for r in kept],
+        "case_id": [r.event.case_id for r in kept], "source": [r.event.source for r in kept],
+        "tool": [r.event.tool for r in kept], "action": [r.event.action for r in kept],
+        "split": [r.split for r in kept], "aug": [a for a, k in zip(store.aug, keep) if k],
+        "pair": [r.event.pair for r in kept], "view": [r.view for r in kept],
+        "t0": [r.t0 for r in kept], "onset": [r.event.onset_frame for r in kept],
+        "first_frame": [r.event.first_frame for r in kept],
+    }
+    g = f.create_group("index")
+    for c in STR_COLUMNS:
+        g.create_dataset(c, data=np.array(cols[c], dtype=object), dtype=h5py.string_dtype())
+    for c in INT_COLUMNS:
+        g.create_dataset(c, data=np.array(cols[c], dtype=np.int64))
+    f.create_dataset("heatmaps", data=store.heatmaps[keep])
+    f.create_dataset("polygons", data=store.polygons[keep])
+    f.create_dataset("centroids", data=store.centroids[keep])
+    f.create_dataset("sigmas", data=store.sigmas[keep])
+    f.create_dataset("frame_size", data=store.frame_size[keep])
+    f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
+
+
+def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool):
+    """Per video (first-appearance order): its events agree, and its first frame on disk.
+
+    Returns (first frame index by video, bad videos found already). Cheap: lists frame folders,
+    opens no video file (each is opened once, when it is decoded).
+    """
+    by_video: dict[str, list[Event]] = defaultdict(list)
+    for ev in events:
+        by_video[ev.video].append(ev)
+    bad, first_of = {}, {}
+    for video, evs in by_video.items():
+        for ev in evs[1:]:
+            if (ev.fps, ev.width, ev.height) != (evs[0].fps, evs[0].width, evs[0].height):
+                raise DecodeError(
+                    f"{_where(manifest, row_numbers, ev)}: video {video} has fps/size {ev.fps:g}, "
+                    f"{ev.width}x{ev.height} here but {evs[0].fps:g}, {evs[0].width}x{evs[0].height} "
+                    f"on {_where(manifest, row_numbers, evs[0])}")
+        try:
+            first_of[video] = first_index(video)
+            late = [ev for ev in evs if ev.first_frame < first_of[video]]
+            if late:
+                raise VideoReadError(f"{video}: first frame on disk is {first_of[video]}, but "
+                                     f"first_frame is {late[0].first_frame}")
+        except VideoReadError as e:
+            bad[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
+            first_of[video] = 0
+    return first_of, bad
+
+
+def _compact(store: _Store, keep: np.ndarray, path: Path) -> h5py.File:
+    """A new file at `path` holding only the kept clips (skipped videos left holes)."""
+    c = store.clips
+    dst = h5py.File(path, "w", track_order=True)
+    clips = dst.create_dataset("clips", shape=(int(keep.sum()), *c.shape[1:]), dtype=np.uint8,
+                               chunks=(1, *c.shape[1:]))
+    for j, i in enumerate(np.flatnonzero(keep)):
+        clips[j] = c[i]
+    return dst
+
+
+def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
+                 skipped: list, bad_videos: dict) -> None:
+    import cv2
+
+    f.attrs["params"] = json.dumps(params, sort_keys=True)
+    f.attrs["code_version"] = _code_version()
+    f.attrs["fingerprint"] = fingerprint(sample_ids, params)
+    f.attrs["manifest"] = manifest
+    f.attrs["preprocessing"] = ("RGB uint8 clips: video_io.preprocess_frames (cv2.INTER_AREA) to "
+                                "clip.size; heatmaps: targets.polygon_heatmap at the frame size, "
+                                "targets.resize_heatmap to targets.size, float16")
+    f.attrs["opencv"] = cv2.__version__
+    f.attrs["counts"] = json.dumps(counts, sort_keys=True)
+    f.attrs["skipped"] = json.dumps(skipped + [
+        {"video": v, "reason": "bad_video", "detail": b["detail"], "events": b["events"]}
+        for v, b in bad_videos.items()], sort_keys=True)
+
+
+def _mkstemp(out: Path) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a store is an ordinary file
+    return Path(tmp)
+
+
+def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig, targets: TargetConfig,
+                  sampling: SamplingConfig, augment: AugmentConfig, decode: DecodeConfig,
+                  split: SplitConfig | None = None, manifest_path: str | Path | None = None) -> dict:
+    """Decode validated events into the store at `out`; returns the counts (also in attrs)."""
+    t_start = time.perf_counter()
+    out = Path(out)
+    manifest = str(manifest_path or "")
+    row_numbers = _manifest_rows(manifest_path)
+    params = {"clip": clip, "targets": targets, "sampling": sampling, "augment": augment,
+              "decode": decode, "split": split or SplitConfig()}
+    params = json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in params.items()}))
+    skip_bad = decode.on_bad_video == "skip"
+
+    first_of, bad_videos = _check_videos(events, manifest, row_numbers, skip_bad)
+    good = [ev for ev in events if ev.video not in bad_videos]
+    rows, skipped = plan_rows(
+        good, clip_frames=clip.frames, clip_stride=clip.stride, train_frames=sampling.train_frames,
+        val_frames=sampling.val_frames, eval_frames=sampling.eval_frames,
+        eval_bias=sampling.eval_bias, min_pre_action=sampling.min_pre_action,
+        on_short=sampling.on_short, seed=getattr(sampling, "seed", 0),
+        views=augment.views if augment.enabled else 0, first_of=first_of, manifest=manifest,
+        row_numbers=row_numbers)
+    tracks = {ev.event_id: _load_track(ev, _where(manifest, row_numbers, ev)) for ev in good if ev.track}
+    if not rows:
+        raise DecodeError(f"{manifest or 'events'}: no samples to decode "
+                          f"({len(skipped)} short events, {len(bad_videos)} bad videos skipped)")
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _mkstemp(out)
+    final_tmp, store, dst = tmp, None, None
+    try:
+        store = _Store(tmp, len(rows), clip.frames, tuple(clip.size), tuple(targets.size))
+        items_of = defaultdict(list)
+        for i, r in enumerate(rows):
+            items_of[r.event.video].append((i, r))
+        source_frames = 0
+        for video, items in items_of.items():
+            ev = items[0][1].event
+            try:
+                with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width)) as src:
+                    source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.size),
+                                                   targets=targets, augment=augment)
+            except VideoReadError as e:
+                evs = sorted({r.event for _, r in items}, key=lambda e_: e_.event_id)
+                bad_videos[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
+                store.written[[i for i, _ in items]] = False
+
+        keep = store.written.copy()
+        bad_ids = {eid for b in bad_videos.values() for eid in b["events"]}
+        assert all(keep[i] or r.event.event_id in bad_ids for i, r in enumerate(rows)), "unwritten rows"
+        if not keep.any():
+            raise DecodeError(f"{manifest or 'events'}: every video was skipped as bad; no store written")
+        if keep.all():
+            f = store.f
+        else:
+            final_tmp = _mkstemp(out)
+            f = dst = _compact(store, keep, final_tmp)
+            store.f.close()
+        kept_rows = [r for r, k in zip(rows, keep) if k]
+        counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)
+        _write_index(f, rows, keep, store)
+        _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos)
+        f.close()
+        os.replace(final_tmp, out)
+    finally:
+        for h in (store.f if store is not None else None, dst):
+            if h is not None:
+                h.close()
+        for p in {tmp, final_tmp}:
+            if p.exists():
+                p.unlink()
+    counts["seconds"] = round(time.perf_counter() - t_start, 3)
+    _log_counts(out, counts)
+    return counts
+
+
+def _bad_video(e: Exception, evs: list[Event], manifest: str, row_numbers: dict, skip: bool) -> dict:
+    used = "; ".join(_where(manifest, row_numbers, ev) for ev in evs)
+    msg = f"{e} [used by {used}]"
+    if not skip:
+        raise VideoReadError(msg + " (set decode.on_bad_video: skip to skip such videos)") from e
+    log.warning("skip bad video: %s", msg)
+    return {"detail": msg, "events": [ev.event_id for ev in evs]}
+
+
+def _counts(events, rows, skipped, bad_videos, source_frames) -> dict:
+    kept_events = {r.event.event_id for r in rows}
+    return {
+        "events": {s: sum(1 for e in events if e.split == s and e.event_id in kept_events) for s in SPLITS},
+        "samples": {s: sum(1 for r in rows if r.split == s) for s in SPLITS},
+        "views": sum(1 for r in rows if r.view > 0),
+        "pairs": dict(sorted(Counter(f"{r.event.action}-{r.event.tool}" for r in rows if r.view == 0).items())),
+        "skipped_short_events": sum(1 for s in skipped if s["reason"] == "short_pre_action"),
+        "skipped_bad_videos": len(bad_videos),
+        "skipped_bad_video_events": sum(len(b["events"]) for b in bad_videos.values()),
+        "source_frames": int(source_frames),
+    }
+
+
+def _log_counts(out: Path, c: dict) -> None:
+    log.info("decode: wrote %s in %.1fs", out, c["seconds"])
+    log.info("  events per split: %s", c["events"])
+    log.info("  samples per split: %s (%d augmented views)", c["samples"], c["views"])
+    log.info("  skipped: %d short events, %d bad videos (%d events); %d source frames decoded",
+             c["skipped_short_events"], c["skipped_bad_videos"], c["skipped_bad_video_events"],
+             c["source_frames"])
+
+
+def decode_manifest(manifest: str | Path, out: str | Path, params: dict) -> dict:
+    """Validate a manifest and decode it with the params sections this stage reads."""
+    cfg = {name: section(params, name) for name in READS}
+    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions))
+    log.info("decode: %d events from %s", len(events), manifest)
+    return decode_events(events, out, clip=cfg["clip"], targets=cfg["targets"],
+                         sampling=cfg["sampling"], augment=cfg["augment"], decode=cfg["decode"],
+                         split=cfg["split"], manifest_path=manifest)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--params", default="params.yaml", help="params file (reads %s)" % ", ".join(READS))
+    parser.add_argument("--manifest", required=True, help="event manifest (CSV or JSONL)")
+    parser.add_argument("--out", default="data/decoded/samples.h5", help="output HDF5 store")
+
+
+def run(args) -> int:
+    decode_manifest(args.manifest, args.out, load_params(args.params))
+    return 0

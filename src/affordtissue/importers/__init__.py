@@ -1,0 +1,1 @@
+"""Importers: public surgical-video datasets -> an AffordTissue manifest (manifest.py schema)."""

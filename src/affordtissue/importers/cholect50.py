@@ -1,0 +1,302 @@
+"""CholecT50 label files and frame folders -> an AffordTissue event manifest.
+
+CholecT50 (Nwoye et al., MedIA 2022) labels 1 fps frames with action triplets
+<instrument, verb, target>; each label row is
+`[triplet_id, instrument_id, conf, bx, by, bw, bh, verb_id, target_id, conf, tx, ty, tw, th, phase_id]`
+with (bx, by, bw, bh) a box over the instrument tip, normalised to the frame (-1: absent).
+
+How rows become events:
+- pair: instrument + verb must name one of the six pairs of `constants.PAIRS` (grasper, hook,
+  scissors, clipper x dissect, grasp, clip, cut); any other triplet (retract, coagulate, bipolar,
+  irrigator, hook-cut, ...) is skipped and counted as `unmapped:<instrument>-<verb>`.
+- instance: a run of label rows with the same triplet id (so the same instrument, verb and
+  target) in consecutive labelled frames f, f+1, ...; a frame with no such row (or absent from
+  the label file) ends the run. When one frame has several rows of the same triplet (two
+  graspers on the gallbladder), each continues the run whose tip box centre was nearest in the
+  previous frame. A change of target is a new event: the tissue, hence the location, changed.
+- onset: the run's first frame. Target polygon: the four corners of the tip box at the onset
+  (normalised -> pixels of the frame size read from the images, clipped to the frame).
+- pre-action range: `first_frame = max(first frame on disk, onset - round(anticipation_s * fps))`,
+  and it must hold at least one frame on disk (else `no_pre_action_on_disk`). Frames are not
+  required at the onset itself: the model never sees frames from onset on.
+
+Runs are built from every label in the file, frames on disk or not (a run that started before
+the frames on disk has its true onset there, not a fake one at the first frame on disk); labelled
+frames without an image are counted (`label_frames_not_on_disk`), never an error.
+Manifest fields: case_id = video id (VIDxx), video = the frames folder, fps from the label file
+(1), width/height from the images, source = "cholect50", annot_frame = onset, no track.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..constants import PAIR_NAMES, PAIRS
+from ..manifest import Event, load_manifest, write_manifest
+from ..video_io import FrameSource, VideoReadError, list_frame_files
+
+log = logging.getLogger(__name__)
+
+# CholecT50 category names (used when a label file has no `categories`).
+INSTRUMENTS = {0: "grasper", 1: "bipolar", 2: "hook", 3: "scissors", 4: "clipper", 5: "irrigator"}
+VERBS = {0: "grasp", 1: "retract", 2: "dissect", 3: "coagulate", 4: "clip", 5: "cut", 6: "aspirate",
+         7: "irrigate", 8: "pack", 9: "null_verb"}
+# CholecT50 names that are AffordTissue tools / actions under the same name.
+TOOL_OF = {"grasper": "grasper", "hook": "hook", "scissors": "scissors", "clipper": "clipper"}
+ACTION_OF = {"dissect": "dissect", "grasp": "grasp", "clip": "clip", "cut": "cut"}
+
+
+@dataclass
+class LabelFile:
+    """One video's labels: frame -> label rows, and the category names."""
+
+    path: Path
+    video_id: str
+    fps: float
+    frames: dict            # int frame -> list of rows (15 numbers each)
+    instruments: dict       # id -> name
+    verbs: dict
+    targets: dict
+
+
+@dataclass
+class Run:
+    """Consecutive labelled frames of one instrument instance with one triplet."""
+
+    triplet: int
+    instrument: int
+    verb: int
+    target: int
+    frames: list = field(default_factory=list)
+    boxes: list = field(default_factory=list)   # (bx, by, bw, bh) normalised, or None
+
+    @property
+    def onset(self) -> int:
+        return self.frames[0]
+
+
+def _names(cats: dict, key: str, default: dict) -> dict:
+    got = cats.get(key) if isinstance(cats, dict) else None
+    return {int(k): str(v) for k, v in got.items()} if isinstance(got, dict) else dict(default)
+
+
+def read_label_file(path: str | Path) -> LabelFile:
+    """Parse a CholecT50 label JSON (`{"video": 70, "fps": 1, "annotations": {frame: rows}}`)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable CholecT50 label file ({e})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("annotations"), dict):
+        raise ValueError(f"{path}: no 'annotations' mapping; not a CholecT50 label file")
+    m = re.fullmatch(r"(VID\d+)", path.stem)
+    video_id = m.group(1) if m else f"VID{int(data['video']):02d}" if "video" in data else path.stem
+    frames = {}
+    for k, rows in data["annotations"].items():
+        try:
+            frames[int(k)] = [list(r) for r in rows if len(r) >= 15]
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: annotation key {k!r} is not a frame number") from None
+    cats = data.get("categories", {})
+    return LabelFile(path, video_id, float(data.get("fps", 1) or 1), frames,
+                     _names(cats, "instrument", INSTRUMENTS), _names(cats, "verb", VERBS),
+                     _names(cats, "target", {}))
+
+
+def _box(row) -> tuple | None:
+    bx, by, bw, bh = (float(v) for v in row[3:7])
+    return None if min(bx, by, bw, bh) < 0 or bw <= 0 or bh <= 0 else (bx, by, bw, bh)
+
+
+def instance_runs(frames: dict) -> list[Run]:
+    """Runs of one instrument instance and triplet over consecutive labelled frames."""
+    runs: list[Run] = []
+    open_runs: dict[int, list[Run]] = {}   # triplet -> runs that reached the previous frame
+    for f in sorted(frames):
+        rows = [r for r in frames[f] if int(r[0]) >= 0 and int(r[1]) >= 0 and int(r[7]) >= 0]
+        by_triplet: dict[int, list] = {}
+        for r in rows:
+            by_triplet.setdefault(int(r[0]), []).append(r)
+        still_open: dict[int, list[Run]] = {}
+        for trip, rs in by_triplet.items():
+            prev = [run for run in open_runs.get(trip, []) if run.frames[-1] == f - 1]
+            pairs = sorted(((_centre_dist(r, run), i, j) for i, r in enumerate(rs) for j, run in enumerate(prev)))
+            used_r, used_p, cont = set(), set(), {}
+            for _, i, j in pairs:
+                if i not in used_r and j not in used_p:
+                    used_r.add(i), used_p.add(j)
+                    cont[i] = prev[j]
+            for i, r in enumerate(rs):
+                run = cont.get(i)
+                if run is None:
+                    run = Run(trip, int(r[1]), int(r[7]), int(r[8]))
+                    runs.append(run)
+                run.frames.append(f)
+                run.boxes.append(_box(r))
+                still_open.setdefault(trip, []).append(run)
+        open_runs = still_open
+    return runs
+
+
+def _centre_dist(row, run: Run) -> float:
+    a, b = _box(row), run.boxes[-1]
+    if a is None or b is None:
+        return 0.0
+    return ((a[0] + a[2] / 2 - b[0] - b[2] / 2) ** 2 + (a[1] + a[3] / 2 - b[1] - b[3] / 2) ** 2) ** 0.5
+
+
+def find_frames_folder(frames_root: str | Path, video_id: str) -> Path | None:
+    """<root>/<VIDxx>/frames, <root>/<VIDxx>, or <root> itself when it is named VIDxx/frames."""
+    root = Path(frames_root)
+    for cand in (root / video_id / "frames", root / video_id):
+        if cand.is_dir() and any(p.suffix.lower() in (".png", ".jpg", ".jpeg") for p in cand.iterdir()):
+            return cand
+    if root.name == "frames" and root.parent.name == video_id and root.is_dir():
+        return root
+    return None
+
+
+def _label_paths(labels) -> list[tuple[Path, bool]]:
+    """(path, named explicitly) for each label JSON given or found in a given folder."""
+    out = []
+    for item in [labels] if isinstance(labels, (str, Path)) else labels:
+        p = Path(item)
+        if p.is_dir():
+            out += [(q, False) for q in sorted(p.rglob("*.json")) if not q.name.startswith(".")]
+        elif p.is_file():
+            out.append((p, True))
+        else:
+            raise FileNotFoundError(f"{p}: CholecT50 label file or folder not found")
+    return out
+
+
+def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
+                     anticipation_s: float = 5.0) -> dict:
+    """Write a manifest of CholecT50 action events; returns the summary (counts, skips).
+
+    `labels`: label JSON files and/or folders holding them (searched recursively; JSON files
+    without `annotations` are ignored). `frames_root`: folder holding <VIDxx>/frames (or
+    <VIDxx>) image folders named by frame number.
+    """
+    if anticipation_s <= 0:
+        raise ValueError(f"anticipation_s must be positive, got {anticipation_s}")
+    files = []
+    for p, explicit in _label_paths(labels):
+        try:
+            files.append(read_label_file(p))
+        except ValueError as e:
+            if explicit:
+                raise
+            log.debug("ignoring %s: %s", p, e)  # other JSON in a label folder
+    seen = {}
+    for lf in files:
+        if lf.video_id in seen:
+            raise ValueError(f"{lf.path}: video {lf.video_id} already labelled by {seen[lf.video_id]}")
+        seen[lf.video_id] = lf.path
+    if not files:
+        raise ValueError(f"no CholecT50 label files found in {labels}")
+
+    events: list[Event] = []
+    skipped, per_pair = Counter(), Counter()
+    summary = {"videos": len(files), "videos_skipped": {}, "label_frames": 0, "label_frames_not_on_disk": 0,
+               "runs": 0}
+    for lf in sorted(files, key=lambda x: x.video_id):
+        summary["label_frames"] += len(lf.frames)
+        folder = find_frames_folder(frames_root, lf.video_id)
+        if folder is None:
+            summary["videos_skipped"][lf.video_id] = f"no frames folder under {frames_root}"
+            log.warning("%s: no frames folder under %s; video skipped", lf.video_id, frames_root)
+            continue
+        try:
+            files_on_disk, first = list_frame_files(folder)
+            with FrameSource.open(folder) as src:
+                height, width = src.size
+        except VideoReadError as e:
+            summary["videos_skipped"][lf.video_id] = str(e)
+            log.warning("%s: video skipped: %s", lf.video_id, e)
+            continue
+        last = first + len(files_on_disk) - 1
+        summary["label_frames_not_on_disk"] += sum(1 for f in lf.frames if not first <= f <= last)
+        window = max(1, int(round(anticipation_s * lf.fps)))
+        runs = instance_runs(lf.frames)
+        summary["runs"] += len(runs)
+        ids = Counter()
+        for run in runs:
+            inst = lf.instruments.get(run.instrument, str(run.instrument))
+            verb = lf.verbs.get(run.verb, str(run.verb))
+            tool, action = TOOL_OF.get(inst), ACTION_OF.get(verb)
+            if (action, tool) not in PAIRS:
+                skipped[f"unmapped:{inst}-{verb}"] += 1
+                continue
+            onset = run.onset
+            first_frame = max(first, onset - window)
+            if not (first_frame < onset and onset - 1 <= last):
+                skipped["no_pre_action_on_disk"] += 1
+                continue
+            box = run.boxes[0]
+            if box is None:
+                skipped["no_tip_box"] += 1
+                continue
+            bx, by, bw, bh = box
+            x1, x2 = (min(max(v * width, 0.0), width) for v in (bx, bx + bw))
+            y1, y2 = (min(max(v * height, 0.0), height) for v in (by, by + bh))
+            if x2 - x1 < 1 or y2 - y1 < 1:
+                skipped["box_outside_frame"] += 1
+                continue
+            base = f"{lf.video_id}-{onset:06d}-{action}-{tool}-t{run.triplet}"
+            ids[base] += 1
+            eid = base if ids[base] == 1 else f"{base}-{ids[base]}"
+            events.append(Event(
+                event_id=eid, case_id=lf.video_id, source="cholect50", video=str(folder.resolve()),
+                fps=lf.fps, width=width, height=height, tool=tool, action=action, onset_frame=onset,
+                first_frame=first_frame, annot_frame=onset,
+                keypoints=((x1, y1), (x2, y1), (x2, y2), (x1, y2))))
+            per_pair[f"{action}-{tool}"] += 1
+
+    summary["events"] = len(events)
+    summary["events_per_pair"] = {p: per_pair.get(p, 0) for p in PAIR_NAMES}
+    summary["skipped"] = dict(sorted(skipped.items()))
+    summary["anticipation_s"] = anticipation_s
+    if not events:
+        raise ValueError(f"no events found; nothing written to {out_manifest}. Summary: {json.dumps(summary)}")
+    write_manifest(events, out_manifest)
+    load_manifest(out_manifest)  # the manifest must pass the validator the pipeline uses
+    summary["manifest"] = str(out_manifest)
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"CholecT50 import: {s['events']} events from {s['videos']} videos "
+             f"({s['runs']} instance runs, {s['label_frames']} labelled frames, "
+             f"{s['label_frames_not_on_disk']} of them not on disk) -> {s.get('manifest')}",
+             "events per pair:"]
+    lines += [f"  {p:18s} {n}" for p, n in s["events_per_pair"].items()]
+    lines.append("skipped runs by reason:")
+    lines += [f"  {r:30s} {n}" for r, n in s["skipped"].items()] or ["  (none)"]
+    lines += [f"video skipped: {v}: {why}" for v, why in s["videos_skipped"].items()]
+    return "\n".join(lines)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--labels", nargs="+", required=True, metavar="DIR_OR_JSON",
+                        help="CholecT50 label JSON files or folders holding them")
+    parser.add_argument("--frames-root", required=True, metavar="DIR",
+                        help="folder holding <VIDxx>/frames (or <VIDxx>) frame folders")
+    parser.add_argument("--out", default="data/cholect50/manifest.csv", help="output manifest (CSV)")
+    parser.add_argument("--anticipation-s", type=float, default=5.0,
+                        help="seconds before onset that are target frames (default 5)")
+
+
+def run(args) -> int:
+    try:
+        summary = import_cholect50(args.labels, args.frames_root, args.out, args.anticipation_s)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"import-cholect50: {e}")
+        return 1
+    print(format_summary(summary))
+    return 0
