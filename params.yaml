@@ -45,6 +45,7 @@ sampling:
   eval_bias: 2.0               # >1 prefers early frames: quantiles q**eval_bias of the range
   min_pre_action: 8            # events with fewer usable pre-action frames fail (or are skipped)
   on_short: error              # error | skip
+  seed: 0                      # seeds the training target-frame draws
 
 augment:
   enabled: true

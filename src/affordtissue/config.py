@@ -62,6 +62,7 @@ class SamplingConfig:
     eval_bias: float = 2.0
     min_pre_action: int = 8
     on_short: str = "error"
+    seed: int = 0
 
 
 @dataclass(frozen=True)

@@ -230,6 +230,7 @@ def write_manifest(events: list[Event], path: str | Path) -> None:
                 row["keypoints"] = json.dumps([[round(x, 2), round(y, 2)] for x, y in e.keypoints])
                 row["fps"] = f"{e.fps:g}"
                 w.writerow(row)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
