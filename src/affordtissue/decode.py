@@ -425,7 +425,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig, tar
         good, clip_frames=clip.frames, clip_stride=clip.stride, train_frames=sampling.train_frames,
         val_frames=sampling.val_frames, eval_frames=sampling.eval_frames,
         eval_bias=sampling.eval_bias, min_pre_action=sampling.min_pre_action,
-        on_short=sampling.on_short, seed=getattr(sampling, "seed", 0),
+        on_short=sampling.on_short, seed=sampling.seed,
         views=augment.views if augment.enabled else 0, first_of=first_of, manifest=manifest,
         row_numbers=row_numbers)
     tracks = {ev.event_id: _load_track(ev, _where(manifest, row_numbers, ev)) for ev in good if ev.track}
