@@ -1,0 +1,113 @@
+"""Shared fixtures.
+
+`tiny_run` (session scope) builds a tiny trained run with library calls, no DVC, in about
+15-30 s on two CPU cores, once per test session:
+
+1. synthesize: 6 cases x 2 events of the synthetic benchmark at 160x96, 10 fps (32 frames per
+   event: 1 s lead-in, 2 s pre-action, 0.2 s after onset), `synth.dataset.synthesize`;
+2. decode: clip 4 frames at stride 2, 32x32; targets 16x16; 2 target frames per clip (train,
+   val, test), one augmented view per training sample, `decode.decode_events`;
+3. embed: text `minilm` (the real pretrained sentence encoder; it loads offline) and video
+   `swin3d_t` with a seeded random init (weights none), stages [2, 3], bf16 autocast,
+   `embed.embed_text_store` / `embed.embed_video_store`;
+4. train: an adaLN decoder (dim 32, depth 1) for 8 epochs, `train.load_cached` +
+   `train.train_decoder` + `train.save_checkpoint` with `train.checkpoint_meta`.
+
+It yields a `TinyRun` with the paths and the in-memory objects. The model is undertrained and
+localises poorly; use it for plumbing and parity, not for accuracy. Treat the files as
+read-only: copy what a test needs to modify.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+TINY_SYNTH = dict(seed=0, cases=6, events_per_case=2, width=160, height=96, fps=10,
+                  pre_action_s=2.0, lead_in_s=1.0, post_action_s=0.2)
+TINY_CLIP = dict(frames=4, stride=2, size=(32, 32))
+TINY_TARGETS = dict(size=(16, 16))
+TINY_SAMPLING = dict(train_frames=2, val_frames=2, eval_frames=2, min_pre_action=4)
+TINY_MODEL = dict(dim=32, depth=1, heads=2, text_hidden=32)
+TINY_TRAIN = dict(epochs=8, batch_size=8, lr=1e-3, seed=0)
+TINY_VISION = dict(name="swin3d_t", weights="none", stages=[2, 3], seed=0, amp="bf16", context="clip")
+
+
+@dataclass
+class TinyRun:
+    """Paths and objects of the tiny trained run (see the module docstring)."""
+
+    root: Path                 # the folder holding everything below
+    synth_dir: Path            # synthesize output: manifest.csv, videos/, tracks/, tools.npz, synth_meta.json
+    manifest: Path
+    samples: Path              # decoded HDF5 store
+    text_store: Path           # text_minilm.zarr
+    video_store: Path          # video_swin3d_t_clip.zarr
+    checkpoint: Path           # model.safetensors
+    events: list               # manifest.Event, validated (with splits)
+    data: object               # train.CachedData of the stores
+    model: object              # the trained decoder (eval mode, CPU)
+    model_args: dict
+    meta: dict                 # the checkpoint's metadata (train.checkpoint_meta)
+    configs: dict = field(default_factory=dict)  # the typed configs used: synth, clip, targets, ...
+    seconds: dict = field(default_factory=dict)  # build time per step
+
+
+def build_tiny_run(root: Path) -> TinyRun:
+    """Build the tiny run under `root` (see the module docstring)."""
+    from affordtissue import train as tr
+    from affordtissue.config import (AugmentConfig, ClipConfig, DecodeConfig, LossConfig, ModelConfig,
+                                     SamplingConfig, SplitConfig, SynthConfig, TargetConfig, TrainConfig)
+    from affordtissue.decode import decode_events
+    from affordtissue.embed import embed_text_store, embed_video_store
+    from affordtissue.manifest import load_manifest
+    from affordtissue.synth.dataset import synthesize
+
+    secs, t = {}, time.perf_counter()
+
+    def lap(name):
+        nonlocal t
+        now = time.perf_counter()
+        secs[name] = round(now - t, 2)
+        t = now
+
+    cfg = {
+        "synth": SynthConfig(**TINY_SYNTH), "clip": ClipConfig(**TINY_CLIP),
+        "targets": TargetConfig(**TINY_TARGETS), "sampling": SamplingConfig(**TINY_SAMPLING),
+        "augment": AugmentConfig(), "decode": DecodeConfig(), "split": SplitConfig(),
+        "model": ModelConfig(**TINY_MODEL), "loss": LossConfig(), "train": TrainConfig(**TINY_TRAIN),
+    }
+    synth_dir = root / "synthetic"
+    synthesize(cfg["synth"], synth_dir)
+    manifest = synth_dir / "manifest.csv"
+    events = load_manifest(manifest)
+    lap("synthesize")
+    samples = root / "samples.h5"
+    decode_events(events, samples, clip=cfg["clip"], targets=cfg["targets"], sampling=cfg["sampling"],
+                  augment=cfg["augment"], decode=cfg["decode"], split=cfg["split"], manifest_path=manifest)
+    lap("decode")
+    text_store, video_store = root / "text_minilm.zarr", root / "video_swin3d_t_clip.zarr"
+    embed_text_store(text_store, name="minilm")
+    v = TINY_VISION
+    embed_video_store(samples, video_store, name=v["name"], weights=v["weights"], stages=v["stages"],
+                      seed=v["seed"], context=v["context"], amp=v["amp"], batch_size=16, clip_cfg=cfg["clip"])
+    lap("embed")
+    data = tr.load_cached(samples, text_store, video_store, (), vision={"encoder": "swin3d_t", "context": "clip"},
+                          text_encoder="minilm")
+    model, model_args, history = tr.train_decoder(data, "adaln", cfg["model"], cfg["loss"], cfg["train"], "cpu")
+    checkpoint = root / "model.safetensors"
+    tr.save_checkpoint(checkpoint, model, model_args, tr.checkpoint_meta(data, (), history, cfg["train"]))
+    _, _, meta = tr.load_checkpoint(checkpoint)
+    lap("train")
+    return TinyRun(root=root, synth_dir=synth_dir, manifest=manifest, samples=samples, text_store=text_store,
+                   video_store=video_store, checkpoint=checkpoint, events=events, data=data, model=model,
+                   model_args=model_args, meta=meta, configs=cfg, seconds=secs)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory) -> TinyRun:
+    """A tiny trained run (module docstring), built once per session under a temporary folder."""
+    return build_tiny_run(tmp_path_factory.mktemp("tiny_run"))

@@ -1,0 +1,255 @@
+"""Live prediction: parity with the evaluate stage, the CLI's outputs, and every bad input."""
+
+import copy
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from affordtissue import cli
+from affordtissue import train as tr
+from affordtissue.evaluate import evaluate_model
+from affordtissue.predict import (AffordancePredictor, CheckpointMismatch, PredictError, region_polygon,
+                                  trained_settings)
+from affordtissue.samples import read_clips
+from affordtissue.targets import resize_heatmap
+from affordtissue.video_io import FrameSource, VideoReadError
+
+# float16 feature cache vs live float32 features rounded the same way: equal up to float noise.
+ATOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def predictor(tiny_run):
+    return AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
+
+
+def read_all(video, stop):
+    with FrameSource.open(video) as src:
+        got = src.read(range(stop + 1))
+    return np.stack([got[i] for i in range(stop + 1)])
+
+
+def test_predict_equals_evaluate_stage(tiny_run, predictor):
+    summary, records, probs, rows = evaluate_model(tiny_run.model, tiny_run.data, "cpu", threshold=0.5)
+    idx = tiny_run.data.index
+    events = {e.event_id: e for e in tiny_run.events}
+    assert len(rows) >= 2
+    for k, r in enumerate(rows):
+        ev, t0 = events[idx.columns["event_id"][r]], int(idx.columns["t0"][r])
+        frames = read_all(ev.video, t0)
+        # the same pixels the decode stage cached, from the shared resize and context indices
+        np.testing.assert_array_equal(predictor.resize(frames[predictor.context(len(frames))]),
+                                      read_clips(tiny_run.samples, int(r), int(r) + 1)[0])
+        low = predictor.predict(frames, ev.tool, ev.action, full_size=False)
+        np.testing.assert_allclose(low, probs[k], atol=ATOL, rtol=0)
+        full = predictor.predict(frames, ev.tool, ev.action)
+        assert full.shape == (ev.height, ev.width)
+        np.testing.assert_allclose(full, resize_heatmap(probs[k], ev.height, ev.width), atol=ATOL, rtol=0)
+    # The streaming path (one decoding pass, batched) gives the same as one clip at a time.
+    r = rows[0]
+    ev = events[idx.columns["event_id"][r]]
+    t0s = [int(idx.columns["t0"][q]) for q in rows if idx.columns["event_id"][q] == ev.event_id]
+    out = list(predictor.predict_source(ev.video, ev.tool, ev.action, times=t0s, batch_size=2))
+    assert [p.t0 for p in out] == sorted(t0s)
+    for p in out:
+        k = next(k for k, q in enumerate(rows) if idx.columns["event_id"][q] == ev.event_id and int(idx.columns["t0"][q]) == p.t0)
+        np.testing.assert_allclose(p.probs, probs[k], atol=ATOL, rtol=0)
+
+
+def test_prompt_and_settings_come_from_the_checkpoint(tiny_run, predictor):
+    ts = tiny_run.meta["text_store"]
+    assert predictor.prompt("hook", "dissect") in ts["prompts"]
+    assert predictor.clip.frames == 4 and predictor.clip.stride == 2 and predictor.clip.size == (32, 32)
+    assert predictor.target_size == (16, 16)
+    assert trained_settings(tiny_run.meta)["vision_encoder.name"] == "swin3d_t"
+    # the live text embedding is the stored row
+    from affordtissue.encoders.text import prompt_row
+    from affordtissue.constants import PAIRS
+
+    row = prompt_row(PAIRS.index(("dissect", "hook")))
+    np.testing.assert_allclose(predictor.text_embedding("hook", "dissect")[0].numpy(),
+                               tiny_run.data.text_table[row].numpy(), atol=1e-5)
+
+
+def test_region_polygon():
+    yy, xx = np.mgrid[0:96, 0:160] + 0.5
+    heat = np.exp(-((xx - 100) ** 2 + (yy - 40) ** 2) / (2 * 12.0**2)).astype(np.float32)
+    heat += 0.8 * np.exp(-((xx - 30) ** 2 + (yy - 70) ** 2) / (2 * 4.0**2))
+    poly = region_polygon(heat, 0.5)
+    area = cv2.contourArea(poly.astype(np.float32))
+    want = np.pi * (12.0 * np.sqrt(2 * np.log(2))) ** 2  # the Gaussian's half-maximum disc
+    assert abs(area - want) / want < 0.1
+    assert np.allclose(poly.mean(axis=0), (100, 40), atol=1.5)  # the larger blob, not the small one
+    assert region_polygon(heat * 0.4, 0.5) is None
+
+
+def predict_cli(tiny_run, tmp_path, *extra, video=None, out="out"):
+    ev = tiny_run.events[0]
+    argv = ["predict", "--checkpoint", str(tiny_run.checkpoint), "--video", str(video or ev.video),
+            "--tool", ev.tool, "--action", ev.action, "--out", str(tmp_path / out), *extra]
+    return cli.main(argv)
+
+
+def test_cli_writes_heatmaps_regions_and_overlay(tiny_run, predictor, tmp_path):
+    ev = tiny_run.events[0]
+    frames = [3, 10, 17]
+    assert predict_cli(tiny_run, tmp_path, "--frames", *map(str, frames)) == 0
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["heatmaps.npy", "overlay.mp4", "regions.json"]
+    heat = np.load(out / "heatmaps.npy")
+    assert heat.shape == (3, ev.height, ev.width) and heat.dtype == np.float16
+    doc = json.loads((out / "regions.json").read_text())
+    assert [r["frame"] for r in doc["frames"]] == frames and doc["tool"] == ev.tool
+    assert {"polygon", "area_px", "peak", "peak_prob", "time_s"} <= set(doc["frames"][0])
+    all_frames = read_all(ev.video, 17)
+    for k, t in enumerate(frames):
+        want = predictor.predict(all_frames[:t + 1], ev.tool, ev.action)
+        np.testing.assert_allclose(heat[k].astype(np.float32), want, atol=2e-3)
+    cap = cv2.VideoCapture(str(out / "overlay.mp4"))
+    n = 0
+    while cap.grab():
+        n += 1
+    assert n == 3
+    # HDF5 heatmaps and PNG overlays; every frame by default, here every 8th
+    assert predict_cli(tiny_run, tmp_path, "--every", "8", "--heatmap-format", "h5", "--overlay", "png", out="h5") == 0
+    import h5py
+
+    with h5py.File(tmp_path / "h5" / "heatmaps.h5") as f:
+        assert list(f["frames"][:]) == [0, 8, 16, 24]
+        assert f["heatmaps"].shape == (4, ev.height, ev.width)
+    assert sorted(p.name for p in (tmp_path / "h5" / "overlay").iterdir())[0] == "000000.png"
+
+
+def test_frame_folder_gives_the_same_heatmaps(tiny_run, predictor, tmp_path):
+    ev = tiny_run.events[0]
+    frames = read_all(ev.video, 12)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:05d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    got = list(predictor.predict_source(folder, ev.tool, ev.action))
+    assert [p.t0 for p in got] == list(range(13))
+    np.testing.assert_allclose(got[-1].heatmap, predictor.predict(frames, ev.tool, ev.action), atol=ATOL)
+
+
+# ---- bad input: clear errors, no partial outputs ----
+
+
+def assert_nothing_written(tmp_path, out="out"):
+    assert not (tmp_path / out).exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(f".{out}.")]  # no temp folder left
+
+
+@pytest.mark.parametrize("tool,action,message", [
+    ("scalpel", "dissect", "unknown tool 'scalpel'; valid tools: hook, grasper, scissors, clipper"),
+    ("hook", "burn", "unknown action 'burn'; valid actions: dissect, grasp, clip, cut"),
+    ("hook", "cut", "valid tool/action pairs: hook/dissect, grasper/dissect, scissors/dissect, "
+                    "grasper/grasp, clipper/clip, scissors/cut"),
+])
+def test_unknown_tool_or_action(tiny_run, predictor, tmp_path, capsys, tool, action, message):
+    with pytest.raises(PredictError, match=message):
+        predictor.predict(np.zeros((3, 96, 160, 3), np.uint8), tool, action)
+    ev = tiny_run.events[0]
+    argv = ["predict", "--checkpoint", str(tiny_run.checkpoint), "--video", ev.video, "--tool", tool,
+            "--action", action, "--out", str(tmp_path / "out")]
+    assert cli.main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert_nothing_written(tmp_path)
+
+
+def test_frames_of_another_size(tiny_run, predictor, tmp_path):
+    frames = [np.zeros((96, 160, 3), np.uint8)] * 3 + [np.zeros((90, 160, 3), np.uint8)]
+    with pytest.raises(PredictError, match=r"frame 3 has shape \(90, 160, 3\), frame 0 had \(96, 160, 3\)"):
+        predictor.predict(frames, "hook", "dissect")
+    with pytest.raises(PredictError, match="uint8 RGB"):
+        predictor.predict(np.zeros((3, 96, 160), np.uint8), "hook", "dissect")
+    # a frame folder whose 6th frame has another size fails mid-stream and leaves nothing
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(8):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), np.zeros((96 if i != 5 else 80, 160, 3), np.uint8))
+    assert predict_cli(tiny_run, tmp_path, video=folder) == 2
+    assert_nothing_written(tmp_path)
+    with pytest.raises(VideoReadError, match="005.png: frame size 160x80 differs from the folder's first frame 160x96"):
+        list(predictor.predict_source(folder, "hook", "dissect"))
+
+
+def test_empty_unreadable_or_missing_video(tiny_run, predictor, tmp_path, capsys):
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(os.urandom(4096))
+    no_images = tmp_path / "no_images"
+    no_images.mkdir()
+    for video, message in [(empty, "cannot open video"), (junk, "cannot open video"),
+                           (no_images, "frame folder holds no images"),
+                           (tmp_path / "missing.mp4", "video file or frame folder not found")]:
+        assert predict_cli(tiny_run, tmp_path, video=video) == 2
+        err = capsys.readouterr().err
+        assert message in err or "no decodable frames" in err, err
+        assert_nothing_written(tmp_path)
+    # asking for frames past the end: an error naming the frame, and still nothing written
+    assert predict_cli(tiny_run, tmp_path, "--frames", "5", "500") == 2
+    assert "frame 500 requested" in capsys.readouterr().err
+    assert_nothing_written(tmp_path)
+
+
+def test_missing_checkpoint(tiny_run, tmp_path, capsys):
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        AffordancePredictor.from_checkpoint(tmp_path / "nope.safetensors")
+    ev = tiny_run.events[0]
+    argv = ["predict", "--checkpoint", str(tmp_path / "nope.safetensors"), "--video", ev.video, "--tool", ev.tool,
+            "--action", ev.action, "--out", str(tmp_path / "out")]
+    assert cli.main(argv) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    assert_nothing_written(tmp_path)
+
+
+def test_existing_output_needs_overwrite(tiny_run, tmp_path, capsys):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "keep.txt").write_text("x")
+    assert predict_cli(tiny_run, tmp_path, "--frames", "3") == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert (tmp_path / "out" / "keep.txt").exists()
+    assert predict_cli(tiny_run, tmp_path, "--frames", "3", "--overwrite", "--overlay", "none") == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["heatmaps.npy", "regions.json"]
+
+
+def tampered(tiny_run, tmp_path, edit) -> Path:
+    meta = copy.deepcopy(tiny_run.meta)
+    edit(meta)
+    path = tmp_path / "tampered.safetensors"
+    tr.save_checkpoint(path, tiny_run.model, tiny_run.model_args, meta)
+    return path
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda m: m["video_store"].update(seed=1), "vision state_sha256: checkpoint"),
+    (lambda m: m["video_store"].update(mean=[0.5, 0.5, 0.5]), r"vision mean: checkpoint \[0.5, 0.5, 0.5\], live \[0.43216"),
+    (lambda m: m["text_store"].update(weights_sha256="0" * 64), "text weights_sha256: checkpoint '0000"),
+    (lambda m: m["video_store"].update(clip_stride=3), "clip stride: decoded samples 2, video store 3"),
+    (lambda m: m["video_store"].update(stages=[3]), "feature channels|vision stages"),
+    (lambda m: m.pop("video_store"), "no 'video_store'"),
+])
+def test_checkpoint_trained_on_other_encoders_or_clips_is_refused(tiny_run, tmp_path, edit, message):
+    with pytest.raises(CheckpointMismatch, match=message):
+        AffordancePredictor.from_checkpoint(tampered(tiny_run, tmp_path, edit))
+
+
+def test_checkpoint_not_matching_params_is_refused(tiny_run, tmp_path, capsys):
+    with pytest.raises(CheckpointMismatch, match=r"clip.frames: checkpoint 4, expected 8"):
+        AffordancePredictor.from_checkpoint(tiny_run.checkpoint, expect={"clip.frames": 8})
+    params = yaml.safe_load((Path(__file__).resolve().parents[1] / "params.yaml").read_text())
+    params["clip"] = {"frames": 4, "stride": 2, "size": [32, 32]}
+    params["vision_encoder"]["name"] = "r3d_18"
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    assert predict_cli(tiny_run, tmp_path, "--params", str(tmp_path / "params.yaml")) == 2
+    err = capsys.readouterr().err
+    assert "vision_encoder.name: checkpoint 'swin3d_t', expected 'r3d_18'" in err and "clip.frames" not in err
+    assert_nothing_written(tmp_path)

@@ -1,0 +1,152 @@
+"""The safety monitor: buffer at the trained stride, refresh rate, status, stop rule, bad input.
+
+Most tests drive the monitor with a stub predictor whose region is a fixed disc, so the stop
+rule is checked on scripted tip paths; the last ones use the tiny trained run (conftest.py).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from affordtissue.predict import ClipSpec, PredictError
+from affordtissue.safety import MonitorConfig, SafetyMonitor
+from affordtissue.video_io import preprocess_frames
+
+H, W = 96, 160
+CENTRE, RADIUS = (110.0, 48.0), 10.0
+
+
+class DiscPredictor:
+    """Stub with the predictor interface the monitor uses: a disc of probability 0.9 (or `peak`)."""
+
+    def __init__(self, peak=0.9, clip=ClipSpec(4, 2, (16, 16))):
+        self.clip, self.peak, self.calls = clip, peak, []
+        ys, xs = np.mgrid[0:32, 0:32] + 0.5
+        scale = np.array([W / 32, H / 32])
+        d = np.hypot(xs * scale[0] - CENTRE[0], ys * scale[1] - CENTRE[1])
+        self.probs = np.where(d <= RADIUS, peak, 0.02).astype(np.float32)
+
+    def resize(self, frames):
+        return preprocess_frames(np.asarray(frames), self.clip.size)
+
+    def predict_clips(self, clips, tool, action):
+        self.calls.append(clips.copy())
+        return self.probs[None]
+
+
+def frame(value=0):
+    return np.full((H, W, 3), value, np.uint8)
+
+
+def run_path(monitor, path):
+    return [monitor.update(frame(), tip) for tip in path]
+
+
+def line(a, b, n):
+    return [(a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t) for t in np.linspace(0, 1, n)]
+
+
+START = (20.0, 20.0)
+
+
+def test_clean_approach_never_stops():
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect")
+    states = run_path(m, line(START, CENTRE, 30) + [CENTRE] * 10)
+    assert not any(s.stop for s in states)
+    assert states[0].status == "outside" and states[-1].status == "inside"
+    assert states[-1].distance_px == 0.0
+    d = [s.distance_px for s in states[:25]]
+    assert all(b < a for a, b in zip(d, d[1:]))  # the distance shrinks along the approach
+
+
+def test_deviation_flagged_within_detection_delay():
+    cfg = MonitorConfig()
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect", cfg)
+    wrong = (60.0, 90.0)  # other tissue, away from the predicted region
+    turn = 12
+    approach = line(START, CENTRE, 30)[:turn]
+    states = run_path(m, approach + line(approach[-1], wrong, 20)[1:])
+    fired = next(i for i, s in enumerate(states) if s.stop)
+    assert turn <= fired <= turn + cfg.detection_delay
+    assert "not closing" in states[fired].reason
+    # It fires before the tool reaches the wrong tissue (the path's last point).
+    assert fired < len(states) - 1
+
+
+def test_leaving_the_region_stops_after_trigger_frames():
+    cfg = MonitorConfig(trigger_frames=3, margin_px=2.0)
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect", cfg)
+    out = line(CENTRE, (CENTRE[0] + 40, CENTRE[1]), 21)  # 2 px per frame to the right
+    states = run_path(m, [CENTRE] * 8 + out)
+    first_out = next(i for i, s in enumerate(states) if s.status == "outside")
+    fired = next(i for i, s in enumerate(states) if s.stop)
+    assert fired == first_out + cfg.trigger_frames - 1
+
+
+def test_one_noisy_tip_does_not_stop_and_stop_clears_with_hysteresis():
+    cfg = MonitorConfig(trigger_frames=3, clear_frames=4)
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect", cfg)
+    path = [CENTRE] * 10
+    path[6] = (CENTRE[0], CENTRE[1] + 40)  # one wild tip detection
+    assert not any(s.stop for s in run_path(m, path))
+
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect", cfg)
+    away = line(CENTRE, (CENTRE[0] - 60, CENTRE[1]), 16)
+    back = line(away[-1], CENTRE, 16)
+    states = run_path(m, [CENTRE] * 6 + away + back + [CENTRE] * 6)
+    stops = [s.stop for s in states]
+    assert any(stops) and not stops[-1]
+    raised = stops.index(True)
+    cleared = next(i for i in range(raised, len(stops)) if not stops[i])
+    safe_before = [s.status == "inside" or s.approach == "closing" for s in states[cleared - cfg.clear_frames + 1:cleared + 1]]
+    assert all(safe_before)
+
+
+def test_idle_tool_outside_is_not_a_violation():
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect")
+    states = run_path(m, [START] * 20)
+    assert all(s.status == "outside" and not s.stop for s in states)
+    assert states[-1].approach == "idle"
+
+
+def test_unknown_without_tip_or_region():
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect")
+    s = m.update(frame(), None)
+    assert s.status == "unknown" and s.distance_px is None and s.reason == "no tip"
+    m = SafetyMonitor(DiscPredictor(peak=0.3), "hook", "dissect")
+    s = m.update(frame(), CENTRE)
+    assert s.status == "unknown" and "no region" in s.reason and not s.stop
+    m = SafetyMonitor(DiscPredictor(peak=0.3), "hook", "dissect", threshold=0.2)
+    assert m.update(frame(), CENTRE).status == "inside"
+
+
+def test_buffer_at_trained_stride_and_refresh_rate():
+    pred = DiscPredictor(clip=ClipSpec(4, 3, (16, 16)))
+    m = SafetyMonitor(pred, "hook", "dissect", refresh_every=4)
+    states = [m.update(frame(10 * i), None) for i in range(14)]
+    assert [s.refreshed for s in states] == [i % 4 == 0 for i in range(14)]
+    assert [s.prediction_age for s in states] == [i % 4 for i in range(14)]
+    assert len(pred.calls) == 4
+    for call, t in zip(pred.calls, (0, 4, 8, 12)):
+        # frames t-9, t-6, t-3, t; before the stream's start the first frame repeats
+        want = [10 * max(t - k * 3, 0) for k in (3, 2, 1, 0)]
+        assert call.shape == (1, 4, 16, 16, 3)
+        assert [int(c[0, 0, 0]) for c in call[0]] == want
+
+
+def test_bad_input():
+    with pytest.raises(PredictError, match="valid tools: hook, grasper, scissors, clipper"):
+        SafetyMonitor(DiscPredictor(), "scalpel", "dissect")
+    with pytest.raises(PredictError, match="valid actions"):
+        SafetyMonitor(DiscPredictor(), "hook", "burn")
+    with pytest.raises(PredictError, match="valid tool/action pairs"):
+        SafetyMonitor(DiscPredictor(), "hook", "clip")
+    m = SafetyMonitor(DiscPredictor(), "hook", "dissect")
+    m.update(frame(), None)
+    with pytest.raises(PredictError, match=r"size 80x96 \(WxH\) differs from the stream's first frame 160x96"):
+        m.update(np.zeros((96, 80, 3), np.uint8), None)
+    with pytest.raises(PredictError, match="uint8 RGB"):
+        m.update(np.zeros((96, 160), np.uint8), None)
+    with pytest.raises(ValueError, match="trigger_frames must be >= 1"):
+        MonitorConfig(trigger_frames=0)
