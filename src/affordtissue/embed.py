@@ -1,0 +1,249 @@
+"""The embed stages: run a frozen encoder once into a Zarr store (`embed-text`, `embed-video`).
+
+Video features are written by sample index into preallocated arrays, one shard block at a time,
+and a block's `written` flags are set only after its features are stored (the dinov2
+feature-extraction habit: assert every row was written). A build happens at `<out>.partial`
+and is renamed to `<out>` once complete; a re-run with the same attributes resumes at the first
+unwritten block and ends byte-identical to a clean run, because batches are laid out from the
+block start and the encoder is deterministic; any other attributes start from scratch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .config import CHOICES, ClipConfig, TextEncoderConfig, load_params, resolve_device, section
+from .constants import PAIRS
+from .encoders import code_version
+from .encoders.video import MIN_FRAMES
+from .stores import (
+    DEFAULT_SHARD_ROWS, PROGRESS_ATTRS, create_video_store, mismatches, move_into_place,
+    partial_path, read_attrs, write_text_store,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _clip_fields(clip_cfg) -> dict:
+    c = clip_cfg if isinstance(clip_cfg, dict) else asdict(clip_cfg)
+    return {"clip_frames": int(c["frames"]), "clip_stride": int(c["stride"]), "clip_size": [int(v) for v in c["size"]]}
+
+
+_TEXT = TextEncoderConfig()
+
+
+def embed_text_store(out_path, name: str = _TEXT.name, siglip2_model: str = _TEXT.siglip2_model,
+                     surgery: str = _TEXT.surgery, template: str = _TEXT.template,
+                     batch_size: int = _TEXT.batch_size, device="cpu") -> dict:
+    """Encode every prompt variant x pair (prompt_row order) into a text store; returns its attrs.
+
+    Keyword names are TextEncoderConfig's fields: `embed_text_store(out, **asdict(cfg), device=d)`.
+    """
+    from .encoders.text import PROMPT_VARIANTS, all_prompts, load_text_encoder
+
+    prompts, keys = all_prompts(template, surgery)
+    enc = load_text_encoder(name, siglip2_model, device, batch_size)
+    t0 = time.perf_counter()
+    emb = enc.encode(prompts)
+    if emb.shape != (len(prompts), enc.info["dim"]) or not np.isfinite(emb).all():
+        raise RuntimeError(f"text encoder {name} gave {emb.shape} (finite: {np.isfinite(emb).all()}), "
+                           f"expected ({len(prompts)}, {enc.info['dim']}) finite")
+    digest = hashlib.sha256(("\n".join(prompts) + "|" + enc.info["weights_sha256"]).encode()).hexdigest()[:16]
+    attrs = {
+        **enc.info, "dtype": "float32", "prompts": prompts, "keys": keys,
+        "variants": {k: list(v) for k, v in PROMPT_VARIANTS.items()}, "pairs": [f"{a}-{t}" for a, t in PAIRS],
+        "template": template, "surgery": surgery, "code_version": code_version(), "fingerprint": digest,
+    }
+    write_text_store(out_path, emb, attrs)
+    log.info("text store %s: %s, %d prompts x %d dims (%s parameters) in %.1fs", out_path, name,
+             emb.shape[0], emb.shape[1], f"{enc.info['params']:,}", time.perf_counter() - t0)
+    return attrs
+
+
+def _samples_info(samples_path) -> tuple[tuple, dict]:
+    path = Path(samples_path)
+    if not path.exists():
+        raise FileNotFoundError(f"decoded store not found: {path} (run the decode stage)")
+    with h5py.File(path, "r") as f:
+        return tuple(f["clips"].shape), dict(f.attrs)
+
+
+def video_store_attrs(encoder, clips_shape, samples_attrs: dict, context: str, clip_cfg, batch_size: int,
+                      shapes) -> dict:
+    """Everything a video store records about how it was made (no progress fields)."""
+    info = encoder.info
+    # A weights file's name is its revision (torchvision's carry a hash prefix); else the library's.
+    revision = Path(info["weights_file"]).name if "weights_file" in info else f"torchvision {info['torchvision']}"
+    return {
+        "encoder": info["encoder"], "weights": info["weights"], "weights_sha256": info["weights_sha256"],
+        "state_sha256": info["state_sha256"], "revision": revision,
+        "torchvision": info["torchvision"], "seed": info["seed"], "params": info["params"],
+        "preprocessing": info["preprocessing"], "mean": info["mean"], "std": info["std"],
+        "amp": info["amp"], "dtype": "float16", "stages": info["stages"],
+        "feature_shapes": {f"stage{s}": list(sh) for s, sh in zip(info["stages"], shapes)},
+        "context": context, "input_frames": int(clips_shape[1]) if context == "clip" else MIN_FRAMES,
+        **_clip_fields(clip_cfg), "batch_size": int(batch_size),
+        "fingerprint": samples_attrs.get("fingerprint"), "samples_code_version": samples_attrs.get("code_version"),
+        "code_version": code_version(),
+    }
+
+
+def _check_clips(clips_shape, samples_attrs, clip_fields, samples_path) -> None:
+    t, h, w = clips_shape[1:4]
+    want = (clip_fields["clip_frames"], *clip_fields["clip_size"])
+    if (t, h, w) != tuple(want):
+        raise ValueError(f"{samples_path}: clips are {t} frames of {h}x{w}, but clip params say "
+                         f"{want[0]} frames of {want[1]}x{want[2]}: re-run decode")
+    decoded = samples_attrs.get("params") or "{}"
+    decoded = decoded if isinstance(decoded, dict) else json.loads(decoded)
+    stride = decoded.get("clip", {}).get("stride")
+    if stride is not None and int(stride) != clip_fields["clip_stride"]:
+        raise ValueError(f"{samples_path}: decoded at clip.stride {stride}, params say "
+                         f"{clip_fields['clip_stride']}: re-run decode")
+
+
+def _prepare(out: Path, attrs: dict, n: int, shapes: dict, shard_rows: int):
+    """(group, written mask, resumed?) of the store to build in: resume a matching partial build
+    (or an incomplete store at `out`), else start a fresh one at `<out>.partial`."""
+    import shutil
+
+    import zarr
+
+    work = partial_path(out)
+    if not work.exists() and out.exists():
+        stored = read_attrs(out)
+        if stored is not None and not stored.get("complete") and not _differs(stored, attrs, n, shard_rows):
+            out.rename(work)  # an interrupted build left in place: resume it
+    if work.exists():
+        stored = read_attrs(work)
+        if stored is not None and not _differs(stored, attrs, n, shard_rows):
+            g = zarr.open_group(str(work), mode="r+")
+            return g, g["written"][:], True
+        log.info("discarding partial store %s: %s", work,
+                 "unreadable" if stored is None else "; ".join(_differs(stored, attrs, n, shard_rows)))
+        shutil.rmtree(work)
+    g = create_video_store(work, n, shapes, attrs, shard_rows)
+    return g, np.zeros(n, bool), False
+
+
+def _differs(stored: dict, attrs: dict, n: int, shard_rows: int) -> list[str]:
+    want = {**attrs, "n": n, "shard_rows": max(1, min(shard_rows, n))}
+    return mismatches({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
+
+
+def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: str = "none", stages=None,
+                      seed: int = 0, context: str = "clip", batch_size: int = 8, amp: str = "bf16",
+                      clip_cfg=None, device="cpu", shard_rows: int = DEFAULT_SHARD_ROWS) -> dict:
+    """Run a frozen video encoder over every decoded sample into a sharded Zarr store; its attrs."""
+    import torch
+    from tqdm import tqdm
+
+    from .encoders.video import load_video_encoder
+    from .samples import read_clips
+
+    out = Path(out_path)
+    clip_cfg = ClipConfig() if clip_cfg is None else clip_cfg
+    clips_shape, samples_attrs = _samples_info(samples_path)
+    _check_clips(clips_shape, samples_attrs, _clip_fields(clip_cfg), samples_path)
+    n = int(clips_shape[0])
+    device = torch.device(device)
+    if device.type == "cuda":  # the same algorithms on a re-run, so a resumed store is identical
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = False, True
+    encoder = load_video_encoder(name, weights, stages, seed, device, amp)
+    shapes = encoder.feature_shapes(clips_shape[1], clips_shape[2:4], context)
+    attrs = video_store_attrs(encoder, clips_shape, samples_attrs, context, clip_cfg, batch_size, shapes)
+
+    stored = read_attrs(out) if out.exists() else None
+    if stored is not None and stored.get("complete") and not _differs(stored, attrs, n, shard_rows):
+        log.info("video store %s is complete and up to date; nothing to do", out)
+        return stored
+    arrays = {f"stage{s}": sh for s, sh in zip(encoder.stages, shapes)}
+    g, written, resumed = _prepare(out, attrs, n, arrays, shard_rows)
+    rows = int(g.attrs["shard_rows"])
+    log.info("samples: %d from %s (fingerprint %s); clips %s uint8, context %s", n, samples_path,
+             attrs["fingerprint"], clips_shape[1:], context)
+    log.info("store %s: %s float16, shards of %d rows%s", out,
+             ", ".join(f"{k} {(n, *sh)}" for k, sh in arrays.items()), rows,
+             f"; resuming, {int(written.sum())}/{n} rows already written" if resumed else "")
+
+    t0, done0 = time.perf_counter(), int(written.sum())
+    with tqdm(total=n, initial=done0, unit="clip", desc=f"embed {name}/{context}", mininterval=2.0,
+              smoothing=0.1) as bar:
+        for start in range(0, n, rows):
+            stop = min(start + rows, n)
+            if written[start:stop].all():
+                continue
+            clips = read_clips(samples_path, start, stop)                     # (b, T, H, W, 3) uint8
+            block = {k: np.empty((stop - start, *sh), np.float16) for k, sh in arrays.items()}
+            for i in range(0, stop - start, batch_size):
+                feats = encoder.embed(clips[i:i + batch_size], context)       # [(B, C, h, w)]
+                for k, f in zip(arrays, feats):
+                    block[k][i:i + len(f)] = f.cpu().numpy()
+                bar.update(len(feats[0]))
+            for k, arr in block.items():
+                if not np.isfinite(arr).all():
+                    raise FloatingPointError(
+                        f"{name} {k}: non-finite features in rows {start}..{stop - 1} after the float16 "
+                        f"cast (float16 max is 65504): the encoder's activations overflow")
+                g[k][start:stop] = arr
+            g["written"][start:stop] = True
+            written[start:stop] = True
+
+    if not written.all() or not g["written"][:].all():
+        raise RuntimeError(f"{out}: {int((~written).sum())} rows were never written")
+    g.attrs["complete"] = True
+    move_into_place(partial_path(out), out)
+    dt = time.perf_counter() - t0
+    log.info("video store %s complete: %d clips embedded in %.1fs (%.2f clips/s)", out, n - done0, dt,
+             (n - done0) / dt if dt > 0 else math.inf)
+    return read_attrs(out)
+
+
+# ---- CLI (affordtissue embed-text / embed-video) ----
+
+def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default="params.yaml")
+    p.add_argument("--encoder", choices=CHOICES[("text_encoder", "name")], help="default: text_encoder.name")
+    p.add_argument("--out", help="store path (default data/embeddings/text_<encoder>.zarr)")
+
+
+def run_embed_text(args) -> int:
+    params = load_params(args.params)
+    cfg = section(params, "text_encoder")
+    if args.encoder:
+        cfg = replace(cfg, name=args.encoder)
+    out = args.out or f"data/embeddings/text_{cfg.name}.zarr"
+    embed_text_store(out, **asdict(cfg), device=resolve_device(params.get("device", "auto")))
+    return 0
+
+
+def add_embed_video_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default="params.yaml")
+    p.add_argument("--samples", default="data/decoded/samples.h5", help="decoded HDF5 store")
+    p.add_argument("--encoder", choices=CHOICES[("vision_encoder", "name")], help="default: vision_encoder.name")
+    p.add_argument("--context", choices=CHOICES[("vision_encoder", "context")], help="default: vision_encoder.context")
+    p.add_argument("--out", help="store path (default data/embeddings/video_<encoder>_<context>.zarr)")
+
+
+def run_embed_video(args) -> int:
+    params = load_params(args.params)
+    cfg, clip = section(params, "vision_encoder"), section(params, "clip")
+    name, context = args.encoder or cfg.name, args.context or cfg.context
+    if name not in cfg.stages:
+        raise ValueError(f"vision_encoder.stages has no entry for {name!r} (has {sorted(cfg.stages)})")
+    embed_video_store(
+        args.samples, args.out or f"data/embeddings/video_{name}_{context}.zarr", name=name,
+        weights=cfg.weights, stages=cfg.stages[name], seed=cfg.seed, context=context,
+        batch_size=cfg.batch_size, amp=cfg.amp, clip_cfg=clip, device=resolve_device(params.get("device", "auto")),
+    )
+    return 0

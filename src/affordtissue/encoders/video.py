@@ -1,0 +1,313 @@
+"""Frozen video encoders returning multi-scale feature maps: swin3d_t (paper), r3d_18, pixels.
+
+The paper (section 3) runs a frozen Video Swin Transformer over the target frame and its past
+frames and hands (B, C, H, W) features to the decoder; the ablation swaps in a 3D ResNet-18.
+Both come from torchvision (`torchvision/models/video/{swin_transformer,resnet}.py`); we keep
+the intermediate stages (time mean-pooled) because dense prediction wants the finer grids.
+`pixels` is a control with no learned features: the frames themselves, area-downsampled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import types
+from pathlib import Path
+from urllib.parse import urlparse
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import file_sha256
+
+log = logging.getLogger(__name__)
+
+# Kinetics-400 statistics of torchvision's video classification models (r3d_18's transforms).
+KINETICS_MEAN = (0.43216, 0.394666, 0.37645)
+KINETICS_STD = (0.22803, 0.22145, 0.216989)
+MIN_FRAMES = 2  # the encoders' smallest temporal input (swin3d_t's patch is 2 frames deep)
+CONTEXTS = ("clip", "frame")
+
+# Stage numbers each encoder can return, finest first, and their spatial stride.
+STAGES = {"swin3d_t": (1, 2, 3, 4), "r3d_18": (1, 2, 3, 4), "pixels": (0,)}
+STRIDES = {"swin3d_t": {1: 4, 2: 8, 3: 16, 4: 32}, "r3d_18": {1: 2, 2: 4, 3: 8, 4: 16}, "pixels": {0: 8}}
+
+
+def preprocess(clips, mean=KINETICS_MEAN, std=KINETICS_STD, device=None) -> torch.Tensor:
+    """(B, T, H, W, 3) uint8 RGB -> (B, 3, T, H, W) float32, /255 then mean/std normalised.
+
+    The one preprocessing of the embed stage and the live predictor (via VideoEncoder.embed).
+    """
+    x = torch.as_tensor(clips)
+    if x.ndim != 5 or x.shape[-1] != 3 or x.dtype != torch.uint8:
+        raise ValueError(f"clips must be (B, T, H, W, 3) uint8 RGB, got {tuple(x.shape)} {x.dtype}")
+    x = x.to(device).permute(0, 4, 1, 2, 3).float().div_(255.0)           # (B, 3, T, H, W)
+    m = torch.tensor(mean, device=x.device).view(1, 3, 1, 1, 1)
+    s = torch.tensor(std, device=x.device).view(1, 3, 1, 1, 1)
+    return ((x - m) / s).contiguous()
+
+
+def context_clip(clips, context: str):
+    """`clip`: the context frames unchanged; `frame`: the target (last) frame alone, repeated to
+    MIN_FRAMES (the w/o-previous-frames ablation). Works on (B, T, H, W, 3) arrays or tensors."""
+    if context == "clip":
+        return clips
+    if context != "frame":
+        raise ValueError(f"context {context!r}; choose one of {list(CONTEXTS)}")
+    last = clips[:, -1:]
+    if isinstance(last, torch.Tensor):
+        return last.expand(-1, MIN_FRAMES, *last.shape[2:]).contiguous()
+    return np.repeat(last, MIN_FRAMES, axis=1)
+
+
+def window_attention_sdpa(self, x: torch.Tensor) -> torch.Tensor:
+    """Inference-only ShiftedWindowAttention3d.forward: torchvision's shifted_window_attention_3d
+    (torchvision/models/video/swin_transformer.py) with the relative-position bias and the shift
+    mask precomputed once per input geometry and the attention fused by scaled_dot_product_attention.
+
+    The encoder is frozen, so the bias never changes; on this CPU the fused kernel halves the bf16
+    time of swin3d_t (benchmarks/bench_encoders.py). x: (B, T, H, W, C) -> (B, T, H, W, C).
+    """
+    from torchvision.models.video import swin_transformer as tvs
+
+    b, t, h, w, c = x.shape
+    ws, ss = tvs._get_window_and_shift_size(self.shift_size.copy(), [t, h, w], self.window_size.copy())
+    pad = tvs._compute_pad_size_3d((t, h, w), tuple(ws))
+    x = F.pad(x, (0, 0, 0, pad[2], 0, pad[1], 0, pad[0]))
+    _, tp, hp, wp, _ = x.shape
+    shifted = sum(ss) > 0
+    if shifted:
+        x = torch.roll(x, shifts=(-ss[0], -ss[1], -ss[2]), dims=(1, 2, 3))
+    nt, nh, nw = tp // ws[0], hp // ws[1], wp // ws[2]
+    n_win, n_tok, heads = nt * nh * nw, ws[0] * ws[1] * ws[2], self.num_heads
+    x = x.view(b, nt, ws[0], nh, ws[1], nw, ws[2], c).permute(0, 1, 3, 5, 2, 4, 6, 7)
+    x = x.reshape(b * n_win, n_tok, c)                                   # (B*nW, N, C)
+    dtype = torch.get_autocast_dtype(x.device.type) if torch.is_autocast_enabled(x.device.type) else x.dtype
+    key = (tuple(ws), tuple(ss), (tp, hp, wp), dtype, x.device)
+    cache = self.__dict__.setdefault("_sdpa_masks", {})
+    if key not in cache:  # (g, heads, N, N) additive mask, g = nW for shifted windows else 1
+        mask = self.get_relative_position_bias(ws)[0].unsqueeze(0)        # (1, heads, N, N)
+        if shifted:
+            shift = tvs._compute_attention_mask_3d(x, (tp, hp, wp), tuple(ws), tuple(ss))  # (nW, N, N)
+            mask = mask + shift.unsqueeze(1)
+        cache[key] = mask.to(dtype).contiguous()
+    mask = cache[key]
+    g = mask.shape[0]
+    qkv = F.linear(x, self.qkv.weight, self.qkv.bias)                    # (B*nW, N, 3C)
+    qkv = qkv.reshape(b * n_win // g, g, n_tok, 3, heads, c // heads).permute(3, 0, 1, 4, 2, 5)
+    q, k, v = (y.reshape(b * n_win // g, g * heads, n_tok, c // heads) for y in qkv)
+    o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask.view(1, g * heads, n_tok, n_tok).to(q.dtype))
+    x = o.view(b * n_win, heads, n_tok, c // heads).transpose(1, 2).reshape(b * n_win, n_tok, c)
+    x = F.linear(x, self.proj.weight, self.proj.bias)                    # (B*nW, N, C)
+    x = x.view(b, nt, nh, nw, ws[0], ws[1], ws[2], c).permute(0, 1, 4, 2, 5, 3, 6, 7).reshape(b, tp, hp, wp, c)
+    if shifted:
+        x = torch.roll(x, shifts=tuple(ss), dims=(1, 2, 3))
+    return x[:, :t, :h, :w, :].contiguous()
+
+
+class SwinStages(nn.Module):
+    """torchvision swin3d_t truncated after the last wanted stage; stage k = features[2k-2].
+
+    `fused` swaps each window attention's forward for window_attention_sdpa (same maths)."""
+
+    BLOCK = {1: 0, 2: 2, 3: 4, 4: 6}
+
+    def __init__(self, net, stages, fused: bool = True):
+        super().__init__()
+        from torchvision.models.video.swin_transformer import ShiftedWindowAttention3d
+
+        self.stages = list(stages)
+        self.patch_embed, self.pos_drop = net.patch_embed, net.pos_drop
+        self.features = net.features[: max(self.BLOCK[s] for s in stages) + 1]
+        self.take = {self.BLOCK[s]: s for s in stages}
+        if fused:
+            for m in self.features.modules():
+                if isinstance(m, ShiftedWindowAttention3d):
+                    m.forward = types.MethodType(window_attention_sdpa, m)
+
+    def forward(self, x):
+        x = self.pos_drop(self.patch_embed(x))                  # (B, T/2, H/4, W/4, 96)
+        out = {}
+        for i, block in enumerate(self.features):
+            x = block(x)                                        # (B, T', h, w, C)
+            if i in self.take:
+                out[self.take[i]] = x.float().mean(1).permute(0, 3, 1, 2)  # (B, C, h, w)
+        return [out[s] for s in self.stages]
+
+
+class ResNetStages(nn.Module):
+    """torchvision r3d_18 truncated after the last wanted stage; stage k = layer{k}."""
+
+    def __init__(self, net, stages):
+        super().__init__()
+        self.stages = list(stages)
+        self.stem = net.stem
+        self.layers = nn.ModuleList([net.layer1, net.layer2, net.layer3, net.layer4][: max(stages)])
+
+    def forward(self, x):
+        x = self.stem(x)                                        # (B, 64, T, H/2, W/2)
+        out = {}
+        for k, layer in enumerate(self.layers, start=1):
+            x = layer(x)                                        # (B, C, T', h, w)
+            out[k] = x.float().mean(2)                          # (B, C, h, w)
+        return [out[s] for s in self.stages]
+
+
+class PixelStages(nn.Module):
+    """Control: the normalised frames, area-downsampled 8x, frames stacked as channels."""
+
+    def __init__(self, stages):
+        super().__init__()
+        self.stages = list(stages)
+
+    def forward(self, x):
+        b, c, t, h, w = x.shape
+        x = x.float().permute(0, 2, 1, 3, 4).reshape(b, t * c, h, w)      # (B, T*3, H, W)
+        return [F.interpolate(x, size=(h // 8, w // 8), mode="area")]   # (B, T*3, H/8, W/8)
+
+
+def _torchvision(name):
+    from torchvision.models.video import R3D_18_Weights, Swin3D_T_Weights, r3d_18, swin3d_t
+
+    return {"swin3d_t": (swin3d_t, Swin3D_T_Weights), "r3d_18": (r3d_18, R3D_18_Weights)}[name]
+
+
+def _read_state_dict(path: Path) -> dict:
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        sd = load_file(str(path))
+    else:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model"):  # common checkpoint wrappers
+        if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
+            sd = sd[key]
+    return {k.removeprefix("module."): v for k, v in sd.items()}
+
+
+def state_sha256(module: nn.Module) -> str:
+    """sha256 over a module's state dict (names, shapes, bytes): identifies a random init too."""
+    h = hashlib.sha256()
+    for k, v in sorted(module.state_dict().items()):
+        v = v.detach().cpu().contiguous()
+        h.update(k.encode() + str(tuple(v.shape)).encode() + str(v.dtype).encode())
+        h.update(v.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def build_torchvision(name: str, weights: str, seed: int):
+    """(full torchvision model, weights info, (mean, std)) from a weights enum name, a file, or none."""
+    builder, enum = _torchvision(name)
+    # Seeded init even when weights overwrite it, so building never disturbs the caller's RNG.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        net = builder()
+    mean, std = KINETICS_MEAN, KINETICS_STD
+    if weights == "none":
+        return net, {"weights": "none", "weights_sha256": f"random-init seed {seed}"}, (mean, std)
+    if weights in enum.__members__:
+        w = enum[weights]
+        path = Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(w.url).path).name
+        if not path.is_file():
+            from .text import EncoderWeightsMissing
+
+            raise EncoderWeightsMissing(
+                f"{name} {weights} weights are not in the torch hub cache (looked for {path}); this "
+                f"machine downloads nothing. Copy {Path(w.url).name} there, or set "
+                f"vision_encoder.weights to a local state-dict file or to none (seeded random init)."
+            )
+        # The published transforms of these weights say which statistics they were trained with.
+        t = w.transforms()
+        mean, std = tuple(float(v) for v in t.mean), tuple(float(v) for v in t.std)
+    else:
+        path = Path(weights)
+        if not path.is_file():
+            from .text import EncoderWeightsMissing
+
+            raise EncoderWeightsMissing(
+                f"vision_encoder.weights = {weights!r} is neither a torchvision weights name "
+                f"({', '.join(enum.__members__)}) nor an existing state-dict file, nor none"
+            )
+    sd = _read_state_dict(path)
+    missing, unexpected = net.load_state_dict(sd, strict=False)
+    head = ("head.", "fc.")  # the classifier is pruned: a backbone-only checkpoint is fine
+    bad_missing = [k for k in missing if not k.startswith(head)]
+    if bad_missing or unexpected:
+        raise ValueError(
+            f"{path}: state dict does not fit torchvision {name}: {len(bad_missing)} missing "
+            f"(e.g. {bad_missing[:3]}), {len(unexpected)} unexpected (e.g. {list(unexpected)[:3]})"
+        )
+    info = {"weights": str(weights), "weights_file": str(path), "weights_sha256": file_sha256(path)}
+    return net, info, (mean, std)
+
+
+class VideoEncoder(nn.Module):
+    """A frozen backbone returning `stages` feature maps, finest first, each (B, C, h, w) float32."""
+
+    def __init__(self, backbone: nn.Module, name: str, stages, amp: str, device, info: dict, mean, std):
+        super().__init__()
+        if amp not in ("bf16", "none"):
+            raise ValueError(f"amp {amp!r}; choose bf16 or none")
+        self.backbone = backbone.to(device).eval().requires_grad_(False)
+        self.name, self.stages, self.amp = name, list(stages), amp
+        self.device = torch.device(device)
+        self.mean, self.std = tuple(mean), tuple(std)
+        self.info = {
+            **info, "encoder": name, "stages": self.stages, "amp": amp,
+            "params": sum(p.numel() for p in self.backbone.parameters()),
+            "preprocessing": (
+                f"uint8 RGB (B,T,H,W,3) -> float /255, normalise mean {list(self.mean)} std {list(self.std)} "
+                f"-> (B,3,T,H,W); time mean-pooled features (B,C,h,w)"
+            ),
+            "mean": list(self.mean), "std": list(self.std),
+        }
+        self.eval()
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """(B, 3, T, H, W) normalised float -> [(B, C_k, h_k, w_k) float32 for k in stages]."""
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp == "bf16"):
+            return [f.float() for f in self.backbone(x)]
+
+    @torch.inference_mode()
+    def embed(self, clips_uint8, context: str = "clip") -> list[torch.Tensor]:
+        """Context selection + preprocess + forward: the path both the cache and live use take."""
+        x = preprocess(context_clip(clips_uint8, context), self.mean, self.std, self.device)
+        return self(x)
+
+    def feature_shapes(self, frames: int, size, context: str = "clip") -> list[tuple[int, int, int]]:
+        """[(C, h, w)] per stage for clips of `frames` x size (H, W), by one zero forward."""
+        dummy = np.zeros((1, frames, int(size[0]), int(size[1]), 3), np.uint8)
+        shapes = [tuple(int(d) for d in f.shape[1:]) for f in self.embed(dummy, context)]
+        self.info["feature_shapes"] = {f"stage{s}": list(sh) for s, sh in zip(self.stages, shapes)}
+        return shapes
+
+
+def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int = 0, device="cpu",
+                       amp: str = "none") -> VideoEncoder:
+    """swin3d_t | r3d_18 (torchvision; weights KINETICS400_V1 from the hub cache, a state-dict
+    file, or none = seeded random init) | pixels; returning `stages` (default: all)."""
+    import torchvision
+
+    if name not in STAGES:
+        raise ValueError(f"unknown video encoder {name!r}; choose one of {list(STAGES)}")
+    stages = sorted(int(s) for s in (STAGES[name] if stages is None else stages))
+    bad = [s for s in stages if s not in STAGES[name]]
+    if bad or not stages:
+        raise ValueError(f"{name}: stages {stages} not available; choose from {list(STAGES[name])}")
+    if name == "pixels":
+        backbone, total = PixelStages(stages), 0
+        info = {"weights": "none (no parameters)", "weights_sha256": "none", "state_sha256": "none"}
+        mean, std = KINETICS_MEAN, KINETICS_STD
+    else:
+        net, info, (mean, std) = build_torchvision(name, weights, seed)
+        info["state_sha256"] = state_sha256(net)
+        total = sum(p.numel() for p in net.parameters())
+        backbone = (SwinStages if name == "swin3d_t" else ResNetStages)(net, stages)
+    info.update({"torchvision": torchvision.__version__, "torch": torch.__version__, "seed": int(seed),
+                 "params_full": total})
+    enc = VideoEncoder(backbone, name, stages, amp, device, info, mean, std)
+    log.info("video encoder %s: weights %s (%s); %s parameters used of %s; stages %s",
+             name, info["weights"], info["weights_sha256"][:24], f"{enc.info['params']:,}", f"{total:,}", stages)
+    return enc
