@@ -1,0 +1,256 @@
+"""`synthesize`: the seeded synthetic cholecystectomy benchmark (DESIGN.md section 6).
+
+Output folder layout (written into a temporary sibling and renamed into place at the end, so a
+failed run leaves neither a half-written dataset nor a missing previous one):
+
+| path | content |
+|---|---|
+| manifest.csv | one row per event, `affordtissue.manifest` schema, paths relative to the folder |
+| videos/<event_id>.mp4 | the event's video, mp4v, RGB frames written as BGR |
+| tracks/<event_id>.npy | float32 (n_frames, 4, 2): the target keypoints in every frame's pixels |
+| tools.npz | per event id: float32 (n_tools, n_frames, 2) instrument working points (view px) |
+| synth_meta.json | per event: target site, occluder and its frames, instruments and roles, coverage |
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import SynthConfig
+from ..constants import PAIR_NAMES, PAIRS, PAPER_PAIR_COUNTS
+from ..manifest import Event, assign_splits, write_manifest
+from ..targets import polygon_mask
+from .anatomy import draw_clips, make_anatomy, render_world
+from .render import noise_bank, render_event, world_rgba, world_scale
+from .scene import OCCLUDERS, inside_view, MARGIN_PX, plan_event
+from .tools import tool_mask
+
+log = logging.getLogger(__name__)
+
+
+def timing(cfg: SynthConfig) -> tuple[int, int, int]:
+    """(n_frames, first_frame, onset_frame) of every event of the config."""
+    first = int(round(cfg.lead_in_s * cfg.fps))
+    onset = first + int(round(cfg.pre_action_s * cfg.fps))
+    n = int(round((cfg.lead_in_s + cfg.pre_action_s + cfg.post_action_s) * cfg.fps))
+    if onset <= first:
+        raise ValueError(f"synth.pre_action_s = {cfg.pre_action_s} gives no pre-action frame at {cfg.fps} fps")
+    if n <= onset:
+        raise ValueError(f"synth.post_action_s = {cfg.post_action_s} leaves no frame at the onset "
+                         f"(n_frames {n}, onset {onset}); make it at least 1/fps")
+    return n, first, onset
+
+
+def pair_counts(n_events: int, floor: float) -> list[int]:
+    """Events per pair: the paper's shares (constants.PAPER_PAIR_COUNTS), each at least `floor`."""
+    k = len(PAIRS)
+    if not 0 <= floor <= 1 / k:
+        raise ValueError(f"synth.pair_floor = {floor} must lie in [0, {1 / k:.4f}] for {k} pairs")
+    m = math.ceil(floor * n_events - 1e-9)
+    if m * k > n_events:
+        raise ValueError(f"{n_events} events cannot give each of the {k} pairs {m} events "
+                         f"(synth.pair_floor = {floor}); raise cases or events_per_case")
+    base = np.asarray(PAPER_PAIR_COUNTS, np.float64)
+    floored = np.zeros(k, bool)
+    while True:  # raise pairs below the floor to it, renormalise the others, repeat
+        share = np.where(floored, floor, base / base[~floored].sum() * (1 - floor * floored.sum()))
+        low = (share < floor) & ~floored
+        if not low.any():
+            break
+        floored |= low
+    counts = np.where(floored, m, 0)
+    free = n_events - counts.sum()
+    want = np.where(floored, 0.0, base) / base[~floored].sum() * free
+    counts = counts + np.floor(want).astype(int)
+    for i in np.argsort(-(want - np.floor(want)), kind="stable")[: n_events - counts.sum()]:
+        counts[i] += 1
+    while counts.min() < m:  # rounding can leave a free pair just under the floor
+        counts[np.argmax(counts)] -= 1
+        counts[np.argmin(counts)] += 1
+    assert counts.sum() == n_events
+    return [int(c) for c in counts]
+
+
+def case_id(i: int) -> str:
+    return f"case{i:03d}"
+
+
+def case_rng(seed: int, case: int) -> np.random.Generator:
+    """The Generator of one synthetic patient: `make_anatomy` then `render_world` draw from it."""
+    return np.random.default_rng([seed, case, 0])
+
+
+def assign_pairs(cfg: SynthConfig) -> tuple[list[list[int]], dict[str, str]]:
+    """Pair index per (case, event slot), deterministic from the seed, and the case -> split map.
+
+    Pairs are dealt (rarest first) over the cases ordered so consecutive cases alternate between
+    splits: every split gets its share of every pair.
+    """
+    C, E = cfg.cases, cfg.events_per_case
+    counts = pair_counts(C * E, cfg.pair_floor)
+    ids = [case_id(i) for i in range(C)]
+    split = assign_splits(ids, cfg.seed, cfg.splits)
+    members = {s: [i for i in range(C) if split[ids[i]] == s] for s in set(split.values())}
+    key = {i: (r + 0.5) / len(m) for m in members.values() for r, i in enumerate(m)}
+    order = sorted(range(C), key=lambda i: (key[i], ids[i]))
+    deck = [p for p in sorted(range(len(PAIRS)), key=lambda p: (counts[p], p)) for _ in range(counts[p])]
+    slots: list[list[int]] = [[] for _ in range(C)]
+    for j, p in enumerate(deck):
+        slots[order[j % C]].append(p)
+    rng = np.random.default_rng([cfg.seed, 0xA55])
+    for s in slots:
+        rng.shuffle(s)
+    return slots, split
+
+
+def assign_occluders(slots: list[list[int]], rate: float, seed: int) -> list[list[str]]:
+    """Occluder kind ("" for none) per event: round(rate * N) events, spread over the pairs in
+    proportion (largest remainder), the events and kinds drawn from the seed."""
+    if not 0 <= rate <= 1:
+        raise ValueError(f"synth.occlusion_rate = {rate} must lie in [0, 1]")
+    rng = np.random.default_rng([seed, 0x0CC])
+    where = [[(c, e) for c, s in enumerate(slots) for e, q in enumerate(s) if q == p] for p in range(len(PAIRS))]
+    want = np.array([rate * len(w) for w in where])
+    take = np.floor(want).astype(int)
+    total = int(math.floor(rate * sum(len(w) for w in where) + 0.5))
+    for p in np.argsort(-(want - take), kind="stable")[: max(total - take.sum(), 0)]:
+        take[p] += 1
+    out = [["" for _ in s] for s in slots]
+    for p, w in enumerate(where):
+        kinds = [k for k in OCCLUDERS if not (k == "flap" and PAIRS[p][1] == "grasper")]
+        for j in sorted(rng.permutation(len(w))[: take[p]]):
+            c, e = w[j]
+            out[c][e] = str(rng.choice(kinds))
+    return out
+
+
+def _coverage(plan, t: int, width: int, height: int) -> float:
+    """Fraction of the target polygon hidden at frame t by the occluder (approximate for smoke)."""
+    import cv2
+
+    poly = polygon_mask(plan.track[t], height, width)
+    if poly.sum() == 0:
+        return 0.0
+    if plan.occluder == "tool":
+        tp = plan.tools[-1]
+        m = tool_mask(tp.kind, tp.tip[t], tp.entry[t], tp.opening[t], tp.scale[t], height, width)
+    elif plan.occluder == "flap":
+        f = plan.flap
+        m = np.zeros((height, width), np.uint8)
+        pts = f["centre"][t] + f["shape"] * f["radius"][t]
+        cv2.fillPoly(m, [np.round(pts * 16).astype(np.int32)], 1, cv2.LINE_AA, shift=4)
+        m = m > 0
+    else:  # smoke: the blob's opacity above 0.6 counts as hidden
+        r = np.linalg.norm(plan.track[t] - plan.track[t].mean(axis=0), axis=1).max()
+        sigma = 1.3 * r + 9 * width / 426.0
+        yy, xx = np.mgrid[0:height, 0:width]
+        c = plan.camera.target_view[t]
+        a = 0.95 * plan.flap["beta"][t] * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * sigma**2)) * 0.94
+        m = a > 0.6
+    return float((m & poly).sum() / poly.sum())
+
+
+def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
+    """Render the benchmark into `out_dir` (replaced atomically); returns its events."""
+    out = Path(out_dir).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    n, first, onset = timing(cfg)
+    W, H = int(cfg.width), int(cfg.height)
+    if W < 32 or H < 24:
+        raise ValueError(f"synth frame {W}x{H} is too small (at least 32x24)")
+    slots, split = assign_pairs(cfg)
+    occl = assign_occluders(slots, cfg.occlusion_rate, cfg.seed)
+    counts = np.bincount([p for s in slots for p in s], minlength=len(PAIRS))
+    log.info("synthesize: %d cases x %d events, %dx%d @ %g fps, %d frames per event (first %d, onset %d)",
+             cfg.cases, cfg.events_per_case, W, H, cfg.fps, n, first, onset)
+    log.info("pairs: %s; occluded events: %d", ", ".join(f"{PAIR_NAMES[i]} {c}" for i, c in enumerate(counts)),
+             sum(bool(o) for s in occl for o in s))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    t0 = time.perf_counter()
+    try:
+        (tmp / "videos").mkdir()
+        (tmp / "tracks").mkdir()
+        events, meta, tips = [], {}, {}
+        noise = noise_bank(np.random.default_rng([cfg.seed, 0x5E5]), H, W)
+        ws = world_scale(W)
+        for ci in range(cfg.cases):
+            crng = case_rng(cfg.seed, ci)
+            anat = make_anatomy(crng)
+            world, spec = render_world(anat, crng)
+            world4 = world_rgba(world, spec, ws)
+            for ei, pair in enumerate(slots[ci]):
+                action, tool = PAIRS[pair]
+                eid = f"{case_id(ci)}_e{ei:02d}"
+                erng = np.random.default_rng([cfg.seed, ci, ei + 1])
+                plan = plan_event(anat, pair, occl[ci][ei], erng, n, first, onset, cfg.fps, W, H)
+                ok = inside_view(plan.track[first:onset + 1], W, H, plan.camera.radius, MARGIN_PX - 0.5)
+                assert ok.all(), f"{eid}: target polygon leaves the view at frames {np.nonzero(~ok.all(1))[0] + first}"
+                world_ev = world_rgba(draw_clips(world, plan.target.clips), spec, ws) if plan.target.clips else world4
+                video = tmp / "videos" / f"{eid}.mp4"
+                render_event(video, world_ev, plan, W, H, cfg.fps, noise, erng, ws)
+                track = tmp / "tracks" / f"{eid}.npy"
+                np.save(track, plan.track.astype(np.float32))
+                kp = tuple((float(x), float(y)) for x, y in plan.track[onset])
+                events.append(Event(
+                    event_id=eid, case_id=case_id(ci), source="synthetic", video=str(video), fps=float(cfg.fps),
+                    width=W, height=H, tool=tool, action=action, onset_frame=onset, first_frame=first,
+                    annot_frame=onset, keypoints=kp, track=str(track), split=split[case_id(ci)],
+                ))
+                tips[eid] = np.stack([tp.tip for tp in plan.tools]).astype(np.float32)
+                cov = ([round(_coverage(plan, t, W, H), 3) for t in (plan.occl_start, (plan.occl_start + onset) // 2, onset - 1)]
+                       if plan.occluder else [])
+                meta[eid] = {
+                    "pair": PAIR_NAMES[pair], "site": plan.target.site, "occluder": plan.occluder,
+                    "occluded_frames": [plan.occl_start, onset] if plan.occluder else [],
+                    "occluded_fraction": cov,
+                    "tools": [{"kind": tp.kind, "role": tp.role, "site": tp.site} for tp in plan.tools],
+                    "acting_far_px_at_first": round(float(np.linalg.norm(
+                        plan.acting.tip[first] - plan.camera.target_view[first])), 1),
+                    "haze": plan.haze is not None,
+                }
+        write_manifest(events, tmp / "manifest.csv")
+        np.savez(tmp / "tools.npz", **tips)
+        info = {"n_frames": n, "first_frame": first, "onset_frame": onset, "pair_counts": dict(zip(PAIR_NAMES, map(int, counts))),
+                "tool_order": "tools.npz rows follow 'tools' here (drawing order)", "events": meta}
+        (tmp / "synth_meta.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+        _swap_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    dt = time.perf_counter() - t0
+    log.info("wrote %d events (%d frames) to %s in %.1f s (%.0f frames/s)", len(events), len(events) * n, out, dt,
+             len(events) * n / max(dt, 1e-9))
+    return [_rebase(e, tmp, out) for e in events]
+
+
+def _rebase(e: Event, old: Path, new: Path) -> Event:
+    from dataclasses import replace
+
+    return replace(e, video=str(new / Path(e.video).relative_to(old)),
+                   track=str(new / Path(e.track).relative_to(old)) if e.track else "")
+
+
+def _swap_into_place(tmp: Path, out: Path) -> None:
+    """Rename tmp to out; an existing out is moved aside first and removed only afterwards."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.rmdir(old)
+        os.rename(out, old)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        if old is not None:
+            os.rename(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

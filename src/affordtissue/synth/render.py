@@ -1,0 +1,165 @@
+"""Frame rendering: warp the case's world texture through the camera, draw instruments and effects.
+
+Per frame: one `cv2.warpAffine` of the world (stored RGBA: OpenCV's 4-channel warp is about 3x
+faster than its 3-channel one), the optional tissue flap, the tools, smoke, blur, sensor noise
+and the scope's vignette. All heavy work is cv2 on uint8 images.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .anatomy import fbm
+from .scene import EventPlan, rot
+from .tools import draw_tool
+
+SMOKE = np.array([226, 223, 218], np.float32)
+NOISE_BANK = 16
+
+
+def noise_bank(rng: np.random.Generator, height: int, width: int, sigma: float = 4.0) -> list[np.ndarray]:
+    """Sensor-noise frames, uint8 centred on 128 (added with cv2.addWeighted)."""
+    return [np.clip(128 + sigma * rng.standard_normal((height, width, 3)), 0, 255).astype(np.uint8)
+            for _ in range(NOISE_BANK)]
+
+
+def scope_gain(width: int, height: int, radius: float, exposure: float, white, rng) -> np.ndarray:
+    """(H, W, 3) uint8 gain (255 = 1): light falloff towards the rim, black outside the circle."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    cx, cy = width / 2.0, height / 2.0
+    r = np.hypot(xx + 0.5 - cx, yy + 0.5 - cy) / radius
+    hot = np.hypot(xx + 0.5 - cx - rng.uniform(-0.15, 0.15) * width, yy + 0.5 - cy - rng.uniform(-0.15, 0.15) * height)
+    light = 1.0 - 0.45 * r**2 - 0.1 * np.clip(hot / radius, 0, 1)
+    edge = np.clip((1.0 - r) * radius / 1.5 + 0.5, 0, 1)  # ~1.5 px soft rim
+    g = np.clip(light * edge * exposure, 0, 1)[..., None] * np.asarray(white, np.float32)
+    return np.round(g * 255).astype(np.uint8)
+
+
+def _blend(frame: np.ndarray, alpha: np.ndarray, x0: int, y0: int) -> None:
+    """frame[roi] = frame[roi] * (1 - alpha) + SMOKE * alpha, in place; alpha (h, w) float32."""
+    h, w = alpha.shape
+    roi = frame[y0:y0 + h, x0:x0 + w]
+    a = np.ascontiguousarray(alpha, np.float32)
+    smoke = np.empty_like(roi)
+    smoke[:] = SMOKE.astype(np.uint8)
+    roi[:] = cv2.blendLinear(roi, smoke, 1.0 - a, a)
+
+
+def _smoke_blob(frame, tex, centre, sigma, peak):
+    """Local smoke: a Gaussian puff modulated by the turbulent texture `tex` (H, W)."""
+    H, W = frame.shape[:2]
+    r = 2.6 * sigma
+    x0, x1 = int(max(centre[0] - r, 0)), int(min(centre[0] + r + 1, W))
+    y0, y1 = int(max(centre[1] - r, 0)), int(min(centre[1] + r + 1, H))
+    if x1 <= x0 or y1 <= y0 or peak <= 0:
+        return
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    g = np.exp(-((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / (2 * sigma**2))
+    a = np.clip(peak * g * tex[y0:y1, x0:x1] * 1.25, 0, 0.97).astype(np.float32)
+    _blend(frame, a, x0, y0)
+
+
+def _draw_flap(frame, world, M, flap, t, world_scale):
+    """A fold of gallbladder lifted over the target: world texture pasted through a blob mask.
+
+    M maps texture px to view px; the texture has `world_scale` px per world unit.
+    """
+    H, W = frame.shape[:2]
+    beta = flap["beta"][t]
+    if beta <= 0.02:
+        return
+    c, r = flap["centre"][t], flap["radius"][t]
+    R = rot(flap["spin"] * beta)
+    pts = c + (flap["shape"] @ R.T) * r
+    x0, y0 = np.floor(pts.min(axis=0) - 6).astype(int)
+    x1, y1 = np.ceil(pts.max(axis=0) + 8).astype(int)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if x1 <= x0 or y1 <= y0:
+        return
+    A = R @ M[:, :2]
+    Mf = np.concatenate([A, (c - A @ (flap["source"] * world_scale) - [x0, y0])[:, None]], axis=1)
+    patch = cv2.warpAffine(world, Mf, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)[..., :3]
+    local = np.round((pts - [x0, y0]) * 16).astype(np.int32)
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillPoly(mask, [local], 255, cv2.LINE_AA, shift=4)
+    soft = cv2.GaussianBlur(mask, (0, 0), max(r / 5.0, 1.0)).astype(np.float32) / 255.0
+    shadow = cv2.GaussianBlur(np.roll(mask, (4, 4), axis=(0, 1)), (0, 0), 3.0).astype(np.float32) / 255.0
+    a = mask.astype(np.float32)[..., None] / 255.0
+    roi = frame[y0:y1, x0:x1].astype(np.float32) * (1 - 0.6 * shadow[..., None])
+    # A rounded fold nearer the light: brighter crown, darker rolled rim.
+    shade = (0.72 + 0.4 * soft)[..., None]
+    lit = patch.astype(np.float32) * shade
+    out = roi * (1 - a) + lit * a
+    frame[y0:y1, x0:x1] = np.clip(out, 0, 255).astype(np.uint8)
+
+
+def world_scale(width: int) -> float:
+    """Texture px per world unit for a frame this wide: small views sample a downsized world
+    (no aliasing from a 1280 px texture squeezed into a 96 px frame)."""
+    return float(min(1.0, 1.6 * width / 426.0))
+
+
+def world_rgba(rgb: np.ndarray, spec: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """The world texture as the renderer reads it: RGB plus the specular layer, a pad channel,
+    resized by `scale` (texture px per world unit)."""
+    out = cv2.cvtColor(cv2.add(rgb, cv2.cvtColor(spec, cv2.COLOR_GRAY2RGB)), cv2.COLOR_RGB2RGBA)
+    if scale < 1.0:
+        size = (max(int(round(rgb.shape[1] * scale)), 1), max(int(round(rgb.shape[0] * scale)), 1))
+        out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
+    return out
+
+
+def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, height: int, fps: float,
+                 noise: list, rng: np.random.Generator, scale: float = 1.0) -> None:
+    """Write the event's video (mp4v) frame by frame; `world` is `world_rgba(..., scale)`."""
+    cam = plan.camera
+    n = len(cam.M)
+    gain = scope_gain(width, height, cam.radius, plan.exposure, plan.white, rng)
+    smoke = plan.haze is not None or plan.puff is not None or plan.occluder == "smoke"
+    if smoke:
+        pad = max(width, height) // 2
+        tex = fbm(rng, height + 2 * pad, width + 2 * pad, [(48, 0.6), (16, 0.3), (6, 0.15)])
+        tex = np.clip(0.6 + 0.35 * tex, 0.15, 1.0).astype(np.float32)
+        drift = np.cumsum(rng.normal(0, 0.6, (n, 2)) + [0.25, -0.6], axis=0)
+        drift = np.mod(drift, 2 * pad).astype(int)
+    noise_idx = rng.integers(0, len(noise), n)
+    ref = width / 426.0
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
+    if not writer.isOpened():
+        raise RuntimeError(f"cv2.VideoWriter could not open {path} (mp4v, {width}x{height} @ {fps} fps)")
+    try:
+        for t in range(n):
+            M = cam.M[t].copy()
+            M[:, :2] /= scale    # world units -> texture px
+            frame = cv2.cvtColor(cv2.warpAffine(world, M, (width, height), flags=cv2.INTER_LINEAR,
+                                                borderMode=cv2.BORDER_REFLECT_101), cv2.COLOR_RGBA2RGB)
+            if plan.occluder == "flap":
+                _draw_flap(frame, world, M, plan.flap, t, scale)
+            for tp in plan.tools:
+                draw_tool(frame, tp.kind, tp.tip[t], tp.entry[t], tp.opening[t], tp.scale[t])
+            if smoke:
+                oy, ox = drift[t]
+                tx = tex[oy:oy + height, ox:ox + width]
+                if plan.haze is not None and plan.haze[t] > 0.01:
+                    _blend(frame, np.clip(plan.haze[t] * tx, 0, 1), 0, 0)
+                if plan.puff is not None and plan.puff[t] > 0.01:
+                    tip = plan.tools[-1].tip[t] if plan.tools[-1].role == "acting" else \
+                        next(tp.tip[t] for tp in plan.tools if tp.role == "acting")
+                    _smoke_blob(frame, tx, tip + [0, -6 * ref * plan.puff[t]], 9 * ref + 10 * ref * plan.puff[t],
+                                plan.puff[t])
+                if plan.occluder == "smoke":
+                    b = plan.flap["beta"][t]
+                    if b > 0.01:
+                        r = np.linalg.norm(plan.track[t] - plan.track[t].mean(axis=0), axis=1).max()
+                        _smoke_blob(frame, np.maximum(tx, 0.75), cam.target_view[t], 1.3 * r + 9 * ref, 0.95 * b)
+            if plan.blur[t] > 0.05:
+                k = 2 * int(np.ceil(2 * plan.blur[t])) + 1   # +-2 sigma is plenty at these sigmas
+                cv2.GaussianBlur(frame, (k, k), float(plan.blur[t]), dst=frame)
+            cv2.addWeighted(frame, 1.0, noise[noise_idx[t]], plan.noise, -128.0 * plan.noise, dst=frame)
+            cv2.multiply(frame, gain, dst=frame, scale=1.0 / 255.0)
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()

@@ -1,0 +1,210 @@
+"""The synthetic benchmark (`affordtissue synthesize`): determinism, contracts, atomic writes."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from affordtissue.config import SynthConfig
+from affordtissue.constants import PAIRS
+from affordtissue.manifest import load_manifest
+from affordtissue.synth import anatomy, cli, dataset
+from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, timing
+
+# Six events (one per pair at floor 1/6), 18 frames each at 96x64: a dataset in about a second.
+TINY = dict(seed=0, cases=2, events_per_case=3, width=96, height=64, fps=10, pre_action_s=1.0,
+            lead_in_s=0.6, post_action_s=0.2, pair_floor=0.16, occlusion_rate=0.5,
+            splits={"train": 0.6, "val": 0.2, "test": 0.2})
+
+
+def frames(video: str) -> np.ndarray:
+    cap = cv2.VideoCapture(video)
+    out = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        out.append(f)
+    cap.release()
+    return np.stack(out)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """The tiny dataset, made through the CLI entry point (params file -> folder + contact sheet)."""
+    root = tmp_path_factory.mktemp("synth")
+    params = root / "params.yaml"
+    params.write_text(yaml.safe_dump({"synth": TINY}))
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--params", str(params), "--out", str(root / "data"), "--figures", str(root / "fig")])
+    assert cli.run(args) == 0
+    return root
+
+
+def test_cli_outputs(built):
+    data = built / "data"
+    assert (data / "manifest.csv").is_file() and (data / "tools.npz").is_file()
+    sheet = cv2.imread(str(built / "fig" / "contact_sheet.png"))
+    assert sheet is not None and sheet.shape[0] > 6 * 64  # six rows, one per pair
+    assert not [p for p in built.iterdir() if p.name.startswith(".data.")]  # no temp folder left
+
+
+def test_manifest_loads_and_matches_config(built):
+    events = load_manifest(built / "data" / "manifest.csv")
+    cfg = SynthConfig(**TINY)
+    n, first, onset = timing(cfg)
+    assert len(events) == cfg.cases * cfg.events_per_case
+    assert {(e.action, e.tool) for e in events} == set(PAIRS)
+    for e in events:
+        assert e.source == "synthetic" and e.split in ("train", "val", "test")
+        assert (e.first_frame, e.onset_frame, e.annot_frame) == (first, onset, onset)
+        assert (e.width, e.height, e.fps) == (96, 64, 10.0)
+    # split is a function of the case
+    by_case = {}
+    for e in events:
+        assert by_case.setdefault(e.case_id, e.split) == e.split
+
+
+def test_videos_decode_to_manifest_frame_count_and_fps(built):
+    events = load_manifest(built / "data" / "manifest.csv")
+    n, _, _ = timing(SynthConfig(**TINY))
+    for e in events:
+        cap = cv2.VideoCapture(e.video)
+        assert cap.isOpened()
+        assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(e.fps)
+        cap.release()
+        f = frames(e.video)
+        assert f.shape == (n, e.height, e.width, 3)
+        rgb = f[..., ::-1].reshape(-1, 3).astype(float).mean(axis=0)
+        assert rgb[0] > rgb[2]  # liver, fat, blood: a red-yellow scene, so the channels are RGB -> BGR
+
+
+def test_target_polygon_inside_frame_at_every_pre_action_frame(built):
+    for e in load_manifest(built / "data" / "manifest.csv"):
+        track = np.load(e.track)
+        n, _, _ = timing(SynthConfig(**TINY))
+        assert track.dtype == np.float32 and track.shape == (n, 4, 2)
+        np.testing.assert_allclose(track[e.annot_frame], np.asarray(e.keypoints), atol=0.006)
+        pre = track[e.first_frame:e.onset_frame + 1]
+        assert (pre[..., 0] >= 0).all() and (pre[..., 0] <= e.width).all()
+        assert (pre[..., 1] >= 0).all() and (pre[..., 1] <= e.height).all()
+        # and inside the scope circle of radius >= 0.49 * width
+        c = np.array([e.width / 2, e.height / 2])
+        assert (np.linalg.norm(pre - c, axis=-1) <= 0.49 * e.width).all()
+
+
+def test_acting_tool_reaches_target_at_onset_and_starts_far(built):
+    events = load_manifest(built / "data" / "manifest.csv")
+    meta = json.loads((built / "data" / "synth_meta.json").read_text())["events"]
+    tips = np.load(built / "data" / "tools.npz")
+    for e in events:
+        roles = [t["role"] for t in meta[e.event_id]["tools"]]
+        acting = tips[e.event_id][roles.index("acting")]
+        centroid = np.load(e.track)[e.onset_frame].mean(axis=0)
+        assert np.linalg.norm(acting[e.onset_frame] - centroid) < 1.0
+        # kinds in the scene: the acting type once, others distinct from it
+        kinds = [t["kind"] for t in meta[e.event_id]["tools"]]
+        assert kinds.count(e.tool) == 1 and 1 <= len(kinds) <= 3
+        # at the first usable frame the acting tool is well away from the target
+        start = np.linalg.norm(acting[e.first_frame] - np.load(e.track)[e.first_frame].mean(axis=0))
+        assert start > 0.2 * e.width
+
+
+def test_occluded_events_hide_the_target_late_not_early(built):
+    meta = json.loads((built / "data" / "synth_meta.json").read_text())["events"]
+    occl = {k: m for k, m in meta.items() if m["occluder"]}
+    assert len(occl) == round(TINY["occlusion_rate"] * len(meta))
+    for m in occl.values():
+        start, onset = m["occluded_frames"]
+        assert TINY["lead_in_s"] * TINY["fps"] < start < onset
+        assert min(m["occluded_fraction"]) > 0.5
+
+
+def test_same_seed_gives_identical_dataset(built, tmp_path):
+    events = synthesize(SynthConfig(**TINY), tmp_path / "again")
+    a, b = built / "data", tmp_path / "again"
+    assert (a / "manifest.csv").read_bytes() == (b / "manifest.csv").read_bytes()
+    assert (a / "synth_meta.json").read_bytes() == (b / "synth_meta.json").read_bytes()
+    for e in events:
+        name = Path(e.video).name
+        np.testing.assert_array_equal(frames(str(a / "videos" / name)), frames(e.video))
+        np.testing.assert_array_equal(np.load(a / "tracks" / Path(e.track).name), np.load(e.track))
+
+
+def test_different_seed_gives_different_layout(built, tmp_path):
+    g0 = anatomy.make_anatomy(dataset.case_rng(0, 0)).gb.center
+    g1 = anatomy.make_anatomy(dataset.case_rng(1, 0)).gb.center
+    assert np.abs(g0 - g1).max() > 5.0
+    synthesize(SynthConfig(**{**TINY, "seed": 1}), tmp_path / "seed1")
+    k0 = {e.event_id: e.keypoints for e in load_manifest(built / "data" / "manifest.csv")}
+    k1 = {e.event_id: e.keypoints for e in load_manifest(tmp_path / "seed1" / "manifest.csv")}
+    assert all(np.abs(np.subtract(k0[i], k1[i])).max() > 1.0 for i in k0)
+
+
+def test_pair_counts_follow_paper_with_floor():
+    counts = pair_counts(144, 0.08)
+    assert sum(counts) == 144 and min(counts) >= 12
+    assert counts[0] == max(counts) and counts[3] == sorted(counts)[-2]  # hook, then grasper-grasp
+    assert pair_counts(6, 1 / 6) == [1] * 6
+    with pytest.raises(ValueError, match="pair_floor"):
+        pair_counts(10, 0.2)
+    with pytest.raises(ValueError, match="cannot give"):
+        pair_counts(5, 0.1)
+
+
+def test_default_assignment_is_deterministic_and_covers_every_split():
+    cfg = SynthConfig()
+    slots, split = assign_pairs(cfg)
+    assert slots == assign_pairs(cfg)[0]
+    assert all(len(s) == cfg.events_per_case for s in slots)
+    flat = [p for s in slots for p in s]
+    assert np.bincount(flat, minlength=6).tolist() == pair_counts(len(flat), cfg.pair_floor)
+    for name in ("train", "val", "test"):
+        pairs = {p for c, s in enumerate(slots) if split[dataset.case_id(c)] == name for p in s}
+        assert pairs == set(range(6)), name
+    assert assign_pairs(dataclasses.replace(cfg, seed=1))[0] != slots
+
+
+def test_camera_paths_keep_every_target_in_view_on_the_default_frame():
+    """Plans only (no pixels): many default-size events, every pre-action frame checked."""
+    from affordtissue.synth.scene import inside_view, plan_event
+
+    n, first, onset = timing(SynthConfig())
+    for case in range(3):
+        anat = anatomy.make_anatomy(dataset.case_rng(0, case))
+        for pair in range(6):
+            for occ in ("", "tool", "flap" if PAIRS[pair][1] != "grasper" else "smoke"):
+                plan = plan_event(anat, pair, occ, np.random.default_rng([case, pair, len(occ)]), n, first, onset,
+                                  25, 426, 240)
+                assert inside_view(plan.track[first:onset + 1], 426, 240, plan.camera.radius, 2.0).all()
+
+
+def test_failed_run_keeps_previous_dataset(built, tmp_path, monkeypatch):
+    import shutil
+
+    out = tmp_path / "data"
+    shutil.copytree(built / "data", out)
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    calls = {"n": 0}
+    real = dataset.render_event
+
+    def flaky(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("disk full (simulated)")
+        return real(*a, **k)
+
+    monkeypatch.setattr(dataset, "render_event", flaky)
+    with pytest.raises(RuntimeError, match="simulated"):
+        synthesize(SynthConfig(**{**TINY, "seed": 3}), out)
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before
+    assert [p.name for p in tmp_path.iterdir()] == ["data"]  # the temporary folder is gone
