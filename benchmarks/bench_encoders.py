@@ -76,7 +76,7 @@ def main() -> None:
     print(f"# encoder benchmark: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
     peak = {"fp32": matmul_gflops(torch.float32, 2048), "bf16": matmul_gflops(torch.bfloat16, 4096)}
-    print(f"matmul peak: fp32 {peak['fp32']:.0f} GFLOP/s (2048^3), bf16 {peak['bf16']:.0f} GFLOP/s (4096^3)\n")
+    print(f"matmul peak (start): fp32 {peak['fp32']:.0f} GFLOP/s (2048^3), bf16 {peak['bf16']:.0f} GFLOP/s (4096^3)\n")
 
     print("## feature shapes per stage (C, h, w)\n")
     print("| encoder | clip | " + " | ".join(f"stage {s}" for s in (1, 2, 3, 4)) + " | GFLOPs/clip all stages |")
@@ -111,6 +111,15 @@ def main() -> None:
                 rows.append(row)
                 print(f"| {name} | {stored[name]} | {label} | {amp} | {batch} | {fl / 1e9:.2f} | {cps:.2f} ({med:.2f}) | "
                       f"{rate:.0f} | {100 * rate / peak[dt]:.0f}% |", flush=True)
+    # The cores are shared: measure the peak again and keep the better one (fractions use it).
+    again = {"fp32": matmul_gflops(torch.float32, 2048), "bf16": matmul_gflops(torch.bfloat16, 4096)}
+    peak = {k: max(v, again[k]) for k, v in peak.items()}
+    print(f"\nmatmul peak (best of start and end): fp32 {peak['fp32']:.0f}, bf16 {peak['bf16']:.0f} GFLOP/s; "
+          f"fractions against it:")
+    for r in rows:
+        dt = "bf16" if r["amp"] == "bf16" else "fp32"
+        r["fraction_of_matmul_peak"] = r["gflops_per_s"] / peak[dt]
+        print(f"- {r['encoder']} {r['clip']} {dt}: {100 * r['fraction_of_matmul_peak']:.0f}%")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"threads": torch.get_num_threads(), "matmul_gflops": peak, "shapes": shapes,

@@ -84,7 +84,8 @@ def window_attention_sdpa(self, x: torch.Tensor) -> torch.Tensor:
     n_win, n_tok, heads = nt * nh * nw, ws[0] * ws[1] * ws[2], self.num_heads
     x = x.view(b, nt, ws[0], nh, ws[1], nw, ws[2], c).permute(0, 1, 3, 5, 2, 4, 6, 7)
     x = x.reshape(b * n_win, n_tok, c)                                   # (B*nW, N, C)
-    dtype = torch.get_autocast_dtype(x.device.type) if torch.is_autocast_enabled(x.device.type) else x.dtype
+    autocast = x.device.type in ("cpu", "cuda") and torch.is_autocast_enabled(x.device.type)
+    dtype = torch.get_autocast_dtype(x.device.type) if autocast else x.dtype
     key = (tuple(ws), tuple(ss), (tp, hp, wp), dtype, x.device)
     cache = self.__dict__.setdefault("_sdpa_masks", {})
     if key not in cache:  # (g, heads, N, N) additive mask, g = nW for shifted windows else 1
