@@ -4,14 +4,19 @@ Most tests drive the monitor with a stub predictor whose region is a fixed disc,
 rule is checked on scripted tip paths; the last ones use the tiny trained run (conftest.py).
 """
 
+import dataclasses
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
+from affordtissue import cli
 from affordtissue.predict import ClipSpec, PredictError
 from affordtissue.safety import MonitorConfig, SafetyMonitor
-from affordtissue.video_io import preprocess_frames
+from affordtissue.video_io import FrameSource, preprocess_frames
 
 H, W = 96, 160
 CENTRE, RADIUS = (110.0, 48.0), 10.0
@@ -60,18 +65,37 @@ def test_clean_approach_never_stops():
     assert all(b < a for a, b in zip(d, d[1:]))  # the distance shrinks along the approach
 
 
+def veer_path(turn_gap=18.0, veer_px=45.0, speed=3.0):
+    """Approach the disc, then at `turn_gap` px from its edge veer off at right angles to
+    tissue `veer_px` away (the wrong site); returns (path, turn frame)."""
+    c, start = np.array(CENTRE), np.array(START)
+    u = (c - start) / np.linalg.norm(c - start)
+    turn = c - u * (RADIUS + turn_gap)
+    n_in = int(np.linalg.norm(turn - start) / speed)
+    wrong = turn + np.array([-u[1], u[0]]) * veer_px
+    return line(start, turn, n_in + 1) + line(turn, wrong, int(veer_px / speed) + 1)[1:], n_in
+
+
 def test_deviation_flagged_within_detection_delay():
     cfg = MonitorConfig()
+    path, turn = veer_path()
     m = SafetyMonitor(DiscPredictor(), "hook", "dissect", cfg)
-    wrong = (60.0, 90.0)  # other tissue, away from the predicted region
-    turn = 12
-    approach = line(START, CENTRE, 30)[:turn]
-    states = run_path(m, approach + line(approach[-1], wrong, 20)[1:])
+    states = run_path(m, path)
+    assert m.engage_px == pytest.approx(0.15 * math.hypot(H, W))
+    assert not any(s.stop for s in states[:turn + 1])
     fired = next(i for i, s in enumerate(states) if s.stop)
-    assert turn <= fired <= turn + cfg.detection_delay
+    assert turn < fired <= turn + cfg.detection_delay
     assert "not closing" in states[fired].reason
-    # It fires before the tool reaches the wrong tissue (the path's last point).
-    assert fired < len(states) - 1
+    assert fired < len(states) - 1  # before the tip reaches the wrong tissue (the path's end)
+
+
+def test_far_from_the_region_only_a_stop_already_raised_counts():
+    # a tool moving about far from the target (beyond engage_px) is not flagged ...
+    far = line((15.0, 80.0), (60.0, 85.0), 10) + line((60.0, 85.0), (20.0, 90.0), 10)
+    assert not any(s.stop for s in run_path(SafetyMonitor(DiscPredictor(), "hook", "dissect"), far))
+    # ... nor with a smaller engage zone is the veer above (it starts 18 px from the region)
+    path, _ = veer_path()
+    assert not any(s.stop for s in run_path(SafetyMonitor(DiscPredictor(), "hook", "dissect", engage_px=10), path))
 
 
 def test_leaving_the_region_stops_after_trigger_frames():
@@ -150,3 +174,42 @@ def test_bad_input():
         m.update(np.zeros((96, 160), np.uint8), None)
     with pytest.raises(ValueError, match="trigger_frames must be >= 1"):
         MonitorConfig(trigger_frames=0)
+
+
+# ---- with the tiny trained run (conftest.py) ----
+
+
+def test_monitor_predicts_what_the_predictor_does(tiny_run):
+    from affordtissue.predict import AffordancePredictor
+
+    predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
+    ev = tiny_run.events[0]
+    with FrameSource.open(ev.video) as src:
+        frames = [src.read([i])[i] for i in range(12)]
+    m = SafetyMonitor(predictor, ev.tool, ev.action, refresh_every=5)
+    for i, f in enumerate(frames):
+        s = m.update(f, (80.0, 48.0))
+        if s.refreshed:  # the buffer at the trained stride is the decode stage's context
+            np.testing.assert_allclose(m.heatmap, predictor.predict(frames[:i + 1], ev.tool, ev.action), atol=1e-4)
+    assert [i for i in range(12) if i % 5 == 0] == [0, 5, 10]
+    assert s.timings["total"] > 0 and s.prediction_age == 1
+
+
+def test_monitor_demo_stops_before_contact_on_the_veer_and_not_on_the_clean_approach(tiny_run, tmp_path):
+    params = yaml.safe_load((Path(__file__).resolve().parents[1] / "params.yaml").read_text())
+    params["synth"].update(dataclasses.asdict(tiny_run.configs["synth"]))
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    out = tmp_path / "demo"
+    argv = ["monitor-demo", "--checkpoint", str(tiny_run.checkpoint), "--params", str(tmp_path / "params.yaml"),
+            "--out", str(out), "--device", "cpu"]
+    assert cli.main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    truth = summary["results"]["truth"]
+    dev, clean = truth["deviant"], truth["clean"]
+    assert clean["first_stop_frame"] is None  # quiet on the clean approach
+    assert dev["deviation_start"] < dev["first_stop_frame"] < dev["contact_frame"]  # fires before contact
+    # the model's region: the tiny model is undertrained, so only the plumbing is checked here
+    assert set(summary["results"]["model"]) == {"clean", "deviant"}
+    assert sorted(p.name for p in out.iterdir()) == ["model_clean.mp4", "model_deviant.mp4", "summary.json",
+                                                     "timeline.csv", "truth_clean.mp4", "truth_deviant.mp4"]
+    assert cli.main(argv) == 2  # the output exists: refused without --overwrite
