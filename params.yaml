@@ -80,7 +80,9 @@ text_encoder:
 vision_encoder:
   name: swin3d_t               # swin3d_t | r3d_18 | pixels (control: downsampled frames)
   context: clip                # clip (past frames) | frame (the target frame alone)
-  weights: none                # KINETICS400_V1 | path to a state-dict file | none (seeded random init)
+  weights:                     # per encoder: KINETICS400_V1 | path to a state-dict file | none (seeded random init)
+    swin3d_t: none
+    r3d_18: none
   seed: 0
   stages:                      # feature stages stored per encoder (finest first)
     swin3d_t: [2, 3]

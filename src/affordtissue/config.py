@@ -96,7 +96,12 @@ class TextEncoderConfig:
 class VisionEncoderConfig:
     name: str = "swin3d_t"
     context: str = "clip"
-    weights: str = "none"
+    weights: object = "none"   # one value for every encoder, or {encoder: value}
+
+    def weights_for(self, encoder: str) -> str:
+        if isinstance(self.weights, dict):
+            return str(self.weights.get(encoder, "none"))
+        return str(self.weights)
     seed: int = 0
     stages: dict = field(default_factory=lambda: {"swin3d_t": [2, 3], "r3d_18": [3, 4], "pixels": [0]})
     batch_size: int = 8

@@ -243,7 +243,7 @@ def run_embed_video(args) -> int:
         raise ValueError(f"vision_encoder.stages has no entry for {name!r} (has {sorted(cfg.stages)})")
     embed_video_store(
         args.samples, args.out or f"data/embeddings/video_{name}_{context}.zarr", name=name,
-        weights=cfg.weights, stages=cfg.stages[name], seed=cfg.seed, context=context,
+        weights=cfg.weights_for(name), stages=cfg.stages[name], seed=cfg.seed, context=context,
         batch_size=cfg.batch_size, amp=cfg.amp, clip_cfg=clip, device=resolve_device(params.get("device", "auto")),
     )
     return 0
