@@ -132,7 +132,10 @@ def test_same_seed_gives_identical_dataset(built, tmp_path):
     events = synthesize(SynthConfig(**TINY), tmp_path / "again")
     a, b = built / "data", tmp_path / "again"
     assert (a / "manifest.csv").read_bytes() == (b / "manifest.csv").read_bytes()
-    assert (a / "synth_meta.json").read_bytes() == (b / "synth_meta.json").read_bytes()
+    # every file, videos included, is byte-identical (DVC sees an unchanged output)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
     for e in events:
         name = Path(e.video).name
         np.testing.assert_array_equal(frames(str(a / "videos" / name)), frames(e.video))

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-WORLD_W, WORLD_H = 1280, 896
+WORLD_W, WORLD_H = 1408, 1024
 
 # Target quadrilateral half-sizes in world px (along, across) per site; small on purpose (the
 # paper's keypoints mark a small tissue region).
@@ -245,7 +245,8 @@ def _septa(n: np.ndarray, width: float) -> np.ndarray:
 class _Canvas:
     """Float RGB world plus height and gloss maps, painted organ by organ inside mask bounding boxes."""
 
-    def __init__(self, h, w):
+    def __init__(self, h, w, scale=1.0):
+        self.scale = scale
         self.rgb = np.zeros((h, w, 3), np.float32)
         self.height = np.zeros((h, w), np.float32)
         self.gloss = np.zeros((h, w), np.float32)
@@ -274,9 +275,10 @@ class _Canvas:
         sub += (c - sub) * a[..., None]
         if bulge is not None or relief:
             old = self.height[win]
-            h = cv2.blur(old, (41, 41))
+            k = 2 * int(20 * self.scale) + 1
+            h = cv2.blur(old, (k, k))
             if bulge is not None:
-                h += np.float32(bulge[0]) * _bulge(m, bulge[1])
+                h += np.float32(bulge[0]) * _bulge(m, bulge[1] * self.scale)
             for n, amp in relief:
                 h += np.float32(amp) * n[win]
             old += (h - old) * a
@@ -290,56 +292,72 @@ def _blobs(n: np.ndarray, level: float, sharp: float) -> np.ndarray:
     return np.clip((n - level) * sharp + 0.5, 0, 1).astype(np.float32)
 
 
-def render_world(anat: Anatomy, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Paint the patient once: (RGB uint8 (H, W, 3), specular uint8 (H, W)) world textures."""
-    H, W = WORLD_H, WORLD_W
+def render_world(anat: Anatomy, rng: np.random.Generator, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Paint the patient once: (RGB uint8 (H, W, 3), specular uint8 (H, W)) world textures.
+
+    The texture has `scale` px per world unit (H = round(WORLD_H * scale)); every length below is
+    in world units and scaled here, so a smaller texture shows the same patient.
+    """
+    sc = float(scale)
+    H, W = int(round(WORLD_H * sc)), int(round(WORLD_W * sc))
     pal = anat.palette
-    cv = _Canvas(H, W)
-    big = fbm(rng, H, W, [(256, 0.6), (96, 0.4)])
-    mid = fbm(rng, H, W, [(40, 0.6), (16, 0.4)])
-    fine = fbm(rng, H, W, [(6, 0.6), (3, 0.4)])
-    lob = _blobs(fbm(rng, H, W, [(8, 0.7), (20, 0.4)]), 0.0, 1.1)   # fat lobules
+    cv = _Canvas(H, W, sc)
+
+    def nz(octaves):  # fbm with cell sizes in world units
+        return fbm(rng, H, W, [(max(int(round(c * sc)), 1), a) for c, a in octaves])
+
+    def mask(polys=(), ellipses=()):
+        return _mask((H, W), polys=[np.asarray(p) * sc for p in polys],
+                     ellipses=[(cx * sc, cy * sc, ax * sc, ay * sc, d) for cx, cy, ax, ay, d in ellipses])
+
+    def soften(m, sigma):
+        return cv2.GaussianBlur(m, (0, 0), max(sigma * sc, 0.3))
+
+    big = nz([(256, 0.6), (96, 0.4)])
+    mid = nz([(40, 0.6), (16, 0.4)])
+    fine = nz([(6, 0.6), (3, 0.4)])
+    lob = _blobs(nz([(8, 0.7), (20, 0.4)]), 0.0, 1.1)   # fat lobules
     full = np.full((H, W), 255, np.uint8)
 
     # Background below the liver: omentum (lobulated fat over reddish septa), bowel loops.
     cv.paint(full, pal["omentum"], [(big, (0.12, 0.15, 0.2)), (mid, (0.05, 0.06, 0.08)),
                                     (1 - lob, (-0.08, -0.2, -0.25))], relief=[(lob, 0.15), (big, 0.3)], gloss=0.3)
-    ves_o = _septa(fbm(rng, H, W, [(60, 0.7), (24, 0.3)]), 0.025) * np.clip(big + 0.8, 0, 1)
+    ves_o = _septa(nz([(60, 0.7), (24, 0.3)]), 0.025) * np.clip(big + 0.8, 0, 1)
     cv.rgb += (np.array([165, 62, 55], np.float32) - cv.rgb) * (0.6 * ves_o)[..., None]
     for _ in range(int(rng.integers(1, 3))):
-        c = (rng.uniform(0.1, 0.9) * W, rng.uniform(0.75, 1.0) * H)
-        m = cv2.GaussianBlur(_mask((H, W), ellipses=[(c[0], c[1], rng.uniform(120, 220), rng.uniform(60, 100),
-                                                      rng.uniform(-20, 20))]), (0, 0), 6)
+        c = (rng.uniform(0.1, 0.9) * WORLD_W, rng.uniform(0.75, 1.0) * WORLD_H)
+        m = soften(mask(ellipses=[(c[0], c[1], rng.uniform(120, 220), rng.uniform(60, 100), rng.uniform(-20, 20))]), 6)
         cv.paint(m, pal["bowel"], [(mid, (0.1, 0.1, 0.1)), (big, (0.1, 0.1, 0.1))], 0.95,
                  bulge=(2.0, 60), gloss=0.7)
 
     # Liver: everything above its free edge, smooth and glossy with a rounded rim.
     yy = np.arange(H, dtype=np.float32)[:, None]
-    liver = (np.clip((anat.liver_edge[None, :] - yy) * 64 + 128, 0, 255)).astype(np.uint8)
+    edge = np.interp((np.arange(W) + 0.5) / sc, np.arange(WORLD_W), anat.liver_edge).astype(np.float32) * sc
+    liver = (np.clip((edge[None, :] - yy) * 64 + 128, 0, 255)).astype(np.uint8)
     cv.paint(liver, pal["liver"], [(big, (0.14, 0.1, 0.1)), (mid, (0.06, 0.05, 0.05)), (fine, (0.03, 0.03, 0.03))],
              bulge=(2.5, 90), relief=[(big, 0.5), (mid, 0.05), (fine, 0.04)], gloss=1.0)
 
     # Common bile duct, partly veiled by peritoneum and fat.
-    m = _mask((H, W), polys=[anat.cbd.outline()])
+    m = mask(polys=[anat.cbd.outline()])
     cv.paint(m, pal["duct"] * [0.9, 0.98, 0.85], [(mid, (0.06, 0.06, 0.06)), (big, (0.1, 0.1, 0.1))], 0.5,
              bulge=(0.8, 10), gloss=0.7)
 
     fat_t = [(big, (0.08, 0.1, 0.16)), (mid, (0.05, 0.07, 0.1)), (1 - lob, (-0.04, -0.1, -0.14))]
     lobes = list(anat.fat)
     cut = len(lobes) * 2 // 3
-    m = _mask((H, W), ellipses=lobes[:cut])
+    m = mask(ellipses=lobes[:cut])
     cv.paint(m, pal["fat"], fat_t, 1.0, bulge=(0.6, 12), relief=[(lob, 0.15)], gloss=0.5)
     # Cystic duct and artery (tubes), then the rest of the fat over parts of them.
-    m = _mask((H, W), polys=[anat.duct.outline()])
+    m = mask(polys=[anat.duct.outline()])
     cv.paint(m, pal["duct"], [(mid, (0.05, 0.05, 0.05))], 1.0, bulge=(1.0, 7), gloss=0.8)
-    m = _mask((H, W), polys=[anat.artery.outline()])
+    m = mask(polys=[anat.artery.outline()])
     cv.paint(m, pal["artery"], [(mid, (0.08, 0.08, 0.08))], 1.0, bulge=(0.6, 4), gloss=0.8)
-    m = _mask((H, W), ellipses=lobes[cut:])
+    m = mask(ellipses=lobes[cut:])
     cv.paint(m, pal["fat"], fat_t, 0.85, bulge=(0.6, 10), relief=[(lob, 0.15)], gloss=0.5)
 
     # Gallbladder: olive/blue-grey serosa with a network of small vessels.
-    m = _mask((H, W), polys=[anat.gb_outline])
-    ves = _septa(fbm(rng, H, W, [(48, 0.7), (20, 0.3)]), 0.03) * np.clip(mid + 0.6, 0, 1)
+    m = mask(polys=[anat.gb_outline])
+    ves = _septa(nz([(48, 0.7), (20, 0.3)]), 0.03) * np.clip(mid + 0.6, 0, 1)
     cv.paint(m, pal["gb"], [(big, (0.06, 0.08, 0.12)), (mid, (0.04, 0.04, 0.05)), (ves, (0.2, -0.3, -0.2))],
              1.0, bulge=(3.0, 60), relief=[(fine, 0.02)], gloss=1.0)
 
@@ -350,8 +368,8 @@ def render_world(anat: Anatomy, rng: np.random.Generator) -> tuple[np.ndarray, n
     wob = 3 * np.sin(np.linspace(0, rng.uniform(6, 14), sel.stop - sel.start) + rng.uniform(0, 6))[:, None]
     inner = g.center[sel] + nrm[sel] * (g.halfwidth[sel, None] - 4)
     outer = g.center[sel] + nrm[sel] * (g.halfwidth[sel, None] + 9 + wob)
-    m = cv2.GaussianBlur(_mask((H, W), polys=[np.concatenate([inner, outer[::-1]])]), (0, 0), 1.5)
-    streak = _septa(fbm(rng, H, W, [(5, 1.0)]), 0.3)
+    m = soften(mask(polys=[np.concatenate([inner, outer[::-1]])]), 1.5)
+    streak = _septa(nz([(5, 1.0)]), 0.3)
     cv.paint(m, [232, 212, 196], [(streak, (-0.15, -0.25, -0.25)), (mid, (0.05, 0.05, 0.05))], 0.85,
              bulge=(0.3, 2), gloss=0.5)
     char = []
@@ -359,24 +377,24 @@ def render_world(anat: Anatomy, rng: np.random.Generator) -> tuple[np.ndarray, n
         p, _, n = anat.front(rng.uniform(0.15, 0.9))
         q = p + n * rng.uniform(-3, 6)
         char.append((q[0], q[1], rng.uniform(2, 6), rng.uniform(1.5, 3.5), rng.uniform(0, 180)))
-    cv.paint(_mask((H, W), ellipses=char), [70, 46, 34], alpha=0.8)
+    cv.paint(mask(ellipses=char), [70, 46, 34], alpha=0.8)
 
     # Adhesion bands: translucent white fibrous membranes.
-    fib = _septa(fbm(rng, H, W, [(4, 1.0)]), 0.4)
+    fib = _septa(nz([(4, 1.0)]), 0.4)
     for b in anat.bands:
-        m = cv2.GaussianBlur(_mask((H, W), polys=[b.outline()]), (0, 0), 1.2)
+        m = soften(mask(polys=[b.outline()]), 1.2)
         cv.paint(m, [240, 232, 222], [(fib, (-0.12, -0.14, -0.16))], 0.6, bulge=(0.4, 3), gloss=0.7)
 
-    # Shading: coaxial light, Lambert + ambient occlusion; specular kept as its own layer so the
-    # renderer can let it slide a little with the camera (view-dependent highlights).
-    hmap = cv2.GaussianBlur(cv.height, (0, 0), 1.5) * 14.0
+    # Shading: coaxial light, Lambert + ambient occlusion; specular as its own layer. Heights are
+    # in world units: the slope per texture px is rescaled by `sc`.
+    hmap = cv2.GaussianBlur(cv.height, (0, 0), max(1.5 * sc, 0.5)) * np.float32(14.0 * sc)
     gx = cv2.Sobel(hmap, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(hmap, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     inv = 1.0 / np.sqrt(1 + gx**2 + gy**2)
     light = np.array([0.2, -0.3, 1.0], np.float32)
     light /= np.linalg.norm(light)
     diffuse = np.clip((-gx * light[0] - gy * light[1] + light[2]) * inv, 0, 1)
-    ao = np.clip((cv2.GaussianBlur(cv.height, (0, 0), 14) - cv.height) * 0.4, 0, 0.45)
+    ao = np.clip((cv2.GaussianBlur(cv.height, (0, 0), 14 * sc) - cv.height) * 0.4, 0, 0.45)
     shade = (0.3 + 0.8 * diffuse) * (1 - ao)
     rgb = np.clip(cv.rgb * shade[..., None], 0, 255).astype(np.uint8)
     # The half vector is tilted so that only surfaces sloping towards it shine: highlight bands on
@@ -384,7 +402,8 @@ def render_world(anat: Anatomy, rng: np.random.Generator) -> tuple[np.ndarray, n
     half = np.array([0.22, -0.28, 1.0], np.float32)
     half /= np.linalg.norm(half)
     ndoth = np.clip((-gx * half[0] - gy * half[1] + half[2]) * inv, 0, 1)
-    spec = cv.gloss * (ndoth**70) * np.clip(0.5 + 1.2 * fine, 0, 2)
+    # wet patches: glints cluster where the large-scale noise is high, not uniformly like snow
+    spec = cv.gloss * (ndoth**70) * np.clip(0.5 + 1.2 * fine, 0, 2) * np.clip(0.35 + 1.1 * big, 0.05, 1.3)
     spec = np.clip(spec * 260, 0, 255).astype(np.uint8)
     return rgb, spec
 
@@ -492,19 +511,21 @@ def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
     raise ValueError(f"unknown pair index {pair}")
 
 
-def draw_clips(rgb: np.ndarray, clips) -> np.ndarray:
-    """A copy of the world texture with titanium clips drawn across their tubes."""
+def draw_clips(rgb: np.ndarray, clips, scale: float = 1.0) -> np.ndarray:
+    """A copy of the world texture (`scale` px per world unit) with titanium clips across their tubes."""
     out = rgb.copy()
+    sc = float(scale)
     for p, t, hw in clips:
+        p, t = np.asarray(p, np.float64) * sc, np.asarray(t, np.float64)
         n = np.array([-t[1], t[0]])
-        half = hw + 5.0
-        body = np.array([p - n * half - t * 2.6, p + n * half - t * 2.6, p + n * half + t * 2.6, p - n * half + t * 2.6])
-        pts = np.round(body * 16).astype(np.int32)
-        cv2.fillPoly(out, [pts], (120, 122, 128), cv2.LINE_AA, shift=4)
-        core = np.array([p - n * (half - 1) - t * 1.2, p + n * (half - 1) - t * 1.2,
-                         p + n * (half - 1) + t * 0.6, p - n * (half - 1) + t * 0.6])
+        half, th = (hw + 5.0) * sc, 2.6 * sc
+        body = np.array([p - n * half - t * th, p + n * half - t * th, p + n * half + t * th, p - n * half + t * th])
+        cv2.fillPoly(out, [np.round(body * 16).astype(np.int32)], (120, 122, 128), cv2.LINE_AA, shift=4)
+        h2 = half - sc
+        core = np.array([p - n * h2 - t * 1.2 * sc, p + n * h2 - t * 1.2 * sc, p + n * h2 + t * 0.6 * sc,
+                         p - n * h2 + t * 0.6 * sc])
         cv2.fillPoly(out, [np.round(core * 16).astype(np.int32)], (214, 216, 222), cv2.LINE_AA, shift=4)
-        a, b = p - n * (half - 2) - t * 0.6, p + n * (half - 2) - t * 0.6
-        cv2.line(out, tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)), (250, 250, 252), 1,
-                 cv2.LINE_AA, shift=4)
+        a_, b_ = p - n * (half - 2 * sc) - t * 0.6 * sc, p + n * (half - 2 * sc) - t * 0.6 * sc
+        cv2.line(out, tuple(int(v) for v in np.round(a_ * 16)), tuple(int(v) for v in np.round(b_ * 16)),
+                 (250, 250, 252), 1, cv2.LINE_AA, shift=4)
     return out

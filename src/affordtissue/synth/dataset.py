@@ -14,6 +14,7 @@ failed run leaves neither a half-written dataset nor a missing previous one):
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
@@ -21,8 +22,11 @@ import os
 import shutil
 import tempfile
 import time
+import zipfile
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..config import SynthConfig
@@ -31,7 +35,7 @@ from ..manifest import Event, assign_splits, write_manifest
 from ..targets import polygon_mask
 from .anatomy import draw_clips, make_anatomy, render_world
 from .render import noise_bank, render_event, world_rgba, world_scale
-from .scene import OCCLUDERS, inside_view, MARGIN_PX, plan_event
+from .scene import MARGIN_PX, OCCLUDERS, inside_view, plan_event
 from .tools import tool_mask
 
 log = logging.getLogger(__name__)
@@ -135,8 +139,6 @@ def assign_occluders(slots: list[list[int]], rate: float, seed: int) -> list[lis
 
 def _coverage(plan, t: int, width: int, height: int) -> float:
     """Fraction of the target polygon hidden at frame t by the occluder (approximate for smoke)."""
-    import cv2
-
     poly = polygon_mask(plan.track[t], height, width)
     if poly.sum() == 0:
         return 0.0
@@ -144,18 +146,18 @@ def _coverage(plan, t: int, width: int, height: int) -> float:
         tp = plan.tools[-1]
         m = tool_mask(tp.kind, tp.tip[t], tp.entry[t], tp.opening[t], tp.scale[t], height, width)
     elif plan.occluder == "flap":
-        f = plan.flap
+        f = plan.occl
         m = np.zeros((height, width), np.uint8)
         pts = f["centre"][t] + f["shape"] * f["radius"][t]
         cv2.fillPoly(m, [np.round(pts * 16).astype(np.int32)], 1, cv2.LINE_AA, shift=4)
         m = m > 0
-    else:  # smoke: the blob's opacity above 0.6 counts as hidden
+    else:  # smoke: where the puff's opacity is surely above 0.6 (render.py: texture >= 0.75, x 1.25)
         r = np.linalg.norm(plan.track[t] - plan.track[t].mean(axis=0), axis=1).max()
         sigma = 1.3 * r + 9 * width / 426.0
         yy, xx = np.mgrid[0:height, 0:width]
         c = plan.camera.target_view[t]
-        a = 0.95 * plan.flap["beta"][t] * np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * sigma**2)) * 0.94
-        m = a > 0.6
+        g = np.exp(-((xx - c[0]) ** 2 + (yy - c[1]) ** 2) / (2 * sigma**2))
+        m = np.minimum(0.95 * plan.occl["beta"][t] * g * 0.75 * 1.25, 0.97) > 0.6
     return float((m & poly).sum() / poly.sum())
 
 
@@ -185,16 +187,19 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
         for ci in range(cfg.cases):
             crng = case_rng(cfg.seed, ci)
             anat = make_anatomy(crng)
-            world, spec = render_world(anat, crng)
-            world4 = world_rgba(world, spec, ws)
+            world, spec = render_world(anat, crng, ws)
+            soft = crng.uniform(0.5, 0.9) * ws / 0.75   # this scope's base blur, texture px
+            world4 = world_rgba(world, spec, soft)
             for ei, pair in enumerate(slots[ci]):
                 action, tool = PAIRS[pair]
                 eid = f"{case_id(ci)}_e{ei:02d}"
                 erng = np.random.default_rng([cfg.seed, ci, ei + 1])
                 plan = plan_event(anat, pair, occl[ci][ei], erng, n, first, onset, cfg.fps, W, H)
                 ok = inside_view(plan.track[first:onset + 1], W, H, plan.camera.radius, MARGIN_PX - 0.5)
-                assert ok.all(), f"{eid}: target polygon leaves the view at frames {np.nonzero(~ok.all(1))[0] + first}"
-                world_ev = world_rgba(draw_clips(world, plan.target.clips), spec, ws) if plan.target.clips else world4
+                if not ok.all():  # plan_camera guarantees this; a failure is a bug, never data
+                    raise RuntimeError(f"{eid}: target polygon leaves the view at frames "
+                                       f"{(np.nonzero(~ok.all(axis=1))[0] + first).tolist()}")
+                world_ev = world_rgba(draw_clips(world, plan.target.clips, ws), spec, soft) if plan.target.clips else world4
                 video = tmp / "videos" / f"{eid}.mp4"
                 render_event(video, world_ev, plan, W, H, cfg.fps, noise, erng, ws)
                 track = tmp / "tracks" / f"{eid}.npy"
@@ -218,7 +223,7 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                     "haze": plan.haze is not None,
                 }
         write_manifest(events, tmp / "manifest.csv")
-        np.savez(tmp / "tools.npz", **tips)
+        _save_npz(tmp / "tools.npz", tips)
         info = {"n_frames": n, "first_frame": first, "onset_frame": onset, "pair_counts": dict(zip(PAIR_NAMES, map(int, counts))),
                 "tool_order": "tools.npz rows follow 'tools' here (drawing order)", "events": meta}
         (tmp / "synth_meta.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
@@ -232,9 +237,16 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
     return [_rebase(e, tmp, out) for e in events]
 
 
-def _rebase(e: Event, old: Path, new: Path) -> Event:
-    from dataclasses import replace
+def _save_npz(path: Path, arrays: dict) -> None:
+    """np.savez with fixed zip timestamps, so the same seed gives the same bytes."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
 
+
+def _rebase(e: Event, old: Path, new: Path) -> Event:
     return replace(e, video=str(new / Path(e.video).relative_to(old)),
                    track=str(new / Path(e.track).relative_to(old)) if e.track else "")
 

@@ -17,6 +17,7 @@ from .scene import EventPlan, rot
 from .tools import draw_tool
 
 SMOKE = np.array([226, 223, 218], np.float32)
+TEXTURE_SCALE = 0.75    # world texture px per world unit at the default frame width (zoom 0.62-0.92)
 NOISE_BANK = 16
 
 
@@ -97,18 +98,17 @@ def _draw_flap(frame, world, M, flap, t, world_scale):
 
 
 def world_scale(width: int) -> float:
-    """Texture px per world unit for a frame this wide: small views sample a downsized world
-    (no aliasing from a 1280 px texture squeezed into a 96 px frame)."""
-    return float(min(1.0, 1.6 * width / 426.0))
+    """Texture px per world unit for a frame this wide (TEXTURE_SCALE at the default 426 px; small
+    test views get a small texture, so a 96 px frame does not alias a 1000 px world)."""
+    return float(min(TEXTURE_SCALE, 1.2 * width / 426.0))
 
 
-def world_rgba(rgb: np.ndarray, spec: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """The world texture as the renderer reads it: RGB plus the specular layer, a pad channel,
-    resized by `scale` (texture px per world unit)."""
+def world_rgba(rgb: np.ndarray, spec: np.ndarray, blur: float = 0.0) -> np.ndarray:
+    """The world texture as the renderer reads it: RGB plus the specular layer, a pad channel, and
+    the scope's base softness (Gaussian, texture px) applied once here instead of per frame."""
     out = cv2.cvtColor(cv2.add(rgb, cv2.cvtColor(spec, cv2.COLOR_GRAY2RGB)), cv2.COLOR_RGB2RGBA)
-    if scale < 1.0:
-        size = (max(int(round(rgb.shape[1] * scale)), 1), max(int(round(rgb.shape[0] * scale)), 1))
-        out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
+    if blur > 0:
+        out = cv2.GaussianBlur(out, (0, 0), blur)
     return out
 
 
@@ -126,6 +126,7 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
         drift = np.cumsum(rng.normal(0, 0.6, (n, 2)) + [0.25, -0.6], axis=0)
         drift = np.mod(drift, 2 * pad).astype(int)
     noise_idx = rng.integers(0, len(noise), n)
+    acting = plan.acting
     ref = width / 426.0
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
     if not writer.isOpened():
@@ -137,7 +138,7 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
             frame = cv2.cvtColor(cv2.warpAffine(world, M, (width, height), flags=cv2.INTER_LINEAR,
                                                 borderMode=cv2.BORDER_REFLECT_101), cv2.COLOR_RGBA2RGB)
             if plan.occluder == "flap":
-                _draw_flap(frame, world, M, plan.flap, t, scale)
+                _draw_flap(frame, world, M, plan.occl, t, scale)
             for tp in plan.tools:
                 draw_tool(frame, tp.kind, tp.tip[t], tp.entry[t], tp.opening[t], tp.scale[t])
             if smoke:
@@ -146,16 +147,15 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
                 if plan.haze is not None and plan.haze[t] > 0.01:
                     _blend(frame, np.clip(plan.haze[t] * tx, 0, 1), 0, 0)
                 if plan.puff is not None and plan.puff[t] > 0.01:
-                    tip = plan.tools[-1].tip[t] if plan.tools[-1].role == "acting" else \
-                        next(tp.tip[t] for tp in plan.tools if tp.role == "acting")
+                    tip = acting.tip[t]
                     _smoke_blob(frame, tx, tip + [0, -6 * ref * plan.puff[t]], 9 * ref + 10 * ref * plan.puff[t],
                                 plan.puff[t])
                 if plan.occluder == "smoke":
-                    b = plan.flap["beta"][t]
+                    b = plan.occl["beta"][t]
                     if b > 0.01:
                         r = np.linalg.norm(plan.track[t] - plan.track[t].mean(axis=0), axis=1).max()
                         _smoke_blob(frame, np.maximum(tx, 0.75), cam.target_view[t], 1.3 * r + 9 * ref, 0.95 * b)
-            if plan.blur[t] > 0.05:
+            if plan.blur[t] > 0.25:    # extra blur (motion, defocus) on top of the world's base blur
                 k = 2 * int(np.ceil(2 * plan.blur[t])) + 1   # +-2 sigma is plenty at these sigmas
                 cv2.GaussianBlur(frame, (k, k), float(plan.blur[t]), dst=frame)
             cv2.addWeighted(frame, 1.0, noise[noise_idx[t]], plan.noise, -128.0 * plan.noise, dst=frame)

@@ -29,6 +29,7 @@ FAR_FRAC = (0.3, 0.55)          # before it, its tip is this far from the target
 OCCLUDE_S = (0.8, 1.2)          # occlusion covers the last this-many seconds before onset
 OCCLUDERS = ("tool", "smoke", "flap")
 HAZE_RATE = 0.2                 # events with a drifting veil of smoke
+DEFOCUS_RATE = 0.3              # events with a short loss of focus
 TOOL_SCALE = (1.15, 1.45)           # px per tool-tip unit at REF_WIDTH
 
 # Sites each tool type works on (targets of its pairs): decoys for non-acting instruments.
@@ -159,7 +160,7 @@ class ToolPath:
     """One instrument over the event: type, role, per-frame tip/entry (view px), opening, scale."""
 
     kind: str
-    role: str                    # acting | hold | decoy | wander | retract
+    role: str                    # acting | hold | decoy | wander | retract | occluder
     tip: np.ndarray              # (n, 2)
     entry: np.ndarray            # (n, 2)
     opening: np.ndarray          # (n,) 0 closed .. 1 open
@@ -177,7 +178,7 @@ class EventPlan:
     occluder: str                # "" | tool | smoke | flap
     occl_start: int              # first frame of the occlusion (onset - ~1 s); -1 if none
     occl_ramp: int
-    flap: dict = field(default_factory=dict)
+    occl: dict = field(default_factory=dict)  # beta (n,): occluder ramp 0..1; flap: centre, radius, shape, source, spin
     haze: np.ndarray | None = None       # (n,) veil strength or None
     puff: np.ndarray | None = None       # (n,) cautery smoke at the acting tip (hook) or None
     blur: np.ndarray | None = None       # (n,) Gaussian sigma per frame, px
@@ -260,6 +261,9 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     from .anatomy import sample_target
 
     action, tool = PAIRS[pair]
+    if occluder not in ("",) + OCCLUDERS or (occluder == "flap" and tool == "grasper"):
+        raise ValueError(f"occluder {occluder!r} for {action}-{tool}: choose from {('',) + OCCLUDERS} "
+                         "(a flap is lifted by a non-acting grasper, so not for grasper pairs)")
     target = sample_target(anat, pair, rng)
     cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height)
     track = apply(cam.M, target.quad).astype(np.float32)
@@ -339,7 +343,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     tools.append(acting)
 
     # Occlusion of the target during the last ~1 s before onset.
-    occl_start, ramp, flap = -1, max(int(round(0.3 * fps)), 1), {}
+    occl_start, ramp, occl = -1, max(int(round(0.3 * fps)), 1), {}
     if occluder:
         occl_start = int(round(onset - rng.uniform(*OCCLUDE_S) * fps))
         occl_start = max(occl_start, first + 1)
@@ -378,10 +382,10 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
             wob = 1 + 0.18 * np.interp(ang, np.linspace(0, 2 * np.pi, 6), np.r_[rng.uniform(-1, 1, 5), 0.0])
             src_u = rng.uniform(0.35, 0.7)
             shape = np.stack([np.cos(ang) * 1.35, np.sin(ang) * 0.85], 1) * wob[:, None] @ rot(rng.uniform(0, np.pi)).T
-            flap = {"centre": centre, "radius": rf, "beta": beta, "shape": shape,
+            occl = {"centre": centre, "radius": rf, "beta": beta, "shape": shape,
                     "source": anat.gb.at(src_u)[0], "spin": rng.uniform(-0.6, 0.6)}
         else:
-            flap = {"beta": beta}
+            occl = {"beta": beta}
 
     haze = None
     if rng.random() < HAZE_RATE:
@@ -390,11 +394,15 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     puff = None
     if tool == "hook":
         puff = 0.6 * smoothstep((t - onset) / (0.3 * fps))
+    # Extra blur over the world's base softness: fast camera motion and short defocus episodes.
     speed = np.r_[0, np.linalg.norm(np.diff(cam.target_view, axis=0), axis=1)] / ref
-    blur = rng.uniform(0.45, 0.95) + 0.35 * np.clip(speed / 6.0, 0, 1) + 0.2 * np.clip(smooth_noise(rng, n, 1.5 * fps), 0, 1)
+    blur = 0.9 * np.clip((speed - 2.0) / 6.0, 0, 1)
+    if rng.random() < DEFOCUS_RATE:
+        c0, w0 = rng.uniform(0, n), rng.uniform(0.3, 0.8) * fps
+        blur = blur + rng.uniform(0.6, 1.4) * np.exp(-0.5 * ((t - c0) / w0) ** 2)
     blur = np.round(blur * ref * 10) / 10
     return EventPlan(
         pair=pair, target=target, camera=cam, track=track, tools=tools, occluder=occluder,
-        occl_start=occl_start, occl_ramp=ramp, flap=flap, haze=haze, puff=puff, blur=blur,
+        occl_start=occl_start, occl_ramp=ramp, occl=occl, haze=haze, puff=puff, blur=blur,
         exposure=rng.uniform(0.86, 1.0), white=tuple(rng.uniform(0.93, 1.0, 3)), noise=rng.uniform(0.6, 1.2),
     )

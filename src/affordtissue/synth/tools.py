@@ -111,26 +111,47 @@ def _tip_geometry(kind: str, opening_q: int) -> tuple:
     return tuple((op, col, np.asarray(pts, np.float64), w) for op, col, pts, w in ops)
 
 
+@functools.lru_cache(maxsize=4096)
+def _packed(kind: str, opening_q: int):
+    """_tip_geometry as one (K, 2) point array, with per-op (op, colour, start, stop, width)."""
+    ops = _tip_geometry(kind, opening_q)
+    pts = np.concatenate([g[2] for g in ops])
+    ends = np.cumsum([len(g[2]) for g in ops])
+    return pts, tuple((g[0], g[1], int(e - len(g[2])), int(e), g[3]) for g, e in zip(ops, ends))
+
+
+# Shaft outline and stripe in (across-fraction, is-back) form: x = front/back + v * frac * width.
+_SHAFT = np.array([[1, 0], [1, 1], [-1, 1], [-1, 0], [0.55, 0], [0.55, 1], [0.2, 1], [0.2, 0], [0.4, 0], [0.4, 1]])
+
+
 def draw_tool(img: np.ndarray, kind: str, tip, entry, opening: float, scale: float) -> None:
     """Draw one instrument in place on an RGB uint8 image (view px)."""
     tip = np.asarray(tip, np.float64)
-    u, v = _frame(tip, entry)
-    k = float(scale)
-    # Shaft: tapers towards the tip (perspective), a highlight stripe along one side.
     back = np.asarray(entry, np.float64)
+    u, v = _frame(tip, back)
+    k = float(scale)
     front = tip - u * TIP_LENGTH[kind] * k
+    h, w = img.shape[:2]
+    # Nothing to draw when the whole shaft lies outside the frame (retracted, not yet entered).
+    probe = front + np.linspace(-0.1, 1.0, 12)[:, None] * (back - front)
+    pad = 16 * k
+    if not ((probe[:, 0] > -pad) & (probe[:, 0] < w + pad) & (probe[:, 1] > -pad) & (probe[:, 1] < h + pad)).any():
+        return
+    pts, ops = _packed(kind, int(round(float(np.clip(opening, 0, 1)) * 50)))
+    # Shaft: tapers towards the tip (perspective), a highlight stripe along one side.
     w_f, w_b = 5.4 * k, 15.0 * k
-    _poly(img, [front + v * w_f, back + v * w_b, back - v * w_b, front - v * w_f], SHAFT)
-    _poly(img, [front + v * w_f * 0.55, back + v * w_b * 0.55, back + v * w_b * 0.2, front + v * w_f * 0.2], SHAFT_HI)
-    _line(img, front + v * w_f * 0.4, back + v * w_b * 0.4, METAL_HI, max(k * 0.8, 1))
+    base = np.where(_SHAFT[:, 1:] > 0, back, front)
+    shaft = base + v * (_SHAFT[:, :1] * np.where(_SHAFT[:, 1:] > 0, w_b, w_f))
     A = np.stack([u, v]) * k          # (a, b) -> view: [a b] @ A + tip
-    q = int(round(float(np.clip(opening, 0, 1)) * 50))
-    for op, col, pts, w in _tip_geometry(kind, q):
-        p = np.round((pts @ A + tip) * 16).astype(np.int32)
+    q = np.round(np.concatenate([shaft, pts @ A + tip]) * 16).astype(np.int32)
+    cv2.fillPoly(img, [q[0:4]], SHAFT, cv2.LINE_AA, shift=4)
+    cv2.fillPoly(img, [q[4:8]], SHAFT_HI, cv2.LINE_AA, shift=4)
+    cv2.polylines(img, [q[8:10]], False, METAL_HI, max(int(round(k * 0.8)), 1), cv2.LINE_AA, shift=4)
+    for op, col, i0, i1, lw in ops:
         if op == "poly":
-            cv2.fillPoly(img, [p], col, cv2.LINE_AA, shift=4)
+            cv2.fillPoly(img, [q[10 + i0:10 + i1]], col, cv2.LINE_AA, shift=4)
         else:
-            cv2.polylines(img, [p], False, col, max(int(round(w * k)), 1), cv2.LINE_AA, shift=4)
+            cv2.polylines(img, [q[10 + i0:10 + i1]], False, col, max(int(round(lw * k)), 1), cv2.LINE_AA, shift=4)
 
 
 def tool_mask(kind, tip, entry, opening, scale, height, width) -> np.ndarray:
