@@ -189,7 +189,7 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
             anat = make_anatomy(crng)
             world, spec = render_world(anat, crng, ws)
             soft = crng.uniform(0.5, 0.9) * ws / 0.75   # this scope's base blur, texture px
-            world4 = world_rgba(world, spec, soft)
+            world4 = world_rgba(world, spec, blur=soft)
             for ei, pair in enumerate(slots[ci]):
                 action, tool = PAIRS[pair]
                 eid = f"{case_id(ci)}_e{ei:02d}"
@@ -199,7 +199,7 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                 if not ok.all():  # plan_camera guarantees this; a failure is a bug, never data
                     raise RuntimeError(f"{eid}: target polygon leaves the view at frames "
                                        f"{(np.nonzero(~ok.all(axis=1))[0] + first).tolist()}")
-                world_ev = world_rgba(draw_clips(world, plan.target.clips, ws), spec, soft) if plan.target.clips else world4
+                world_ev = world_rgba(draw_clips(world, plan.target.clips, ws), spec, blur=soft) if plan.target.clips else world4
                 video = tmp / "videos" / f"{eid}.mp4"
                 render_event(video, world_ev, plan, W, H, cfg.fps, noise, erng, ws)
                 track = tmp / "tracks" / f"{eid}.npy"

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .anatomy import fbm
+from .anatomy import WORLD_W, fbm
 from .scene import EventPlan, rot
 from .tools import draw_tool
 
@@ -103,18 +103,30 @@ def world_scale(width: int) -> float:
     return float(min(TEXTURE_SCALE, 1.2 * width / 426.0))
 
 
-def world_rgba(rgb: np.ndarray, spec: np.ndarray, blur: float = 0.0) -> np.ndarray:
-    """The world texture as the renderer reads it: RGB plus the specular layer, a pad channel, and
-    the scope's base softness (Gaussian, texture px) applied once here instead of per frame."""
+def world_rgba(rgb: np.ndarray, spec: np.ndarray, scale: float = 1.0, blur: float = 0.0) -> np.ndarray:
+    """The world texture as the renderer reads it: RGB plus the specular layer, a pad channel,
+    resized by `scale` (for a texture rendered larger than it is sampled), and the scope's base
+    softness (Gaussian sigma, px of the result) applied once here instead of per frame."""
     out = cv2.cvtColor(cv2.add(rgb, cv2.cvtColor(spec, cv2.COLOR_GRAY2RGB)), cv2.COLOR_RGB2RGBA)
+    if scale != 1.0:
+        size = (max(int(round(rgb.shape[1] * scale)), 1), max(int(round(rgb.shape[0] * scale)), 1))
+        out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
     if blur > 0:
         out = cv2.GaussianBlur(out, (0, 0), blur)
     return out
 
 
 def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, height: int, fps: float,
-                 noise: list, rng: np.random.Generator, scale: float = 1.0) -> None:
-    """Write the event's video (mp4v) frame by frame; `world` is `world_rgba(..., scale)`."""
+                 noise: list, rng: np.random.Generator, scale: float | None = None) -> None:
+    """Write the event's video (mp4v) frame by frame.
+
+    world: `world_rgba(...)`, `scale` texture px per world unit (None: read from its width).
+    """
+    if scale is None:
+        scale = world.shape[1] / WORLD_W
+    if abs(world.shape[1] - WORLD_W * scale) > 2:
+        raise ValueError(f"world texture {world.shape[1]} px wide does not match scale {scale} "
+                         f"({WORLD_W * scale:.0f} px expected)")
     cam = plan.camera
     n = len(cam.M)
     gain = scope_gain(width, height, cam.radius, plan.exposure, plan.white, rng)
