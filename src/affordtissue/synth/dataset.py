@@ -220,7 +220,8 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                     "tools": [{"kind": tp.kind, "role": tp.role, "site": tp.site} for tp in plan.tools],
                     "acting_far_px_at_first": round(float(np.linalg.norm(
                         plan.acting.tip[first] - plan.camera.target_view[first])), 1),
-                    "haze": plan.haze is not None,
+                    "acting_start": plan.acting_start, "lead_pan": plan.camera.lead_pan,
+                    "haze": plan.haze is not None, "extra_blur_max_px": round(float(plan.blur.max()), 2),
                 }
         write_manifest(events, tmp / "manifest.csv")
         _save_npz(tmp / "tools.npz", tips)

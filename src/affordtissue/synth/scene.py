@@ -98,6 +98,7 @@ class Camera:
     roll: np.ndarray
     radius: float
     target_view: np.ndarray     # (n, 2) target centroid in view px
+    lead_pan: bool = False      # the lead-in starts looking elsewhere and pans onto the target
 
 
 def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: float,
@@ -127,7 +128,8 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
         tk = list(np.arange(0.0, n - 1 + step, step))
         pk = [safe_point() for _ in tk]
         sigma = 0.3 * fps
-        if rng.random() < LEAD_PAN_RATE and first - 3 * sigma >= 0.6 * fps:
+        lead_pan = rng.random() < LEAD_PAN_RATE and first - 3 * sigma >= 0.6 * fps
+        if lead_pan:
             # Start looking elsewhere and pan onto the target during the lead-in.
             a = rng.uniform(0, 2 * np.pi)
             t1 = first - 3 * sigma
@@ -151,7 +153,7 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
         M = np.concatenate([R, (centre[None] - np.einsum("nij,nj->ni", R, c))[:, :, None]], axis=2)
         track = apply(M, quad)
         if inside_view(track[first:onset + 1], width, height, radius, MARGIN_PX).all():
-            return Camera(M, zoom, roll, radius, tv)
+            return Camera(M, zoom, roll, radius, tv, bool(lead_pan))
     raise RuntimeError(f"no camera path keeps the target in view after {attempt + 1} tries")
 
 
@@ -185,6 +187,7 @@ class EventPlan:
     exposure: float = 1.0
     white: tuple = (1.0, 1.0, 1.0)
     noise: float = 1.0
+    acting_start: str = "idle"   # idle (in view, far away) | enter (comes into view after first)
 
     @property
     def acting(self) -> ToolPath:
@@ -405,4 +408,5 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
         pair=pair, target=target, camera=cam, track=track, tools=tools, occluder=occluder,
         occl_start=occl_start, occl_ramp=ramp, occl=occl, haze=haze, puff=puff, blur=blur,
         exposure=rng.uniform(0.86, 1.0), white=tuple(rng.uniform(0.93, 1.0, 3)), noise=rng.uniform(0.6, 1.2),
+        acting_start=start,
     )
