@@ -32,16 +32,17 @@ def main() -> None:
     cfg = section(load_params(p), "synth") if p.exists() else SynthConfig()
     n, first, onset = timing(cfg)
     with tempfile.TemporaryDirectory(prefix="bench_synth_") as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         events = synthesize(cfg, Path(tmp) / "synthetic")
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         size = sum(f.stat().st_size for f in (Path(tmp) / "synthetic").rglob("*") if f.is_file())
         videos = sum(f.stat().st_size for f in (Path(tmp) / "synthetic" / "videos").glob("*.mp4"))
     frames = len(events) * n
     print(f"synth config: {cfg.cases} cases x {cfg.events_per_case} events, {cfg.width}x{cfg.height} @ {cfg.fps} fps, "
           f"{n} frames per event (first {first}, onset {onset}); OpenCV threads {args.threads}")
     print(f"events: {len(events)}  frames: {frames}")
-    print(f"wall: {dt:.1f} s  ->  {frames / dt:.0f} frames/s")
+    print(f"wall: {dt:.1f} s  ->  {frames / dt:.0f} frames/s   (process CPU {cpu:.1f} s -> {frames / cpu:.0f} "
+          f"frames per CPU-second; wall > CPU means the core was shared)")
     print(f"size on disk: {size / 2**20:.1f} MB (videos {videos / 2**20:.1f} MB)")
 
 

@@ -18,13 +18,24 @@ from .tools import draw_tool
 
 SMOKE = np.array([226, 223, 218], np.float32)
 TEXTURE_SCALE = 0.75    # world texture px per world unit at the default frame width (zoom 0.62-0.92)
-NOISE_BANK = 16
+NOISE_BANK = 8                   # noise frames per level, drawn at random per frame
+NOISE_LEVELS = (0.7, 1.0, 1.3)   # x sigma; events pick one
 
 
-def noise_bank(rng: np.random.Generator, height: int, width: int, sigma: float = 4.0) -> list[np.ndarray]:
-    """Sensor-noise frames, uint8 centred on 128 (added with cv2.addWeighted)."""
-    return [np.clip(128 + sigma * rng.standard_normal((height, width, 3)), 0, 255).astype(np.uint8)
-            for _ in range(NOISE_BANK)]
+def noise_bank(rng: np.random.Generator, height: int, width: int, sigma: float = 4.0) -> dict:
+    """Sensor-noise frames per amplitude level: {level: [(positive, negative) uint8 parts, ...]}.
+
+    Adding the positive and subtracting the negative part (saturating uint8) is about 7x faster
+    than a signed add; an event picks the level nearest its `plan.noise`.
+    """
+    bank = {}
+    for level in NOISE_LEVELS:
+        frames = []
+        for _ in range(NOISE_BANK):
+            z = np.round(sigma * level * rng.standard_normal((height, width, 3))).astype(np.int16)
+            frames.append((np.clip(z, 0, 255).astype(np.uint8), np.clip(-z, 0, 255).astype(np.uint8)))
+        bank[level] = frames
+    return bank
 
 
 def scope_gain(width: int, height: int, radius: float, exposure: float, white, rng) -> np.ndarray:
@@ -137,7 +148,8 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
         tex = np.clip(0.6 + 0.35 * tex, 0.15, 1.0).astype(np.float32)
         drift = np.cumsum(rng.normal(0, 0.6, (n, 2)) + [0.25, -0.6], axis=0)
         drift = np.mod(drift, 2 * pad).astype(int)
-    noise_idx = rng.integers(0, len(noise), n)
+    bank = noise[min(noise, key=lambda lv: abs(lv - plan.noise))]
+    noise_idx = rng.integers(0, len(bank), n)
     acting = plan.acting
     ref = width / 426.0
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height))
@@ -170,7 +182,8 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
             if plan.blur[t] > 0.25:    # extra blur (motion, defocus) on top of the world's base blur
                 k = 2 * int(np.ceil(2 * plan.blur[t])) + 1   # +-2 sigma is plenty at these sigmas
                 cv2.GaussianBlur(frame, (k, k), float(plan.blur[t]), dst=frame)
-            cv2.addWeighted(frame, 1.0, noise[noise_idx[t]], plan.noise, -128.0 * plan.noise, dst=frame)
+            pos, neg = bank[noise_idx[t]]
+            cv2.subtract(cv2.add(frame, pos, dst=frame), neg, dst=frame)
             cv2.multiply(frame, gain, dst=frame, scale=1.0 / 255.0)
             writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     finally:

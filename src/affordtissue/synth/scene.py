@@ -399,7 +399,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
         puff = 0.6 * smoothstep((t - onset) / (0.3 * fps))
     # Extra blur over the world's base softness: fast camera motion and short defocus episodes.
     speed = np.r_[0, np.linalg.norm(np.diff(cam.target_view, axis=0), axis=1)] / ref
-    blur = 0.9 * np.clip((speed - 2.0) / 6.0, 0, 1)
+    blur = 0.9 * np.clip((speed - 3.0) / 6.0, 0, 1)
     if rng.random() < DEFOCUS_RATE:
         c0, w0 = rng.uniform(0, n), rng.uniform(0.3, 0.8) * fps
         blur = blur + rng.uniform(0.6, 1.4) * np.exp(-0.5 * ((t - c0) / w0) ** 2)
