@@ -1,6 +1,7 @@
 """One synthetic patient: the hepatocystic anatomy laid out in a world larger than the view.
 
-World coordinates are pixels of a `WORLD_W` x `WORLD_H` texture, y down. The layout follows the
+World coordinates are units of a `WORLD_W` x `WORLD_H` plane, y down (the texture has `scale`
+px per unit; 0.75 at the default frame size, see render.world_scale). The layout follows the
 critical-view-of-safety exposure of a laparoscopic cholecystectomy: liver above, the gallbladder
 retracted with its fundus up and to the right, the infundibulum and neck down and to the left,
 the cystic duct running from the neck to the common bile duct, the cystic artery above it in
@@ -20,7 +21,7 @@ import numpy as np
 
 WORLD_W, WORLD_H = 1408, 1024
 
-# Target quadrilateral half-sizes in world px (along, across) per site; small on purpose (the
+# Target quadrilateral half-sizes in world units (along, across) per site; small on purpose (the
 # paper's keypoints mark a small tissue region).
 _QUAD_FRONT = (14.0, 8.0)
 _QUAD_FAT = (12.0, 10.0)
@@ -44,7 +45,7 @@ def bezier(p0, p1, p2, k: int = 64) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Tube:
-    """A curved tubular structure: centreline (K, 2) evenly spaced, half-width (K,) in world px."""
+    """A curved tubular structure: centreline (K, 2) evenly spaced, half-width (K,) in world units."""
 
     center: np.ndarray
     halfwidth: np.ndarray
@@ -81,7 +82,7 @@ class Tube:
 
 @dataclass(frozen=True)
 class Anatomy:
-    """The layout of one synthetic patient (all coordinates in world px)."""
+    """The layout of one synthetic patient (all coordinates in world units)."""
 
     gb: Tube                  # gallbladder centreline, neck (u=0) -> fundus (u=1)
     gb_outline: np.ndarray    # closed polygon, fundus capped
@@ -413,7 +414,7 @@ def render_world(anat: Anatomy, rng: np.random.Generator, scale: float = 1.0) ->
 
 @dataclass(frozen=True)
 class Target:
-    """An event's target: quadrilateral (4, 2) world px, the site's name and its main direction."""
+    """An event's target: quadrilateral (4, 2) in world units, the site's name and its main direction."""
 
     quad: np.ndarray
     site: str

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..constants import PAIR_NAMES, PAIRS
+from ..constants import PAIRS
 
 BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped to first_frame)
 
@@ -109,4 +109,4 @@ def load_meta(out_dir) -> dict:
     return json.loads(p.read_text())["events"] if p.exists() else {}
 
 
-__all__ = ["contact_sheet", "pick_events", "read_frames", "load_meta", "PAIR_NAMES"]
+__all__ = ["contact_sheet", "pick_events", "read_frames", "load_meta"]

@@ -17,7 +17,7 @@ from .anatomy import Anatomy, Target, site_point
 from .tools import TIP_LENGTH
 
 REF_WIDTH = 426.0               # view sizes below are in px of a frame this wide
-ZOOM = (0.62, 0.92)             # view px per world px at REF_WIDTH
+ZOOM = (0.62, 0.92)             # view px per world unit at REF_WIDTH
 ROLL_DEG = 22.0                 # per-event base roll, +-
 VIGNETTE = (0.49, 0.55)         # scope circle radius, fraction of the frame width
 MARGIN_PX = 3.0                 # target polygon kept this far inside the frame and the circle

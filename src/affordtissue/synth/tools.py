@@ -24,16 +24,6 @@ CLIP = (214, 200, 150)          # a gold-anodised clip, visible against the stee
 TIP_LENGTH = {"hook": 20.0, "grasper": 22.0, "scissors": 24.0, "clipper": 28.0}
 
 
-def _poly(img, pts, color):
-    cv2.fillPoly(img, [np.round(np.asarray(pts) * 16).astype(np.int32)], color, cv2.LINE_AA, shift=4)
-
-
-def _line(img, a, b, color, th):
-    a = tuple(int(v) for v in np.round(np.asarray(a) * 16))
-    b = tuple(int(v) for v in np.round(np.asarray(b) * 16))
-    cv2.line(img, a, b, color, max(int(round(th)), 1), cv2.LINE_AA, shift=4)
-
-
 def _frame(tip, entry):
     d = np.asarray(tip, np.float64) - np.asarray(entry, np.float64)
     u = d / max(np.linalg.norm(d), 1e-6)
