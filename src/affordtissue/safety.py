@@ -64,6 +64,7 @@ class MonitorConfig:
 
     refresh_every: int = 1          # frames between predictions (1: every frame)
     threshold: float = DEFAULT_THRESHOLD  # region = heatmap >= threshold (absolute probability)
+    relative: bool = False          # region = heatmap >= threshold x its max (for an uncalibrated model)
     margin_px: float = 0.0          # tolerance band around the region that still counts as inside
     trigger_frames: int = 3         # consecutive violating frames that raise stop
     clear_frames: int = 5           # consecutive safe frames that clear it
@@ -175,6 +176,7 @@ class SafetyMonitor:
         self._tips: deque = deque(maxlen=self.config.closing_window + 1)
         self.heatmap: np.ndarray | None = None
         self.region: Region | None = None
+        self.level = self.config.threshold  # the region's heatmap level (threshold x max when relative)
         self._predicted_at: int | None = None
         self._violations = self._safe = 0
         self.stop = False
@@ -193,7 +195,8 @@ class SafetyMonitor:
         timings["decoder"] = getattr(t, "decoder_s", 0.0)
         t0 = time.perf_counter()
         self.heatmap = resize_heatmap(probs, *self.size)
-        self.region = Region(self.heatmap, self.config.threshold)
+        self.level = self.config.threshold * (float(self.heatmap.max()) if self.config.relative else 1.0)
+        self.region = Region(self.heatmap, self.level)
         timings["region"] = time.perf_counter() - t0
         self._predicted_at = self.n
 
@@ -293,13 +296,15 @@ class DemoClip:
 
 
 def make_demo_clips(synth_cfg, out_dir, pair: int = 0, case: int = 1000, engage_px: float | None = None,
-                    travel_s: float = 1.2, tail_s: float = 0.5) -> tuple[DemoClip, DemoClip, dict]:
+                    travel_s: float = 1.2, tail_s: float = 0.5, sigma_scale: float = 0.5,
+                    sigma_min_px: float = 4.0) -> tuple[DemoClip, DemoClip, dict]:
     """Render two clips of one unseen synthetic case (`case` beyond the dataset's) and event.
 
     clean: the synthetic benchmark's own acting-tool path, reaching the target at onset.
-    deviant: the same until the tip first comes within `engage_px` of the target (0.15 x frame
-    diagonal by default, the monitor's default), then it veers to an adjacent structure of
-    WRONG_SITES, reaching it `travel_s` later ("contact"). Everything else (camera, anatomy,
+    deviant: the same until the tip first comes within 0.8 x `engage_px` (0.15 x frame diagonal
+    by default, the monitor's default) of the target region (the training target's Gaussian,
+    `sigma_*` as targets, >= 0.5), then it veers to an adjacent structure of WRONG_SITES,
+    reaching it `travel_s` later ("contact"). Everything else (camera, anatomy,
     other instruments, noise) is identical. Returns (clean, deviant, info).
     """
     import copy
@@ -308,6 +313,7 @@ def make_demo_clips(synth_cfg, out_dir, pair: int = 0, case: int = 1000, engage_
     from .synth.dataset import case_rng, timing
     from .synth.render import noise_bank, render_event, world_rgba, world_scale
     from .synth.scene import apply, inside_view, plan_event, smoothstep
+    from .targets import polygon_heatmap
 
     W, H, fps = int(synth_cfg.width), int(synth_cfg.height), float(synth_cfg.fps)
     _, first, onset = timing(synth_cfg)
@@ -325,10 +331,10 @@ def make_demo_clips(synth_cfg, out_dir, pair: int = 0, case: int = 1000, engage_
         tip = plan.acting.tip.astype(np.float64)
         centre = plan.track.mean(axis=1)
         radius = np.linalg.norm(plan.track - centre[:, None], axis=2).max(axis=1)
-        near = [t for t in range(first, onset) if np.linalg.norm(tip[t] - centre[t]) - radius[t] <= engage]
-        if not near or near[0] + travel >= n:
+        k = next((t for t in range(first, onset) if Region(polygon_heatmap(
+            plan.track[t], H, W, sigma_scale, sigma_min_px), DEFAULT_THRESHOLD).distance(tip[t]) <= 0.8 * engage), None)
+        if k is None or k + travel >= n:
             continue
-        k = near[0]
         srng = np.random.default_rng([synth_cfg.seed, c, 7])
         for site in WRONG_SITES[plan.target.site]:
             for _ in range(6):
@@ -438,7 +444,7 @@ def run_clip(monitor: SafetyMonitor, clip: DemoClip, writer=None, wrong_marker: 
             states.append(s)
             if writer is not None:
                 wrong = clip.wrong[i] if (wrong_marker and clip.wrong is not None) else None
-                img = draw_monitor(frame, monitor.heatmap, s, clip.tips[i], monitor.config.threshold, wrong)
+                img = draw_monitor(frame, monitor.heatmap, s, clip.tips[i], monitor.level, wrong)
                 writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     return states
 
@@ -487,8 +493,10 @@ def monitor_demo(checkpoint, synth_cfg, out, *, pair: str = "dissect-hook", case
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial"))
     try:
-        clean, deviant, info = make_demo_clips(synth_cfg, work, PAIR_NAMES.index(pair), case, cfg.engage_px)
         targets = ((predictor.meta.get("samples") or {}).get("targets") if predictor else None) or {}
+        sigma = (targets.get("sigma_scale", 0.5), targets.get("sigma_min_px", 4.0))
+        clean, deviant, info = make_demo_clips(synth_cfg, work, PAIR_NAMES.index(pair), case, cfg.engage_px,
+                                               sigma_scale=sigma[0], sigma_min_px=sigma[1])
         summary = {"scenario": info, "pair": pair, "monitor": asdict(cfg), "checkpoint": str(checkpoint),
                    "detection_delay_frames": cfg.detection_delay, "results": {}}
         rows = []
@@ -498,8 +506,7 @@ def monitor_demo(checkpoint, synth_cfg, out, *, pair: str = "dissect-hook", case
                 if region == "model":
                     source = predictor
                 else:
-                    source = TruthRegion(clip.track, info["size"], predictor.clip if predictor else _DEMO_CLIP,
-                                         targets.get("sigma_scale", 0.5), targets.get("sigma_min_px", 4.0))
+                    source = TruthRegion(clip.track, info["size"], predictor.clip if predictor else _DEMO_CLIP, *sigma)
                 monitor = SafetyMonitor(source, tool, action, cfg)
                 writer = cv2.VideoWriter(str(work / f"{region}_{clip.name}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
                                          fps, (info["size"][1], info["size"][0]))
@@ -545,6 +552,7 @@ def add_monitor_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--region", choices=("model", "truth", "both"), default="both",
                    help="the model's predicted region, the ground-truth target region, or both")
     p.add_argument("--threshold", type=float, default=DEFAULT_THRESHOLD)
+    p.add_argument("--relative", action="store_true", help="region = heatmap >= threshold x its max")
     p.add_argument("--refresh-every", type=int, default=1, help="frames between predictions")
     p.add_argument("--trigger-frames", type=int, help="default: 0.12 s of frames (>= 2)")
     p.add_argument("--clear-frames", type=int, help="default: 0.2 s of frames (>= 2)")
@@ -564,7 +572,7 @@ def run_monitor_demo(args) -> int:
     synth_cfg = section(load_params(args.params), "synth")
     over = {k: v for k, v in {"threshold": args.threshold, "refresh_every": args.refresh_every,
                               "trigger_frames": args.trigger_frames, "clear_frames": args.clear_frames,
-                              "engage_px": args.engage_px}.items() if v is not None}
+                              "engage_px": args.engage_px, "relative": args.relative or None}.items() if v is not None}
     regions = ("model", "truth") if args.region == "both" else (args.region,)
     try:
         summary = monitor_demo(args.checkpoint, synth_cfg, args.out, pair=args.pair, case=args.case, regions=regions,
