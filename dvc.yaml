@@ -20,12 +20,10 @@ stages:
       - src/affordtissue/decode.py
       - src/affordtissue/video_io.py
       - src/affordtissue/augment.py
-      - src/affordtissue/targets.py
     params:
       - data.manifest
       - split
       - clip
-      - targets
       - sampling
       - augment
       - decode
@@ -78,6 +76,7 @@ stages:
       - vision_encoder.name
       - vision_encoder.context
       - prompt
+      - targets
       - model
       - loss
       - train
@@ -109,6 +108,7 @@ stages:
       - vision_encoder.name
       - vision_encoder.context
       - prompt
+      - targets
       - eval
     outs:
       - data/predictions/full.npz
@@ -154,6 +154,7 @@ stages:
         - ablations.base
         - ablations.seeds
         - ablations.variants.${key}
+        - targets
         - model
         - loss
         - train.epochs

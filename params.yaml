@@ -35,7 +35,7 @@ clip:
 
 targets:
   sigma_scale: 0.5             # Gaussian sigma = sigma_scale * polygon radius (RMS distance of corners to centroid)
-  sigma_min_px: 4.0            # floor on sigma, in original-frame pixels
+  sigma_min_px: 16.0           # floor on sigma, in original-frame pixels (the synthetic quads are small)
   size: [56, 56]               # heatmap size the decoder is trained at (height, width)
 
 sampling:
@@ -95,21 +95,27 @@ prompt:
   drop: []                     # [] | [tool] | [action]
 
 model:
-  dim: 128
-  depth: 3
+  dim: 96
+  depth: 2
   heads: 4
   mlp_ratio: 2.0
   text_hidden: 256
-  patch: 4                     # output pixels per feature cell (14x14 grid -> 56x56 heatmap)
+  # Tokens on the coarsest stored grid (7x7 at 112 px); the finer 14x14 stage is folded into
+  # the channels (space-to-depth). Measured: as accurate as 14x14 tokens at a third of the time.
+  tokens: coarse               # coarse | fine
+  patch: 8                     # output pixels per token: 7x7 tokens -> 56x56 heatmap (targets.size)
 
 loss:
   bce: 1.0
   soft_iou: 1.0
 
 train:
-  epochs: 30
-  batch_size: 32
-  lr: 1.0e-4
+  # The paper trains 100 epochs at lr 1e-4 on ~15k clips. At this scale (672 cached samples,
+  # 11 steps an epoch) lr 1e-4 barely moves the adaLN-Zero decoder in 30 epochs (val PCK@0.1
+  # 0.16, a prior's level); 2e-3 for 20 epochs converges (README, "Training at this scale").
+  epochs: 20
+  batch_size: 64
+  lr: 2.0e-3
   weight_decay: 0.05
   warmup_epochs: 1
   use_views: true              # train on the cached augmented views

@@ -86,7 +86,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     events = load_manifest(manifest)
     lap("synthesize")
     samples = root / "samples.h5"
-    decode_events(events, samples, clip=cfg["clip"], targets=cfg["targets"], sampling=cfg["sampling"],
+    decode_events(events, samples, clip=cfg["clip"], sampling=cfg["sampling"],
                   augment=cfg["augment"], decode=cfg["decode"], split=cfg["split"], manifest_path=manifest)
     lap("decode")
     text_store, video_store = root / "text_minilm.zarr", root / "video_swin3d_t_clip.zarr"
@@ -96,7 +96,7 @@ def build_tiny_run(root: Path) -> TinyRun:
                       seed=v["seed"], context=v["context"], amp=v["amp"], batch_size=16, clip_cfg=cfg["clip"])
     lap("embed")
     data = tr.load_cached(samples, text_store, video_store, (), vision={"encoder": "swin3d_t", "context": "clip"},
-                          text_encoder="minilm")
+                          text_encoder="minilm", targets=cfg["targets"])
     model, model_args, history = tr.train_decoder(data, "adaln", cfg["model"], cfg["loss"], cfg["train"], "cpu")
     checkpoint = root / "model.safetensors"
     tr.save_checkpoint(checkpoint, model, model_args, tr.checkpoint_meta(data, (), history, cfg["train"]))

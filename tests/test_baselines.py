@@ -113,7 +113,7 @@ def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
         for c, v in {"pair": pairs, "view": np.zeros(n), "t0": np.zeros(n), "onset": np.ones(n), "first_frame": np.zeros(n)}.items():
             g[c] = np.asarray(v, np.int64)
         f.attrs["params"] = json.dumps({})
-    return load_index(path)
+    return load_index(path, TargetConfig(sigma_scale=0.5, sigma_min_px=4.0, size=size))
 
 
 def write_params(path, threshold=0.5):

@@ -17,12 +17,14 @@ from affordtissue.cli import main as cli_main
 from affordtissue.decode import (DecodeError, context_indices, decode_manifest, eval_target_frames,
                                  train_target_frames)
 from affordtissue.manifest import Event, load_manifest, write_manifest
+from affordtissue.config import TargetConfig
 from affordtissue.samples import fingerprint, load_index, read_clips
 from affordtissue.targets import polygon_centroid, polygon_mask
 from affordtissue.video_io import FrameSource, VideoReadError, preprocess_frames
 
 W, H, FPS = 160, 120, 25.0
 KP = ((50.0, 30.0), (100.0, 40.0), (95.0, 85.0), (45.0, 75.0))
+TARGETS = TargetConfig(sigma_scale=0.5, sigma_min_px=2.0, size=(30, 40))
 
 
 def tiny_params(**overrides) -> dict:
@@ -189,7 +191,7 @@ def test_store_frames_and_indices(four_sources, tmp_path):
     manifest, videos = four_sources
     params = tiny_params()
     counts = decode_manifest(manifest, tmp_path / "out" / "samples.h5", params)
-    ix = load_index(tmp_path / "out" / "samples.h5")
+    ix = load_index(tmp_path / "out" / "samples.h5", TARGETS)
     cols = ix.columns
     # Hand-computed eval frames (bias 2): b1 [5, 30) n=2 -> 5 + floor(25 * [.0625, .5625]);
     # c1 [3, 25) n=4 -> 3 + floor(22 * [.0156, .1406, .3906, .7656]); d1 [104, 130) likewise.
@@ -223,7 +225,7 @@ def test_store_frames_and_indices(four_sources, tmp_path):
         assert f["clips"].chunks == (1, 4, 60, 80, 3)
     assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"])
     assert ix.attrs["params"]["clip"] == {"frames": 4, "stride": 2, "size": [60, 80]}
-    assert set(ix.attrs["params"]) == {"clip", "targets", "sampling", "augment", "decode", "split"}
+    assert set(ix.attrs["params"]) == {"clip", "sampling", "augment", "decode", "split"}
     assert ix.attrs["code_version"]
     assert ix.heatmaps.shape == (22, 30, 40) and (ix.frame_size == [H, W]).all()
 
@@ -235,7 +237,7 @@ def test_store_is_deterministic_and_order_independent(four_sources, tmp_path):
     events = load_manifest(manifest)
     write_manifest(events[::-1], tmp_path / "reversed.csv")
     decode_manifest(tmp_path / "reversed.csv", tmp_path / "s2.h5", params)
-    a, b = load_index(tmp_path / "s1.h5"), load_index(tmp_path / "s2.h5")
+    a, b = load_index(tmp_path / "s1.h5", TARGETS), load_index(tmp_path / "s2.h5", TARGETS)
     assert sorted(a.columns["sample_id"]) == sorted(b.columns["sample_id"])
     ca, cb = read_clips(a.path, 0, len(a)), read_clips(b.path, 0, len(b))
     pos_b = {s: i for i, s in enumerate(b.columns["sample_id"])}
@@ -246,7 +248,7 @@ def test_store_is_deterministic_and_order_independent(four_sources, tmp_path):
         np.testing.assert_array_equal(a.polygons[i], b.polygons[j])
     decode_manifest(manifest, tmp_path / "s3.h5", params)
     assert (tmp_path / "s3.h5").read_bytes() == (tmp_path / "s1.h5").read_bytes()  # DVC sees no change
-    c = load_index(tmp_path / "s3.h5")
+    c = load_index(tmp_path / "s3.h5", TARGETS)
     assert (c.columns["sample_id"] == a.columns["sample_id"]).all() and (c.columns["aug"] == a.columns["aug"]).all()
     np.testing.assert_array_equal(read_clips(c.path, 0, len(c)), ca)
 
@@ -270,7 +272,7 @@ def test_targets_land_on_the_bright_quad(tmp_path, variant):
     folder = write_folder(tmp_path / "quad", range(40), quad_frame)
     write_manifest([event(folder, "q", 35, 10, "train")], tmp_path / "m.csv")
     decode_manifest(tmp_path / "m.csv", tmp_path / "s.h5", tiny_params(**GEOMETRIC[variant]))
-    ix = load_index(tmp_path / "s.h5")
+    ix = load_index(tmp_path / "s.h5", TARGETS)
     clips = read_clips(ix.path, 0, len(ix))
     sx, sy = 80 / W, 60 / H
     for r in range(len(ix)):
@@ -304,7 +306,7 @@ def test_track_gives_the_polygon_at_t0(tmp_path):
     ev = event(video, "d", 35, 10, "test", kp=shift(35), track=tmp_path / "drift.npy")
     write_manifest([ev], tmp_path / "m.csv")
     decode_manifest(tmp_path / "m.csv", tmp_path / "s.h5", tiny_params())
-    ix = load_index(tmp_path / "s.h5")
+    ix = load_index(tmp_path / "s.h5", TARGETS)
     clips = read_clips(ix.path, 0, len(ix))
     for r in range(len(ix)):
         t0 = int(ix.columns["t0"][r])
@@ -376,7 +378,7 @@ def test_skip_mode_counts_and_records_skips(tmp_path):
     counts = decode_manifest(tmp_path / "m.csv", tmp_path / "s.h5", params)
     assert counts["skipped_short_events"] == 1
     assert counts["skipped_bad_videos"] == 2 and counts["skipped_bad_video_events"] == 2
-    ix = load_index(tmp_path / "s.h5")
+    ix = load_index(tmp_path / "s.h5", TARGETS)
     assert set(ix.columns["event_id"]) == {"g"}
     skipped = json.loads(ix.attrs["skipped"])
     assert {s.get("event_id") or tuple(s["events"]) for s in skipped} == {"tiny", ("trunc",), ("junk",)}
@@ -384,7 +386,7 @@ def test_skip_mode_counts_and_records_skips(tmp_path):
     # The compacted store holds exactly what a manifest of the good event alone gives.
     write_manifest([good], tmp_path / "g.csv")
     decode_manifest(tmp_path / "g.csv", tmp_path / "g.h5", params)
-    ref = load_index(tmp_path / "g.h5")
+    ref = load_index(tmp_path / "g.h5", TARGETS)
     assert (ref.columns["sample_id"] == ix.columns["sample_id"]).all()
     np.testing.assert_array_equal(read_clips(ix.path, 0, len(ix)), read_clips(ref.path, 0, len(ref)))
     np.testing.assert_array_equal(ix.heatmaps, ref.heatmaps)
@@ -396,7 +398,7 @@ def test_cli_decode(four_sources, tmp_path):
     out = tmp_path / "data" / "decoded" / "samples.h5"
     rc = cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(manifest), "--out", str(out)])
     assert rc == 0
-    ix = load_index(out)
+    ix = load_index(out, TARGETS)
     assert len(ix) == 22 and ix.attrs["params"]["sampling"]["eval_frames"] == 4
     assert ix.attrs["manifest"] == str(manifest)
 
@@ -404,10 +406,10 @@ def test_cli_decode(four_sources, tmp_path):
 def test_views_disabled_and_val_test_never_augmented(four_sources, tmp_path):
     manifest, _ = four_sources
     decode_manifest(manifest, tmp_path / "s.h5", tiny_params(**{"augment.enabled": False, "augment.views": 2}))
-    ix = load_index(tmp_path / "s.h5")
+    ix = load_index(tmp_path / "s.h5", TARGETS)
     assert (ix.columns["view"] == 0).all() and (ix.columns["aug"] == "").all()
     decode_manifest(manifest, tmp_path / "s2.h5", tiny_params(**{"augment.views": 2}))
-    ix = load_index(tmp_path / "s2.h5")
+    ix = load_index(tmp_path / "s2.h5", TARGETS)
     assert set(ix.columns["view"][ix.columns["split"] != "train"]) == {0}
     assert (np.bincount(ix.columns["view"][ix.columns["split"] == "train"]) == 6).all()
 

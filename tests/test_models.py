@@ -32,6 +32,18 @@ def test_output_shape_every_encoder_combination(decoder, vision, text):
     assert torch.isfinite(out).all()
 
 
+@pytest.mark.parametrize("decoder", sorted(DECODERS))
+def test_coarse_tokens_fold_finer_stages(decoder):
+    model = build_decoder(decoder, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]], text_dim=8,
+                          **dict(TINY, patch=8, tokens="coarse"))
+    assert model.embed.proj[0].in_channels == 192 * 4
+    out = model([torch.randn(2, 192, 14, 14), torch.randn(2, 384, 7, 7)], torch.randn(2, 8))
+    assert out.shape == (2, 56, 56)
+    with pytest.raises(ValueError, match="integer multiples"):
+        build_decoder(decoder, feat_channels=[8, 8], feat_grids=[[10, 10], [7, 7]], text_dim=8,
+                      **dict(TINY, tokens="coarse"))
+
+
 def test_adaln_zero_blocks_start_as_identity():
     model = build_decoder("adaln", feat_channels=[16], text_dim=8, **TINY)
     x = torch.randn(3, 49, TINY["dim"])
@@ -53,7 +65,8 @@ def test_every_trainable_parameter_gets_a_gradient(decoder):
 
 
 def test_parameter_counts_are_comparable():
-    counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], text_dim=384, **ModelConfig().__dict__))
+    counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]],
+                                                text_dim=384, **ModelConfig().__dict__))
               for d in DECODERS}
     ratio = counts["cross_attn"] / counts["adaln"]
     assert 0.6 < ratio < 1.4, counts

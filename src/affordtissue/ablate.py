@@ -39,7 +39,8 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
     device = device or resolve_device(p.get("device", "auto"))
     data = load_cached(samples, store_path(stores, "text", t_cfg.name),
                        store_path(stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
-                       vision={"encoder": v_cfg.name, "context": v_cfg.context}, text_encoder=t_cfg.name)
+                       vision={"encoder": v_cfg.name, "context": v_cfg.context}, text_encoder=t_cfg.name,
+                       targets=section(p, "targets"))
     t0 = time.perf_counter()
     model, model_args, history = train_decoder(data, p.get("decoder", "adaln"), section(p, "model"),
                                                section(p, "loss"), train_cfg, device)

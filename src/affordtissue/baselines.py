@@ -140,7 +140,7 @@ def run(args) -> int:
     params = load_params(args.params)
     targets = section(params, "targets")
     eval_cfg = section(params, "eval")
-    index = load_index(args.samples)
+    index = load_index(args.samples, targets)
     result = score_priors(index, targets.size, eval_cfg.threshold)
     write_json(args.out, result)
     for name, s in result.items():
@@ -340,7 +340,7 @@ def run_score_external(args) -> int:
     eval_cfg = section(params, "eval")
     name = args.name or Path(args.predictions).stem
     out = args.out or f"metrics/external_{name}.json"
-    index = load_index(args.samples)
+    index = load_index(args.samples, targets)
     summary = score_external(args.predictions, index, targets, eval_cfg.threshold, point_sigma=args.point_sigma)
     write_json(out, {name: summary})
     o = summary["overall"]

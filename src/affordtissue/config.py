@@ -50,7 +50,7 @@ class ClipConfig:
 @dataclass(frozen=True)
 class TargetConfig:
     sigma_scale: float = 0.5
-    sigma_min_px: float = 4.0
+    sigma_min_px: float = 16.0
     size: tuple = (56, 56)
 
 
@@ -115,12 +115,13 @@ class PromptConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    dim: int = 128
-    depth: int = 3
+    dim: int = 96
+    depth: int = 2
     heads: int = 4
     mlp_ratio: float = 2.0
     text_hidden: int = 256
-    patch: int = 4
+    patch: int = 8
+    tokens: str = "coarse"
 
 
 @dataclass(frozen=True)
@@ -131,9 +132,9 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 30
-    batch_size: int = 32
-    lr: float = 1e-4
+    epochs: int = 20
+    batch_size: int = 64
+    lr: float = 2e-3
     weight_decay: float = 0.05
     warmup_epochs: int = 1
     use_views: bool = True
@@ -170,6 +171,7 @@ CHOICES = {
     ("vision_encoder", "context"): ("clip", "frame"),
     ("vision_encoder", "amp"): ("bf16", "none"),
     ("sampling", "on_short"): ("error", "skip"),
+    ("model", "tokens"): ("fine", "coarse"),
     ("decode", "on_bad_video"): ("error", "skip"),
 }
 

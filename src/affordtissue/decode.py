@@ -6,8 +6,10 @@ The store layout is `samples.py`'s. Per event (DESIGN.md 3):
   deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
 - the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
   frame, resized by `video_io.preprocess_frames` (the predictor's resize);
-- targets: the polygon in t0's coordinates (the event's track at t0, else the annotated
-  keypoints), its Gaussian heatmap at the original frame size, area-resized to `targets.size`;
+- targets as geometry: the polygon in t0's coordinates (the event's track at t0, else the
+  annotated keypoints), its centroid and the frame size. Heatmaps are made from these at load
+  time (`samples.load_index` with the `targets` params), so changing the Gaussian's size
+  retrains the decoder without re-decoding or re-embedding;
 - training samples only: `augment.views` seeded, recorded augmented views (`augment.py`).
 
 Each video is opened once and decoded in one forward pass; a sample is written as soon as its
@@ -37,17 +39,17 @@ import numpy as np
 from . import __version__
 from . import augment as aug
 from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, SplitConfig,
-                     TargetConfig, load_params, section)
+                     load_params, section)
 from .constants import SPLITS
 from .manifest import Event, _read_rows, load_manifest
 from .samples import INT_COLUMNS, STR_COLUMNS, fingerprint
-from .targets import polygon_centroid, polygon_heatmap, polygon_sigma, resize_heatmap
+from .targets import polygon_centroid
 from .video_io import FrameSource, VideoReadError, first_index, preprocess_frames
 
 log = logging.getLogger(__name__)
 
 # params.yaml sections this stage reads (dvc.yaml lists the same keys).
-READS = ("clip", "targets", "sampling", "augment", "decode", "split")
+READS = ("clip", "sampling", "augment", "decode", "split")
 
 
 class DecodeError(ValueError):
@@ -193,16 +195,14 @@ def target_polygon(ev: Event, t0: int, track: np.ndarray | None) -> np.ndarray:
 class _Store:
     """The temporary HDF5 file being filled: clips on disk, small per-row arrays in memory."""
 
-    def __init__(self, path: Path, n: int, clip_frames: int, clip_size: tuple, target_size: tuple):
+    def __init__(self, path: Path, n: int, clip_frames: int, clip_size: tuple):
         self.path = path
         self.f = h5py.File(path, "w", track_order=True)
         h, w = clip_size
         self.clips = self.f.create_dataset(
             "clips", shape=(n, clip_frames, h, w, 3), dtype=np.uint8, chunks=(1, clip_frames, h, w, 3))
-        self.heatmaps = np.zeros((n, *target_size), np.float16)
         self.polygons = np.zeros((n, 4, 2), np.float32)
         self.centroids = np.zeros((n, 2), np.float32)
-        self.sigmas = np.zeros(n, np.float32)
         self.frame_size = np.zeros((n, 2), np.int32)
         self.aug = [""] * n
         self.written = np.zeros(n, bool)
@@ -260,7 +260,7 @@ class _Prefetch:
 
 
 def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *, clip_size,
-                  targets: TargetConfig, augment: AugmentConfig) -> int:
+                  augment: AugmentConfig) -> int:
     """Decode one video's rows (`items`: (store row, Row)) in one forward pass; frames decoded.
 
     Frames are area-resized once as they arrive (shared by overlapping contexts and by the
@@ -290,12 +290,9 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
                         brightness=augment.brightness, contrast=augment.contrast)
                     clip, poly = aug.apply_view(clip, poly, rec, frame_size=(height, width))
                     store.aug[i] = aug.record_json(rec)
-                heat = polygon_heatmap(poly, height, width, targets.sigma_scale, targets.sigma_min_px)
                 store.clips[i] = clip
-                store.heatmaps[i] = resize_heatmap(heat, *targets.size)
                 store.polygons[i] = poly
                 store.centroids[i] = polygon_centroid(poly)
-                store.sigmas[i] = polygon_sigma(poly, targets.sigma_scale, targets.sigma_min_px)
                 store.frame_size[i] = (height, width)
                 store.written[i] = True
             for f in [f for f in small if last_use[f] <= idx]:
@@ -331,10 +328,8 @@ def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store)
         g.create_dataset(c, data=np.array(cols[c], dtype=object), dtype=h5py.string_dtype())
     for c in INT_COLUMNS:
         g.create_dataset(c, data=np.array(cols[c], dtype=np.int64))
-    f.create_dataset("heatmaps", data=store.heatmaps[keep])
     f.create_dataset("polygons", data=store.polygons[keep])
     f.create_dataset("centroids", data=store.centroids[keep])
-    f.create_dataset("sigmas", data=store.sigmas[keep])
     f.create_dataset("frame_size", data=store.frame_size[keep])
     f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
 
@@ -388,8 +383,8 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["fingerprint"] = fingerprint(sample_ids, params)
     f.attrs["manifest"] = manifest
     f.attrs["preprocessing"] = ("RGB uint8 clips: video_io.preprocess_frames (cv2.INTER_AREA) to "
-                                "clip.size; heatmaps: targets.polygon_heatmap at the frame size, "
-                                "targets.resize_heatmap to targets.size, float16")
+                                "clip.size; targets are geometry only (polygon, centroid, frame size): "
+                                "heatmaps are made from them at load time with the targets params")
     f.attrs["opencv"] = cv2.__version__
     f.attrs["counts"] = json.dumps(counts, sort_keys=True)
     f.attrs["skipped"] = json.dumps(skipped + [
@@ -406,7 +401,7 @@ def _mkstemp(out: Path) -> Path:
     return Path(tmp)
 
 
-def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig, targets: TargetConfig,
+def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
                   sampling: SamplingConfig, augment: AugmentConfig, decode: DecodeConfig,
                   split: SplitConfig | None = None, manifest_path: str | Path | None = None) -> dict:
     """Decode validated events into the store at `out`; returns the counts (also in attrs)."""
@@ -414,7 +409,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig, tar
     out = Path(out)
     manifest = str(manifest_path or "")
     row_numbers = _manifest_rows(manifest_path)
-    params = {"clip": clip, "targets": targets, "sampling": sampling, "augment": augment,
+    params = {"clip": clip, "sampling": sampling, "augment": augment,
               "decode": decode, "split": split or SplitConfig()}
     params = json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in params.items()}))
     skip_bad = decode.on_bad_video == "skip"
@@ -437,7 +432,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig, tar
     tmp = _mkstemp(out)
     final_tmp, store, dst = tmp, None, None
     try:
-        store = _Store(tmp, len(rows), clip.frames, tuple(clip.size), tuple(targets.size))
+        store = _Store(tmp, len(rows), clip.frames, tuple(clip.size))
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
@@ -447,7 +442,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig, tar
             try:
                 with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width)) as src:
                     source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.size),
-                                                   targets=targets, augment=augment)
+                                                   augment=augment)
             except VideoReadError as e:
                 evs = sorted({r.event for _, r in items}, key=lambda e_: e_.event_id)
                 bad_videos[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
@@ -519,7 +514,7 @@ def decode_manifest(manifest: str | Path, out: str | Path, params: dict) -> dict
     cfg = {name: section(params, name) for name in READS}
     events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions))
     log.info("decode: %d events from %s", len(events), manifest)
-    return decode_events(events, out, clip=cfg["clip"], targets=cfg["targets"],
+    return decode_events(events, out, clip=cfg["clip"],
                          sampling=cfg["sampling"], augment=cfg["augment"], decode=cfg["decode"],
                          split=cfg["split"], manifest_path=manifest)
 

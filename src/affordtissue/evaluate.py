@@ -149,7 +149,7 @@ def run(args) -> int:
     check_checkpoint(meta, vision, t_cfg.name, prompt.drop)
     data = load_cached(args.samples, store_path(args.stores, "text", t_cfg.name),
                        store_path(args.stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
-                       vision=vision, text_encoder=t_cfg.name)
+                       vision=vision, text_encoder=t_cfg.name, targets=section(params, "targets"))
     fps = {e.event_id: e.fps for e in load_manifest(args.manifest)} if args.manifest else None
     summary, records, probs, rows = evaluate_model(model, data, device, eval_cfg.threshold,
                                                    eval_cfg.batch_size, fps=fps)

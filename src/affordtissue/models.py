@@ -43,23 +43,46 @@ class Mlp(nn.Module):
 
 
 class FeatureEmbed(nn.Module):
-    """Project every feature stage to `dim`, upsample to the finest grid, sum, add positions."""
+    """Project every feature stage to `dim` on one token grid, sum, and add positions.
 
-    def __init__(self, channels: list[int], dim: int):
+    tokens="fine": tokens on the finest stage's grid, coarser stages bilinearly upsampled.
+    tokens="coarse": tokens on the coarsest stage's grid; finer stages are folded into it with
+    pixel_unshuffle (space-to-depth), so their detail stays in the channels at 1/r^2 the tokens.
+    """
+
+    def __init__(self, channels: list[int], dim: int, grids: list | None = None, tokens: str = "fine"):
         super().__init__()
-        self.proj = nn.ModuleList(nn.Conv2d(c, dim, 1) for c in channels)
+        if tokens not in ("fine", "coarse"):
+            raise ValueError(f"tokens {tokens!r}; choose 'fine' or 'coarse'")
+        grids = [tuple(g) for g in grids] if grids else None
+        self.tokens = tokens
+        self.fold = []
+        if tokens == "coarse":
+            if grids is None:
+                raise ValueError("tokens='coarse' needs the feature grids")
+            gh = grids[-1][0]
+            self.fold = [g[0] // gh if g[0] % gh == 0 else 0 for g in grids]
+            if 0 in self.fold:
+                raise ValueError(f"feature grids {grids} are not integer multiples of the coarsest")
+        factors = self.fold or [1] * len(channels)
+        self.proj = nn.ModuleList(nn.Conv2d(c * r * r, dim, 1) for c, r in zip(channels, factors))
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
-        h, w = feats[0].shape[-2:]
+        h, w = feats[-1].shape[-2:] if self.fold else feats[0].shape[-2:]
         x = 0
-        for proj, f in zip(self.proj, feats):
+        for k, (proj, f) in enumerate(zip(self.proj, feats)):
+            if self.fold and self.fold[k] > 1:
+                f = F.pixel_unshuffle(f, self.fold[k])  # (N, C*r*r, h, w)
             y = proj(f)  # (N, D, h_k, w_k)
             if y.shape[-2:] != (h, w):
                 y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
             x = x + y
         x = x.flatten(2).transpose(1, 2)  # (N, h*w, D)
         return self.norm(x) + sincos_2d(h, w, x.shape[-1], x.device)
+
+    def grid(self, feats) -> tuple[int, int]:
+        return tuple(feats[-1].shape[-2:] if self.fold else feats[0].shape[-2:])
 
 
 class TextProjection(nn.Module):
@@ -127,10 +150,10 @@ class CrossAttnBlock(nn.Module):
 
 class _Decoder(nn.Module):
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine"):
         super().__init__()
         self.patch = patch
-        self.embed = FeatureEmbed(list(feat_channels), dim)
+        self.embed = FeatureEmbed(list(feat_channels), dim, feat_grids, tokens)
         self.text = TextProjection(text_dim, text_hidden, dim)
 
     def unpatchify(self, x, h, w):
@@ -143,8 +166,9 @@ class AdaLNDecoder(_Decoder):
     """The paper's decoder: text-conditioned adaLN-Zero transformer over video feature tokens."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4):
-        super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch)
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine"):
+        super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
+                         feat_grids, tokens)
         self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, mlp_ratio) for _ in range(depth))
         self.final = AdaLNFinal(dim, patch)
         self.initialize_weights()
@@ -160,7 +184,7 @@ class AdaLNDecoder(_Decoder):
         nn.init.zeros_(self.final.linear.bias)
 
     def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
-        h, w = feats[0].shape[-2:]
+        h, w = self.embed.grid(feats)
         x = self.embed(feats)          # (N, h*w, D)
         c = self.text(text)            # (N, D)
         for block in self.blocks:
@@ -173,8 +197,9 @@ class CrossAttnDecoder(_Decoder):
     """Ablation: video tokens cross-attend to `text_tokens` tokens made from the text embedding."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, text_tokens=4):
-        super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch)
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", text_tokens=4):
+        super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
+                         feat_grids, tokens)
         self.text_tokens = text_tokens
         self.text = TextProjection(text_dim, text_hidden, dim * text_tokens)
         self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
@@ -187,7 +212,7 @@ class CrossAttnDecoder(_Decoder):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
-        h, w = feats[0].shape[-2:]
+        h, w = self.embed.grid(feats)
         x = self.embed(feats)                                          # (N, h*w, D)
         ctx = self.text(text).reshape(text.shape[0], self.text_tokens, -1)  # (N, K, D)
         for block in self.blocks:

@@ -5,10 +5,8 @@ Layout (N samples; T = clip.frames; (H, W) = clip.size; (h, w) = targets.size):
 | dataset | shape, dtype | meaning |
 |---|---|---|
 | clips | (N, T, H, W, 3) uint8 | RGB context frames ending at t0, resized to the encoder input |
-| heatmaps | (N, h, w) float16 | training target: the original-resolution heatmap, area-resized |
 | polygons | (N, 4, 2) float32 | target polygon in pixels of the (augmented) original frame |
 | centroids | (N, 2) float32 | polygon centroid (x, y), same pixels |
-| sigmas | (N,) float32 | Gaussian sigma in original-frame pixels |
 | frame_size | (N, 2) int32 | original frame (height, width) |
 | frame_indices | (N, T) int32 | source frame index of each context frame (after start padding) |
 | index/<column> | (N,) | sample_id, event_id, case_id, source, tool, action, split, aug (str); pair, view, t0, onset, first_frame (int) |
@@ -17,6 +15,10 @@ Layout (N samples; T = clip.frames; (H, W) = clip.size; (h, w) = targets.size):
 and `aug` holds the JSON of the transform that made them ("" for view 0).
 Attributes: `params` (JSON of the sections decode read), `code_version`, `fingerprint`
 (sha256 over sample ids and params: embedding stores copy it so a stale cache is detected).
+
+The store holds target *geometry* only. `load_index(path, targets)` makes the heatmaps (at
+`targets.size`) and sigmas from the polygons with the `targets` params, so the Gaussian's size is
+a training choice: changing it retrains the decoder and re-embeds nothing.
 """
 
 from __future__ import annotations
@@ -39,10 +41,10 @@ class SampleIndex:
 
     path: str
     columns: dict          # name -> (N,) array (str columns as numpy str arrays)
-    heatmaps: np.ndarray   # (N, h, w) float32
+    heatmaps: np.ndarray   # (N, h, w) float32, made from the polygons with the targets params
     polygons: np.ndarray   # (N, 4, 2) float32
     centroids: np.ndarray  # (N, 2) float32
-    sigmas: np.ndarray     # (N,) float32
+    sigmas: np.ndarray     # (N,) float32, Gaussian sigma in original-frame pixels
     frame_size: np.ndarray # (N, 2) int32 (H, W)
     frame_indices: np.ndarray  # (N, T) int32
     attrs: dict
@@ -68,8 +70,13 @@ def fingerprint(sample_ids, params: dict) -> str:
     return h.hexdigest()[:16]
 
 
-def load_index(path: str | Path) -> SampleIndex:
-    """Read the index table, targets and attributes (not the clips) of a decoded store."""
+def load_index(path: str | Path, targets=None) -> SampleIndex:
+    """Read the index table, target geometry and attributes (not the clips) of a decoded store,
+    and make the heatmaps and sigmas with `targets` (a TargetConfig; its defaults when None)."""
+    from .config import TargetConfig
+    from .targets import sample_targets
+
+    targets = targets or TargetConfig()
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"decoded store not found: {path} (run the decode stage)")
@@ -80,12 +87,14 @@ def load_index(path: str | Path) -> SampleIndex:
         for c in INT_COLUMNS:
             cols[c] = f["index"][c][:].astype(np.int64)
         attrs = {k: (json.loads(v) if k == "params" else v) for k, v in f.attrs.items()}
-        return SampleIndex(
-            path=str(path), columns=cols,
-            heatmaps=f["heatmaps"][:].astype(np.float32), polygons=f["polygons"][:],
-            centroids=f["centroids"][:], sigmas=f["sigmas"][:], frame_size=f["frame_size"][:],
-            frame_indices=f["frame_indices"][:], attrs=attrs,
-        )
+        polygons, frame_size = f["polygons"][:], f["frame_size"][:]
+        centroids, frame_indices = f["centroids"][:], f["frame_indices"][:]
+    attrs["targets"] = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(targets).items()}
+    heatmaps, sigmas, _ = sample_targets(polygons, frame_size, tuple(targets.size),
+                                         targets.sigma_scale, targets.sigma_min_px)
+    return SampleIndex(path=str(path), columns=cols, heatmaps=heatmaps, polygons=polygons,
+                       centroids=centroids, sigmas=sigmas, frame_size=frame_size,
+                       frame_indices=frame_indices, attrs=attrs)
 
 
 def read_clips(path: str | Path, start: int, stop: int) -> np.ndarray:

@@ -56,3 +56,32 @@ def resize_heatmap(heatmap: np.ndarray, height: int, width: int) -> np.ndarray:
     h, w = heatmap.shape
     interp = cv2.INTER_AREA if (height <= h and width <= w) else cv2.INTER_LINEAR
     return cv2.resize(heatmap.astype(np.float32), (width, height), interpolation=interp)
+
+
+def _area_1d(values: np.ndarray, n: int) -> np.ndarray:
+    """cv2.INTER_AREA (or bilinear when upsampling) of a 1-D profile to length n."""
+    v = values.astype(np.float32)[None, :]
+    interp = cv2.INTER_AREA if n <= v.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(v, (n, 1), interpolation=interp)[0]
+
+
+def sample_targets(polygons, frame_sizes, size, sigma_scale: float, sigma_min_px: float):
+    """Training targets of many samples: ((N, h, w) float32 heatmaps, (N,) sigmas, (N, 2) centroids).
+
+    Each is the original-resolution Gaussian of `polygon_heatmap`, area-resized to `size`; the
+    Gaussian is separable and so is the area filter, so the two 1-D profiles are resized and
+    multiplied (the same values as resizing the full map, without building it).
+    """
+    h, w = size
+    polygons = np.asarray(polygons, np.float64)
+    heat = np.zeros((len(polygons), h, w), np.float32)
+    sigmas = np.zeros(len(polygons), np.float32)
+    cents = np.zeros((len(polygons), 2), np.float32)
+    for i, (poly, (H, W)) in enumerate(zip(polygons, np.asarray(frame_sizes))):
+        c = polygon_centroid(poly)
+        s = polygon_sigma(poly, sigma_scale, sigma_min_px)
+        gx = np.exp(-((np.arange(W) + 0.5 - c[0]) ** 2) / (2 * s**2))
+        gy = np.exp(-((np.arange(H) + 0.5 - c[1]) ** 2) / (2 * s**2))
+        heat[i] = np.outer(_area_1d(gy, h), _area_1d(gx, w))
+        sigmas[i], cents[i] = s, c
+    return heat, sigmas, cents

@@ -45,8 +45,8 @@ class CachedData:
         return [int(f.shape[1]) for f in self.feats]
 
     @property
-    def feat_grid(self) -> tuple[int, int]:
-        return tuple(int(v) for v in self.feats[0].shape[-2:])
+    def feat_grids(self) -> list[list[int]]:
+        return [[int(v) for v in f.shape[-2:]] for f in self.feats]
 
     def batch(self, rows, device):
         rows_t = torch.as_tensor(rows, dtype=torch.long)
@@ -62,12 +62,13 @@ def store_path(root: str | Path, kind: str, name: str, context: str | None = Non
 
 
 def load_cached(samples_path, text_store, video_store, prompt_drop, vision: dict | None = None,
-                text_encoder: str | None = None) -> CachedData:
-    """Load the decoded index, the video features and the text table; refuse stale stores."""
+                text_encoder: str | None = None, targets=None) -> CachedData:
+    """Load the decoded index (targets made with `targets`), the video features and the text
+    table; refuse stale stores."""
     from .encoders.text import prompt_row
     from .stores import open_text_store, open_video_store
 
-    index = load_index(samples_path)
+    index = load_index(samples_path, targets)
     expect_video = {"fingerprint": index.attrs["fingerprint"], **(vision or {})}
     feats, vattrs = open_video_store(video_store, expect_video)
     expect_text = {"encoder": text_encoder} if text_encoder else {}
@@ -131,9 +132,9 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
     rows_va = data.index.select("val", views=False)
     if len(rows_tr) == 0:
         raise ValueError(f"{data.index.path}: no training samples")
-    model_args = dict(decoder=decoder, feat_channels=data.feat_channels,
+    model_args = dict(decoder=decoder, feat_channels=data.feat_channels, feat_grids=data.feat_grids,
                       text_dim=int(data.text_table.shape[1]), **asdict(model_cfg))
-    grid = tuple(data.feat_grid)
+    grid = tuple(data.feat_grids[-1 if model_cfg.tokens == "coarse" else 0])
     out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
     if tuple(data.heatmaps.shape[1:]) != out_size:
         raise ValueError(
@@ -218,7 +219,8 @@ def checkpoint_meta(data: CachedData, prompt_drop, history, train_cfg: TrainConf
     best = next((h for h in reversed(history) if h.get("best")), history[-1])
     return {
         "video_store": data.video_attrs, "text_store": data.text_attrs,
-        "prompt_drop": list(prompt_drop), "samples": data.index.attrs.get("params", {}),
+        "prompt_drop": list(prompt_drop),
+        "samples": {**data.index.attrs.get("params", {}), "targets": data.index.attrs.get("targets")},
         "samples_fingerprint": data.index.attrs.get("fingerprint"),
         "best_epoch": best["epoch"], "best": {k: v for k, v in best.items() if k.startswith("val_")},
         "train": asdict(train_cfg),
@@ -242,6 +244,7 @@ def run(args) -> int:
         args.samples, store_path(args.stores, "text", t_cfg.name),
         store_path(args.stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
         vision={"encoder": v_cfg.name, "context": v_cfg.context}, text_encoder=t_cfg.name,
+        targets=section(params, "targets"),
     )
     live = None
     if args.live:

@@ -1,0 +1,89 @@
+"""The whole DVC pipeline on a tiny config in a temporary git repository.
+
+Checks that `dvc repro` runs every stage end to end and that `dvc exp run -S decoder=cross_attn`
+reruns only what depends on the decoder (train, evaluate, and the report that reads them).
+"""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "synth": {"cases": 6, "events_per_case": 2, "width": 160, "height": 96, "fps": 10,
+              "pre_action_s": 2.0, "lead_in_s": 1.0, "post_action_s": 0.2},
+    "clip": {"frames": 4, "stride": 2, "size": [32, 32]},
+    "targets": {"size": [16, 16]},
+    "sampling": {"train_frames": 2, "val_frames": 2, "eval_frames": 2, "min_pre_action": 4},
+    "model": {"dim": 32, "depth": 1, "heads": 2, "text_hidden": 32},
+    "train": {"epochs": 2, "batch_size": 8},
+    "vision_encoder": {"batch_size": 16},
+}
+
+
+def tiny_params() -> dict:
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for sec, vals in TINY.items():
+        params[sec].update(vals)
+    params["stores"]["video"] = {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}}
+    params["ablations"]["seeds"] = [0]
+    params["ablations"]["variants"] = {"full": {}, "no_tool": {"prompt.drop": ["tool"]}}
+    return params
+
+
+def make_project(tmp: Path, params: dict) -> Path:
+    proj = tmp / "proj"
+    proj.mkdir()
+    for name in ("dvc.yaml", "stages", "src"):
+        src = ROOT / name
+        (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / name)
+    (proj / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    run(["git", "init", "-q"], proj)
+    run(["git", "config", "user.email", "test@example.org"], proj)
+    run(["git", "config", "user.name", "test"], proj)
+    run([dvc(), "init", "-q"], proj)
+    run([dvc(), "config", "core.analytics", "false"], proj)
+    (proj / ".gitignore").write_text("__pycache__/\n")
+    run(["git", "add", "-A"], proj)
+    run(["git", "commit", "-qm", "tiny project"], proj)
+    return proj
+
+
+def dvc() -> str:
+    return str(Path(sys.executable).with_name("dvc"))
+
+
+def run(cmd, cwd) -> str:
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="2")
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, f"{cmd} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out.stdout + out.stderr
+
+
+def ran_stages(log: str) -> set[str]:
+    return set(re.findall(r"Running stage '([^']+)'", log))
+
+
+@pytest.mark.slow
+def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evaluate(tmp_path):
+    proj = make_project(tmp_path, tiny_params())
+    first = run([dvc(), "repro"], proj)
+    assert {"synthesize", "decode", "train", "evaluate", "report", "ablate@full"} <= ran_stages(first)
+    full = json.loads((proj / "metrics/full.json").read_text())
+    assert 0 <= full["overall"]["pck@0.1"] <= 1 and full["overall"]["n"] > 0
+    assert set(json.loads((proj / "metrics/baselines.json").read_text())) == {"pair_prior", "centre_prior"}
+    for report in ("reports/results.md", "reports/ablations.md"):
+        assert "this run" in (proj / report).read_text()
+    run(["git", "add", "-A"], proj)
+    run(["git", "commit", "-qm", "baseline run"], proj)
+
+    second = run([dvc(), "exp", "run", "-S", "decoder=cross_attn"], proj)
+    assert ran_stages(second) == {"train", "evaluate", "report"}, second[-2000:]
