@@ -123,10 +123,13 @@ train:
   seed: 0
 
 eval:
-  # region = heatmap >= threshold (absolute: the prediction is a sigmoid probability, the target a
-  # Gaussian with peak 1); a map whose max is below it is an empty prediction (scored the diagonal).
+  # Regions for HD/ASSD: target >= threshold (a Gaussian with peak 1); prediction >= threshold x
+  # its max (relative: normalised to peak 1 like the target and the priors) or >= threshold
+  # (absolute: a prediction that never reaches it is empty and scores the image diagonal).
   threshold: 0.5
+  threshold_mode: relative     # relative | absolute
   batch_size: 64
+  split: test                  # scored split; train only for a smoke test on data with one case
 
 ablations:
   seeds: [0, 1, 2]

@@ -179,3 +179,16 @@ def test_non_finite_prediction_is_an_error():
     pred[1, 2] = np.nan
     with pytest.raises(ValueError, match="pred has 1 non-finite"):
         score_frame(pred, np.zeros((4, 4)), (0.5, 0.5))
+
+
+def test_relative_threshold_normalises_the_prediction():
+    """relative=True: the region is pred >= threshold * max(pred), so a faint map has a region."""
+    from affordtissue.targets import gaussian_heatmap
+
+    g = gaussian_heatmap((50.0, 40.0), 8.0, 100, 120)
+    faint = 0.3 * g  # never reaches 0.5: empty in absolute mode
+    absolute = score_frame(faint, g, (50.0, 40.0), 0.5, relative=False)
+    relative = score_frame(faint, g, (50.0, 40.0), 0.5, relative=True)
+    assert absolute["empty"] == 1.0 and absolute["hd"] == pytest.approx(np.hypot(100, 120))
+    assert relative["empty"] == 0.0 and relative["hd"] == 0.0 and relative["assd"] == 0.0
+    assert relative["dice"] == absolute["dice"]

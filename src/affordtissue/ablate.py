@@ -45,8 +45,9 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
     model, model_args, history = train_decoder(data, p.get("decoder", "adaln"), section(p, "model"),
                                                section(p, "loss"), train_cfg, device)
     train_s = time.perf_counter() - t0
-    summary, _, _, _ = evaluate_model(model, data, device, section(p, "eval").threshold,
-                                      section(p, "eval").batch_size)
+    eval_cfg = section(p, "eval")
+    summary, _, _, _ = evaluate_model(model, data, device, eval_cfg.threshold, eval_cfg.batch_size,
+                                      split=eval_cfg.split, relative=eval_cfg.relative)
     best = next(h for h in reversed(history) if h.get("best"))
     summary["run"] = {
         "variant": variant, "seed": int(seed),

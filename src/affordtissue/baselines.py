@@ -110,13 +110,13 @@ def _score(index: SampleIndex, rows, preds, threshold: float) -> dict:
     return summarize(records, index.columns["pair"][rows])
 
 
-def score_priors(index: SampleIndex, size, threshold: float) -> dict:
-    """{"pair_prior": summary, "centre_prior": summary} on the test split's view-0 samples."""
+def score_priors(index: SampleIndex, size, threshold: float, split: str = "test") -> dict:
+    """{"pair_prior": summary, "centre_prior": summary} on a split's view-0 samples."""
     train = index.select("train", views=False)
-    test = index.select("test", views=False)
+    test = index.select(split, views=False)
     if len(train) == 0 or len(test) == 0:
-        raise ValueError(f"{index.path}: baselines need train and test samples "
-                         f"(view 0: {len(train)} train, {len(test)} test)")
+        raise ValueError(f"{index.path}: baselines need train and {split} samples "
+                         f"(view 0: {len(train)} train, {len(test)} {split})")
     h, w = (int(v) for v in size)
     prior = pair_prior(index, train, (h, w))
     frac = mean_sigma_frac(index, train)
@@ -141,7 +141,7 @@ def run(args) -> int:
     targets = section(params, "targets")
     eval_cfg = section(params, "eval")
     index = load_index(args.samples, targets)
-    result = score_priors(index, targets.size, eval_cfg.threshold)
+    result = score_priors(index, targets.size, eval_cfg.threshold, eval_cfg.split)
     write_json(args.out, result)
     for name, s in result.items():
         o = s["overall"]
@@ -341,7 +341,8 @@ def run_score_external(args) -> int:
     name = args.name or Path(args.predictions).stem
     out = args.out or f"metrics/external_{name}.json"
     index = load_index(args.samples, targets)
-    summary = score_external(args.predictions, index, targets, eval_cfg.threshold, point_sigma=args.point_sigma)
+    summary = score_external(args.predictions, index, targets, eval_cfg.threshold, split=eval_cfg.split,
+                             point_sigma=args.point_sigma)
     write_json(out, {name: summary})
     o = summary["overall"]
     log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f empty %.3f -> %s", name, o["n"],

@@ -144,8 +144,16 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
+    """Scoring settings; `relative` is what metrics.score_frame takes."""
+
     threshold: float = 0.5
+    threshold_mode: str = "relative"
     batch_size: int = 64
+    split: str = "test"
+
+    @property
+    def relative(self) -> bool:
+        return self.threshold_mode == "relative"
 
 
 SECTIONS: dict[str, type] = {
@@ -172,6 +180,8 @@ CHOICES = {
     ("vision_encoder", "amp"): ("bf16", "none"),
     ("sampling", "on_short"): ("error", "skip"),
     ("model", "tokens"): ("fine", "coarse"),
+    ("eval", "split"): ("test", "val", "train"),
+    ("eval", "threshold_mode"): ("relative", "absolute"),
     ("decode", "on_bad_video"): ("error", "skip"),
 }
 

@@ -34,13 +34,14 @@ def write_json(path, obj) -> None:
     os.replace(tmp, path)
 
 
-def score_rows(probs: np.ndarray, data: CachedData, rows, threshold: float, fps: dict | None = None):
+def score_rows(probs: np.ndarray, data: CachedData, rows, threshold: float, fps: dict | None = None,
+               relative: bool = False):
     """Per-frame metric records and their summary for predicted probabilities (n, h, w)."""
     from .metrics import score_frames, summarize
 
     idx = data.index
     records = score_frames(probs, idx.polygons[rows], idx.centroids[rows], idx.sigmas[rows],
-                           idx.frame_size[rows], threshold=threshold)
+                           idx.frame_size[rows], threshold=threshold, relative=relative)
     for r, row in zip(records, rows):
         ev = str(idx.columns["event_id"][row])
         t0, onset = int(idx.columns["t0"][row]), int(idx.columns["onset"][row])
@@ -52,13 +53,13 @@ def score_rows(probs: np.ndarray, data: CachedData, rows, threshold: float, fps:
 
 
 def evaluate_model(model, data: CachedData, device, threshold: float, batch_size: int = 64,
-                   split: str = "test", fps: dict | None = None):
+                   split: str = "test", fps: dict | None = None, relative: bool = False):
     """(summary, per-frame records, probabilities, rows) of a decoder on a split's view-0 samples."""
     rows = data.index.select(split, views=False)
     if len(rows) == 0:
         raise ValueError(f"{data.index.path}: no {split} samples to evaluate")
     probs = torch.sigmoid(predict_logits(model, data, rows, device, batch_size)).numpy()
-    records, summary = score_rows(probs, data, rows, threshold, fps)
+    records, summary = score_rows(probs, data, rows, threshold, fps, relative)
     return summary, records, probs, rows
 
 
@@ -152,7 +153,8 @@ def run(args) -> int:
                        vision=vision, text_encoder=t_cfg.name, targets=section(params, "targets"))
     fps = {e.event_id: e.fps for e in load_manifest(args.manifest)} if args.manifest else None
     summary, records, probs, rows = evaluate_model(model, data, device, eval_cfg.threshold,
-                                                   eval_cfg.batch_size, fps=fps)
+                                                   eval_cfg.batch_size, split=eval_cfg.split, fps=fps,
+                                                   relative=eval_cfg.relative)
     summary["model"] = {"decoder": model_args["decoder"], "best_epoch": meta.get("best_epoch"),
                         "text_encoder": meta["text_store"].get("encoder"),
                         "text_weights": meta["text_store"].get("weights"),

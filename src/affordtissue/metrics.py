@@ -5,11 +5,14 @@ Per frame (pred and target are (H, W) maps in [0, 1]):
 - `dice`: soft Dice 2 sum(p g) / (sum p + sum g) on the heatmaps themselves (no threshold).
 - `pck@0.05`, `pck@0.1`: 1.0 when the predicted point, the pixel centre of argmax(pred), lies
   within a * max(H, W) of the target centroid (x, y), else 0.0.
-- `hd`, `assd` (px): between the predicted region `pred >= threshold` and the target region
-  `target >= threshold`. The threshold is absolute, not relative to each map's maximum: pred is
-  a probability (sigmoid of the logits) and the target a Gaussian with peak 1, so at 0.5 the
-  target region is the disc of radius sigma * sqrt(2 ln 2) about the centroid, and an unsure
-  prediction (max < threshold) is an empty prediction rather than being stretched to look sure.
+- `hd`, `assd` (px): between the predicted region and the target region `target >= threshold`
+  (the target is a Gaussian with peak 1, so at 0.5 its region is the disc of radius
+  sigma * sqrt(2 ln 2) about the centroid). The predicted region is `pred >= threshold *
+  max(pred)` with `relative=True` (the evaluate stage's default, `eval.threshold_mode:
+  relative`: the heatmap normalised to peak 1 like the target and the priors, so a spatially
+  unsure but well-placed prediction still has a region) or `pred >= threshold` with
+  `relative=False` (absolute: a prediction whose probabilities stay below the threshold is
+  empty).
   Boundaries are mask XOR binary erosion (3x3 cross), with everything outside the image counting
   as background, so region pixels on the image border are boundary pixels: this is what MONAI's
   `get_mask_edges` does (it crops the union's bounding box with a 1 px margin and zero-pads past
@@ -89,7 +92,8 @@ def boundary_distances(pred_region: np.ndarray, target_region: np.ndarray) -> tu
     return hd, assd
 
 
-def score_frame(pred: np.ndarray, target: np.ndarray, centroid, threshold: float = 0.5) -> dict:
+def score_frame(pred: np.ndarray, target: np.ndarray, centroid, threshold: float = 0.5,
+                relative: bool = False) -> dict:
     """Metrics of one frame (module doc): pred, target (H, W) in [0, 1]; centroid (x, y) px."""
     pred = np.asarray(pred)
     target = np.asarray(target)
@@ -104,7 +108,8 @@ def score_frame(pred: np.ndarray, target: np.ndarray, centroid, threshold: float
     dist = float(np.hypot(*(argmax_point(pred) - np.asarray(centroid, np.float64))))
     for a in PCK_ALPHAS:
         out[f"pck@{a:g}"] = float(dist <= a * max(height, width))
-    pred_region = pred >= threshold
+    peak = float(pred.max())
+    pred_region = (pred >= threshold * peak) if relative and peak > 0 else (pred >= threshold)
     target_region = target >= threshold
     empty = not pred_region.any()
     if empty or not target_region.any():
@@ -122,6 +127,7 @@ def score_frames(
     sigmas: np.ndarray,
     frame_sizes: np.ndarray,
     threshold: float = 0.5,
+    relative: bool = False,
 ) -> list[dict]:
     """Score N low-resolution predictions at their frames' resolution (the evaluate stage's path).
 
@@ -157,7 +163,7 @@ def score_frames(
         if pred.shape != (height, width):
             pred = resize_heatmap(pred, height, width)
         target = gaussian_heatmap(centroids[i], float(sigmas[i]), height, width)
-        records.append(score_frame(pred, target, centroids[i], threshold))
+        records.append(score_frame(pred, target, centroids[i], threshold, relative))
     return records
 
 

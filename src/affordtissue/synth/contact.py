@@ -15,21 +15,11 @@ BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped 
 
 
 def read_frames(video: str, indices) -> dict[int, np.ndarray]:
-    """RGB frames of a video at the given indices (decoded sequentially: exact for mp4v)."""
-    want = set(int(i) for i in indices)
-    cap = cv2.VideoCapture(str(video))
-    out, i = {}, 0
-    try:
-        while want - set(out):
-            ok, bgr = cap.read()
-            if not ok:
-                raise RuntimeError(f"{video}: could not decode frame {i} (wanted {sorted(want)})")
-            if i in want:
-                out[i] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            i += 1
-    finally:
-        cap.release()
-    return out
+    """RGB frames of a video file or frames folder at the given indices (one sequential pass)."""
+    from ..video_io import FrameSource
+
+    with FrameSource.open(video) as src:
+        return src.read(sorted(set(int(i) for i in indices)))
 
 
 def pick_events(events, meta: dict | None = None) -> list:
