@@ -87,7 +87,7 @@ vision_encoder:
   stages:                      # feature stages stored per encoder (finest first)
     swin3d_t: [2, 3]
     r3d_18: [3, 4]
-    pixels: [0]
+    pixels: [0, 1]
   batch_size: 8
   amp: bf16                    # bf16 | none (autocast dtype on the encoder)
 

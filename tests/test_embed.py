@@ -79,7 +79,8 @@ def clean(samples, tmp_path_factory):
 
 def test_video_store_layout_and_attrs(clean, samples):
     feats, attrs = open_video_store(clean, {"encoder": "swin3d_t", "context": "clip"})
-    assert [f.shape for f in feats] == [(N, 96, 8, 8), (N, 192, 4, 4)]
+    # 2C channels: the mean over time and the last step (encoders.video.pool_time)
+    assert [f.shape for f in feats] == [(N, 2 * 96, 8, 8), (N, 2 * 192, 4, 4)]
     assert all(f.dtype == np.float16 and np.isfinite(f).all() and np.abs(f).sum(axis=(1, 2, 3)).all() for f in feats)
     with h5py.File(samples) as f:
         assert attrs["fingerprint"] == f.attrs["fingerprint"]
@@ -213,5 +214,5 @@ def test_cli_embeds_both_stores(samples, tmp_path):
                  "--context", "frame", "--out", str(video)]) == 0
     assert main(["embed-text", "--params", str(tmp_path / "params.yaml"), "--out", str(text)]) == 0
     (f,), attrs = open_video_store(video, {"encoder": "r3d_18", "context": "frame", "amp": "bf16"})
-    assert f.shape == (N, 256, 4, 4) and attrs["batch_size"] == 4
+    assert f.shape == (N, 2 * 256, 4, 4) and attrs["batch_size"] == 4  # pool_time: mean + last
     assert open_text_store(text)[0].shape == (18, 1)

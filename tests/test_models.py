@@ -12,8 +12,9 @@ from affordtissue.train import CachedData, load_checkpoint, predict_logits, save
 
 torch.set_num_threads(1)
 TINY = dict(dim=32, depth=2, heads=2, mlp_ratio=2.0, text_hidden=32, patch=4)
-# (channels, grids) of the stores' feature stages at 112x112: swin3d_t [2, 3], r3d_18 [3, 4], pixels [0].
-VISION = {"swin3d_t": ([192, 384], [14, 7]), "r3d_18": ([256, 512], [14, 7]), "pixels": ([24], [14])}
+# (channels, grids) of the stores' feature stages at 112x112 (2C: mean over time + last step):
+# swin3d_t [2, 3], r3d_18 [3, 4], pixels [0, 1] (8 frames x RGB).
+VISION = {"swin3d_t": ([384, 768], [14, 7]), "r3d_18": ([512, 1024], [14, 7]), "pixels": ([24, 24], [14, 7])}
 TEXT = {"siglip2": 1152, "minilm": 384, "none": 1}
 
 
@@ -26,9 +27,10 @@ def feats_for(channels, grids, n=2):
 @pytest.mark.parametrize("text", sorted(TEXT))
 def test_output_shape_every_encoder_combination(decoder, vision, text):
     channels, grids = VISION[vision]
-    model = build_decoder(decoder, feat_channels=channels, text_dim=TEXT[text], **TINY)
+    model = build_decoder(decoder, feat_channels=channels, feat_grids=[[g, g] for g in grids],
+                          text_dim=TEXT[text], **dict(TINY, patch=8, tokens="coarse"))
     out = model(feats_for(channels, grids), torch.randn(2, TEXT[text]))
-    assert out.shape == (2, grids[0] * TINY["patch"], grids[0] * TINY["patch"])
+    assert out.shape == (2, 56, 56)
     assert torch.isfinite(out).all()
 
 

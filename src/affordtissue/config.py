@@ -103,7 +103,7 @@ class VisionEncoderConfig:
             return str(self.weights.get(encoder, "none"))
         return str(self.weights)
     seed: int = 0
-    stages: dict = field(default_factory=lambda: {"swin3d_t": [2, 3], "r3d_18": [3, 4], "pixels": [0]})
+    stages: dict = field(default_factory=lambda: {"swin3d_t": [2, 3], "r3d_18": [3, 4], "pixels": [0, 1]})
     batch_size: int = 8
     amp: str = "bf16"
 
