@@ -154,6 +154,7 @@ stages:
       - src/affordtissue/models.py
       - src/affordtissue/train.py
       - src/affordtissue/ablate.py
+      - src/affordtissue/evaluate.py
       - src/affordtissue/metrics.py
       params:
       - ablations.base

@@ -13,12 +13,17 @@ import logging
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 from .config import load_params, resolve_device, section
 from .constants import PAIR_NAMES
+from .manifest import load_manifest
+from .samples import read_clips
+from .targets import gaussian_heatmap, resize_heatmap
 from .train import CachedData, load_cached, load_checkpoint, predict_logits, store_path
+from .video_io import FrameSource
 
 log = logging.getLogger(__name__)
 
@@ -76,25 +81,12 @@ def write_frames_csv(path, records) -> None:
     os.replace(tmp, path)
 
 
-def check_checkpoint(meta: dict, vision: dict, text_encoder: str, prompt_drop) -> None:
-    """Refuse to score a checkpoint on caches from other encoders or prompts, naming the mismatch."""
-    trained = meta.get("video_store", {})
-    problems = [f"vision {k}: checkpoint {trained.get(k)!r}, params {v!r}"
-                for k, v in vision.items() if trained.get(k) != v]
-    if meta.get("text_store", {}).get("encoder") != text_encoder:
-        problems.append(f"text encoder: checkpoint {meta.get('text_store', {}).get('encoder')!r}, params {text_encoder!r}")
-    if list(meta.get("prompt_drop", [])) != list(prompt_drop):
-        problems.append(f"prompt.drop: checkpoint {meta.get('prompt_drop')!r}, params {list(prompt_drop)!r}")
-    if problems:
-        raise ValueError("checkpoint was trained on other caches: " + "; ".join(problems))
-
-
 def figure_rows(records, probs, data: CachedData, rows, manifest: str | None, per_pair: int = 4):
-    """Inputs of figures.figure_grid: per pair, one test clip at `per_pair` times before onset."""
-    from .manifest import load_manifest
-    from .targets import gaussian_heatmap, resize_heatmap
-    from .video_io import FrameSource
+    """Inputs of figures.figure_grid: per pair, one test clip at `per_pair` times before onset.
 
+    Frames come from the manifest's videos; without a manifest, the encoder's view of the target
+    frame (the clip's last frame) is upsampled to the frame size instead.
+    """
     events = {e.event_id: e for e in load_manifest(manifest)} if manifest else {}
     out = []
     for pair in PAIR_NAMES:
@@ -102,25 +94,23 @@ def figure_rows(records, probs, data: CachedData, rows, manifest: str | None, pe
         if not mine:
             continue
         ev = records[mine[0]]["event_id"]
-        chosen = [i for i in mine if records[i]["event_id"] == ev]
-        chosen = sorted(chosen, key=lambda i: records[i]["t0"])
+        chosen = sorted((i for i in mine if records[i]["event_id"] == ev), key=lambda i: records[i]["t0"])
         pick = [chosen[j] for j in np.linspace(0, len(chosen) - 1, min(per_pair, len(chosen))).round().astype(int)]
+        frames = {}
+        if ev in events:
+            with FrameSource.open(events[ev].video) as src:
+                frames = src.read(sorted({records[i]["t0"] for i in pick}))
         row_imgs = []
-        src = FrameSource.open(events[ev].video) if ev in events else None
-        frames = src.read(sorted({records[i]["t0"] for i in pick})) if src else {}
         for i in pick:
             r = rows[i]
             H, W = (int(v) for v in data.index.frame_size[r])
             frame = frames.get(records[i]["t0"])
-            if frame is None:  # no manifest: show the encoder's view of the target frame
-                from .samples import read_clips
-                frame = read_clips(data.index.path, int(r), int(r) + 1)[0, -1]
-                import cv2
-                frame = cv2.resize(frame, (W, H), interpolation=cv2.INTER_LINEAR)
+            if frame is None:
+                frame = cv2.resize(read_clips(data.index.path, int(r), int(r) + 1)[0, -1], (W, H),
+                                   interpolation=cv2.INTER_LINEAR)
             gt = gaussian_heatmap(data.index.centroids[r], float(data.index.sigmas[r]), H, W)
-            pred = resize_heatmap(probs[i], H, W)
             title = f"{pair} -{records[i]['s_before_onset']:.1f}s pck{int(records[i]['pck@0.1'])}"
-            row_imgs.append((frame, gt, pred, data.index.polygons[r], title))
+            row_imgs.append((frame, gt, resize_heatmap(probs[i], H, W), data.index.polygons[r], title))
         out.append(row_imgs)
     return out
 
@@ -139,7 +129,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from .figures import figure_grid
-    from .manifest import load_manifest
+    from .predict import check_expectations
 
     params = load_params(args.params)
     t_cfg, v_cfg, prompt = section(params, "text_encoder"), section(params, "vision_encoder"), section(params, "prompt")
@@ -147,7 +137,9 @@ def run(args) -> int:
     device = resolve_device(params.get("device", "auto"))
     model, model_args, meta = load_checkpoint(args.checkpoint, device)
     vision = {"encoder": v_cfg.name, "context": v_cfg.context}
-    check_checkpoint(meta, vision, t_cfg.name, prompt.drop)
+    # Refuse a checkpoint trained on other caches (the predictor's check, naming each mismatch).
+    check_expectations(meta, {"vision_encoder.name": v_cfg.name, "vision_encoder.context": v_cfg.context,
+                              "text_encoder.name": t_cfg.name, "prompt.drop": list(prompt.drop)})
     data = load_cached(args.samples, store_path(args.stores, "text", t_cfg.name),
                        store_path(args.stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
                        vision=vision, text_encoder=t_cfg.name, targets=section(params, "targets"))

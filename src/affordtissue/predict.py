@@ -162,13 +162,6 @@ def compare(trained: dict, live: dict, keys: Sequence[str], what: str) -> list[s
             for k in keys if k in trained and k in live and _norm(trained[k]) != _norm(live[k])]
 
 
-def vision_weights(cfg, encoder: str) -> str:
-    """vision_encoder.weights for one encoder (one value for all, or a per-encoder mapping)."""
-    if hasattr(cfg, "weights_for"):
-        return cfg.weights_for(encoder)
-    return str(cfg.weights.get(encoder, "none")) if isinstance(cfg.weights, dict) else str(cfg.weights)
-
-
 def expectations_from_params(params: dict) -> dict:
     """The settings of a params.yaml a checkpoint must have been trained with, as dotted keys."""
     from .config import section
@@ -176,7 +169,7 @@ def expectations_from_params(params: dict) -> dict:
     clip, v, t = section(params, "clip"), section(params, "vision_encoder"), section(params, "text_encoder")
     return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.size": list(clip.size),
             "vision_encoder.name": v.name, "vision_encoder.context": v.context,
-            "vision_encoder.weights": vision_weights(v, v.name), "text_encoder.name": t.name,
+            "vision_encoder.weights": v.weights_for(v.name), "text_encoder.name": t.name,
             "prompt.drop": list(section(params, "prompt").drop)}
 
 
