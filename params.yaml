@@ -20,7 +20,7 @@ synth:
   pre_action_s: 3.0            # seconds of usable pre-action video per event
   lead_in_s: 2.0               # video before the first usable pre-action frame
   post_action_s: 0.4
-  pair_floor: 0.08             # minimum share of every tool-action pair
+  pair_floor: 0.12             # minimum share of every tool-action pair (0.08 left the ablations of the prompt within seed spread)
   occlusion_rate: 0.35         # events whose target is hidden at late pre-action frames
   splits: {train: 0.6, val: 0.2, test: 0.2}
 

@@ -292,7 +292,7 @@ class AffordancePredictor:
         if channels != want:
             raise CheckpointMismatch(f"{path}: live encoder gives feature channels {channels}, the decoder "
                                      f"was trained on {want}")
-        grid = shapes[0][1:]
+        grid = shapes[-1 if self.model_args.get("tokens", "fine") == "coarse" else 0][1:]  # the token grid
         out = (grid[0] * int(self.model_args.get("patch", 1)), grid[1] * int(self.model_args.get("patch", 1)))
         if self.target_size is not None and tuple(out) != tuple(self.target_size):
             raise CheckpointMismatch(f"{path}: decoder output {out} differs from the trained targets.size "

@@ -125,7 +125,7 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
               "| pair | n " + HEADER + " HD / diag | ASSD / diag |", "|---|---|---|---|---|---|---|---|---|"]
     for pair in PAIR_NAMES:
         p = full["per_pair"].get(pair)
-        if p:
+        if p and p.get("n"):  # pairs with no test frames are left out
             lines.append(f"| {pair} | {p['n']} " + row_cells(p) + f" {p.get('hd_norm', 0):.4f} | {p.get('assd_norm', 0):.4f} |")
     lines += ["", "## Figures", "",
               f"- Data: ![contact sheet]({figures}/contact_sheet.png)",
