@@ -29,7 +29,7 @@ class SynthConfig:
     pre_action_s: float = 3.0
     lead_in_s: float = 2.0
     post_action_s: float = 0.4
-    pair_floor: float = 0.08
+    pair_floor: float = 0.12
     occlusion_rate: float = 0.35
     splits: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.2, "test": 0.2})
 
