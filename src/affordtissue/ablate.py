@@ -13,7 +13,8 @@ import logging
 import time
 
 from .config import apply_overrides, load_params, resolve_device, section
-from .evaluate import evaluate_model, write_json
+from .atomic import write_json
+from .evaluate import evaluate_model
 from .models import count_parameters
 from .train import load_cached, store_path, train_decoder
 

@@ -14,7 +14,6 @@ import argparse
 import csv
 import json
 import logging
-import os
 from pathlib import Path
 
 import cv2
@@ -23,6 +22,7 @@ import numpy as np
 from .config import TargetConfig, load_params, section
 from .constants import PAIR_NAMES
 from .metrics import score_frames, summarize
+from .atomic import write_json
 from .samples import SampleIndex, load_index
 from .targets import gaussian_heatmap, polygon_centroid, polygon_sigma, resize_heatmap
 
@@ -31,13 +31,7 @@ log = logging.getLogger(__name__)
 EXTERNAL_FIELDS = ("polygon", "mask", "point")
 
 
-def write_json(path, obj) -> None:
-    """Write JSON atomically (temp file in the same folder + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+
 
 
 # ----------------------------------------------------------------------------- priors

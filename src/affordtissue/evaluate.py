@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import logging
 import os
 from pathlib import Path
@@ -17,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 
+from .atomic import write_json
 from .config import load_params, resolve_device, section
 from .constants import PAIR_NAMES
 from .manifest import load_manifest
@@ -30,13 +30,7 @@ log = logging.getLogger(__name__)
 FRAME_COLUMNS = ("sample_id", "event_id", "pair", "t0", "onset", "s_before_onset")
 
 
-def write_json(path, obj) -> None:
-    """Write JSON atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+
 
 
 def score_rows(probs: np.ndarray, data: CachedData, rows, threshold: float, fps: dict | None = None,

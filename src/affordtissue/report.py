@@ -7,6 +7,7 @@ import json
 import os
 from pathlib import Path
 
+from .atomic import write_text
 from .config import load_params
 from .constants import PAIR_NAMES
 
@@ -171,12 +172,7 @@ def ablations_md(ablations: dict) -> str:
     return "\n".join(lines)
 
 
-def write_text(path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
