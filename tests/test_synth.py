@@ -21,7 +21,7 @@ from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, ti
 # Six events (one per pair at floor 1/6), 18 frames each at 96x64: a dataset in about a second.
 TINY = dict(seed=0, cases=2, events_per_case=3, width=96, height=64, fps=10, pre_action_s=1.0,
             lead_in_s=0.6, post_action_s=0.2, pair_floor=0.16, occlusion_rate=0.5,
-            splits={"train": 0.6, "val": 0.2, "test": 0.2})
+            smokeout_rate=0.5, splits={"train": 0.6, "val": 0.2, "test": 0.2})
 
 
 def frames(video: str) -> np.ndarray:
@@ -128,6 +128,28 @@ def test_occluded_events_hide_the_target_late_not_early(built):
         assert min(m["occluded_fraction"]) > 0.5
 
 
+def test_smokeouts_hide_the_whole_view_then_clear(built, tmp_path):
+    meta = json.loads((built / "data" / "synth_meta.json").read_text())["events"]
+    assert sum(bool(m["smokeout_frames"]) for m in meta.values()) == round(TINY["smokeout_rate"] * len(meta))
+    # longer clips than TINY's, so that there are clear frames on both sides of the smoke
+    cfg = SynthConfig(**{**TINY, "cases": 1, "pre_action_s": 2.4, "lead_in_s": 1.2, "smokeout_rate": 1.0,
+                         "occlusion_rate": 0.0, "pair_floor": 0.0, "splits": {"train": 1.0}})
+    events = synthesize(cfg, tmp_path / "smoky")
+    meta = json.loads((tmp_path / "smoky" / "synth_meta.json").read_text())["events"]
+    for e in events:
+        a, b = meta[e.event_id]["smokeout_frames"]
+        assert 0 < a <= b < e.onset_frame
+        v = frames(e.video).astype(np.float32)
+        # the scene's structure in the middle of the scope: a band-pass (sensor noise and the
+        # scope's light falloff filtered out)
+        h, w = v.shape[1:3]
+        detail = [(cv2.GaussianBlur(f, (0, 0), 1.5) - cv2.GaussianBlur(f, (0, 0), 6.0))[h // 4: 3 * h // 4, w // 4: 3 * w // 4].std()
+                  for f in v]
+        clear = [t for t in range(len(v)) if t < a - 3 or t > b + 5]
+        assert clear, e.event_id
+        assert max(detail[a: b + 1]) < 0.2 * np.median([detail[t] for t in clear]), e.event_id
+
+
 def test_same_seed_gives_identical_dataset(built, tmp_path):
     events = synthesize(SynthConfig(**TINY), tmp_path / "again")
     a, b = built / "data", tmp_path / "again"
@@ -186,8 +208,25 @@ def test_camera_paths_keep_every_target_in_view_on_the_default_frame():
         for pair in range(6):
             for occ in ("", "tool", "flap" if PAIRS[pair][1] != "grasper" else "smoke"):
                 plan = plan_event(anat, pair, occ, np.random.default_rng([case, pair, len(occ)]), n, first, onset,
-                                  25, 426, 240)
+                                  25, 426, 240, smokeout=bool((case + pair) % 2))
                 assert inside_view(plan.track[first:onset + 1], 426, 240, plan.camera.radius, 2.0).all()
+
+
+def test_camera_stands_still_through_a_smokeout():
+    from affordtissue.synth.scene import SMOKEOUT_FALL_S, SMOKEOUT_PRE_HOLD_S, SMOKEOUT_RISE_S, plan_event
+
+    cfg = SynthConfig()
+    n, first, onset = timing(cfg)
+    anat = anatomy.make_anatomy(np.random.default_rng(7))
+    plan = plan_event(anat, 0, "", np.random.default_rng(3), n, first, onset, cfg.fps, cfg.width, cfg.height,
+                      smokeout=True)
+    a, b = plan.smokeout_frames
+    assert first - 1.0 * cfg.fps <= a <= b < onset and plan.smokeout[a:b + 1].min() > 0.99
+    h0 = int(np.ceil(a - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * cfg.fps))
+    h1 = int(b + SMOKEOUT_FALL_S * cfg.fps)
+    M = plan.camera.M
+    assert np.abs(M[h0:h1 + 1] - M[h0]).max() < 0.01     # the view before the smoke is the view under it (px)
+    assert np.abs(M[: h0 - 10] - M[h0]).max() > 1e-3     # and the camera moves before (this plan pans)
 
 
 def test_failed_run_keeps_previous_dataset(built, tmp_path, monkeypatch):

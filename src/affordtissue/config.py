@@ -21,7 +21,7 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class SynthConfig:
     seed: int = 0
-    cases: int = 24
+    cases: int = 40
     events_per_case: int = 6
     width: int = 426
     height: int = 240
@@ -29,9 +29,10 @@ class SynthConfig:
     pre_action_s: float = 3.0
     lead_in_s: float = 2.0
     post_action_s: float = 0.4
-    pair_floor: float = 0.12
+    pair_floor: float = 0.15
     occlusion_rate: float = 0.35
-    splits: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.2, "test": 0.2})
+    smokeout_rate: float = 0.8
+    splits: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.1, "test": 0.3})
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class SamplingConfig:
-    train_frames: int = 4
+    train_frames: int = 2
     val_frames: int = 4
     eval_frames: int = 8
     eval_bias: float = 2.0
@@ -132,7 +133,7 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 20
+    epochs: int = 24
     batch_size: int = 64
     lr: float = 2e-3
     weight_decay: float = 0.05

@@ -473,26 +473,37 @@ def site_point(anat: Anatomy, site: str, rng: np.random.Generator):
 
 
 def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
-    """The target quadrilateral of an event of pair index `pair` (constants.PAIRS order)."""
-    if pair == 0:  # dissect-hook: on the gallbladder-liver dissection front
-        p, t, n = anat.front(rng.uniform(0.25, 0.85))
+    """The target quadrilateral of an event of pair index `pair` (constants.PAIRS order).
+
+    Each pair's target lies on its own anatomical landmark, within a narrow stretch of it: which
+    landmark the prompt names is what decides the answer, not chance along a long structure.
+    """
+    if pair == 0:  # dissect-hook: on the gallbladder-liver dissection front, along the body
+        p, t, n = anat.front(rng.uniform(0.42, 0.62))
         p = p + n * rng.uniform(-2, 3)
         return Target(_quad(p, t, *_QUAD_FRONT, rng), "front", t)
-    if pair == 1:  # dissect-grasper: blunt dissection of Calot's-triangle fat
-        p, t = site_point(anat, "fat", rng)
+    if pair == 1:  # dissect-grasper: blunt dissection of Calot's-triangle fat, near its middle
+        for _ in range(200):
+            p = rng.dirichlet([8.0, 8.0, 8.0]) @ anat.calot
+            if (_in_triangle(p, anat.calot, 0.15) and _dist_to(anat.duct, p) > 12
+                    and _dist_to(anat.artery, p) > 10):
+                break
+        ang = rng.uniform(0, np.pi)
+        t = np.array([np.cos(ang), np.sin(ang)])
         return Target(_quad(p, t, *_QUAD_FAT, rng), "fat", t)
-    if pair == 2:  # dissect-scissors: divide an adhesion band
-        b = anat.bands[int(rng.integers(len(anat.bands)))]
-        p, t, _, hw = b.at(rng.uniform(0.35, 0.65))
+    if pair == 2:  # dissect-scissors: divide the adhesion band nearest the neck, at its middle
+        neck = anat.calot[0]
+        b = min(anat.bands, key=lambda b: float(np.linalg.norm(b.at(0.0)[0] - neck)))
+        p, t, _, hw = b.at(rng.uniform(0.42, 0.58))
         return Target(_quad(p, t, 8.0, hw + 5, rng), "band", t)
-    if pair == 3:  # grasp-grasper: fundus or infundibulum (Hartmann's pouch)
+    if pair == 3:  # grasp-grasper: the fundus (retraction) or Hartmann's pouch
         site = "fundus" if rng.random() < 0.55 else "infundibulum"
         p, t = site_point(anat, site, rng)
         return Target(_quad(p, t, *_QUAD_GB, rng), site, t)
     if pair == 4:  # clip-clipper: across the cystic duct (or artery)
         site = "duct" if rng.random() < 0.75 else "artery"
         tube = anat.duct if site == "duct" else anat.artery
-        v = rng.uniform(0.3, 0.6)
+        v = rng.uniform(0.38, 0.52)
         p, t, _, hw = tube.at(v)
         clips = ()
         if rng.random() < 0.5:  # a clip already placed on the bile-duct side
@@ -502,7 +513,7 @@ def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
     if pair == 5:  # cut-scissors: on the duct between placed clips
         site = "duct" if rng.random() < 0.8 else "artery"
         tube = anat.duct if site == "duct" else anat.artery
-        v = rng.uniform(0.35, 0.6)
+        v = rng.uniform(0.38, 0.55)
         gap = rng.uniform(18, 26) / tube.length
         p, t, _, hw = tube.at(v)
         # Two clips on the bile-duct side (v grows towards it), one on the specimen side.

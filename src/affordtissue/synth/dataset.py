@@ -116,24 +116,43 @@ def assign_pairs(cfg: SynthConfig) -> tuple[list[list[int]], dict[str, str]]:
     return slots, split
 
 
-def assign_occluders(slots: list[list[int]], rate: float, seed: int) -> list[list[str]]:
-    """Occluder kind ("" for none) per event: round(rate * N) events, spread over the pairs in
-    proportion (largest remainder), the events and kinds drawn from the seed."""
-    if not 0 <= rate <= 1:
-        raise ValueError(f"synth.occlusion_rate = {rate} must lie in [0, 1]")
-    rng = np.random.default_rng([seed, 0x0CC])
+def spread_events(slots: list[list[int]], rate: float, rng: np.random.Generator) -> list[list[tuple[int, int]]]:
+    """Per pair, the (case, slot) of round(rate * N) events spread over the pairs in proportion
+    (largest remainder), the events drawn from `rng`."""
     where = [[(c, e) for c, s in enumerate(slots) for e, q in enumerate(s) if q == p] for p in range(len(PAIRS))]
     want = np.array([rate * len(w) for w in where])
     take = np.floor(want).astype(int)
     total = int(math.floor(rate * sum(len(w) for w in where) + 0.5))
     for p in np.argsort(-(want - take), kind="stable")[: max(total - take.sum(), 0)]:
         take[p] += 1
+    return [[w[j] for j in sorted(rng.permutation(len(w))[: take[p]])] for p, w in enumerate(where)]
+
+
+def _check_rate(name: str, rate: float) -> None:
+    if not 0 <= rate <= 1:
+        raise ValueError(f"synth.{name} = {rate} must lie in [0, 1]")
+
+
+def assign_occluders(slots: list[list[int]], rate: float, seed: int) -> list[list[str]]:
+    """Occluder kind ("" for none) per event: round(rate * N) events, spread over the pairs in
+    proportion (largest remainder), the events and kinds drawn from the seed."""
+    _check_rate("occlusion_rate", rate)
+    rng = np.random.default_rng([seed, 0x0CC])
     out = [["" for _ in s] for s in slots]
-    for p, w in enumerate(where):
+    for p, chosen in enumerate(spread_events(slots, rate, rng)):
         kinds = [k for k in OCCLUDERS if not (k == "flap" and PAIRS[p][1] == "grasper")]
-        for j in sorted(rng.permutation(len(w))[: take[p]]):
-            c, e = w[j]
+        for c, e in chosen:
             out[c][e] = str(rng.choice(kinds))
+    return out
+
+
+def assign_smokeouts(slots: list[list[int]], rate: float, seed: int) -> list[list[bool]]:
+    """Whether each event has a smoke-out: round(rate * N) events spread over the pairs in proportion."""
+    _check_rate("smokeout_rate", rate)
+    out = [[False for _ in s] for s in slots]
+    for chosen in spread_events(slots, rate, np.random.default_rng([seed, 0x5B0])):
+        for c, e in chosen:
+            out[c][e] = True
     return out
 
 
@@ -171,11 +190,13 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
         raise ValueError(f"synth frame {W}x{H} is too small (at least 32x24)")
     slots, split = assign_pairs(cfg)
     occl = assign_occluders(slots, cfg.occlusion_rate, cfg.seed)
+    smoky = assign_smokeouts(slots, cfg.smokeout_rate, cfg.seed)
     counts = np.bincount([p for s in slots for p in s], minlength=len(PAIRS))
     log.info("synthesize: %d cases x %d events, %dx%d @ %g fps, %d frames per event (first %d, onset %d)",
              cfg.cases, cfg.events_per_case, W, H, cfg.fps, n, first, onset)
-    log.info("pairs: %s; occluded events: %d", ", ".join(f"{PAIR_NAMES[i]} {c}" for i, c in enumerate(counts)),
-             sum(bool(o) for s in occl for o in s))
+    log.info("pairs: %s; occluded events: %d; smoke-outs: %d",
+             ", ".join(f"{PAIR_NAMES[i]} {c}" for i, c in enumerate(counts)),
+             sum(bool(o) for s in occl for o in s), sum(o for s in smoky for o in s))
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     t0 = time.perf_counter()
     try:
@@ -194,7 +215,8 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                 action, tool = PAIRS[pair]
                 eid = f"{case_id(ci)}_e{ei:02d}"
                 erng = np.random.default_rng([cfg.seed, ci, ei + 1])
-                plan = plan_event(anat, pair, occl[ci][ei], erng, n, first, onset, cfg.fps, W, H)
+                plan = plan_event(anat, pair, occl[ci][ei], erng, n, first, onset, cfg.fps, W, H,
+                                  smokeout=smoky[ci][ei])
                 ok = inside_view(plan.track[first:onset + 1], W, H, plan.camera.radius, MARGIN_PX - 0.5)
                 if not ok.all():  # plan_camera guarantees this; a failure is a bug, never data
                     raise RuntimeError(f"{eid}: target polygon leaves the view at frames "
@@ -221,6 +243,7 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                     "acting_far_px_at_first": round(float(np.linalg.norm(
                         plan.acting.tip[first] - plan.camera.target_view[first])), 1),
                     "acting_start": plan.acting_start, "lead_pan": plan.camera.lead_pan,
+                    "smokeout_frames": list(plan.smokeout_frames),
                     "haze": plan.haze is not None, "extra_blur_max_px": round(float(plan.blur.max()), 2),
                 }
         write_manifest(events, tmp / "manifest.csv")

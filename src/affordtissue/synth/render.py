@@ -74,6 +74,15 @@ def _smoke_blob(frame, tex, centre, sigma, peak):
     _blend(frame, a, x0, y0)
 
 
+def _smokeout(frame, tex, density, ref):
+    """Smoke filling the view: the scene scattered (blurred) and veiled; at density 1 the veil's
+    opacity is 0.97-0.99, so what shows through is below the sensor noise added afterwards."""
+    sigma = 6.0 * ref * density
+    if sigma > 0.5:
+        cv2.GaussianBlur(frame, (0, 0), sigma, dst=frame)
+    _blend(frame, np.clip(density * (0.97 + 0.02 * tex), 0, 0.99).astype(np.float32), 0, 0)
+
+
 def _draw_flap(frame, world, M, flap, t, world_scale):
     """A fold of gallbladder lifted over the target: world texture pasted through a blob mask.
 
@@ -141,7 +150,8 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
     cam = plan.camera
     n = len(cam.M)
     gain = scope_gain(width, height, cam.radius, plan.exposure, plan.white, rng)
-    smoke = plan.haze is not None or plan.puff is not None or plan.occluder == "smoke"
+    smoke = (plan.haze is not None or plan.puff is not None or plan.occluder == "smoke"
+             or plan.smokeout is not None)
     if smoke:
         pad = max(width, height) // 2
         tex = fbm(rng, height + 2 * pad, width + 2 * pad, [(48, 0.6), (16, 0.3), (6, 0.15)])
@@ -179,6 +189,8 @@ def render_event(path: Path, world: np.ndarray, plan: EventPlan, width: int, hei
                     if b > 0.01:
                         r = np.linalg.norm(plan.track[t] - plan.track[t].mean(axis=0), axis=1).max()
                         _smoke_blob(frame, np.maximum(tx, 0.75), cam.target_view[t], 1.3 * r + 9 * ref, 0.95 * b)
+                if plan.smokeout is not None and plan.smokeout[t] > 0.01:
+                    _smokeout(frame, tx, float(plan.smokeout[t]), ref)
             if plan.blur[t] > 0.25:    # extra blur (motion, defocus) on top of the world's base blur
                 k = 2 * int(np.ceil(2 * plan.blur[t])) + 1   # +-2 sigma is plenty at these sigmas
                 cv2.GaussianBlur(frame, (k, k), float(plan.blur[t]), dst=frame)

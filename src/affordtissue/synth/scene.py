@@ -28,6 +28,13 @@ APPROACH_S = (0.9, 2.0)         # acting tool's final approach lasts this long
 FAR_FRAC = (0.3, 0.55)          # before it, its tip is this far from the target (frame widths)
 OCCLUDE_S = (0.8, 1.2)          # occlusion covers the last this-many seconds before onset
 OCCLUDERS = ("tool", "smoke", "flap")
+# Smoke-out: cautery smoke fills the whole view for a while, at any time of the pre-action range,
+# then clears. The target frame then shows nothing of the scene, and neither does the smoke mark
+# where the target is (a local occluder sits on it): only the context frames from before it do.
+SMOKEOUT_START_S = (-0.9, 1.0)  # dense from this long after `first` (negative: before) .. to this long before onset
+SMOKEOUT_HOLD_S = (0.6, 1.1)    # fully dense this long
+SMOKEOUT_RISE_S, SMOKEOUT_FALL_S = 0.25, 0.4
+SMOKEOUT_PRE_HOLD_S = 0.6       # the camera stands still from this long before the smoke rises until it has cleared
 HAZE_RATE = 0.2                 # events with a drifting veil of smoke
 DEFOCUS_RATE = 0.3              # events with a short loss of focus
 TOOL_SCALE = (1.15, 1.45)           # px per tool-tip unit at REF_WIDTH
@@ -101,17 +108,39 @@ class Camera:
     lead_pan: bool = False      # the lead-in starts looking elsewhere and pans onto the target
 
 
+def hold_time(n: int, hold: tuple | None, sigma: float) -> np.ndarray:
+    """(n,) warped time that stands still over the frames hold = (h0, h1) and runs on after them
+    (eased over ~sigma frames): a path read at these times pauses there and resumes unbroken."""
+    t = np.arange(n, dtype=np.float64)
+    if not hold:
+        return t
+    h0, h1 = float(hold[0]), float(hold[1])
+    tau = np.where(t < h0, t, np.where(t <= h1, h0, t - (h1 - h0)))
+    return np.maximum(_gauss_smooth(tau, sigma), 0.0) if sigma > 0 else tau
+
+
+def _warp(x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """A per-frame signal (n,) or (n, d) read at warped times tau (n,), linearly interpolated."""
+    t = np.arange(len(x), dtype=np.float64)
+    if x.ndim == 1:
+        return np.interp(tau, t, x)
+    return np.stack([np.interp(tau, t, x[:, j]) for j in range(x.shape[1])], axis=1)
+
+
 def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: float,
-                width: int, height: int) -> Camera:
-    """A smooth pan/zoom/roll path keeping the target polygon in view from `first` to `onset`."""
+                width: int, height: int, hold: tuple | None = None) -> Camera:
+    """A smooth pan/zoom/roll path keeping the target polygon in view from `first` to `onset`.
+
+    `hold` = (h0, h1): the camera stands still over these frames (the holder waits out a smoke-out)."""
+    tau = hold_time(n, hold, 0.1 * fps)   # eased over +-3 sigma = 0.3 s
     ref = width / REF_WIDTH
     radius = rng.uniform(*VIGNETTE) * width
     centre = np.array([width / 2.0, height / 2.0])
     T = quad.mean(axis=0)
     r_quad = float(np.max(np.linalg.norm(quad - T, axis=1)))
     for attempt in range(30):
-        zoom = ref * rng.uniform(*ZOOM) * np.exp(0.11 * smooth_noise(rng, n, 1.6 * fps))
-        roll = np.deg2rad(rng.uniform(-ROLL_DEG, ROLL_DEG)) + 0.12 * smooth_noise(rng, n, 2.0 * fps)
+        zoom = _warp(ref * rng.uniform(*ZOOM) * np.exp(0.11 * smooth_noise(rng, n, 1.6 * fps)), tau)
+        roll = _warp(np.deg2rad(rng.uniform(-ROLL_DEG, ROLL_DEG)) + 0.12 * smooth_noise(rng, n, 2.0 * fps), tau)
         r_poly = r_quad * zoom.max() + MARGIN_PX + 1.0
         hx, hy, hr = width / 2 - r_poly, height / 2 - r_poly, radius - r_poly
         if min(hx, hy, hr) <= 0:
@@ -139,7 +168,7 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
         tk, pk = np.asarray(tk), np.asarray(pk)
         t = np.arange(n)
         p = np.stack([np.interp(t, tk, pk[:, 0]), np.interp(t, tk, pk[:, 1])], axis=1)
-        p = _gauss_smooth(p, sigma)
+        p = _warp(_gauss_smooth(p, sigma), tau)
         # Safety net: clamp the constrained frames into the safe region (a no-op in practice).
         q = p[first:]
         q[:, 0] = np.clip(q[:, 0], -hx, hx)
@@ -184,6 +213,8 @@ class EventPlan:
     haze: np.ndarray | None = None       # (n,) veil strength or None
     puff: np.ndarray | None = None       # (n,) cautery smoke at the acting tip (hook) or None
     blur: np.ndarray | None = None       # (n,) Gaussian sigma per frame, px
+    smokeout: np.ndarray | None = None   # (n,) 0..1 density of a view-filling smoke-out, or None
+    smokeout_frames: tuple = ()          # (first, last) frame where the smoke-out is fully dense
     exposure: float = 1.0
     white: tuple = (1.0, 1.0, 1.0)
     noise: float = 1.0
@@ -258,9 +289,25 @@ def _approach(rng, cam: Camera, T_w, entry_v, n, first, fps, width, t_arrive, st
     return T_w[None] + dirs * D[:, None] + perp * lat[:, None]
 
 
+def plan_smokeout(rng: np.random.Generator, n: int, first: int, onset: int, fps: float):
+    """(density (n,), (first, last) fully dense frame) of a smoke-out within the pre-action range."""
+    t = np.arange(n, dtype=np.float64)
+    rise, fall = max(SMOKEOUT_RISE_S * fps, 1.0), max(SMOKEOUT_FALL_S * fps, 1.0)
+    hold = rng.uniform(*SMOKEOUT_HOLD_S) * fps
+    lo = max(first + SMOKEOUT_START_S[0] * fps, rise)
+    hi = max(onset - SMOKEOUT_START_S[1] * fps - hold, lo)
+    d0 = rng.uniform(lo, hi)                      # first fully dense frame (fractional)
+    d1 = d0 + hold
+    dens = smoothstep((t - (d0 - rise)) / rise) * (1 - smoothstep((t - d1) / fall))
+    return dens, (int(np.ceil(d0)), int(np.floor(d1)))
+
+
 def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator, n: int,
-               first: int, onset: int, fps: float, width: int, height: int) -> EventPlan:
-    """Draw everything an event shows; the target lies in view from `first` to `onset`."""
+               first: int, onset: int, fps: float, width: int, height: int,
+               smokeout: bool = False) -> EventPlan:
+    """Draw everything an event shows; the target lies in view from `first` to `onset`.
+
+    `smokeout`: smoke fills the view for a while (`plan_smokeout`), on top of any `occluder`."""
     from .anatomy import sample_target
 
     action, tool = PAIRS[pair]
@@ -268,7 +315,13 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
         raise ValueError(f"occluder {occluder!r} for {action}-{tool}: choose from {('',) + OCCLUDERS} "
                          "(a flap is lifted by a non-acting grasper, so not for grasper pairs)")
     target = sample_target(anat, pair, rng)
-    cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height)
+    dense, dense_frames = plan_smokeout(rng, n, first, onset, fps) if smokeout else (None, ())
+    hold = None
+    if smokeout:  # the view before the smoke is the view under it: the context frames show the target where it is
+        ease = 0.3 * fps   # hold_time eases in and out over about this many frames
+        hold = (max(dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps - ease, 0),
+                dense_frames[1] + SMOKEOUT_FALL_S * fps + ease)
+    cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold)
     track = apply(cam.M, target.quad).astype(np.float32)
     ref = width / REF_WIDTH
     T_w = target.quad.mean(axis=0)
@@ -407,6 +460,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     return EventPlan(
         pair=pair, target=target, camera=cam, track=track, tools=tools, occluder=occluder,
         occl_start=occl_start, occl_ramp=ramp, occl=occl, haze=haze, puff=puff, blur=blur,
+        smokeout=dense, smokeout_frames=dense_frames,
         exposure=rng.uniform(0.86, 1.0), white=tuple(rng.uniform(0.93, 1.0, 3)), noise=rng.uniform(0.6, 1.2),
         acting_start=start,
     )
