@@ -158,6 +158,12 @@ def test_preprocess_and_context():
     assert frame.shape == (1, 2, 8, 8, 3) and (frame == clips[:, -1:]).all()
     assert torch.equal(context_clip(torch.from_numpy(clips), "frame"), torch.from_numpy(frame))
     assert context_clip(clips, "clip") is clips
+    # swin3d_t's 2-frame temporal patch: the target frame fills the last patch alone
+    clips8 = _clips(2, 8, 8, 8)
+    for c in (clips8, torch.from_numpy(clips8)):
+        two = np.asarray(context_clip(c, "clip", t0_patch=2))
+        assert two.shape == clips8.shape
+        assert (two[:, :-1] == clips8[:, 1:]).all() and (two[:, -1] == clips8[:, -1]).all()
     with pytest.raises(ValueError, match="context"):
         context_clip(clips, "video")
 
