@@ -132,6 +132,23 @@ def test_checkpoint_rebuilds_and_predicts_identically(tmp_path):
     rows = np.arange(len(data.index))
     assert args2 == args and meta == {"note": "test"}
     assert torch.equal(predict_logits(model, data, rows, "cpu"), predict_logits(loaded, data, rows, "cpu"))
+    # the prompt statistics training set travel with the weights
+    assert float(loaded.text.prompt_scale) != 1.0
+    assert torch.equal(loaded.text.prompt_mean, model.text.prompt_mean)
+
+
+def test_prompts_are_standardised_with_the_training_prompts():
+    from affordtissue.models import TextProjection
+
+    proj = TextProjection(4, 8, 8)
+    prompts = torch.tensor([[1.0, 2.0, 3.0, 4.0], [1.2, 2.0, 2.6, 4.4], [0.8, 2.3, 3.1, 3.9]])
+    proj.set_prompt_stats(prompts)
+    z = (prompts - proj.prompt_mean) / proj.prompt_scale
+    assert torch.allclose(z.mean(0), torch.zeros(4), atol=1e-6)
+    assert torch.allclose(z.std(0).mean(), torch.tensor(1.0), atol=1e-5)
+    # text encoder none: one constant prompt; centred to zero, scale left at 1
+    proj.set_prompt_stats(torch.ones(1, 4))
+    assert float(proj.prompt_scale) == 1.0 and torch.equal(proj.prompt_mean, torch.ones(4))
 
 
 def test_missing_checkpoint_is_named(tmp_path):

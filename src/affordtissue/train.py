@@ -141,6 +141,7 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
             f"{data.index.path}: targets.size {tuple(data.heatmaps.shape[1:])} does not match the decoder output "
             f"{out_size} (feature grid {grid} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
+    model.text.set_prompt_stats(data.text_table[np.unique(data.text_rows[rows_tr])])
     log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val",
              decoder, count_parameters(model), len(rows_tr), train_cfg.use_views, len(rows_va))
     opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
