@@ -12,7 +12,7 @@ data:
 
 synth:
   seed: 0
-  cases: 24                    # synthetic patients (the split unit)
+  cases: 40                    # synthetic patients (the split unit)
   events_per_case: 6
   width: 426
   height: 240
@@ -20,9 +20,10 @@ synth:
   pre_action_s: 3.0            # seconds of usable pre-action video per event
   lead_in_s: 2.0               # video before the first usable pre-action frame
   post_action_s: 0.4
-  pair_floor: 0.12             # minimum share of every tool-action pair (0.08 left the ablations of the prompt within seed spread)
+  pair_floor: 0.15             # minimum share of every tool-action pair (0.08 left the ablations of the prompt within seed spread)
   occlusion_rate: 0.35         # events whose target is hidden at late pre-action frames
-  splits: {train: 0.6, val: 0.2, test: 0.2}
+  smokeout_rate: 0.8           # events where smoke fills the view for 0.5-1 s (then clears)
+  splits: {train: 0.6, val: 0.1, test: 0.3}
 
 split:                         # used when a manifest has no split column
   seed: 0
@@ -39,7 +40,7 @@ targets:
   size: [56, 56]               # heatmap size the decoder is trained at (height, width)
 
 sampling:
-  train_frames: 4              # K target frames per training clip, drawn in the pre-action range
+  train_frames: 2              # K target frames per training clip, drawn in the pre-action range
   val_frames: 4
   eval_frames: 8               # per test clip, biased towards early pre-action frames
   eval_bias: 2.0               # >1 prefers early frames: quantiles q**eval_bias of the range
@@ -113,7 +114,7 @@ train:
   # The paper trains 100 epochs at lr 1e-4 on ~15k clips. At this scale (672 cached samples,
   # 11 steps an epoch) lr 1e-4 barely moves the adaLN-Zero decoder in 30 epochs (val PCK@0.1
   # 0.16, a prior's level); 2e-3 for 20 epochs converges (README, "Training at this scale").
-  epochs: 20
+  epochs: 24
   batch_size: 64
   lr: 2.0e-3
   weight_decay: 0.05
@@ -144,7 +145,10 @@ ablations:
     train.use_views: true
   variants:
     full: {}
-    text_minilm: {text_encoder.name: minilm}
+    # The paper's BERT-based text encoder row is `text_minilm: {text_encoder.name: minilm}`. The
+    # full model here already uses MiniLM (no SigLIP 2 weights), so the report fills that row
+    # with the full model's runs instead of training the same configuration again; add the
+    # variant back when ablations.base uses siglip2.
     vision_r3d_18: {vision_encoder.name: r3d_18}
     cross_attn: {decoder: cross_attn}
     no_language: {text_encoder.name: none}

@@ -151,10 +151,13 @@ def ablations_md(ablations: dict) -> str:
                   "|---|---|---|---|---|---|---|---|"]
         lines.append("| full model | paper " + row_cells(paper_full) + " |")
         lines.append("| full model | this run " + row_cells(full["mean"], std=full["std"]) + " |")
+        full_run = full["runs"][next(iter(full["runs"]))]["run"]
         for v in variants:
             doc = ablations.get(v)
             prow = VARIANT_ROW.get(v)
             label = prow or f"{v} (not in the paper)"
+            if doc is None and v == "text_minilm" and full_run.get("text_encoder") == "minilm":
+                doc, label = full, f"{label} (= the full model here, which uses MiniLM)"
             if prow:
                 lines.append(f"| {label} | paper " + row_cells(paper_values(prow), paper_full) + " |")
             if doc is None:

@@ -1,0 +1,90 @@
+"""Where an ablation loses: test PCK@0.1 of the full model and of variants, by frame condition.
+
+Needs the default pipeline's caches (`dvc repro` or `make run` first) and the synthetic
+benchmark's `synth_meta.json`. Trains each named variant of params.yaml `ablations.variants` for
+each seed exactly as the `ablate` stage does, scores the test split, and prints mean PCK@0.1 over
+the seeds on the frames of each condition:
+
+- smoke: the target frame inside a smoke-out (the view fully veiled) or clear;
+- occluder: the clip's local occluder (tool, smoke, flap) or none;
+- pair; and the number of instruments in the clip.
+
+    python benchmarks/ablation_breakdown.py --variants full no_previous_frames --seeds 0 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from affordtissue.ablate import variant_params  # noqa: E402
+from affordtissue.config import load_params, section  # noqa: E402
+from affordtissue.evaluate import evaluate_model  # noqa: E402
+from affordtissue.train import load_cached, store_path, train_decoder  # noqa: E402
+
+
+def records_of(params: dict, variant: str, seed: int, samples: str, stores: str) -> list[dict]:
+    p = variant_params(params, variant, seed)
+    t, v, prompt = section(p, "text_encoder"), section(p, "vision_encoder"), section(p, "prompt")
+    data = load_cached(samples, store_path(stores, "text", t.name), store_path(stores, "video", v.name, v.context),
+                       prompt.drop, vision={"encoder": v.name, "context": v.context}, text_encoder=t.name,
+                       targets=section(p, "targets"))
+    model, _, _ = train_decoder(data, p.get("decoder", "adaln"), section(p, "model"), section(p, "loss"),
+                                section(p, "train"), "cpu")
+    e = section(p, "eval")
+    summary, records, _, _ = evaluate_model(model, data, "cpu", e.threshold, e.batch_size, split=e.split,
+                                            relative=e.relative)
+    print(f"{variant} seed {seed}: PCK@0.1 {summary['overall']['pck@0.1']:.3f}", flush=True)
+    return records
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--params", default=str(ROOT / "params.yaml"))
+    ap.add_argument("--variants", nargs="+", default=["full", "no_previous_frames"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--samples", default=str(ROOT / "data/decoded/samples.h5"))
+    ap.add_argument("--stores", default=str(ROOT / "data/embeddings"))
+    ap.add_argument("--meta", default=str(ROOT / "data/synthetic/synth_meta.json"))
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    params = load_params(args.params)
+    meta = json.loads(Path(args.meta).read_text())["events"]
+    runs = {(v, s): records_of(params, v, s, args.samples, args.stores) for v in args.variants for s in args.seeds}
+
+    def smoke(r):
+        a = meta[r["event_id"]].get("smokeout_frames") or []
+        return "smoke-out (veiled t0)" if a and a[0] <= r["t0"] <= a[1] else "clear t0"
+
+    conditions = {
+        "smoke": smoke,
+        "occluder": lambda r: meta[r["event_id"]]["occluder"] or "none",
+        "pair": lambda r: r["pair"],
+        "instruments": lambda r: f"{len(meta[r['event_id']]['tools'])} in the clip",
+    }
+    first = runs[(args.variants[0], args.seeds[0])]
+    for name, key in conditions.items():
+        groups = sorted({key(r) for r in first})
+        print(f"\n| {name} | frames | " + " | ".join(args.variants) + " |")
+        print("|---|---|" + "---|" * len(args.variants))
+        for g in groups:
+            n = sum(key(r) == g for r in first)
+            cells = []
+            for v in args.variants:
+                per_seed = [np.mean([r["pck@0.1"] for r in runs[(v, s)] if key(r) == g]) for s in args.seeds]
+                sd = f" ± {np.std(per_seed, ddof=1):.3f}" if len(per_seed) > 1 else ""
+                cells.append(f"{np.mean(per_seed):.3f}{sd}")
+            print(f"| {g} | {n} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
