@@ -443,6 +443,18 @@ def _dist_to(tube: Tube, p) -> float:
     return float(np.min(np.linalg.norm(tube.center - p, axis=1) - tube.halfwidth))
 
 
+def fat_point(anat: Anatomy, rng: np.random.Generator, concentration: float):
+    """(point, random direction) in Calot's-triangle fat, clear of the duct and the artery; the
+    larger `concentration` (Dirichlet, per corner), the nearer the triangle's middle."""
+    for _ in range(200):
+        p = rng.dirichlet([concentration] * 3) @ anat.calot
+        if (_in_triangle(p, anat.calot, 0.15) and _dist_to(anat.duct, p) > 12
+                and _dist_to(anat.artery, p) > 10):
+            break
+    ang = rng.uniform(0, np.pi)
+    return p, np.array([np.cos(ang), np.sin(ang)])
+
+
 def site_point(anat: Anatomy, site: str, rng: np.random.Generator):
     """(point, tangent) of a random location of a named site (targets and decoy sites)."""
     if site == "front":
@@ -454,13 +466,7 @@ def site_point(anat: Anatomy, site: str, rng: np.random.Generator):
         off = rng.uniform(-0.35, 0.35) if site == "fundus" else rng.uniform(-0.55, 0.05)
         return p + n * anat.liver_sign * hw * off, t
     if site == "fat":
-        for _ in range(200):
-            p = rng.dirichlet([2.0, 2.0, 2.0]) @ anat.calot
-            if (_in_triangle(p, anat.calot, 0.15) and _dist_to(anat.duct, p) > 12
-                    and _dist_to(anat.artery, p) > 10):
-                break
-        ang = rng.uniform(0, np.pi)
-        return p, np.array([np.cos(ang), np.sin(ang)])
+        return fat_point(anat, rng, 2.0)
     if site == "band":
         b = anat.bands[int(rng.integers(len(anat.bands)))]
         p, t, _, _ = b.at(rng.uniform(0.35, 0.65))
@@ -483,13 +489,7 @@ def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
         p = p + n * rng.uniform(-2, 3)
         return Target(_quad(p, t, *_QUAD_FRONT, rng), "front", t)
     if pair == 1:  # dissect-grasper: blunt dissection of Calot's-triangle fat, near its middle
-        for _ in range(200):
-            p = rng.dirichlet([8.0, 8.0, 8.0]) @ anat.calot
-            if (_in_triangle(p, anat.calot, 0.15) and _dist_to(anat.duct, p) > 12
-                    and _dist_to(anat.artery, p) > 10):
-                break
-        ang = rng.uniform(0, np.pi)
-        t = np.array([np.cos(ang), np.sin(ang)])
+        p, t = fat_point(anat, rng, 8.0)
         return Target(_quad(p, t, *_QUAD_FAT, rng), "fat", t)
     if pair == 2:  # dissect-scissors: divide the adhesion band nearest the neck, at its middle
         neck = anat.calot[0]
