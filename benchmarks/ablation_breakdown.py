@@ -2,7 +2,7 @@
 
 Needs the default pipeline's caches (`dvc repro` or `make run` first) and the synthetic
 benchmark's `synth_meta.json`. Trains each named variant of params.yaml `ablations.variants` for
-each seed exactly as the `ablate` stage does, scores the test split, and prints mean PCK@0.1 over
+each seed with the `ablate` stage's own code (`ablate.run_variant`), scores the test split, and prints mean PCK@0.1 over
 the seeds on the frames of each condition:
 
 - smoke: the target frame inside a smoke-out (the view fully veiled) or clear;
@@ -24,25 +24,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from affordtissue.ablate import variant_params  # noqa: E402
-from affordtissue.config import load_params, section  # noqa: E402
-from affordtissue.evaluate import evaluate_model  # noqa: E402
-from affordtissue.train import load_cached, store_path, train_decoder  # noqa: E402
-
-
-def records_of(params: dict, variant: str, seed: int, samples: str, stores: str) -> list[dict]:
-    p = variant_params(params, variant, seed)
-    t, v, prompt = section(p, "text_encoder"), section(p, "vision_encoder"), section(p, "prompt")
-    data = load_cached(samples, store_path(stores, "text", t.name), store_path(stores, "video", v.name, v.context),
-                       prompt.drop, vision={"encoder": v.name, "context": v.context}, text_encoder=t.name,
-                       targets=section(p, "targets"))
-    model, _, _ = train_decoder(data, p.get("decoder", "adaln"), section(p, "model"), section(p, "loss"),
-                                section(p, "train"), "cpu")
-    e = section(p, "eval")
-    summary, records, _, _ = evaluate_model(model, data, "cpu", e.threshold, e.batch_size, split=e.split,
-                                            relative=e.relative)
-    print(f"{variant} seed {seed}: PCK@0.1 {summary['overall']['pck@0.1']:.3f}", flush=True)
-    return records
+from affordtissue.ablate import run_variant  # noqa: E402
+from affordtissue.config import load_params  # noqa: E402
 
 
 def main() -> None:
@@ -54,12 +37,13 @@ def main() -> None:
     ap.add_argument("--stores", default=str(ROOT / "data/embeddings"))
     ap.add_argument("--meta", default=str(ROOT / "data/synthetic/synth_meta.json"))
     args = ap.parse_args()
-    import torch
-
-    torch.set_num_threads(max(torch.get_num_threads(), 1))
     params = load_params(args.params)
     meta = json.loads(Path(args.meta).read_text())["events"]
-    runs = {(v, s): records_of(params, v, s, args.samples, args.stores) for v in args.variants for s in args.seeds}
+    runs = {}
+    for v in args.variants:
+        for s in args.seeds:
+            summary, runs[(v, s)] = run_variant(params, v, s, args.samples, args.stores, with_records=True)
+            print(f"{v} seed {s}: PCK@0.1 {summary['overall']['pck@0.1']:.3f}", flush=True)
 
     def smoke(r):
         a = meta[r["event_id"]].get("smokeout_frames") or []

@@ -32,8 +32,10 @@ def variant_params(params: dict, variant: str, seed: int) -> dict:
     return apply_overrides(out, {"train.seed": int(seed)})
 
 
-def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str, device=None) -> dict:
-    """Train and score one variant; returns the metrics document written for it."""
+def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str, device=None,
+                with_records: bool = False):
+    """Train and score one variant; returns the metrics document written for it (and, with
+    `with_records`, the per-frame records as a second value)."""
     p = variant_params(params, variant, seed)
     t_cfg, v_cfg, prompt = section(p, "text_encoder"), section(p, "vision_encoder"), section(p, "prompt")
     train_cfg = section(p, "train")
@@ -47,8 +49,8 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
                                                section(p, "loss"), train_cfg, device)
     train_s = time.perf_counter() - t0
     eval_cfg = section(p, "eval")
-    summary, _, _, _ = evaluate_model(model, data, device, eval_cfg.threshold, eval_cfg.batch_size,
-                                      split=eval_cfg.split, relative=eval_cfg.relative)
+    summary, records, _, _ = evaluate_model(model, data, device, eval_cfg.threshold, eval_cfg.batch_size,
+                                            split=eval_cfg.split, relative=eval_cfg.relative)
     best = next(h for h in reversed(history) if h.get("best"))
     summary["run"] = {
         "variant": variant, "seed": int(seed),
@@ -61,7 +63,7 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
     }
     o = summary["overall"]
     log.info("%s seed %d: pck@0.1 %.3f dice %.3f hd %.1f (%.1f s)", variant, seed, o["pck@0.1"], o["dice"], o["hd"], train_s)
-    return summary
+    return (summary, records) if with_records else summary
 
 
 def aggregate(per_seed: dict) -> dict:
