@@ -31,9 +31,6 @@ log = logging.getLogger(__name__)
 EXTERNAL_FIELDS = ("polygon", "mask", "point")
 
 
-
-
-
 # ----------------------------------------------------------------------------- priors
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import logging
 import os
 from pathlib import Path
@@ -16,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from .atomic import write_json
+from .atomic import write_json, write_text
 from .config import load_params, resolve_device, section
 from .constants import PAIR_NAMES
 from .manifest import load_manifest
@@ -28,9 +29,6 @@ from .video_io import FrameSource
 log = logging.getLogger(__name__)
 
 FRAME_COLUMNS = ("sample_id", "event_id", "pair", "t0", "onset", "s_before_onset")
-
-
-
 
 
 def score_rows(probs: np.ndarray, data: CachedData, rows, threshold: float, fps: dict | None = None,
@@ -63,16 +61,14 @@ def evaluate_model(model, data: CachedData, device, threshold: float, batch_size
 
 
 def write_frames_csv(path, records) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """One row per scored frame (FRAME_COLUMNS, then the metrics), written atomically."""
     metric_keys = [k for k in records[0] if k not in FRAME_COLUMNS]
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(FRAME_COLUMNS) + metric_keys, lineterminator="\n")
-        w.writeheader()
-        for r in records:
-            w.writerow({k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()})
-    os.replace(tmp, path)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(FRAME_COLUMNS) + metric_keys, lineterminator="\n")
+    w.writeheader()
+    for r in records:
+        w.writerow({k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(path, buf.getvalue())
 
 
 def figure_rows(records, probs, data: CachedData, rows, manifest: str | None, per_pair: int = 4):

@@ -146,12 +146,12 @@ def ablations_md(ablations: dict) -> str:
     lines += [f"Full model here: {describe_run(full['runs'][next(iter(full['runs']))])}; "
               f"seeds {full['seeds']}.", ""]
     paper_full = paper_values("full model")
+    full_run = full["runs"][next(iter(full["runs"]))]["run"]
     for title, variants in TABLES:
         lines += [f"## {title}", "", "| variant | source " + HEADER + " PCK@0.1 beyond spread |",
                   "|---|---|---|---|---|---|---|---|"]
         lines.append("| full model | paper " + row_cells(paper_full) + " |")
         lines.append("| full model | this run " + row_cells(full["mean"], std=full["std"]) + " |")
-        full_run = full["runs"][next(iter(full["runs"]))]["run"]
         for v in variants:
             doc = ablations.get(v)
             prow = VARIANT_ROW.get(v)
@@ -173,9 +173,6 @@ def ablations_md(ablations: dict) -> str:
                      f"{run['text_encoder']} ({run['text_weights']}) | {run['vision_encoder']}/{run['context']} ({run['vision_weights']}) |")
     lines.append("")
     return "\n".join(lines)
-
-
-
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
