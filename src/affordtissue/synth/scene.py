@@ -109,12 +109,13 @@ class Camera:
 
 
 def hold_time(n: int, hold: tuple | None, sigma: float) -> np.ndarray:
-    """(n,) warped time that stands still over the frames hold = (h0, h1) and runs on after them
-    (eased over ~sigma frames): a path read at these times pauses there and resumes unbroken."""
+    """(n,) warped time that stands still over the frames hold = (h0, h1) and runs on after them:
+    a path read at these times pauses there and resumes unbroken. The stop and the restart are
+    eased (Gaussian, `sigma` frames) outside (h0, h1), over the 3 sigma before h0 and after h1."""
     t = np.arange(n, dtype=np.float64)
     if not hold:
         return t
-    h0, h1 = float(hold[0]), float(hold[1])
+    h0, h1 = max(float(hold[0]) - 3 * sigma, 0.0), float(hold[1]) + 3 * sigma
     tau = np.where(t < h0, t, np.where(t <= h1, h0, t - (h1 - h0)))
     return np.maximum(_gauss_smooth(tau, sigma), 0.0) if sigma > 0 else tau
 
@@ -132,7 +133,7 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
     """A smooth pan/zoom/roll path keeping the target polygon in view from `first` to `onset`.
 
     `hold` = (h0, h1): the camera stands still over these frames (the holder waits out a smoke-out)."""
-    tau = hold_time(n, hold, 0.1 * fps)   # eased over +-3 sigma = 0.3 s
+    tau = hold_time(n, hold, 0.1 * fps)   # eased over the 0.3 s either side of the hold
     ref = width / REF_WIDTH
     radius = rng.uniform(*VIGNETTE) * width
     centre = np.array([width / 2.0, height / 2.0])
@@ -318,9 +319,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     dense, dense_frames = plan_smokeout(rng, n, first, onset, fps) if smokeout else (None, ())
     hold = None
     if smokeout:  # the view before the smoke is the view under it: the context frames show the target where it is
-        ease = 0.3 * fps   # hold_time eases in and out over about this many frames
-        hold = (max(dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps - ease, 0),
-                dense_frames[1] + SMOKEOUT_FALL_S * fps + ease)
+        hold = (dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps, dense_frames[1] + SMOKEOUT_FALL_S * fps)
     cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold)
     track = apply(cam.M, target.quad).astype(np.float32)
     ref = width / REF_WIDTH
