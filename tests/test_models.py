@@ -1,5 +1,7 @@
 """Decoder shapes, adaLN-Zero identity, gradients, overfitting, determinism, checkpoints."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -38,9 +40,17 @@ def test_output_shape_every_encoder_combination(decoder, vision, text):
 def test_coarse_tokens_fold_finer_stages(decoder):
     model = build_decoder(decoder, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]], text_dim=8,
                           **dict(TINY, patch=8, tokens="coarse"))
-    assert model.embed.proj[0].in_channels == 192 * 4
-    out = model([torch.randn(2, 192, 14, 14), torch.randn(2, 384, 7, 7)], torch.randn(2, 8))
+    assert model.embed.proj[0].kernel_size == model.embed.proj[0].stride == (2, 2)
+    feats = [torch.randn(2, 192, 14, 14), torch.randn(2, 384, 7, 7)]
+    out = model(feats, torch.randn(2, 8))
     assert out.shape == (2, 56, 56)
+    # Space-to-depth: one cell of the 14x14 stage reaches exactly the 7x7 token it folds into.
+    with torch.no_grad():
+        before = model.embed.proj[0](feats[0])
+        moved = feats[0].clone()
+        moved[:, :, 9, 4] += 1.0
+        changed = (model.embed.proj[0](moved) - before).abs().sum(dim=(0, 1)) > 0
+    assert changed.nonzero().tolist() == [[4, 2]]
     with pytest.raises(ValueError, match="integer multiples"):
         build_decoder(decoder, feat_channels=[8, 8], feat_grids=[[10, 10], [7, 7]], text_dim=8,
                       **dict(TINY, tokens="coarse"))
@@ -120,6 +130,32 @@ def test_same_seed_gives_same_weights():
     sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_checkpoint_selection():
+    from affordtissue.config import ConfigError, section
+    from affordtissue.train import selection_score
+
+    data = tiny_data()
+    cfg = dataclasses.replace(FAST, epochs=6)
+    for metric in ("last", "pck@0.1", "loss"):
+        model, _, hist = train_decoder(data, "adaln", ModelConfig(**TINY), LossConfig(),
+                                       dataclasses.replace(cfg, select_metric=metric), "cpu")
+        kept = [h for h in hist if h.get("best")][-1]
+        if metric == "last":
+            assert kept is hist[-1]
+        else:
+            key = "val_pck@0.1" if metric == "pck@0.1" else "val_loss"
+            best = max(h[key] for h in hist) if metric == "pck@0.1" else min(h[key] for h in hist)
+            assert kept[key] == best
+        # the returned weights are the kept epoch's: they reproduce its validation loss
+        rows = data.index.select("val", views=False)
+        logits = predict_logits(model, data, rows, "cpu")
+        loss = heatmap_loss(logits, data.heatmaps[torch.as_tensor(rows)], 1.0, 1.0)
+        assert float(loss) == pytest.approx(kept["val_loss"], rel=1e-5)
+    assert selection_score({"epoch": 3, "train_loss": 1.0}, "pck@0.1") == -1.0  # no validation split
+    with pytest.raises(ConfigError, match="select_metric"):
+        section({"train": {"select_metric": "pck@01"}}, "train")
 
 
 def test_checkpoint_rebuilds_and_predicts_identically(tmp_path):

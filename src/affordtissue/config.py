@@ -135,11 +135,11 @@ class LossConfig:
 class TrainConfig:
     epochs: int = 24
     batch_size: int = 64
-    lr: float = 2e-3
+    lr: float = 3e-3
     weight_decay: float = 0.05
     warmup_epochs: int = 1
     use_views: bool = True
-    select_metric: str = "pck@0.1"
+    select_metric: str = "last"
     seed: int = 0
 
 
@@ -182,6 +182,7 @@ CHOICES = {
     ("sampling", "on_short"): ("error", "skip"),
     ("model", "tokens"): ("fine", "coarse"),
     ("eval", "split"): ("test", "val", "train"),
+    ("train", "select_metric"): ("last", "loss", "dice", "pck@0.05", "pck@0.1"),
     ("eval", "threshold_mode"): ("relative", "absolute"),
     ("decode", "on_bad_video"): ("error", "skip"),
 }

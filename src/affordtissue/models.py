@@ -46,8 +46,9 @@ class FeatureEmbed(nn.Module):
     """Project every feature stage to `dim` on one token grid, sum, and add positions.
 
     tokens="fine": tokens on the finest stage's grid, coarser stages bilinearly upsampled.
-    tokens="coarse": tokens on the coarsest stage's grid; finer stages are folded into it with
-    pixel_unshuffle (space-to-depth), so their detail stays in the channels at 1/r^2 the tokens.
+    tokens="coarse": tokens on the coarsest stage's grid; a finer stage r times as fine is folded
+    into it by an r x r convolution of stride r (space-to-depth followed by a 1x1 projection, in
+    one op), so its detail stays in the channels at 1/r^2 the tokens.
     """
 
     def __init__(self, channels: list[int], dim: int, grids: list | None = None, tokens: str = "fine"):
@@ -65,16 +66,14 @@ class FeatureEmbed(nn.Module):
             if 0 in self.fold:
                 raise ValueError(f"feature grids {grids} are not integer multiples of the coarsest")
         factors = self.fold or [1] * len(channels)
-        self.proj = nn.ModuleList(nn.Conv2d(c * r * r, dim, 1) for c, r in zip(channels, factors))
+        self.proj = nn.ModuleList(nn.Conv2d(c, dim, r, stride=r) for c, r in zip(channels, factors))
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
         h, w = feats[-1].shape[-2:] if self.fold else feats[0].shape[-2:]
         x = 0
-        for k, (proj, f) in enumerate(zip(self.proj, feats)):
-            if self.fold and self.fold[k] > 1:
-                f = F.pixel_unshuffle(f, self.fold[k])  # (N, C*r*r, h, w)
-            y = proj(f)  # (N, D, h_k, w_k)
+        for proj, f in zip(self.proj, feats):
+            y = proj(f)  # (N, D, h_k / r, w_k / r)
             if y.shape[-2:] != (h, w):
                 y = F.interpolate(y, size=(h, w), mode="bilinear", align_corners=False)
             x = x + y

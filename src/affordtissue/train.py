@@ -1,7 +1,8 @@
 """Train only the decoder, on the cached embeddings (the paper's recipe, DESIGN.md section 1).
 
-The whole cache is loaded into memory once (it is small: N x C x 14 x 14 float16), so the
-training loop never touches the disk.
+The whole cache is loaded into memory once, as float32 (it is small: the default's swin3d_t store
+is 1,248 x 112,896 values, 0.56 GB), so the training loop neither touches the disk nor converts
+the stored float16 every step.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class CachedData:
     """Everything the decoder trains and scores on, in memory."""
 
     index: SampleIndex
-    feats: list            # [(N, C_k, h_k, w_k) float16 tensor], finest first
+    feats: list            # [(N, C_k, h_k, w_k) float32 tensor], finest first
     text_table: torch.Tensor  # (P, D) float32, one row per prompt
     text_rows: np.ndarray  # (N,) prompt row of each sample
     heatmaps: torch.Tensor # (N, h, w) float32 targets at the decoder's output size
@@ -78,7 +79,7 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, vision: dict
     log.info("cache: %d samples; video %s %s; text %s %s", len(index), vattrs.get("encoder"),
              [tuple(f.shape[1:]) for f in feats], tattrs.get("encoder"), tuple(table.shape))
     return CachedData(
-        index=index, feats=[torch.from_numpy(np.ascontiguousarray(f)) for f in feats],
+        index=index, feats=[torch.from_numpy(np.asarray(f, np.float32)) for f in feats],
         text_table=torch.from_numpy(np.asarray(table, np.float32)), text_rows=rows,
         heatmaps=torch.from_numpy(index.heatmaps), video_attrs=vattrs, text_attrs=tattrs,
     )
@@ -121,6 +122,19 @@ def quick_metrics(logits: torch.Tensor, data: CachedData, rows) -> dict:
 
 def train_rows(index: SampleIndex, use_views: bool) -> np.ndarray:
     return index.select("train", views=use_views)
+
+
+def selection_score(rec: dict, select_metric: str) -> float:
+    """How an epoch's record ranks for keeping its weights (higher is better; ties go later).
+
+    `last`: the final epoch (the cosine schedule ends at lr 0); `loss`: lowest validation loss;
+    otherwise the validation metric of that name (train loss when there is no validation split).
+    """
+    if select_metric == "last":
+        return float(rec["epoch"])
+    if select_metric == "loss" and "val_loss" in rec:
+        return -rec["val_loss"]
+    return rec.get(f"val_{select_metric}", -rec["train_loss"])
 
 
 def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_cfg: LossConfig,
@@ -171,8 +185,7 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
             target = data.heatmaps[torch.as_tensor(rows_va, dtype=torch.long)]
             rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg.bce, loss_cfg.soft_iou))
             rec.update({f"val_{k}": v for k, v in quick_metrics(logits, data, rows_va).items()})
-        key = f"val_{train_cfg.select_metric}"
-        score = -rec["val_loss"] if train_cfg.select_metric == "loss" and "val_loss" in rec else rec.get(key, -rec["train_loss"])
+        score = selection_score(rec, train_cfg.select_metric)
         # Ties (PCK is coarse on small val sets) go to the later epoch: lower loss, same hits.
         if score >= best_score:
             best_score, rec["best"] = score, True
