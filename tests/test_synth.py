@@ -113,9 +113,8 @@ def test_acting_tool_reaches_target_at_onset_and_starts_far(built):
         # kinds in the scene: the acting type once, others distinct from it
         kinds = [t["kind"] for t in meta[e.event_id]["tools"]]
         assert kinds.count(e.tool) == 1 and 1 <= len(kinds) <= 3
-        # at the first usable frame the acting tool is well away from the target
-        start = np.linalg.norm(acting[e.first_frame] - np.load(e.track)[e.first_frame].mean(axis=0))
-        assert start > 0.2 * e.width
+    # (that it starts far away is checked on the default timing, in the camera test: this tiny
+    # config's 1 s pre-action range is shorter than the longest final approach, 2 s)
 
 
 def test_occluded_events_hide_the_target_late_not_early(built):
@@ -198,7 +197,7 @@ def test_default_assignment_is_deterministic_and_covers_every_split():
     assert assign_pairs(dataclasses.replace(cfg, seed=1))[0] != slots
 
 
-def test_camera_paths_keep_every_target_in_view_on_the_default_frame():
+def test_default_plans_keep_the_target_in_view_and_start_the_acting_tool_far():
     """Plans only (no pixels): many default-size events, every pre-action frame checked."""
     from affordtissue.synth.scene import inside_view, plan_event
 
@@ -210,6 +209,52 @@ def test_camera_paths_keep_every_target_in_view_on_the_default_frame():
                 plan = plan_event(anat, pair, occ, np.random.default_rng([case, pair, len(occ)]), n, first, onset,
                                   25, 426, 240, smokeout=bool((case + pair) % 2))
                 assert inside_view(plan.track[first:onset + 1], 426, 240, plan.camera.radius, 2.0).all()
+                # at the first usable frame the acting tool is well away from the target
+                assert np.linalg.norm(plan.acting.tip[first] - plan.camera.target_view[first]) > 0.2 * 426
+
+
+def test_the_view_frames_the_targets_the_prompt_tells_apart():
+    """The targets of the pairs that share the event's tool (grasper, scissors) or action (dissect)
+    are in view with its own in most frames, so that the view alone tells neither; clip-clipper
+    shares neither."""
+    from affordtissue.synth.scene import apply, inside_view, plan_event
+
+    n, first, onset = timing(SynthConfig())
+    framed = []
+    for case in range(4):
+        anat = anatomy.make_anatomy(dataset.case_rng(0, case))
+        for pair, (action, tool) in enumerate(PAIRS):
+            rivals = [q for q, (a, k) in enumerate(PAIRS) if q != pair and (a == action or k == tool)]
+            for k in range(2):
+                plan = plan_event(anat, pair, "", np.random.default_rng([case, pair, k]), n, first, onset,
+                                  25, 426, 240)
+                if not rivals:
+                    assert plan.rival is None
+                    continue
+                assert plan.rival.shape == (len(rivals), 2)
+                framed.append(inside_view(apply(plan.camera.M, plan.rival)[first:onset + 1], 426, 240,
+                                          plan.camera.radius, 0.0).mean())
+    assert np.mean(framed) > 0.8, np.mean(framed)
+
+
+def test_acting_jaws_do_not_tell_the_action_before_the_final_approach():
+    from affordtissue.synth.scene import _opening
+
+    n, onset, fps = 100, 80, 25
+    for tool, actions in (("grasper", ("grasp", "dissect")), ("scissors", ("cut", "dissect"))):
+        a, b = (_opening(tool, act, n, onset, fps, 0.2) for act in actions)
+        early = slice(0, onset - int(0.8 * fps))
+        assert np.allclose(a[early], 0.2) and np.allclose(b[early], 0.2)
+        assert a[onset - 3] > 0.9 and b[onset - 3] < 0.25  # open for grasp/cut just before, tips in for dissect
+
+
+def test_the_duct_is_clipped_in_every_event_but_the_clippers():
+    anat = anatomy.make_anatomy(np.random.default_rng(3))
+    rng = np.random.default_rng(0)
+    for pair, (_, tool) in enumerate(PAIRS):
+        if tool != "clipper":
+            assert all(len(anatomy.sample_target(anat, pair, rng).clips) == 3 for _ in range(5))
+    assert {len(anatomy.sample_target(anat, PAIRS.index(("clip", "clipper")), rng).clips) for _ in range(20)} == {0, 1}
 
 
 def test_camera_stands_still_through_a_smokeout():

@@ -26,6 +26,9 @@ WORLD_W, WORLD_H = 1408, 1024
 _QUAD_FRONT = (14.0, 8.0)
 _QUAD_FAT = (12.0, 10.0)
 _QUAD_GB = (14.0, 11.0)
+# Share of grasper-grasp targets on the fundus (the rest: Hartmann's pouch, beside Calot's fat,
+# where grasper-dissect works, so that the action decides between the two in one view).
+GRASP_FUNDUS = 0.25
 
 
 def _resample(pts: np.ndarray, k: int) -> np.ndarray:
@@ -93,7 +96,7 @@ class Anatomy:
     artery: Tube              # cystic artery, gallbladder (v=0) -> hepatic side (v=1)
     calot: np.ndarray         # (3, 2) Calot's triangle: neck, duct junction, liver edge
     fat: tuple                # Calot's-triangle fat lobules: ((cx, cy, ax, ay, angle_deg), ...)
-    bands: tuple              # adhesion bands (Tube, ...), gallbladder end at v=0
+    bands: tuple              # adhesion bands (Tube, ...), gallbladder end at v=0; [0] leaves Hartmann's pouch
     palette: dict = field(default_factory=dict)
 
     def front(self, u: float):
@@ -177,10 +180,12 @@ def make_anatomy(rng: np.random.Generator) -> Anatomy:
         w = rng.dirichlet([2.0, 2.0, 2.0])
         c = w @ calot
         fat.append((c[0], c[1], rng.uniform(8, 20), rng.uniform(6, 14), rng.uniform(0, 180)))
-    # Adhesion bands: from the free side of the body/fundus out to the omentum.
+    # Adhesion bands: from the free side of the gallbladder out to the omentum. The first leaves
+    # Hartmann's pouch (the cholecysto-duodenal band scissors divide before the duct is cut);
+    # zero to two more leave the body or fundus.
     bands = []
-    for _ in range(int(rng.integers(1, 4))):
-        ub = rng.uniform(0.42, 0.95)
+    for k in range(1 + int(rng.integers(0, 3))):
+        ub = rng.uniform(0.22, 0.34) if k == 0 else rng.uniform(0.42, 0.95)
         p0, t0, n0, h0 = gb.at(ub)
         out = -n0 * liver_sign
         ang = np.deg2rad(rng.uniform(-35, 35))
@@ -483,23 +488,23 @@ def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
 
     Each pair's target lies on its own anatomical landmark, within a narrow stretch of it: which
     landmark the prompt names is what decides the answer, not chance along a long structure.
+    Every event but the clipper's shows the duct (or artery) already clipped, as a cut needs: so
+    the clips tell neither the scissors' action nor, for a dissection, which tool dissects.
     """
     if pair == 0:  # dissect-hook: on the gallbladder-liver dissection front, along the body
         p, t, n = anat.front(rng.uniform(0.42, 0.62))
         p = p + n * rng.uniform(-2, 3)
-        return Target(_quad(p, t, *_QUAD_FRONT, rng), "front", t)
+        return Target(_quad(p, t, *_QUAD_FRONT, rng), "front", t, _clipped_tube(anat, rng)[-1])
     if pair == 1:  # dissect-grasper: blunt dissection of Calot's-triangle fat, near its middle
         p, t = fat_point(anat, rng, 8.0)
-        return Target(_quad(p, t, *_QUAD_FAT, rng), "fat", t)
-    if pair == 2:  # dissect-scissors: divide the adhesion band nearest the neck, at its middle
-        neck = anat.calot[0]
-        b = min(anat.bands, key=lambda b: float(np.linalg.norm(b.at(0.0)[0] - neck)))
-        p, t, _, hw = b.at(rng.uniform(0.42, 0.58))
-        return Target(_quad(p, t, 8.0, hw + 5, rng), "band", t)
-    if pair == 3:  # grasp-grasper: the fundus (retraction) or Hartmann's pouch
-        site = "fundus" if rng.random() < 0.55 else "infundibulum"
+        return Target(_quad(p, t, *_QUAD_FAT, rng), "fat", t, _clipped_tube(anat, rng)[-1])
+    if pair == 2:  # dissect-scissors: divide the band from Hartmann's pouch, at its middle
+        p, t, _, hw = anat.bands[0].at(rng.uniform(0.42, 0.58))
+        return Target(_quad(p, t, 8.0, hw + 5, rng), "band", t, _clipped_tube(anat, rng)[-1])
+    if pair == 3:  # grasp-grasper: Hartmann's pouch (lateral traction) or the fundus (retraction)
+        site = "fundus" if rng.random() < GRASP_FUNDUS else "infundibulum"
         p, t = site_point(anat, site, rng)
-        return Target(_quad(p, t, *_QUAD_GB, rng), site, t)
+        return Target(_quad(p, t, *_QUAD_GB, rng), site, t, _clipped_tube(anat, rng)[-1])
     if pair == 4:  # clip-clipper: across the cystic duct (or artery)
         site = "duct" if rng.random() < 0.75 else "artery"
         tube = anat.duct if site == "duct" else anat.artery
@@ -511,16 +516,23 @@ def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
             clips = ((q, tq, hq),)
         return Target(_quad(p, t, 5.0, hw + 6, rng, 0.08), site, t, clips)
     if pair == 5:  # cut-scissors: on the duct between placed clips
-        site = "duct" if rng.random() < 0.8 else "artery"
-        tube = anat.duct if site == "duct" else anat.artery
-        v = rng.uniform(0.38, 0.55)
-        gap = rng.uniform(18, 26) / tube.length
+        site, tube, v, gap, clips = _clipped_tube(anat, rng)
         p, t, _, hw = tube.at(v)
-        # Two clips on the bile-duct side (v grows towards it), one on the specimen side.
-        ws = (v - gap / 2, v + gap / 2, v + gap / 2 + rng.uniform(9, 13) / tube.length)
-        clips = tuple((tube.at(w)[0], tube.at(w)[1], tube.at(w)[3]) for w in ws)
         return Target(_quad(p, t, gap * tube.length * 0.28, hw + 4, rng, 0.08), site, t, clips)
     raise ValueError(f"unknown pair index {pair}")
+
+
+def _clipped_tube(anat: Anatomy, rng: np.random.Generator):
+    """(site, tube, v, gap, clips): a duct (or artery) clipped for division at arc position v,
+    two clips `gap` apart around v (gap in arc fraction) and a third on the bile-duct side."""
+    site = "duct" if rng.random() < 0.8 else "artery"
+    tube = anat.duct if site == "duct" else anat.artery
+    v = rng.uniform(0.38, 0.55)
+    gap = rng.uniform(18, 26) / tube.length
+    # Two clips on the bile-duct side (v grows towards it), one on the specimen side.
+    ws = (v - gap / 2, v + gap / 2, v + gap / 2 + rng.uniform(9, 13) / tube.length)
+    clips = tuple((tube.at(w)[0], tube.at(w)[1], tube.at(w)[3]) for w in ws)
+    return site, tube, v, gap, clips
 
 
 def draw_clips(rgb: np.ndarray, clips, scale: float = 1.0) -> np.ndarray:

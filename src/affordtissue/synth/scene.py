@@ -38,6 +38,7 @@ SMOKEOUT_PRE_HOLD_S = 0.6       # the camera stands still from this long before 
 HAZE_RATE = 0.2                 # events with a drifting veil of smoke
 DEFOCUS_RATE = 0.3              # events with a short loss of focus
 TOOL_SCALE = (1.15, 1.45)           # px per tool-tip unit at REF_WIDTH
+REST_OPENING = (0.05, 0.3)          # jaw opening of the acting tool before its final approach
 
 # Sites each tool type works on (targets of its pairs): decoys for non-acting instruments.
 TOOL_SITES = {
@@ -129,16 +130,19 @@ def _warp(x: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: float,
-                width: int, height: int, hold: tuple | None = None) -> Camera:
+                width: int, height: int, hold: tuple | None = None, also: np.ndarray | None = None) -> Camera:
     """A smooth pan/zoom/roll path keeping the target polygon in view from `first` to `onset`.
 
-    `hold` = (h0, h1): the camera stands still over these frames (the holder waits out a smoke-out)."""
+    `hold` = (h0, h1): the camera stands still over these frames (the holder waits out a smoke-out).
+    `also`: world points (k, 2) to keep in view over the same frames too: of the paths that keep the
+    target in view, the first that keeps all of them, else the one that keeps the most."""
     tau = hold_time(n, hold, 0.1 * fps)   # eased over the 0.3 s either side of the hold
     ref = width / REF_WIDTH
     radius = rng.uniform(*VIGNETTE) * width
     centre = np.array([width / 2.0, height / 2.0])
     T = quad.mean(axis=0)
     r_quad = float(np.max(np.linalg.norm(quad - T, axis=1)))
+    best = None
     for attempt in range(30):
         zoom = _warp(ref * rng.uniform(*ZOOM) * np.exp(0.11 * smooth_noise(rng, n, 1.6 * fps)), tau)
         roll = _warp(np.deg2rad(rng.uniform(-ROLL_DEG, ROLL_DEG)) + 0.12 * smooth_noise(rng, n, 2.0 * fps), tau)
@@ -183,7 +187,14 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
         M = np.concatenate([R, (centre[None] - np.einsum("nij,nj->ni", R, c))[:, :, None]], axis=2)
         track = apply(M, quad)
         if inside_view(track[first:onset + 1], width, height, radius, MARGIN_PX).all():
-            return Camera(M, zoom, roll, radius, tv, bool(lead_pan))
+            cam = Camera(M, zoom, roll, radius, tv, bool(lead_pan))
+            kept = 1.0 if also is None else inside_view(apply(M, also)[first:onset + 1], width, height, radius, 0.0).mean()
+            if kept == 1.0:
+                return cam
+            if best is None or kept > best[0]:
+                best = (kept, cam)
+    if best is not None:
+        return best[1]
     raise RuntimeError(f"no camera path keeps the target in view after {attempt + 1} tries")
 
 
@@ -220,6 +231,7 @@ class EventPlan:
     white: tuple = (1.0, 1.0, 1.0)
     noise: float = 1.0
     acting_start: str = "idle"   # idle (in view, far away) | enter (comes into view after first)
+    rival: np.ndarray | None = None  # (k, 2) world centres of the targets of the pairs sharing the tool or the action
 
     @property
     def acting(self) -> ToolPath:
@@ -259,17 +271,19 @@ def _to_world_dir(cam: Camera, t: int, d_view: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def _opening(kind: str, action: str, n: int, onset: int, fps: float) -> np.ndarray:
+def _opening(kind: str, action: str, n: int, onset: int, fps: float, rest: float) -> np.ndarray:
+    """Jaw opening of the acting tool. Until its final approach it rests at `rest` whatever the
+    action (drawn per event, so the jaws do not tell grasp from dissect, or cut from dissect, early)."""
     t = np.arange(n, dtype=np.float64)
     f = float(fps)
     if kind == "hook":
         return np.zeros(n)
     if (kind, action) in (("grasper", "grasp"), ("scissors", "cut"), ("clipper", "clip")):
         # open on the final approach, close on the tissue just after onset
-        return (0.25 + 0.75 * smoothstep((t - (onset - 0.8 * f)) / (0.6 * f))
+        return (rest + (1 - rest) * smoothstep((t - (onset - 0.8 * f)) / (0.6 * f))
                 - smoothstep((t - onset) / (0.25 * f)))
-    # blunt dissection (grasper, scissors): closed tips in, spread after onset
-    return 0.05 + 0.8 * smoothstep((t - onset) / (0.35 * f))
+    # blunt dissection (grasper, scissors): tips in at rest, spread after onset
+    return rest + (0.85 - rest) * smoothstep((t - onset) / (0.35 * f))
 
 
 def _approach(rng, cam: Camera, T_w, entry_v, n, first, fps, width, t_arrive, stop_d=0.0):
@@ -316,11 +330,16 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
         raise ValueError(f"occluder {occluder!r} for {action}-{tool}: choose from {('',) + OCCLUDERS} "
                          "(a flap is lifted by a non-acting grasper, so not for grasper pairs)")
     target = sample_target(anat, pair, rng)
+    # Where the tool's other action (grasper, scissors) and the action's other tools (dissect)
+    # would work: framed with the target as far as the camera allows, so that the view does not
+    # tell which of the tool's actions comes, nor which tool dissects.
+    rival = np.array([sample_target(anat, q, rng).quad.mean(axis=0) for q, (a, k) in enumerate(PAIRS)
+                      if (k == tool or a == action) and q != pair]).reshape(-1, 2)
     dense, dense_frames = plan_smokeout(rng, n, first, onset, fps) if smokeout else (None, ())
     hold = None
     if smokeout:  # the view before the smoke is the view under it: the context frames show the target where it is
         hold = (dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps, dense_frames[1] + SMOKEOUT_FALL_S * fps)
-    cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold)
+    cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold, rival if len(rival) else None)
     track = apply(cam.M, target.quad).astype(np.float32)
     ref = width / REF_WIDTH
     T_w = target.quad.mean(axis=0)
@@ -391,7 +410,8 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     if start == "enter":  # out of view at first, comes in during the pre-action range
         t_in = np.clip(first + rng.uniform(-0.3, 1.0) * fps, 1, onset - 1.6 * fps)
         tip = _pull_out(tip, entry, 1 - smoothstep((t - t_in) / (0.6 * fps)))
-    acting = ToolPath(tool, "acting", tip, entry, _opening(tool, action, n, onset, fps),
+    rest = rng.uniform(*REST_OPENING)
+    acting = ToolPath(tool, "acting", tip, entry, _opening(tool, action, n, onset, fps, rest),
                       np.full(n, ref * tscale) * cam.zoom / cam.zoom.mean(), target.site)
     # Snap exactly onto the target at onset (the eased path ends there up to rounding).
     acting.tip[onset] = cam.target_view[onset]
@@ -459,7 +479,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     return EventPlan(
         pair=pair, target=target, camera=cam, track=track, tools=tools, occluder=occluder,
         occl_start=occl_start, occl_ramp=ramp, occl=occl, haze=haze, puff=puff, blur=blur,
-        smokeout=dense, smokeout_frames=dense_frames,
+        smokeout=dense, smokeout_frames=dense_frames, rival=rival if len(rival) else None,
         exposure=rng.uniform(0.86, 1.0), white=tuple(rng.uniform(0.93, 1.0, 3)), noise=rng.uniform(0.6, 1.2),
         acting_start=start,
     )
