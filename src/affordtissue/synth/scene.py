@@ -188,7 +188,8 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
         track = apply(M, quad)
         if inside_view(track[first:onset + 1], width, height, radius, MARGIN_PX).all():
             cam = Camera(M, zoom, roll, radius, tv, bool(lead_pan))
-            kept = 1.0 if also is None else inside_view(apply(M, also)[first:onset + 1], width, height, radius, 0.0).mean()
+            kept = 1.0 if also is None else \
+                inside_view(apply(M, also)[first:onset + 1], width, height, radius, 0.0).mean()
             if kept == 1.0:
                 return cam
             if best is None or kept > best[0]:
@@ -333,13 +334,14 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     # Where the tool's other action (grasper, scissors) and the action's other tools (dissect)
     # would work: framed with the target as far as the camera allows, so that the view does not
     # tell which of the tool's actions comes, nor which tool dissects.
-    rival = np.array([sample_target(anat, q, rng).quad.mean(axis=0) for q, (a, k) in enumerate(PAIRS)
-                      if (k == tool or a == action) and q != pair]).reshape(-1, 2)
+    rival = [sample_target(anat, q, rng).quad.mean(axis=0) for q, (a, k) in enumerate(PAIRS)
+             if (k == tool or a == action) and q != pair]
+    rival = np.array(rival) if rival else None
     dense, dense_frames = plan_smokeout(rng, n, first, onset, fps) if smokeout else (None, ())
     hold = None
     if smokeout:  # the view before the smoke is the view under it: the context frames show the target where it is
         hold = (dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps, dense_frames[1] + SMOKEOUT_FALL_S * fps)
-    cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold, rival if len(rival) else None)
+    cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold, rival)
     track = apply(cam.M, target.quad).astype(np.float32)
     ref = width / REF_WIDTH
     T_w = target.quad.mean(axis=0)
@@ -479,7 +481,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     return EventPlan(
         pair=pair, target=target, camera=cam, track=track, tools=tools, occluder=occluder,
         occl_start=occl_start, occl_ramp=ramp, occl=occl, haze=haze, puff=puff, blur=blur,
-        smokeout=dense, smokeout_frames=dense_frames, rival=rival if len(rival) else None,
+        smokeout=dense, smokeout_frames=dense_frames, rival=rival,
         exposure=rng.uniform(0.86, 1.0), white=tuple(rng.uniform(0.93, 1.0, 3)), noise=rng.uniform(0.6, 1.2),
         acting_start=start,
     )
