@@ -295,3 +295,27 @@ def test_failed_run_keeps_previous_dataset(built, tmp_path, monkeypatch):
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before
     assert [p.name for p in tmp_path.iterdir()] == ["data"]  # the temporary folder is gone
+
+
+def test_the_camera_holder_keeps_the_view_still_between_moves():
+    """Plans only: the view stands still for stretches (the context frames of a target frame then
+    show the scene where it is at t0) and moves in between (pan, zoom, roll all go on)."""
+    from affordtissue.synth.scene import CAMERA_DWELL_S, plan_event
+
+    cfg = SynthConfig()
+    n, first, onset = timing(cfg)
+    anat = anatomy.make_anatomy(np.random.default_rng(11))
+    still, moved = [], []
+    for s in range(12):
+        plan = plan_event(anat, s % 6, "", np.random.default_rng(s), n, first, onset, cfg.fps, cfg.width,
+                          cfg.height, smokeout=False)
+        M = plan.camera.M
+        step = np.abs(np.diff(M, axis=0)).max(axis=(1, 2))          # per-frame change of the view map
+        still.append((step < 1e-3).mean())
+        moved.append(np.abs(M - M[0]).max())
+        # a still stretch at least as long as the shortest dwell, less the eased ends
+        d = np.diff(np.r_[0, (step < 1e-3).astype(int), 0])
+        longest = (np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).max()
+        assert longest >= (CAMERA_DWELL_S[0] - 0.6) * cfg.fps - 1
+    assert 0.25 < np.mean(still) < 0.9
+    assert min(moved) > 5.0                                          # every view moves at some point

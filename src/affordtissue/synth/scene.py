@@ -28,6 +28,12 @@ APPROACH_S = (0.9, 2.0)         # acting tool's final approach lasts this long
 FAR_FRAC = (0.3, 0.55)          # before it, its tip is this far from the target (frame widths)
 OCCLUDE_S = (0.8, 1.2)          # occlusion covers the last this-many seconds before onset
 OCCLUDERS = ("tool", "smoke", "flap")
+# The camera holder keeps the view still while the surgeon works and moves it now and then: still
+# views of CAMERA_DWELL_S between moves of CAMERA_MOVE_S along the pan/zoom/roll path. (A view
+# drifting all the time smeared the context frames: the clip lost to the target frame alone
+# wherever the target moved over 60 px across the context, 43% of the scored frames.)
+CAMERA_DWELL_S = (1.0, 2.5)
+CAMERA_MOVE_S = (0.6, 1.4)
 # Smoke-out: cautery smoke fills the whole view for a while, at any time of the pre-action range,
 # then clears. The target frame then shows nothing of the scene, and neither does the smoke mark
 # where the target is (a local occluder sits on it): only the context frames from before it do.
@@ -109,16 +115,33 @@ class Camera:
     lead_pan: bool = False      # the lead-in starts looking elsewhere and pans onto the target
 
 
-def hold_time(n: int, hold: tuple | None, sigma: float) -> np.ndarray:
-    """(n,) warped time that stands still over the frames hold = (h0, h1) and runs on after them:
-    a path read at these times pauses there and resumes unbroken. The stop and the restart are
-    eased (Gaussian, `sigma` frames) outside (h0, h1), over the 3 sigma before h0 and after h1."""
+def hold_time(n: int, holds, sigma: float) -> np.ndarray:
+    """(n,) warped time that stands still over each (h0, h1) frame range of `holds` and runs on
+    after it: a path read at these times pauses there and resumes unbroken. The stops and the
+    restarts are eased (Gaussian, `sigma` frames) outside each (h0, h1), over the 3 sigma before
+    h0 and after h1; ranges that meet once eased are merged."""
     t = np.arange(n, dtype=np.float64)
-    if not hold:
+    if not holds:
         return t
-    h0, h1 = max(float(hold[0]) - 3 * sigma, 0.0), float(hold[1]) + 3 * sigma
-    tau = np.where(t < h0, t, np.where(t <= h1, h0, t - (h1 - h0)))
+    spans = []
+    for h0, h1 in sorted((max(float(a) - 3 * sigma, 0.0), float(b) + 3 * sigma) for a, b in holds):
+        if spans and h0 <= spans[-1][1]:
+            spans[-1][1] = max(spans[-1][1], h1)
+        else:
+            spans.append([h0, h1])
+    tau = t - sum(np.clip(t - h0, 0.0, h1 - h0) for h0, h1 in spans)
     return np.maximum(_gauss_smooth(tau, sigma), 0.0) if sigma > 0 else tau
+
+
+def dwell_holds(rng: np.random.Generator, n: int, fps: float) -> list[tuple[float, float]]:
+    """The camera holder's rhythm: the view kept still for CAMERA_DWELL_S, then a move of
+    CAMERA_MOVE_S, and so on over n frames, starting at a random phase."""
+    holds, t = [], -rng.uniform(0, CAMERA_DWELL_S[1]) * fps
+    while t < n:
+        d = rng.uniform(*CAMERA_DWELL_S) * fps
+        holds.append((max(t, 0.0), min(t + d, n - 1.0)))
+        t += d + rng.uniform(*CAMERA_MOVE_S) * fps
+    return [h for h in holds if h[1] > h[0]]
 
 
 def _warp(x: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -130,13 +153,14 @@ def _warp(x: np.ndarray, tau: np.ndarray) -> np.ndarray:
 
 
 def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: float,
-                width: int, height: int, hold: tuple | None = None, also: np.ndarray | None = None) -> Camera:
+                width: int, height: int, hold=None, also: np.ndarray | None = None) -> Camera:
     """A smooth pan/zoom/roll path keeping the target polygon in view from `first` to `onset`.
 
-    `hold` = (h0, h1): the camera stands still over these frames (the holder waits out a smoke-out).
+    `hold`: [(h0, h1)] frame ranges the camera stands still over (the holder waits out a smoke-out),
+    besides the holder's own rhythm of still views and moves (`dwell_holds`).
     `also`: world points (k, 2) to keep in view over the same frames too: of the paths that keep the
     target in view, the first that keeps all of them, else the one that keeps the most."""
-    tau = hold_time(n, hold, 0.1 * fps)   # eased over the 0.3 s either side of the hold
+    tau = hold_time(n, list(hold or []) + dwell_holds(rng, n, fps), 0.1 * fps)   # eased over 0.3 s either side
     ref = width / REF_WIDTH
     radius = rng.uniform(*VIGNETTE) * width
     centre = np.array([width / 2.0, height / 2.0])
@@ -174,12 +198,17 @@ def plan_camera(rng, quad: np.ndarray, n: int, first: int, onset: int, fps: floa
         t = np.arange(n)
         p = np.stack([np.interp(t, tk, pk[:, 0]), np.interp(t, tk, pk[:, 1])], axis=1)
         p = _warp(_gauss_smooth(p, sigma), tau)
-        # Safety net: clamp the constrained frames into the safe region (a no-op in practice).
+        # Safety net: clamp the constrained frames into the safe region. A path that needs more
+        # than a pixel of it is drawn again: a lead pan that a hold kept from reaching the target
+        # by `first` would jump there.
         q = p[first:]
+        q0 = q.copy()
         q[:, 0] = np.clip(q[:, 0], -hx, hx)
         q[:, 1] = np.clip(q[:, 1], -hy, hy)
         d = np.linalg.norm(q, axis=1, keepdims=True)
         q *= np.minimum(1.0, hr / np.maximum(d, 1e-9))
+        if np.abs(q - q0).max() > 1.0:
+            continue
         tv = centre + p
         # view = zoom * R(roll) (w - c) + centre  with the target centroid T at tv.
         R = np.stack([rot(r) for r in roll]) * zoom[:, None, None]
@@ -338,9 +367,10 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
              if (k == tool or a == action) and q != pair]
     rival = np.array(rival) if rival else None
     dense, dense_frames = plan_smokeout(rng, n, first, onset, fps) if smokeout else (None, ())
-    hold = None
+    hold = []
     if smokeout:  # the view before the smoke is the view under it: the context frames show the target where it is
-        hold = (dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps, dense_frames[1] + SMOKEOUT_FALL_S * fps)
+        hold.append((dense_frames[0] - (SMOKEOUT_RISE_S + SMOKEOUT_PRE_HOLD_S) * fps,
+                     dense_frames[1] + SMOKEOUT_FALL_S * fps))
     cam = plan_camera(rng, target.quad, n, first, onset, fps, width, height, hold, rival)
     track = apply(cam.M, target.quad).astype(np.float32)
     ref = width / REF_WIDTH
