@@ -306,11 +306,13 @@ def test_the_camera_holder_keeps_the_view_still_between_moves():
     n, first, onset = timing(cfg)
     anat = anatomy.make_anatomy(np.random.default_rng(11))
     still, moved = [], []
-    for s in range(12):
+    for s in range(24):
         plan = plan_event(anat, s % 6, "", np.random.default_rng(s), n, first, onset, cfg.fps, cfg.width,
-                          cfg.height, smokeout=False)
+                          cfg.height, smokeout=bool(s % 2))
         M = plan.camera.M
         step = np.abs(np.diff(M, axis=0)).max(axis=(1, 2))          # per-frame change of the view map
+        # no jump: a lead pan that a still view held back is not snapped onto the target at `first`
+        assert np.abs(np.diff(plan.camera.target_view, axis=0)).max() < 20.0
         still.append((step < 1e-3).mean())
         moved.append(np.abs(M - M[0]).max())
         # a still stretch at least as long as the shortest dwell, less the eased ends
@@ -318,4 +320,5 @@ def test_the_camera_holder_keeps_the_view_still_between_moves():
         longest = (np.flatnonzero(d == -1) - np.flatnonzero(d == 1)).max()
         assert longest >= (CAMERA_DWELL_S[0] - 0.6) * cfg.fps - 1
     assert 0.25 < np.mean(still) < 0.9
-    assert min(moved) > 5.0                                          # every view moves at some point
+    # most views move at some point (the rest wait out a smoke-out between two still views)
+    assert np.mean(np.array(moved) > 5.0) >= 0.75
