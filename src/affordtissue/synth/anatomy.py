@@ -491,20 +491,22 @@ def sample_target(anat: Anatomy, pair: int, rng: np.random.Generator) -> Target:
     Every event but the clipper's shows the duct (or artery) already clipped, as a cut needs: so
     the clips tell neither the scissors' action nor, for a dissection, which tool dissects.
     """
-    if pair == 0:  # dissect-hook: on the gallbladder-liver dissection front, along the body
-        p, t, n = anat.front(rng.uniform(0.42, 0.62))
-        p = p + n * rng.uniform(-2, 3)
-        return Target(_quad(p, t, *_QUAD_FRONT, rng), "front", t, _clipped_tube(anat, rng)[-1])
-    if pair == 1:  # dissect-grasper: blunt dissection of Calot's-triangle fat, near its middle
-        p, t = fat_point(anat, rng, 8.0)
-        return Target(_quad(p, t, *_QUAD_FAT, rng), "fat", t, _clipped_tube(anat, rng)[-1])
-    if pair == 2:  # dissect-scissors: divide the band from Hartmann's pouch, at its middle
-        p, t, _, hw = anat.bands[0].at(rng.uniform(0.42, 0.58))
-        return Target(_quad(p, t, 8.0, hw + 5, rng), "band", t, _clipped_tube(anat, rng)[-1])
-    if pair == 3:  # grasp-grasper: Hartmann's pouch (lateral traction) or the fundus (retraction)
-        site = "fundus" if rng.random() < GRASP_FUNDUS else "infundibulum"
-        p, t = site_point(anat, site, rng)
-        return Target(_quad(p, t, *_QUAD_GB, rng), site, t, _clipped_tube(anat, rng)[-1])
+    if pair in (0, 1, 2, 3):  # the dissections and the grasp, beside the duct clipped for division
+        if pair == 0:  # dissect-hook: on the gallbladder-liver dissection front, along the body
+            p, t, n = anat.front(rng.uniform(0.42, 0.62))
+            p = p + n * rng.uniform(-2, 3)
+            quad, site = _quad(p, t, *_QUAD_FRONT, rng), "front"
+        elif pair == 1:  # dissect-grasper: blunt dissection of Calot's-triangle fat, near its middle
+            p, t = fat_point(anat, rng, 8.0)
+            quad, site = _quad(p, t, *_QUAD_FAT, rng), "fat"
+        elif pair == 2:  # dissect-scissors: divide the band from Hartmann's pouch, at its middle
+            p, t, _, hw = anat.bands[0].at(rng.uniform(0.42, 0.58))
+            quad, site = _quad(p, t, 8.0, hw + 5, rng), "band"
+        else:  # grasp-grasper: Hartmann's pouch (lateral traction) or the fundus (retraction)
+            site = "fundus" if rng.random() < GRASP_FUNDUS else "infundibulum"
+            p, t = site_point(anat, site, rng)
+            quad = _quad(p, t, *_QUAD_GB, rng)
+        return Target(quad, site, t, _clipped_tube(anat, rng)[-1])
     if pair == 4:  # clip-clipper: across the cystic duct (or artery)
         site = "duct" if rng.random() < 0.75 else "artery"
         tube = anat.duct if site == "duct" else anat.artery
