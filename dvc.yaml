@@ -1,4 +1,4 @@
-# The AffordTissue pipeline (DESIGN.md section 2). dvc.yaml owns every path; each stage lists
+# The AffordTissue pipeline (docs/design.md section 2). dvc.yaml owns every path; each stage lists
 # exactly the params it reads. `device` is read by every stage but is not a dependency: CPU and
 # CUDA give the same results up to float tolerance.
 stages:

@@ -1,4 +1,4 @@
-"""Seeded, recorded augmented views of a training clip (DESIGN.md 3: cached augmented views).
+"""Seeded, recorded augmented views of a training clip (docs/design.md 3: cached augmented views).
 
 One view = one affine transform in original-frame pixels (horizontal flip, scale, rotation,
 translation about the frame centre) applied to every context frame and to the target polygon,

@@ -1,4 +1,4 @@
-"""Vision-free baselines and the external-model adapter, scored exactly like the model (DESIGN.md 1, 4).
+"""Vision-free baselines and the external-model adapter, scored exactly like the model (docs/design.md 1, 4).
 
 - `pair_prior`: per tool-action pair, the mean training target heatmap. It answers "how much
   does knowing the pair alone tell you where the tool will act".

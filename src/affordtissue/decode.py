@@ -1,6 +1,6 @@
 """The `decode` stage: manifest events -> one HDF5 store of model-ready samples and targets.
 
-The store layout is `samples.py`'s. Per event (DESIGN.md 3):
+The store layout is `samples.py`'s. Per event (docs/design.md 3):
 - target frames t0 in the pre-action range [first_frame, onset): `sampling.train_frames`
   random draws for train events (the cache turns "random target frames" into K draws), and
   deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);

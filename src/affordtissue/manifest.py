@@ -1,4 +1,4 @@
-"""The event manifest (DESIGN.md section 3): one row per annotated tool-action event.
+"""The event manifest (docs/design.md section 3): one row per annotated tool-action event.
 
 A manifest is a CSV or JSONL file. Paths inside it are relative to the manifest's folder.
 Fields (CSV keypoints and tracks are JSON text):

@@ -1,4 +1,4 @@
-"""The one metric definition of the project (DESIGN.md 4), per frame at the frame's own resolution.
+"""The one metric definition of the project (docs/design.md 4), per frame at the frame's own resolution.
 
 Per frame (pred and target are (H, W) maps in [0, 1]):
 

@@ -1,4 +1,4 @@
-"""Live inference from a trained checkpoint (DESIGN.md 7): video + tool + action -> heatmaps.
+"""Live inference from a trained checkpoint (docs/design.md 7): video + tool + action -> heatmaps.
 
 `AffordancePredictor.from_checkpoint(path)` rebuilds the decoder and the frozen encoders the
 checkpoint's caches were made with, and refuses to run when the live encoders or clip settings

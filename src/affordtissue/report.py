@@ -105,7 +105,7 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
     o = full["overall"]
     lines = ["# Results", "",
              "Paper: AffordTissue, Table 2, **real data** (103 videos). This run: **the data this",
-             "pipeline ran on** (by default the synthetic benchmark of DESIGN.md section 6, not real",
+             "pipeline ran on** (by default the synthetic benchmark of docs/design.md section 6, not real",
              "surgery), with " + describe_run(full) + ".",
              "The numbers answer the same questions; they are not comparable in absolute value.", "",
              "| model | source " + HEADER, "|---|---|---|---|---|---|---|"]

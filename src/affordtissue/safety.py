@@ -1,4 +1,4 @@
-"""A streaming safety monitor on the predicted affordance region (DESIGN.md 7, the paper's
+"""A streaming safety monitor on the predicted affordance region (docs/design.md 7, the paper's
 "early safe stop"), and its demo on a synthetic clip (`affordtissue monitor-demo`).
 
 `SafetyMonitor.update(frame, tip)` takes one RGB frame at a time and, when known, the acting

@@ -14,7 +14,7 @@ Both record in their attributes the encoder, weights (+ sha256), revision, prepr
 code_version and `complete` (true only after every row is written); video stores add stages,
 clip frames/stride/size, context and the decoded store's `fingerprint`. Chunk keys are flat
 (`c.0.0.0.0`, not nested folders) and rows are sharded, so a thousand samples are a handful of
-files per array (DESIGN.md section 3: DVC hashes every file).
+files per array (docs/design.md section 3: DVC hashes every file).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Keypoints -> polygon -> Gaussian heatmap at the centroid, and the polygon mask (DESIGN.md 3)."""
+"""Keypoints -> polygon -> Gaussian heatmap at the centroid, and the polygon mask (docs/design.md 3)."""
 
 from __future__ import annotations
 

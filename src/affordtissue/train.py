@@ -1,4 +1,4 @@
-"""Train only the decoder, on the cached embeddings (the paper's recipe, DESIGN.md section 1).
+"""Train only the decoder, on the cached embeddings (the paper's recipe, docs/design.md section 1).
 
 The whole cache is loaded into memory once, as float32 (it is small: the default's swin3d_t store
 is 1,248 x 112,896 values, 0.56 GB), so the training loop neither touches the disk nor converts

@@ -3,7 +3,7 @@
 `FrameSource.open(path)` gives the same interface for both: `read(indices)` returns RGB uint8
 frames by index, decoding a video file in one forward pass (`grab()` past unneeded frames,
 `retrieve()` only the needed ones). Indices before the first available frame repeat the first
-frame (DESIGN.md 3, sampling). The container's frame count is never trusted: a video ends where
+frame (docs/design.md 3, sampling). The container's frame count is never trusted: a video ends where
 decoding ends, and asking past that end is an error naming the file and the last frame decoded.
 
 `preprocess_frames` is the single resize from source frames to the encoder input; the decode

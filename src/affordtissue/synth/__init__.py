@@ -1,4 +1,4 @@
-"""The procedural synthetic cholecystectomy benchmark (DESIGN.md section 6): `synthesize`.
+"""The procedural synthetic cholecystectomy benchmark (docs/design.md section 6): `synthesize`.
 
 Modules: `anatomy` (one patient's layout, world texture, target sites), `tools` (instrument
 drawing), `scene` (one event's camera, instrument and occlusion plan), `render` (frames ->

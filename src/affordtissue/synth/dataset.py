@@ -1,4 +1,4 @@
-"""`synthesize`: the seeded synthetic cholecystectomy benchmark (DESIGN.md section 6).
+"""`synthesize`: the seeded synthetic cholecystectomy benchmark (docs/design.md section 6).
 
 Output folder layout (written into a temporary sibling and renamed into place at the end, so a
 failed run leaves neither a half-written dataset nor a missing previous one):
