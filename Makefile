@@ -1,10 +1,16 @@
 # Two commands: `make run` (the whole DVC pipeline) and `make test` (the test suite).
+# `make run` installs requirements.txt (runtime + [pipeline]); `make test` adds
+# requirements-test.txt ([test]). Each stamp is remade when a requirements file it installs, or
+# pyproject.toml, changes.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
+# Tests never reach a model hub: load only cached weights, and name what is missing.
+TEST_ENV := AFFORDTISSUE_OFFLINE=1 HF_HUB_OFFLINE=1
 
-.PHONY: run test install bench clean-venv
+.PHONY: run test install install-test bench clean-venv
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -13,15 +19,22 @@ $(STAMP): requirements.txt pyproject.toml
 	$(BIN)/python -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
+$(TEST_STAMP): $(STAMP) requirements.txt requirements-test.txt pyproject.toml
+	$(BIN)/python -m pip install --quiet -r requirements-test.txt
+	touch $(TEST_STAMP)
+
 install: $(STAMP)
+
+install-test: $(TEST_STAMP)
 
 run: $(STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
 
-test: $(STAMP)
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python -m pytest
+test: $(TEST_STAMP)
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(TEST_ENV) $(BIN)/python -m pytest
 
-bench: $(STAMP)
+# bench_metrics.py compares with MONAI, a test dependency.
+bench: $(TEST_STAMP)
 	for b in benchmarks/bench_*.py; do PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python $$b || exit 1; done
 
 clean-venv:
