@@ -1,30 +1,49 @@
 # The AffordTissue pipeline (docs/design.md section 2). dvc.yaml owns every path; each stage lists
-# exactly the params it reads. `device` is read by every stage but is not a dependency: CPU and
-# CUDA give the same results up to float tolerance.
+# exactly the params it reads, and every file of the package it runs (tests/test_dvc_deps.py
+# checks the list against the imports). `device` is read by every stage but is not a dependency:
+# CPU and CUDA give the same results up to float tolerance.
 stages:
   synthesize:
-    cmd: python stages/synthesize.py --params params.yaml --out data/synthetic 
-      --figures reports/figures
+    cmd: python stages/synthesize.py --params params.yaml --out data/synthetic --figures reports/figures
     deps:
+    - stages/synthesize.py
     - src/affordtissue/synth
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/manifest.py
+    - src/affordtissue/targets.py
+    - src/affordtissue/video_io.py
     params:
     - synth
     - data.source
     outs:
     - data/synthetic
+    plots:
     - reports/figures/contact_sheet.png:
         cache: false
 
   decode:
-    cmd: python stages/decode.py --params params.yaml --manifest 
-      ${data.manifest} --out data/decoded/samples.h5
+    cmd: python stages/decode.py --params params.yaml --manifest ${data.manifest} --out data/decoded/samples.h5
     deps:
     - ${data.root}
-    - src/affordtissue/decode.py
-    - src/affordtissue/video_io.py
+    - stages/decode.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
     - src/affordtissue/augment.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/decode.py
+    - src/affordtissue/manifest.py
+    - src/affordtissue/samples.py
+    - src/affordtissue/targets.py
+    - src/affordtissue/video_io.py
     params:
     - data.manifest
+    - data.root
     - split
     - clip
     - sampling
@@ -36,12 +55,22 @@ stages:
   embed_text:
     foreach: ${stores.text}
     do:
-      cmd: python stages/embed_text.py --params params.yaml --encoder ${item} 
-        --out data/embeddings/text_${item}.zarr
+      cmd: python stages/embed_text.py --params params.yaml --encoder ${item} --out data/embeddings/text_${item}.zarr
       deps:
-      - src/affordtissue/encoders/text.py
+      - stages/embed_text.py
+      - src/affordtissue/__init__.py
+      - src/affordtissue/atomic.py
+      - src/affordtissue/cli.py
+      - src/affordtissue/config.py
+      - src/affordtissue/constants.py
+      - src/affordtissue/embed.py
+      - src/affordtissue/encoders
+      - src/affordtissue/samples.py
+      - src/affordtissue/stores.py
+      - src/affordtissue/targets.py
       params:
       - text_encoder.siglip2_model
+      - text_encoder.siglip2_revision
       - text_encoder.surgery
       - text_encoder.template
       outs:
@@ -55,11 +84,23 @@ stages:
         --encoder ${item.encoder} --context ${item.context} --out data/embeddings/video_${key}.zarr
       deps:
       - data/decoded/samples.h5
-      - src/affordtissue/encoders/video.py
+      - stages/embed_video.py
+      - src/affordtissue/__init__.py
+      - src/affordtissue/atomic.py
+      - src/affordtissue/cli.py
+      - src/affordtissue/config.py
+      - src/affordtissue/constants.py
+      - src/affordtissue/embed.py
+      - src/affordtissue/encoders
+      - src/affordtissue/samples.py
+      - src/affordtissue/stores.py
+      - src/affordtissue/targets.py
       params:
+      - clip
       - vision_encoder.weights
       - vision_encoder.seed
       - vision_encoder.stages
+      - vision_encoder.batch_size
       - vision_encoder.amp
       outs:
       - data/embeddings/video_${key}.zarr
@@ -72,18 +113,34 @@ stages:
     - data/decoded/samples.h5
     - data/embeddings/text_${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
+    - stages/train.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
+    - src/affordtissue/cache.py
+    - src/affordtissue/checkpoint.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/compat.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/encoders
     - src/affordtissue/models.py
+    - src/affordtissue/regions.py
+    - src/affordtissue/samples.py
+    - src/affordtissue/stores.py
+    - src/affordtissue/targets.py
     - src/affordtissue/train.py
     params:
     - decoder
+    - clip
     - text_encoder.name
-    - vision_encoder.name
-    - vision_encoder.context
+    - vision_encoder
     - prompt
     - targets
     - model
     - loss
     - train
+    - eval.threshold
+    - eval.threshold_mode
     outs:
     - models/full/model.safetensors
     metrics:
@@ -98,43 +155,72 @@ stages:
     cmd: >-
       python stages/evaluate.py --params params.yaml --samples data/decoded/samples.h5
       --stores data/embeddings --manifest ${data.manifest} --checkpoint models/full/model.safetensors
-      --out metrics/full.json --frames-out metrics/full_frames.csv
+      --out metrics/full.json --frames-out metrics/full_frames.csv --curve-out metrics/pck_by_time.csv
       --predictions data/predictions/full.npz --figure reports/figures/predictions.png
     deps:
     - models/full/model.safetensors
     - data/decoded/samples.h5
     - data/embeddings/text_${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
+    - stages/evaluate.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
+    - src/affordtissue/cache.py
+    - src/affordtissue/checkpoint.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/compat.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/encoders
     - src/affordtissue/evaluate.py
+    - src/affordtissue/figures.py
+    - src/affordtissue/manifest.py
     - src/affordtissue/metrics.py
+    - src/affordtissue/models.py
+    - src/affordtissue/regions.py
+    - src/affordtissue/samples.py
+    - src/affordtissue/scoring.py
+    - src/affordtissue/stores.py
+    - src/affordtissue/targets.py
+    - src/affordtissue/video_io.py
     params:
+    - clip
     - text_encoder.name
-    - vision_encoder.name
-    - vision_encoder.context
+    - vision_encoder
     - prompt
     - targets
     - eval
     outs:
     - data/predictions/full.npz
-    - reports/figures/predictions.png:
+    - metrics/full_frames.csv:
         cache: false
     metrics:
     - metrics/full.json:
         cache: false
     plots:
-    - metrics/full_frames.csv:
+    - metrics/pck_by_time.csv:
         x: s_before_onset
         y: pck@0.1
-        template: scatter
+        template: linear
+        cache: false
+    - reports/figures/predictions.png:
         cache: false
 
   baselines:
-    cmd: python stages/baselines.py --params params.yaml --samples 
-      data/decoded/samples.h5 --out metrics/baselines.json
+    cmd: python stages/baselines.py --params params.yaml --samples data/decoded/samples.h5 --out metrics/baselines.json
     deps:
     - data/decoded/samples.h5
+    - stages/baselines.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
     - src/affordtissue/baselines.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
     - src/affordtissue/metrics.py
+    - src/affordtissue/regions.py
+    - src/affordtissue/samples.py
+    - src/affordtissue/targets.py
     params:
     - targets
     - eval
@@ -147,19 +233,37 @@ stages:
     do:
       cmd: >-
         python stages/ablate.py --params params.yaml --variant ${key} --samples data/decoded/samples.h5
-        --stores data/embeddings --out metrics/ablations/${key}.json
+        --stores data/embeddings --out metrics/ablations/${key}.json --runs-out metrics/ablation_runs/${key}.json
       deps:
       - data/decoded/samples.h5
       - data/embeddings
-      - src/affordtissue/models.py
-      - src/affordtissue/train.py
+      - stages/ablate.py
+      - src/affordtissue/__init__.py
       - src/affordtissue/ablate.py
-      - src/affordtissue/evaluate.py
+      - src/affordtissue/atomic.py
+      - src/affordtissue/cache.py
+      - src/affordtissue/checkpoint.py
+      - src/affordtissue/cli.py
+      - src/affordtissue/compat.py
+      - src/affordtissue/config.py
+      - src/affordtissue/constants.py
+      - src/affordtissue/encoders
       - src/affordtissue/metrics.py
+      - src/affordtissue/models.py
+      - src/affordtissue/regions.py
+      - src/affordtissue/samples.py
+      - src/affordtissue/scoring.py
+      - src/affordtissue/stores.py
+      - src/affordtissue/targets.py
+      - src/affordtissue/train.py
       params:
       - ablations.base
       - ablations.seeds
       - ablations.variants.${key}
+      - clip
+      - vision_encoder.weights
+      - vision_encoder.seed
+      - vision_encoder.stages
       - targets
       - model
       - loss
@@ -170,6 +274,9 @@ stages:
       - train.warmup_epochs
       - train.select_metric
       - eval
+      outs:
+      - metrics/ablation_runs/${key}.json:
+          cache: false
       metrics:
       - metrics/ablations/${key}.json:
           cache: false
@@ -177,11 +284,19 @@ stages:
   report:
     cmd: >-
       python stages/report.py --params params.yaml --metrics metrics --figures reports/figures
-      --results reports/results.md --ablations reports/ablations.md
+      --results reports/results.md --ablations reports/ablations.md --chart reports/ablations.csv
     deps:
     - metrics/full.json
     - metrics/baselines.json
     - metrics/ablations
+    - metrics/ablation_runs
+    - metrics/external
+    - stages/report.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
     - src/affordtissue/report.py
     params:
     - ablations
@@ -190,8 +305,9 @@ stages:
         cache: false
     - reports/ablations.md:
         cache: false
-metrics:
-- dvclive/train/metrics.json
-plots:
-- dvclive/train/plots/metrics:
-    x: step
+    plots:
+    - reports/ablations.csv:
+        x: pck@0.1
+        y: variant
+        template: bar_horizontal
+        cache: false

@@ -12,22 +12,23 @@ import argparse
 import logging
 import time
 
-from .config import apply_overrides, load_params, resolve_device, section
 from .atomic import write_json
-from .evaluate import evaluate_model
+from .cache import load_for_params
+from .config import apply_overrides, device_of, load_params, section, top
 from .models import count_parameters
-from .train import load_cached, store_path, train_decoder
+from .scoring import evaluate_model
+from .train import region_rule, train_decoder
 
 log = logging.getLogger(__name__)
 
 
 def variant_params(params: dict, variant: str, seed: int) -> dict:
     """params with the ablation base, the variant's overrides and the seed applied."""
-    ab = params.get("ablations", {})
-    variants = ab.get("variants", {})
+    ab = section(params, "ablations")
+    variants = ab.variants
     if variant not in variants:
         raise ValueError(f"unknown ablation variant {variant!r}; params.yaml has {sorted(variants)}")
-    out = apply_overrides(params, dict(ab.get("base", {})))
+    out = apply_overrides(params, dict(ab.base))
     out = apply_overrides(out, dict(variants[variant] or {}))
     return apply_overrides(out, {"train.seed": int(seed)})
 
@@ -39,22 +40,19 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
     p = variant_params(params, variant, seed)
     t_cfg, v_cfg, prompt = section(p, "text_encoder"), section(p, "vision_encoder"), section(p, "prompt")
     train_cfg = section(p, "train")
-    device = device or resolve_device(p.get("device", "auto"))
-    data = load_cached(samples, store_path(stores, "text", t_cfg.name),
-                       store_path(stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
-                       vision={"encoder": v_cfg.name, "context": v_cfg.context}, text_encoder=t_cfg.name,
-                       targets=section(p, "targets"))
+    device = device or device_of(p)
+    data = load_for_params(p, samples, stores)
     t0 = time.perf_counter()
-    model, model_args, history = train_decoder(data, p.get("decoder", "adaln"), section(p, "model"),
+    model, model_args, history = train_decoder(data, top(p, "decoder"), section(p, "model"),
                                                section(p, "loss"), train_cfg, device)
     train_s = time.perf_counter() - t0
     eval_cfg = section(p, "eval")
-    summary, records, _, _ = evaluate_model(model, data, device, eval_cfg.threshold, eval_cfg.batch_size,
-                                            split=eval_cfg.split, relative=eval_cfg.relative)
+    summary, records, _, _ = evaluate_model(model, data, device, region_rule(p), eval_cfg.batch_size,
+                                            split=eval_cfg.split)
     best = next(h for h in reversed(history) if h.get("best"))
     summary["run"] = {
         "variant": variant, "seed": int(seed),
-        "overrides": params["ablations"]["variants"][variant] or {},
+        "overrides": section(params, "ablations").variants[variant] or {},
         "decoder": model_args["decoder"], "parameters": count_parameters(model),
         "text_encoder": t_cfg.name, "text_weights": data.text_attrs.get("weights"),
         "vision_encoder": v_cfg.name, "vision_weights": data.video_attrs.get("weights"),
@@ -83,15 +81,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, nargs="*", default=None, help="default: params ablations.seeds")
     p.add_argument("--samples", default="data/decoded/samples.h5")
     p.add_argument("--stores", default="data/embeddings")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="metrics file: the mean and sd over seeds")
+    p.add_argument("--runs-out", required=True, help="per-seed results (overall, per pair, the run)")
 
 
 def run(args) -> int:
     params = load_params(args.params)
-    seeds = args.seeds if args.seeds else params.get("ablations", {}).get("seeds", [0])
-    per_seed = {str(s): run_variant(params, args.variant, s, args.samples, args.stores) for s in seeds}
+    seeds = args.seeds if args.seeds else [int(s) for s in section(params, "ablations").seeds]
+    per_seed = {}
+    for k, s in enumerate(seeds):
+        log.info("%s: seed %d (%d of %d)", args.variant, s, k + 1, len(seeds))
+        per_seed[str(s)] = run_variant(params, args.variant, s, args.samples, args.stores)
     first = next(iter(per_seed.values()))
-    doc = {"variant": args.variant, "overrides": first["run"]["overrides"], "seeds": list(seeds),
-           **aggregate(per_seed), "runs": per_seed}
-    write_json(args.out, doc)
+    # What `dvc metrics diff` / `dvc exp show` compare: the variant's mean and sd over seeds.
+    write_json(args.out, {"seeds": len(seeds), **aggregate(per_seed)})
+    write_json(args.runs_out, {"variant": args.variant, "overrides": first["run"]["overrides"],
+                               "seeds": list(seeds), **aggregate(per_seed), "runs": per_seed})
     return 0

@@ -10,6 +10,8 @@ import argparse
 import importlib
 import logging
 import sys
+import traceback
+from pathlib import Path
 
 # name -> (module, one-line help)
 COMMANDS = {
@@ -17,14 +19,14 @@ COMMANDS = {
     "decode": ("affordtissue.decode", "decode a manifest's clips into model-ready samples, targets and augmented views (one HDF5 store)"),
     "embed-text": ("affordtissue.embed", "run a frozen text encoder once over every prompt into a Zarr store"),
     "embed-video": ("affordtissue.embed", "run a frozen video encoder once over every decoded sample into a sharded Zarr store"),
-    "train": ("affordtissue.train", "train the decoder on the cached embeddings; best checkpoint as safetensors"),
+    "train": ("affordtissue.train", "train the decoder on the cached embeddings; the checkpoint as safetensors"),
     "evaluate": ("affordtissue.evaluate", "score a checkpoint on the test split: metrics JSON, per-frame results, figure grid"),
     "baselines": ("affordtissue.baselines", "score the per-pair prior and the centre prior with the same metrics"),
-    "score-external": ("affordtissue.baselines", "score an external model's polygons, masks or points (paper protocol for Molmo/Qwen/SAM3)"),
+    "score-external": ("affordtissue.external", "score an external model's polygons, masks or points (paper protocol for Molmo/Qwen/SAM3)"),
     "ablate": ("affordtissue.ablate", "train and score one ablation variant and seed on the shared caches"),
     "report": ("affordtissue.report", "write reports/results.md and reports/ablations.md next to the paper's tables"),
     "predict": ("affordtissue.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
-    "monitor-demo": ("affordtissue.safety", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
+    "monitor-demo": ("affordtissue.synth.monitor_demo", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
     "import-cholect50": ("affordtissue.importers.cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
 }
 
@@ -39,6 +41,24 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (_, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, description=help_, add_help=False)
     return parser
+
+
+# Errors that are the input's fault, not the program's: the command prints their message on one
+# line (they name the file, row, field or key) and exits 2; `-v` shows the traceback too. They are
+# the error classes the package defines, and these when the package itself raised them (a
+# ValueError from deep inside a library is a bug to report, and keeps its traceback).
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+               PermissionError)
+PACKAGE_DIR = str(Path(__file__).resolve().parent)
+
+
+def is_user_error(e: BaseException) -> bool:
+    if type(e).__module__.split(".")[0] == "affordtissue":
+        return True
+    if not isinstance(e, USER_ERRORS) or e.__traceback__ is None:
+        return False
+    raised_in = traceback.extract_tb(e.__traceback__)[-1].filename
+    return str(Path(raised_in).resolve()).startswith(PACKAGE_DIR)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,7 +77,15 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if known.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    return int(runner(args) or 0)
+    try:
+        return int(runner(args) or 0)
+    except Exception as e:
+        if not is_user_error(e):
+            raise
+        if known.verbose:
+            traceback.print_exc()
+        print(f"affordtissue {known.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,11 +1,21 @@
-"""params.yaml sections as typed, frozen dataclasses that reject unknown keys.
+"""params.yaml as one typed, frozen `Params`: the only place defaults live.
 
-Stages load only the sections they list in dvc.yaml and pass leaf functions plain values.
+Every section is a frozen dataclass whose fields have no defaults: a key missing from params.yaml
+is an error, never a value filled in from code. Unknown sections and keys are refused, and so is
+a bad value of any key, top-level ones included; each error names the key, the value and what
+is allowed. Numbers written as YAML strings (`lr: 3e-3`, which YAML 1.1 reads as a string) are
+read as numbers.
+
+Stages load params.yaml once (`load_params` validates the whole file) and take the sections they
+list in dvc.yaml with `section(params, name)`; leaf functions get plain values.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,149 +25,187 @@ import yaml
 
 
 class ConfigError(ValueError):
-    """A params section is missing a key, has an unknown one, or a value of the wrong type."""
+    """A params key is missing or unknown, or has a value of the wrong type or range."""
+
+
+def _f(**rules) -> Any:
+    """A required field with validation rules: min, max (inclusive), gt (exclusive), choices, length."""
+    return field(metadata=rules)
+
+
+# ---- sections --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    source: str = _f(choices=("synthetic", "manifest"))
+    manifest: str = _f()
+    root: str = _f()
 
 
 @dataclass(frozen=True)
 class SynthConfig:
-    seed: int = 0
-    cases: int = 40
-    events_per_case: int = 6
-    width: int = 426
-    height: int = 240
-    fps: int = 25
-    pre_action_s: float = 3.0
-    lead_in_s: float = 2.0
-    post_action_s: float = 0.4
-    pair_floor: float = 0.15
-    occlusion_rate: float = 0.35
-    smokeout_rate: float = 0.8
-    splits: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.1, "test": 0.3})
+    seed: int = _f(min=0)
+    cases: int = _f(min=1)
+    events_per_case: int = _f(min=1)
+    width: int = _f(min=16)
+    height: int = _f(min=16)
+    fps: int = _f(min=1)
+    pre_action_s: float = _f(gt=0)
+    lead_in_s: float = _f(min=0)
+    post_action_s: float = _f(min=0)
+    pair_floor: float = _f(min=0, max=1)
+    occlusion_rate: float = _f(min=0, max=1)
+    smokeout_rate: float = _f(min=0, max=1)
+    splits: dict = _f(keys=("train", "val", "test"))
 
 
 @dataclass(frozen=True)
 class SplitConfig:
-    seed: int = 0
-    fractions: dict = field(default_factory=lambda: {"train": 0.6, "val": 0.2, "test": 0.2})
+    seed: int = _f(min=0)
+    fractions: dict = _f(keys=("train", "val", "test"))
 
 
 @dataclass(frozen=True)
 class ClipConfig:
-    frames: int = 8
-    stride: int = 6
-    size: tuple = (112, 112)
+    frames: int = _f(min=1)
+    stride: int = _f(min=1)
+    size: tuple = _f(length=2, min=8)
 
 
 @dataclass(frozen=True)
 class TargetConfig:
-    sigma_scale: float = 0.5
-    sigma_min_px: float = 16.0
-    size: tuple = (56, 56)
+    sigma_scale: float = _f(gt=0)
+    sigma_min_px: float = _f(min=0)
+    size: tuple = _f(length=2, min=1)
 
 
 @dataclass(frozen=True)
 class SamplingConfig:
-    train_frames: int = 2
-    val_frames: int = 4
-    eval_frames: int = 8
-    eval_bias: float = 2.0
-    min_pre_action: int = 8
-    on_short: str = "error"
-    seed: int = 0
+    train_frames: int = _f(min=1)
+    val_frames: int = _f(min=1)
+    eval_frames: int = _f(min=1)
+    eval_bias: float = _f(gt=0)
+    min_pre_action: int = _f(min=1)
+    on_short: str = _f(choices=("error", "skip"))
+    seed: int = _f(min=0)
 
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    enabled: bool = True
-    views: int = 1
-    seed: int = 0
-    hflip: float = 0.5
-    scale: tuple = (0.9, 1.15)
-    rotate_deg: float = 10.0
-    translate: float = 0.06
-    brightness: float = 0.15
-    contrast: float = 0.15
+    enabled: bool = _f()
+    views: int = _f(min=0)
+    seed: int = _f(min=0)
+    hflip: float = _f(min=0, max=1)
+    scale: tuple = _f(length=2, gt=0)
+    rotate_deg: float = _f(min=0)
+    translate: float = _f(min=0, max=1)
+    brightness: float = _f(min=0, max=1)
+    contrast: float = _f(min=0, max=1)
 
 
 @dataclass(frozen=True)
 class DecodeConfig:
-    on_bad_video: str = "error"
+    on_bad_video: str = _f(choices=("error", "skip"))
+
+
+@dataclass(frozen=True)
+class StoresConfig:
+    text: tuple = _f(items=("siglip2", "minilm", "none"))
+    video: dict = _f()
 
 
 @dataclass(frozen=True)
 class TextEncoderConfig:
-    name: str = "minilm"
-    siglip2_model: str = "google/siglip2-so400m-patch14-384"
-    surgery: str = "laparoscopic cholecystectomy"
-    template: str = "{surgery}: the {tool} will {action} tissue. predict where the {tool} will {action} on the tissue."
-    batch_size: int = 16
+    name: str = _f(choices=("siglip2", "minilm", "none"))
+    siglip2_model: str = _f()
+    siglip2_revision: str = _f()
+    surgery: str = _f()
+    template: str = _f()
+    batch_size: int = _f(min=1)
 
 
 @dataclass(frozen=True)
 class VisionEncoderConfig:
-    name: str = "swin3d_t"
-    context: str = "clip"
-    weights: object = "none"   # one value for every encoder, or {encoder: value}
+    name: str = _f(choices=("swin3d_t", "r3d_18", "pixels"))
+    context: str = _f(choices=("clip", "frame"))
+    weights: dict = _f()     # {encoder: KINETICS400_V1 | path to a state-dict file | none}
+    seed: int = _f(min=0)
+    stages: dict = _f()      # {encoder: [stage, ...]}
+    batch_size: int = _f(min=1)
+    amp: str = _f(choices=("auto", "bf16", "fp16", "none"))
 
     def weights_for(self, encoder: str) -> str:
-        if isinstance(self.weights, dict):
-            return str(self.weights.get(encoder, "none"))
-        return str(self.weights)
-    seed: int = 0
-    stages: dict = field(default_factory=lambda: {"swin3d_t": [2, 3], "r3d_18": [3, 4], "pixels": [0, 1]})
-    batch_size: int = 8
-    amp: str = "bf16"
+        """The weights named for `encoder`; `pixels` has none to name."""
+        if encoder == "pixels":
+            return "none"
+        if encoder not in self.weights:
+            raise ConfigError(f"vision_encoder.weights has no entry for {encoder!r} (has {sorted(self.weights)})")
+        return str(self.weights[encoder])
+
+    def stages_for(self, encoder: str) -> list[int]:
+        if encoder not in self.stages:
+            raise ConfigError(f"vision_encoder.stages has no entry for {encoder!r} (has {sorted(self.stages)})")
+        return [int(s) for s in self.stages[encoder]]
 
 
 @dataclass(frozen=True)
 class PromptConfig:
-    drop: tuple = ()
+    drop: tuple = _f(items=("tool", "action"))
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    dim: int = 96
-    depth: int = 2
-    heads: int = 4
-    mlp_ratio: float = 2.0
-    text_hidden: int = 256
-    patch: int = 8
-    tokens: str = "coarse"
+    dim: int = _f(min=1)
+    depth: int = _f(min=1)
+    heads: int = _f(min=1)
+    mlp_ratio: float = _f(gt=0)
+    text_hidden: int = _f(min=1)
+    tokens: str = _f(choices=("fine", "coarse"))
+    patch: int = _f(min=1)
 
 
 @dataclass(frozen=True)
 class LossConfig:
-    bce: float = 1.0
-    soft_iou: float = 1.0
+    bce: float = _f(min=0)
+    soft_iou: float = _f(min=0)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 24
-    batch_size: int = 64
-    lr: float = 3e-3
-    weight_decay: float = 0.05
-    warmup_epochs: int = 1
-    use_views: bool = True
-    select_metric: str = "last"
-    seed: int = 0
+    epochs: int = _f(min=1)
+    batch_size: int = _f(min=1)
+    lr: float = _f(gt=0)
+    weight_decay: float = _f(min=0)
+    warmup_epochs: int = _f(min=0)
+    use_views: bool = _f()
+    select_metric: str = _f(choices=("last", "loss", "dice", "pck@0.05", "pck@0.1"))
+    seed: int = _f(min=0)
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Scoring settings; `relative` is what metrics.score_frame takes."""
+    """Scoring settings and the region rule (`regions.region_mask`)."""
 
-    threshold: float = 0.5
-    threshold_mode: str = "relative"
-    batch_size: int = 64
-    split: str = "test"
+    threshold: float = _f(gt=0, max=1)
+    threshold_mode: str = _f(choices=("relative", "absolute"))
+    batch_size: int = _f(min=1)
+    split: str = _f(choices=("test", "val", "train"))
 
     @property
     def relative(self) -> bool:
         return self.threshold_mode == "relative"
 
 
+@dataclass(frozen=True)
+class AblationsConfig:
+    seeds: tuple = _f()
+    base: dict = _f()
+    variants: dict = _f()
+
+
 SECTIONS: dict[str, type] = {
+    "data": DataConfig,
     "synth": SynthConfig,
     "split": SplitConfig,
     "clip": ClipConfig,
@@ -165,6 +213,7 @@ SECTIONS: dict[str, type] = {
     "sampling": SamplingConfig,
     "augment": AugmentConfig,
     "decode": DecodeConfig,
+    "stores": StoresConfig,
     "text_encoder": TextEncoderConfig,
     "vision_encoder": VisionEncoderConfig,
     "prompt": PromptConfig,
@@ -172,66 +221,192 @@ SECTIONS: dict[str, type] = {
     "loss": LossConfig,
     "train": TrainConfig,
     "eval": EvalConfig,
+    "ablations": AblationsConfig,
 }
-
-CHOICES = {
-    ("text_encoder", "name"): ("siglip2", "minilm", "none"),
-    ("vision_encoder", "name"): ("swin3d_t", "r3d_18", "pixels"),
-    ("vision_encoder", "context"): ("clip", "frame"),
-    ("vision_encoder", "amp"): ("bf16", "none"),
-    ("sampling", "on_short"): ("error", "skip"),
-    ("model", "tokens"): ("fine", "coarse"),
-    ("eval", "split"): ("test", "val", "train"),
-    ("train", "select_metric"): ("last", "loss", "dice", "pck@0.05", "pck@0.1"),
-    ("eval", "threshold_mode"): ("relative", "absolute"),
-    ("decode", "on_bad_video"): ("error", "skip"),
+# Top-level scalars (`dvc exp run -S decoder=cross_attn`), with their rules.
+TOP_LEVEL = {
+    "decoder": {"choices": ("adaln", "cross_attn")},
+    "device": {"pattern": r"auto|cpu|cuda(:\d+)?"},
 }
 
 
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    origin = typing.get_origin(hint) or hint
-    if hint is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if hint is tuple or origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return tuple(value)
-    if hint in (int, str, bool, dict) and not isinstance(value, hint) or (hint is int and isinstance(value, bool)):
-        raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r}")
+def choices(section_name: str, key: str) -> tuple:
+    """The allowed values of a params key (for CLI `choices`)."""
+    fields = {f.name: f for f in dataclasses.fields(SECTIONS[section_name])}
+    return tuple(fields[key].metadata["choices"])
+
+
+# ---- validation ------------------------------------------------------------------------------
+
+
+def _number(value: Any, where: str, kind: type):
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ConfigError(f"{where} = {value!r}: expected a number") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where} = {value!r}: expected a number")
+    if not math.isfinite(value):
+        raise ConfigError(f"{where} = {value!r}: expected a finite number")
+    if kind is int:
+        if float(value) != int(value):
+            raise ConfigError(f"{where} = {value!r}: expected a whole number")
+        return int(value)
+    return float(value)
+
+
+def _ranged(value, where: str, rules: dict):
+    if "min" in rules and value < rules["min"]:
+        raise ConfigError(f"{where} = {value!r}: must be >= {rules['min']}")
+    if "gt" in rules and value <= rules["gt"]:
+        raise ConfigError(f"{where} = {value!r}: must be > {rules['gt']}")
+    if "max" in rules and value > rules["max"]:
+        raise ConfigError(f"{where} = {value!r}: must be <= {rules['max']}")
     return value
 
 
-def build(cls: type, raw: dict | None, section: str):
-    """Build dataclass `cls` from a params section, rejecting unknown keys and bad types."""
-    raw = {} if raw is None else raw
+def _value(value: Any, hint: Any, where: str, rules: dict):
+    if hint in (int, float):
+        return _ranged(_number(value, where, hint), where, rules)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} = {value!r}: expected true or false")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {value!r}: expected a string")
+        if "choices" in rules and value not in rules["choices"]:
+            raise ConfigError(f"{where} = {value!r}: choose one of {list(rules['choices'])}")
+        if "pattern" in rules and not re.fullmatch(rules["pattern"], value):
+            raise ConfigError(f"{where} = {value!r}: expected {rules['pattern']}")
+        return value
+    if hint is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} = {value!r}: expected a list")
+        if "length" in rules and len(value) != rules["length"]:
+            raise ConfigError(f"{where} = {value!r}: expected a list of {rules['length']} values")
+        if "items" in rules:
+            bad = [v for v in value if v not in rules["items"]]
+            if bad:
+                raise ConfigError(f"{where} = {list(value)!r}: {bad} not among {list(rules['items'])}")
+            return tuple(value)
+        if "length" in rules:  # a fixed-size numeric list (sizes, ranges)
+            return tuple(_ranged(_number(v, f"{where}[{i}]", float), f"{where}[{i}]", rules)
+                         if not isinstance(v, int) or isinstance(v, bool)
+                         else _ranged(v, f"{where}[{i}]", rules) for i, v in enumerate(value))
+        return tuple(value)
+    if hint is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} = {value!r}: expected a mapping")
+        if "keys" in rules:
+            if sorted(value) != sorted(rules["keys"]):
+                raise ConfigError(f"{where} = {value!r}: expected keys {list(rules['keys'])}")
+            return {k: _ranged(_number(v, f"{where}.{k}", float), f"{where}.{k}", {"min": 0, "max": 1})
+                    for k, v in value.items()}
+        return dict(value)
+    raise TypeError(f"{where}: unsupported field type {hint!r}")
+
+
+def build(cls: type, raw: Any, name: str):
+    """The frozen dataclass `cls` of params section `name`: every key present, none unknown,
+    every value checked."""
     if not isinstance(raw, dict):
-        raise ConfigError(f"params section {section!r} must be a mapping, got {raw!r}")
+        raise ConfigError(f"params section {name!r} must be a mapping, got {raw!r}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - set(fields))
     if unknown:
-        raise ConfigError(f"params section {section!r}: unknown keys {unknown}; known: {sorted(fields)}")
+        raise ConfigError(f"params section {name!r}: unknown keys {unknown}; known: {sorted(fields)}")
+    missing = [k for k in fields if k not in raw]
+    if missing:
+        raise ConfigError(f"params section {name!r}: missing keys {missing} (params.yaml is the only "
+                          f"place defaults live)")
     hints = typing.get_type_hints(cls)
-    values = {k: _coerce(v, hints[k], f"{section}.{k}") for k, v in raw.items()}
-    for (sec, key), allowed in CHOICES.items():
-        if sec == section and key in values and values[key] not in allowed:
-            raise ConfigError(f"{section}.{key} = {values[key]!r}; choose one of {list(allowed)}")
-    return cls(**values)
+    return cls(**{k: _value(raw[k], hints[k], f"{name}.{k}", dict(fields[k].metadata)) for k in fields})
+
+
+def _check_cross(params: dict) -> None:
+    """Rules that span keys: the names one section uses must exist in another."""
+    v = params["vision_encoder"]
+    for enc in ("swin3d_t", "r3d_18", "pixels"):
+        if enc not in v["stages"]:
+            raise ConfigError(f"vision_encoder.stages has no entry for {enc!r} (has {sorted(v['stages'])})")
+    for enc in v["weights"]:
+        if enc not in ("swin3d_t", "r3d_18"):
+            raise ConfigError(f"vision_encoder.weights.{enc}: unknown encoder; known: ['r3d_18', 'swin3d_t']")
+    for key, store in params["stores"]["video"].items():
+        where = f"stores.video.{key}"
+        if not isinstance(store, dict) or sorted(store) != ["context", "encoder"]:
+            raise ConfigError(f"{where} = {store!r}: expected {{encoder: ..., context: ...}}")
+        _value(store["encoder"], str, f"{where}.encoder", {"choices": choices("vision_encoder", "name")})
+        _value(store["context"], str, f"{where}.context", {"choices": choices("vision_encoder", "context")})
+    ab = params["ablations"]
+    for s in ab["seeds"]:
+        _number(s, "ablations.seeds", int)
+    for name, overrides in {"base": ab["base"], **{f"variants.{k}": v or {} for k, v in ab["variants"].items()}}.items():
+        if not isinstance(overrides, dict):
+            raise ConfigError(f"ablations.{name} = {overrides!r}: expected a mapping of dotted keys")
+        try:
+            validate(apply_overrides(params, overrides, validate_result=False), cross=False)
+        except ConfigError as e:
+            raise ConfigError(f"ablations.{name}: {e}") from None
+
+
+def validate(params: Any, cross: bool = True) -> dict:
+    """Check a whole params mapping (every section and top-level key, and with `cross` the rules
+    between them, the ablation variants included); returns it unchanged."""
+    if not isinstance(params, dict):
+        raise ConfigError(f"params must be a mapping of sections, got {type(params).__name__}")
+    known = set(SECTIONS) | set(TOP_LEVEL)
+    unknown = sorted(set(params) - known)
+    if unknown:
+        raise ConfigError(f"params: unknown sections {unknown}; known: {sorted(known)}")
+    missing = sorted(known - set(params))
+    if missing:
+        raise ConfigError(f"params: missing sections {missing} (params.yaml is the only place defaults live)")
+    for key, rules in TOP_LEVEL.items():
+        _value(params[key], str, key, rules)
+    for name, cls in SECTIONS.items():
+        build(cls, params[name], name)
+    if cross:
+        _check_cross(params)
+    return params
 
 
 def load_params(path: str | Path = "params.yaml") -> dict:
-    with open(path) as f:
-        return yaml.safe_load(f) or {}
+    """params.yaml as a plain mapping, validated whole (ConfigError naming the file otherwise)."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"params file not found: {path}")
+    try:
+        with open(path, encoding="utf-8") as f:
+            params = yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    try:
+        return validate(params)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def section(params: dict, name: str):
-    """The typed, frozen config of section `name` of a loaded params dict."""
-    return build(SECTIONS[name], params.get(name), name)
+    """The typed, frozen config of section `name` of a loaded params mapping."""
+    if name not in SECTIONS:
+        raise ConfigError(f"no params section {name!r}; known: {sorted(SECTIONS)}")
+    if name not in params:
+        raise ConfigError(f"params: missing section {name!r}")
+    return build(SECTIONS[name], params[name], name)
 
 
-def apply_overrides(params: dict, overrides: dict) -> dict:
+def top(params: dict, key: str) -> str:
+    """A top-level params value (`decoder`, `device`), checked."""
+    if key not in params:
+        raise ConfigError(f"params: missing top-level key {key!r}")
+    return _value(params[key], str, key, TOP_LEVEL[key])
+
+
+def apply_overrides(params: dict, overrides: dict, validate_result: bool = True) -> dict:
     """A copy of params with dotted-key overrides applied (`{"train.use_views": False}`)."""
-    import copy
-
     out = copy.deepcopy(params)
     for dotted, value in overrides.items():
         keys = dotted.split(".")
@@ -243,10 +418,12 @@ def apply_overrides(params: dict, overrides: dict) -> dict:
         if keys[-1] not in node:
             raise ConfigError(f"override {dotted!r}: unknown key {keys[-1]!r}")
         node[keys[-1]] = copy.deepcopy(value)
+    if validate_result:
+        validate(out, cross=False)
     return out
 
 
-def resolve_device(name: str = "auto"):
+def resolve_device(name: str):
     """`auto` gives CUDA when present, else the CPU."""
     import torch
 
@@ -254,3 +431,7 @@ def resolve_device(name: str = "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
 
+
+def device_of(params: dict):
+    """The torch device of params' top-level `device`."""
+    return resolve_device(top(params, "device"))

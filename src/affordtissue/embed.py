@@ -22,7 +22,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .config import CHOICES, ClipConfig, TextEncoderConfig, load_params, resolve_device, section
+from .config import choices, device_of, load_params, section
 from .constants import PAIRS
 from .encoders import code_version
 from .encoders.video import MIN_FRAMES
@@ -39,12 +39,8 @@ def _clip_fields(clip_cfg) -> dict:
     return {"clip_frames": int(c["frames"]), "clip_stride": int(c["stride"]), "clip_size": [int(v) for v in c["size"]]}
 
 
-_TEXT = TextEncoderConfig()
-
-
-def embed_text_store(out_path, name: str = _TEXT.name, siglip2_model: str = _TEXT.siglip2_model,
-                     surgery: str = _TEXT.surgery, template: str = _TEXT.template,
-                     batch_size: int = _TEXT.batch_size, device="cpu") -> dict:
+def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: str, surgery: str,
+                     template: str, batch_size: int, device="cpu") -> dict:
     """Encode every prompt variant x pair (prompt_row order) into a text store; returns its attrs.
 
     Keyword names are TextEncoderConfig's fields: `embed_text_store(out, **asdict(cfg), device=d)`.
@@ -141,9 +137,8 @@ def _differs(stored: dict, attrs: dict, n: int, shard_rows: int) -> list[str]:
     return mismatches({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
 
 
-def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: str = "none", stages=None,
-                      seed: int = 0, context: str = "clip", batch_size: int = 8, amp: str = "bf16",
-                      clip_cfg=None, device="cpu", shard_rows: int = DEFAULT_SHARD_ROWS) -> dict:
+def embed_video_store(samples_path, out_path, *, name: str, weights: str, stages, seed: int, context: str,
+                      batch_size: int, amp: str, clip_cfg, device="cpu", shard_rows: int = DEFAULT_SHARD_ROWS) -> dict:
     """Run a frozen video encoder over every decoded sample into a sharded Zarr store; its attrs."""
     import torch
     from tqdm import tqdm
@@ -152,7 +147,6 @@ def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: s
     from .samples import read_clips
 
     out = Path(out_path)
-    clip_cfg = ClipConfig() if clip_cfg is None else clip_cfg
     clips_shape, samples_attrs = _samples_info(samples_path)
     _check_clips(clips_shape, samples_attrs, _clip_fields(clip_cfg), samples_path)
     n = int(clips_shape[0])
@@ -213,7 +207,7 @@ def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: s
 
 def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
-    p.add_argument("--encoder", choices=CHOICES[("text_encoder", "name")], help="default: text_encoder.name")
+    p.add_argument("--encoder", choices=choices("text_encoder", "name"), help="default: text_encoder.name")
     p.add_argument("--out", help="store path (default data/embeddings/text_<encoder>.zarr)")
 
 
@@ -223,15 +217,15 @@ def run_embed_text(args) -> int:
     if args.encoder:
         cfg = replace(cfg, name=args.encoder)
     out = args.out or f"data/embeddings/text_{cfg.name}.zarr"
-    embed_text_store(out, **asdict(cfg), device=resolve_device(params.get("device", "auto")))
+    embed_text_store(out, **asdict(cfg), device=device_of(params))
     return 0
 
 
 def add_embed_video_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--samples", default="data/decoded/samples.h5", help="decoded HDF5 store")
-    p.add_argument("--encoder", choices=CHOICES[("vision_encoder", "name")], help="default: vision_encoder.name")
-    p.add_argument("--context", choices=CHOICES[("vision_encoder", "context")], help="default: vision_encoder.context")
+    p.add_argument("--encoder", choices=choices("vision_encoder", "name"), help="default: vision_encoder.name")
+    p.add_argument("--context", choices=choices("vision_encoder", "context"), help="default: vision_encoder.context")
     p.add_argument("--out", help="store path (default data/embeddings/video_<encoder>_<context>.zarr)")
 
 
@@ -239,11 +233,9 @@ def run_embed_video(args) -> int:
     params = load_params(args.params)
     cfg, clip = section(params, "vision_encoder"), section(params, "clip")
     name, context = args.encoder or cfg.name, args.context or cfg.context
-    if name not in cfg.stages:
-        raise ValueError(f"vision_encoder.stages has no entry for {name!r} (has {sorted(cfg.stages)})")
     embed_video_store(
         args.samples, args.out or f"data/embeddings/video_{name}_{context}.zarr", name=name,
-        weights=cfg.weights_for(name), stages=cfg.stages[name], seed=cfg.seed, context=context,
-        batch_size=cfg.batch_size, amp=cfg.amp, clip_cfg=clip, device=resolve_device(params.get("device", "auto")),
+        weights=cfg.weights_for(name), stages=cfg.stages_for(name), seed=cfg.seed, context=context,
+        batch_size=cfg.batch_size, amp=cfg.amp, clip_cfg=clip, device=device_of(params),
     )
     return 0

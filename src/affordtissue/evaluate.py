@@ -1,7 +1,8 @@
 """Score a trained decoder on the test split (8 pre-action frames per clip, biased early).
 
-Writes a DVC metrics file (overall and per tool-action pair), per-frame results for `dvc plots`,
-the test predictions, and a Fig. 2-style grid of ground truth and prediction per pair.
+Writes a DVC metrics file (overall and per tool-action pair), the per-frame results, a binned
+PCK-vs-time-before-onset curve for `dvc plots`, the test predictions, and a Fig. 2-style grid of
+ground truth and prediction per pair (regions drawn with the rule the metrics scored).
 """
 
 from __future__ import annotations
@@ -10,65 +11,26 @@ import argparse
 import csv
 import io
 import logging
-import os
-from pathlib import Path
+import math
 
 import cv2
 import numpy as np
-import torch
 
-from .atomic import write_json, write_text
-from .config import load_params, resolve_device, section
+from .atomic import replacing, write_json, write_text
+from .cache import CachedData, load_for_params, recorded_stores
+from .checkpoint import check_expectations, load_checkpoint
+from .config import device_of, load_params, section
 from .constants import PAIR_NAMES
 from .manifest import load_manifest
+from .regions import RegionRule
 from .samples import read_clips
+from .scoring import evaluate_model
 from .targets import gaussian_heatmap, resize_heatmap
-from .train import CachedData, load_cached, load_checkpoint, predict_logits, store_path
 from .video_io import FrameSource
 
 log = logging.getLogger(__name__)
 
 FRAME_COLUMNS = ("sample_id", "event_id", "pair", "t0", "onset", "s_before_onset")
-
-
-def score_rows(probs: np.ndarray, data: CachedData, rows, threshold: float, fps: dict | None = None,
-               relative: bool = False):
-    """Per-frame metric records and their summary for predicted probabilities (n, h, w)."""
-    from .metrics import score_frames, summarize
-
-    idx = data.index
-    records = score_frames(probs, idx.polygons[rows], idx.centroids[rows], idx.sigmas[rows],
-                           idx.frame_size[rows], threshold=threshold, relative=relative)
-    for r, row in zip(records, rows):
-        ev = str(idx.columns["event_id"][row])
-        t0, onset = int(idx.columns["t0"][row]), int(idx.columns["onset"][row])
-        rate = (fps or {}).get(ev)
-        r.update(sample_id=str(idx.columns["sample_id"][row]), event_id=ev,
-                 pair=PAIR_NAMES[int(idx.columns["pair"][row])], t0=t0, onset=onset,
-                 s_before_onset=round((onset - t0) / rate, 4) if rate else float(onset - t0))
-    return records, summarize(records, [r["pair"] for r in records])
-
-
-def evaluate_model(model, data: CachedData, device, threshold: float, batch_size: int = 64,
-                   split: str = "test", fps: dict | None = None, relative: bool = False):
-    """(summary, per-frame records, probabilities, rows) of a decoder on a split's view-0 samples."""
-    rows = data.index.select(split, views=False)
-    if len(rows) == 0:
-        raise ValueError(f"{data.index.path}: no {split} samples to evaluate")
-    probs = torch.sigmoid(predict_logits(model, data, rows, device, batch_size)).numpy()
-    records, summary = score_rows(probs, data, rows, threshold, fps, relative)
-    return summary, records, probs, rows
-
-
-def write_frames_csv(path, records) -> None:
-    """One row per scored frame (FRAME_COLUMNS, then the metrics), written atomically."""
-    metric_keys = [k for k in records[0] if k not in FRAME_COLUMNS]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(FRAME_COLUMNS) + metric_keys, lineterminator="\n")
-    w.writeheader()
-    for r in records:
-        w.writerow({k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()})
-    write_text(path, buf.getvalue())
 
 
 def figure_rows(records, probs, data: CachedData, rows, manifest: str | None, per_pair: int = 4):
@@ -105,6 +67,28 @@ def figure_rows(records, probs, data: CachedData, rows, manifest: str | None, pe
     return out
 
 
+def pck_by_time(records, bin_s: float = 0.25) -> list[dict]:
+    """PCK@0.05/0.1 over the frames in each `bin_s`-wide bin of time before onset (a curve for
+    `dvc plots`: the per-frame hits are 0/1)."""
+    bins: dict[float, list[dict]] = {}
+    for r in records:
+        bins.setdefault(round(math.floor(r["s_before_onset"] / bin_s) * bin_s + bin_s / 2, 4), []).append(r)
+    return [{"s_before_onset": b, "pck@0.1": round(float(np.mean([r["pck@0.1"] for r in rs])), 6),
+             "pck@0.05": round(float(np.mean([r["pck@0.05"] for r in rs])), 6), "n": len(rs)}
+            for b, rs in sorted(bins.items())]
+
+
+def write_csv(path, rows: list[dict], columns=None) -> None:
+    """Rows of dicts as CSV (floats rounded to 6 decimals), written atomically."""
+    columns = list(columns or rows[0])
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()})
+    write_text(path, buf.getvalue())
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--samples", default="data/decoded/samples.h5")
@@ -113,43 +97,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default="models/full/model.safetensors")
     p.add_argument("--out", default="metrics/full.json")
     p.add_argument("--frames-out", default="metrics/full_frames.csv")
+    p.add_argument("--curve-out", default="metrics/pck_by_time.csv", help="binned PCK vs time before onset")
     p.add_argument("--predictions", default="data/predictions/full.npz")
     p.add_argument("--figure", default="reports/figures/predictions.png")
 
 
 def run(args) -> int:
     from .figures import figure_grid
-    from .predict import check_expectations
 
     params = load_params(args.params)
     t_cfg, v_cfg, prompt = section(params, "text_encoder"), section(params, "vision_encoder"), section(params, "prompt")
     eval_cfg = section(params, "eval")
-    device = resolve_device(params.get("device", "auto"))
+    device = device_of(params)
     model, model_args, meta = load_checkpoint(args.checkpoint, device)
-    vision = {"encoder": v_cfg.name, "context": v_cfg.context}
-    # Refuse a checkpoint trained on other caches (the predictor's check, naming each mismatch).
+    # Refuse a checkpoint trained on other caches: the params' choices, then every feature
+    # attribute of the stores it recorded against the stores on disk.
     check_expectations(meta, {"vision_encoder.name": v_cfg.name, "vision_encoder.context": v_cfg.context,
                               "text_encoder.name": t_cfg.name, "prompt.drop": list(prompt.drop)})
-    data = load_cached(args.samples, store_path(args.stores, "text", t_cfg.name),
-                       store_path(args.stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
-                       vision=vision, text_encoder=t_cfg.name, targets=section(params, "targets"))
+    video, text = recorded_stores(meta)
+    data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
+    rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
     fps = {e.event_id: e.fps for e in load_manifest(args.manifest)} if args.manifest else None
-    summary, records, probs, rows = evaluate_model(model, data, device, eval_cfg.threshold,
-                                                   eval_cfg.batch_size, split=eval_cfg.split, fps=fps,
-                                                   relative=eval_cfg.relative)
+    summary, records, probs, rows = evaluate_model(model, data, device, rule, eval_cfg.batch_size,
+                                                   split=eval_cfg.split, fps=fps)
     summary["model"] = {"decoder": model_args["decoder"], "best_epoch": meta.get("best_epoch"),
                         "text_encoder": meta["text_store"].get("encoder"),
                         "text_weights": meta["text_store"].get("weights"),
                         "vision_encoder": meta["video_store"].get("encoder"),
                         "vision_weights": meta["video_store"].get("weights")}
     write_json(args.out, summary)
-    write_frames_csv(args.frames_out, records)
-    Path(args.predictions).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(args.predictions).with_name(".pred.tmp.npz")
-    np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))
-    os.replace(tmp, args.predictions)
-    figure_grid(figure_rows(records, probs, data, rows, args.manifest), args.figure)
+    write_csv(args.frames_out, records, list(FRAME_COLUMNS) + [k for k in records[0] if k not in FRAME_COLUMNS])
+    write_csv(args.curve_out, pck_by_time(records))
+    with replacing(args.predictions) as tmp:
+        np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))
+    figure_grid(figure_rows(records, probs, data, rows, args.manifest), args.figure, rule)
     o = summary["overall"]
-    log.info("test: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f", o["n"], o["dice"],
+    log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f", eval_cfg.split, o["n"], o["dice"],
              o["pck@0.05"], o["pck@0.1"], o["hd"], o["assd"])
     return 0

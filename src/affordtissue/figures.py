@@ -6,19 +6,19 @@ PNG encoder sees BGR.
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import cv2
 import numpy as np
 
+from .atomic import write_bytes
+from .regions import RegionRule
 from .targets import resize_heatmap
 
 GT_COLOR = (40, 220, 40)        # ground truth: polygon outline and target-region contour
 PRED_COLOR = (255, 40, 255)     # prediction-region contour (magenta stands apart from the colormap)
 TEXT_COLOR = (255, 255, 255)
 BG_COLOR = (24, 24, 24)
-LEGEND = "colour: predicted heatmap   magenta: prediction >= {t:g}   green: annotated polygon, target >= {t:g}"
+LEGEND = "colour: predicted heatmap   magenta: predicted region ({rule})   green: annotated polygon, target >= {t:g}"
+TARGET_RULE = "absolute"  # targets are Gaussians with peak 1: both rules give the same region
 
 
 def _as_rgb(frame: np.ndarray) -> np.ndarray:
@@ -43,9 +43,13 @@ def _thickness(img: np.ndarray) -> int:
     return max(1, round(max(img.shape[:2]) / 200))
 
 
-def draw_contour(img: np.ndarray, heatmap: np.ndarray, threshold: float, color, thickness: int | None = None) -> np.ndarray:
-    """Draw, in place, the outline of `heatmap >= threshold` (heatmap at img's size)."""
-    mask = (heatmap >= threshold).astype(np.uint8)
+def describe(rule: RegionRule) -> str:
+    return (f">= {rule.threshold:g} x peak" if rule.relative else f">= {rule.threshold:g}")
+
+
+def draw_contour(img: np.ndarray, heatmap: np.ndarray, rule: RegionRule, color, thickness: int | None = None) -> np.ndarray:
+    """Draw, in place, the outline of the heatmap's region under `rule` (heatmap at img's size)."""
+    mask = rule.mask(heatmap).astype(np.uint8)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(img, contours, -1, color, thickness or _thickness(img), lineType=cv2.LINE_AA)
     return img
@@ -58,10 +62,10 @@ def draw_polygon(img: np.ndarray, polygon, color=GT_COLOR, thickness: int | None
     return img
 
 
-def overlay(frame: np.ndarray, heatmap: np.ndarray, polygon=None, threshold: float = 0.5,
+def overlay(frame: np.ndarray, heatmap: np.ndarray, rule: RegionRule, polygon=None,
             alpha: float = 0.6, polygon_color=GT_COLOR) -> np.ndarray:
     """(H, W, 3) uint8 RGB: frame with the heatmap blended in the JET colormap (opacity alpha * value),
-    the contour of `heatmap >= threshold`, and the polygon's outline when given.
+    the contour of its region under `rule`, and the polygon's outline when given.
 
     frame: (H, W, 3) uint8 RGB; heatmap: values in [0, 1], resized to the frame when it differs;
     polygon: (K, 2) (x, y) in the frame's pixels.
@@ -72,7 +76,7 @@ def overlay(frame: np.ndarray, heatmap: np.ndarray, polygon=None, threshold: flo
     colour = cv2.cvtColor(cv2.applyColorMap((hm * 255).astype(np.uint8), cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
     weight = (alpha * hm)[:, :, None]
     out = np.ascontiguousarray((img * (1.0 - weight) + colour * weight).round().astype(np.uint8))
-    draw_contour(out, hm, threshold, PRED_COLOR)
+    draw_contour(out, hm, rule, PRED_COLOR)
     if polygon is not None:
         draw_polygon(out, polygon, polygon_color)
     return out
@@ -88,7 +92,7 @@ def _put_text(img: np.ndarray, text: str, x: int, y_mid: int, max_width: int, he
     cv2.putText(img, text, (x, y_mid + th // 2), font, scale, TEXT_COLOR, 1, cv2.LINE_AA)
 
 
-def _cell(frame, target, pred, polygon, title, cell_h: int, cell_w: int, title_h: int, threshold: float) -> np.ndarray:
+def _cell(frame, target, pred, polygon, title, cell_h: int, cell_w: int, title_h: int, rule: RegionRule) -> np.ndarray:
     img = _as_rgb(frame)
     height, width = img.shape[:2]
     s = min(cell_h / height, cell_w / width)
@@ -98,8 +102,8 @@ def _cell(frame, target, pred, polygon, title, cell_h: int, cell_w: int, title_h
     pred_s = _fit(_fit(pred, height, width), h, w)
     target_s = _fit(_fit(target, height, width), h, w)
     poly_s = None if polygon is None else np.asarray(polygon, np.float64) * [w / width, h / height]
-    view = overlay(small, pred_s, poly_s, threshold=threshold)
-    draw_contour(view, target_s, threshold, GT_COLOR)
+    view = overlay(small, pred_s, rule, poly_s)
+    draw_contour(view, target_s, RegionRule(rule.threshold, TARGET_RULE), GT_COLOR)
     out = np.full((title_h + cell_h, cell_w, 3), BG_COLOR, np.uint8)
     y0, x0 = title_h + (cell_h - h) // 2, (cell_w - w) // 2
     out[y0:y0 + h, x0:x0 + w] = view
@@ -107,7 +111,7 @@ def _cell(frame, target, pred, polygon, title, cell_h: int, cell_w: int, title_h
     return out
 
 
-def figure_grid(rows, out_png, cell_width: int = 320, threshold: float = 0.5, pad: int = 4) -> np.ndarray:
+def figure_grid(rows, out_png, rule: RegionRule, cell_width: int = 320, pad: int = 4) -> np.ndarray:
     """Write (atomically) and return a grid image like the paper's Fig. 2.
 
     rows: per pair, a list of (frame_rgb (H, W, 3) uint8, target (H, W), pred (H, W),
@@ -126,7 +130,7 @@ def figure_grid(rows, out_png, cell_width: int = 320, threshold: float = 0.5, pa
     legend_h = title_h + pad
     grid_h = legend_h + max(len(rows), 1) * (title_h + cell_h + pad) + pad
     grid = np.full((grid_h, grid_w, 3), BG_COLOR, np.uint8)
-    _put_text(grid, LEGEND.format(t=threshold) if rows else "no samples to show", pad, pad + title_h // 2,
+    _put_text(grid, LEGEND.format(rule=describe(rule), t=rule.threshold) if rows else "no samples to show", pad, pad + title_h // 2,
               grid_w - 2 * pad, title_h)
     for i, r in enumerate(rows):
         y = legend_h + pad + i * (title_h + cell_h + pad)
@@ -134,18 +138,14 @@ def figure_grid(rows, out_png, cell_width: int = 320, threshold: float = 0.5, pa
             if len(c) != 5:
                 raise ValueError(f"figure row {i}, cell {j}: expected (frame, target, pred, polygon, title), got {len(c)} items")
             x = pad + j * (cell_w + pad)
-            grid[y:y + title_h + cell_h, x:x + cell_w] = _cell(*c, cell_h, cell_w, title_h, threshold)
+            grid[y:y + title_h + cell_h, x:x + cell_w] = _cell(*c, cell_h, cell_w, title_h, rule)
     write_png(out_png, grid)
     return grid
 
 
 def write_png(path, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image as PNG atomically (encode, temp file in the same folder, os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write an RGB uint8 image as PNG atomically."""
     ok, buf = cv2.imencode(".png", cv2.cvtColor(_as_rgb(rgb), cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"PNG encoding failed for {path}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    write_bytes(path, buf.tobytes())

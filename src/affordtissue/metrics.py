@@ -37,6 +37,7 @@ import numpy as np
 from scipy import ndimage
 
 from .constants import PAIR_NAMES
+from .regions import RegionRule
 from .targets import gaussian_heatmap, polygon_centroid, resize_heatmap
 
 log = logging.getLogger(__name__)
@@ -108,8 +109,7 @@ def score_frame(pred: np.ndarray, target: np.ndarray, centroid, threshold: float
     dist = float(np.hypot(*(argmax_point(pred) - np.asarray(centroid, np.float64))))
     for a in PCK_ALPHAS:
         out[f"pck@{a:g}"] = float(dist <= a * max(height, width))
-    peak = float(pred.max())
-    pred_region = (pred >= threshold * peak) if relative and peak > 0 else (pred >= threshold)
+    pred_region = RegionRule(threshold, "relative" if relative else "absolute").mask(pred)
     target_region = target >= threshold
     empty = not pred_region.any()
     if empty or not target_region.any():

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 
 from .atomic import write_text
-from .config import load_params
+from .config import load_params, section
 from .constants import PAIR_NAMES
 
 METRICS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd")
@@ -181,6 +181,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--figures", default="reports/figures")
     p.add_argument("--results", default="reports/results.md")
     p.add_argument("--ablations", default="reports/ablations.md")
+    p.add_argument("--chart", default="reports/ablations.csv", help="per-variant PCK@0.1 for `dvc plots`")
+
+
+def ablation_chart(ablations: dict) -> str:
+    """CSV of each variant's mean and sd PCK@0.1 (a bar chart in `dvc plots`)."""
+    lines = ["variant,pck@0.1,pck@0.1_sd,dice,assd"]
+    for v, doc in ablations.items():
+        m, sd = doc["mean"], doc["std"]
+        lines.append(f"{v},{m['pck@0.1']:.6f},{sd['pck@0.1']:.6f},{m['dice']:.6f},{m['assd']:.6f}")
+    return "\n".join(lines) + "\n"
 
 
 def run(args) -> int:
@@ -189,10 +199,13 @@ def run(args) -> int:
     full = _read(m / "full.json")
     if full is None:
         raise FileNotFoundError(f"{m / 'full.json'} not found: run the evaluate stage first")
-    names = list(params.get("ablations", {}).get("variants", {}))
-    ablations = {v: d for v in names if (d := _read(m / "ablations" / f"{v}.json")) is not None}
-    externals = {p.stem.removeprefix("external_"): _read(p) for p in sorted(m.glob("external_*.json"))}
+    names = list(section(params, "ablations").variants)
+    # The per-seed documents (ablate --runs-out); the metrics files hold their mean and sd only.
+    ablations = {v: d for v in names if (d := _read(m / "ablation_runs" / f"{v}.json")) is not None}
+    externals = {p.stem: _read(p) for p in sorted((m / "external").glob("*.json"))}
+    externals = {k: next(iter(v.values())) if len(v) == 1 and "overall" not in v else v for k, v in externals.items()}
     figures = os.path.relpath(args.figures, Path(args.results).parent)
     write_text(args.results, results_md(full, _read(m / "baselines.json"), ablations, externals, figures))
     write_text(args.ablations, ablations_md(ablations))
+    write_text(args.chart, ablation_chart(ablations))
     return 0

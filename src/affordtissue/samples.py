@@ -70,13 +70,11 @@ def fingerprint(sample_ids, params: dict) -> str:
     return h.hexdigest()[:16]
 
 
-def load_index(path: str | Path, targets=None) -> SampleIndex:
+def load_index(path: str | Path, targets) -> SampleIndex:
     """Read the index table, target geometry and attributes (not the clips) of a decoded store,
-    and make the heatmaps and sigmas with `targets` (a TargetConfig; its defaults when None)."""
-    from .config import TargetConfig
+    and make the heatmaps and sigmas with `targets` (a config.TargetConfig)."""
     from .targets import sample_targets
 
-    targets = targets or TargetConfig()
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"decoded store not found: {path} (run the decode stage)")

@@ -1,88 +1,29 @@
 """Train only the decoder, on the cached embeddings (the paper's recipe, docs/design.md section 1).
 
-The whole cache is loaded into memory once, as float32 (it is small: the default's swin3d_t store
-is 1,248 x 112,896 values, 0.56 GB), so the training loop neither touches the disk nor converts
-the stored float16 every step.
+The cache (`cache.load_for_params`) is held in memory; the checkpoint (`checkpoint`) records the
+caches it was trained on and the region rule of `eval`, so every consumer draws the region the
+metrics scored.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
-import os
 import time
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import asdict
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
-from safetensors import safe_open
 
-from . import __version__
-from .config import (LossConfig, ModelConfig, TrainConfig, load_params, resolve_device, section)
+from .cache import CachedData, load_for_params, predict_logits
+from .checkpoint import checkpoint_meta, save_checkpoint
+from .config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
 from .models import build_decoder, count_parameters, heatmap_loss
-from .samples import SampleIndex, load_index
+from .regions import RegionRule
+from .samples import SampleIndex
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class CachedData:
-    """Everything the decoder trains and scores on, in memory."""
-
-    index: SampleIndex
-    feats: list            # [(N, C_k, h_k, w_k) float32 tensor], finest first
-    text_table: torch.Tensor  # (P, D) float32, one row per prompt
-    text_rows: np.ndarray  # (N,) prompt row of each sample
-    heatmaps: torch.Tensor # (N, h, w) float32 targets at the decoder's output size
-    video_attrs: dict
-    text_attrs: dict
-
-    @property
-    def feat_channels(self) -> list[int]:
-        return [int(f.shape[1]) for f in self.feats]
-
-    @property
-    def feat_grids(self) -> list[list[int]]:
-        return [[int(v) for v in f.shape[-2:]] for f in self.feats]
-
-    def batch(self, rows, device):
-        rows_t = torch.as_tensor(rows, dtype=torch.long)
-        feats = [f[rows_t].to(device, torch.float32) for f in self.feats]
-        text = self.text_table[torch.as_tensor(self.text_rows[rows], dtype=torch.long)].to(device)
-        return feats, text, self.heatmaps[rows_t].to(device)
-
-
-def store_path(root: str | Path, kind: str, name: str, context: str | None = None) -> Path:
-    """Where the embed stages write a store: text_<name>.zarr, video_<name>_<context>.zarr."""
-    root = Path(root)
-    return root / (f"text_{name}.zarr" if kind == "text" else f"video_{name}_{context}.zarr")
-
-
-def load_cached(samples_path, text_store, video_store, prompt_drop, vision: dict | None = None,
-                text_encoder: str | None = None, targets=None) -> CachedData:
-    """Load the decoded index (targets made with `targets`), the video features and the text
-    table; refuse stale stores."""
-    from .encoders.text import prompt_row
-    from .stores import open_text_store, open_video_store
-
-    index = load_index(samples_path, targets)
-    expect_video = {"fingerprint": index.attrs["fingerprint"], **(vision or {})}
-    feats, vattrs = open_video_store(video_store, expect_video)
-    expect_text = {"encoder": text_encoder} if text_encoder else {}
-    table, tattrs = open_text_store(text_store, expect_text)
-    drop = tuple(prompt_drop)
-    rows = np.array([prompt_row(int(p), drop) for p in index.columns["pair"]], dtype=np.int64)
-    log.info("cache: %d samples; video %s %s; text %s %s", len(index), vattrs.get("encoder"),
-             [tuple(f.shape[1:]) for f in feats], tattrs.get("encoder"), tuple(table.shape))
-    return CachedData(
-        index=index, feats=[torch.from_numpy(np.asarray(f, np.float32)) for f in feats],
-        text_table=torch.from_numpy(np.asarray(table, np.float32)), text_rows=rows,
-        heatmaps=torch.from_numpy(index.heatmaps), video_attrs=vattrs, text_attrs=tattrs,
-    )
 
 
 def cosine_lr(step: int, total: int, warmup: int) -> float:
@@ -91,17 +32,6 @@ def cosine_lr(step: int, total: int, warmup: int) -> float:
         return (step + 1) / warmup
     progress = (step - warmup) / max(1, total - warmup)
     return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-
-
-@torch.inference_mode()
-def predict_logits(model, data: CachedData, rows, device, batch_size: int = 64) -> torch.Tensor:
-    """(n, h, w) float32 logits for the given sample rows, on the CPU."""
-    model.eval()
-    out = []
-    for i in range(0, len(rows), batch_size):
-        feats, text, _ = data.batch(rows[i:i + batch_size], device)
-        out.append(model(feats, text).float().cpu())
-    return torch.cat(out) if out else torch.zeros(0)
 
 
 def quick_metrics(logits: torch.Tensor, data: CachedData, rows) -> dict:
@@ -192,53 +122,17 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         history.append(rec)
         if live is not None:
+            # What a user compares across runs: losses and validation metrics. The lr schedule and
+            # the epoch's wall time would show as a change on every `dvc metrics diff`.
             for k, v in rec.items():
-                if k not in ("epoch", "best"):
-                    live.log_metric(k if k.startswith("val_") else f"train/{k}" if k != "lr" else "lr", v)
+                if k not in ("epoch", "best", "lr", "epoch_s"):
+                    live.log_metric(k if k.startswith("val_") else f"train/{k}", v)
             live.next_step()
-        log.debug("epoch %d %s", epoch, {k: round(v, 4) if isinstance(v, float) else v for k, v in rec.items()})
+        log.info("epoch %d/%d: %s", epoch + 1, train_cfg.epochs, ", ".join(
+            f"{k} {v:.4g}" for k, v in rec.items() if k not in ("epoch", "best") and isinstance(v, float)))
     model.load_state_dict(best_state)
     model.eval()
     return model, model_args, history
-
-
-def save_checkpoint(path, model, model_args: dict, meta: dict) -> None:
-    """Weights as safetensors; model arguments and provenance in its metadata (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(tmp), metadata={"model_args": json.dumps(model_args),
-                                         "meta": json.dumps(meta), "code_version": __version__})
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path, device="cpu"):
-    """Rebuild a decoder from a checkpoint alone: (model in eval mode, model_args, meta)."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    with safe_open(str(path), framework="pt") as f:
-        md = f.metadata() or {}
-    if "model_args" not in md:
-        raise ValueError(f"{path}: not an AffordTissue checkpoint (no model_args metadata)")
-    model_args, meta = json.loads(md["model_args"]), json.loads(md.get("meta", "{}"))
-    model = build_decoder(**model_args)
-    model.load_state_dict(load_file(str(path)))
-    return model.to(device).eval(), model_args, meta
-
-
-def checkpoint_meta(data: CachedData, prompt_drop, history, train_cfg: TrainConfig) -> dict:
-    """Provenance a checkpoint carries: which caches, encoders, clip and prompt it was trained on."""
-    best = next((h for h in reversed(history) if h.get("best")), history[-1])
-    return {
-        "video_store": data.video_attrs, "text_store": data.text_attrs,
-        "prompt_drop": list(prompt_drop),
-        "samples": {**data.index.attrs.get("params", {}), "targets": data.index.attrs.get("targets")},
-        "samples_fingerprint": data.index.attrs.get("fingerprint"),
-        "best_epoch": best["epoch"], "best": {k: v for k, v in best.items() if k.startswith("val_")},
-        "train": asdict(train_cfg),
-    }
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -249,28 +143,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--live", default="dvclive/train", help="DVCLive folder ('' for none)")
 
 
+def region_rule(params: dict) -> RegionRule:
+    """The region rule of params' `eval` section (what evaluate scores HD/ASSD on)."""
+    e = section(params, "eval")
+    return RegionRule(e.threshold, e.threshold_mode)
+
+
 def run(args) -> int:
     params = load_params(args.params)
-    t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
     prompt, train_cfg = section(params, "prompt"), section(params, "train")
-    device = resolve_device(params.get("device", "auto"))
-    data = load_cached(
-        args.samples, store_path(args.stores, "text", t_cfg.name),
-        store_path(args.stores, "video", v_cfg.name, v_cfg.context), prompt.drop,
-        vision={"encoder": v_cfg.name, "context": v_cfg.context}, text_encoder=t_cfg.name,
-        targets=section(params, "targets"),
-    )
+    device = device_of(params)
+    data = load_for_params(params, args.samples, args.stores)
     live = None
     if args.live:
         from dvclive import Live
-        live = Live(args.live, report=None, save_dvc_exp=False)
+        # dvc.yaml declares the stage's metrics and plots itself: DVCLive must not rewrite it.
+        live = Live(args.live, report=None, save_dvc_exp=False, dvcyaml=None)
     t0 = time.perf_counter()
     model, model_args, history = train_decoder(
-        data, params.get("decoder", "adaln"), section(params, "model"), section(params, "loss"),
-        train_cfg, device, live=live)
+        data, top(params, "decoder"), section(params, "model"), section(params, "loss"), train_cfg, device, live=live)
     log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
     if live is not None:
         live.end()
-    save_checkpoint(args.out, model, model_args, checkpoint_meta(data, prompt.drop, history, train_cfg))
+    save_checkpoint(args.out, model, model_args,
+                    checkpoint_meta(data, prompt.drop, history, train_cfg, region_rule(params)))
     log.info("checkpoint: %s", args.out)
     return 0

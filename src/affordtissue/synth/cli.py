@@ -23,18 +23,16 @@ def run(args: argparse.Namespace) -> int:
     from .dataset import synthesize
 
     params = load_params(args.params)
-    data = params.get("data", {})
-    if data.get("source", "synthetic") == "manifest":
+    data = section(params, "data")
+    if data.source == "manifest":
         # Own data: nothing to render; the contact sheet shows the user's manifest instead.
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "SKIPPED.txt").write_text("data.source is 'manifest': the synthetic benchmark was not rendered.\n")
-        events = load_manifest(data["manifest"])
+        events = load_manifest(data.manifest)
         sheet = contact_sheet(events, Path(args.figures) / "contact_sheet.png")
-        log.info("data.source is manifest: no synthetic data rendered; contact sheet of %s: %s", data["manifest"], sheet)
+        log.info("data.source is manifest: no synthetic data rendered; contact sheet of %s: %s", data.manifest, sheet)
         return 0
-    if data.get("source", "synthetic") != "synthetic":
-        raise ValueError(f"data.source = {data.get('source')!r}; choose 'synthetic' or 'manifest'")
     cfg = section(params, "synth")
     events = synthesize(cfg, args.out)
     sheet = contact_sheet(events, Path(args.figures) / "contact_sheet.png", load_meta(args.out))

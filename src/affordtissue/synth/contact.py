@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..atomic import replacing
 from ..constants import PAIRS
 
 BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped to first_frame)
@@ -78,11 +78,9 @@ def contact_sheet(events, path, meta: dict | None = None, before_s=BEFORE_S) -> 
         raise ValueError("contact sheet: no events")
     sheet = np.concatenate(rows, axis=0)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-        raise RuntimeError(f"could not write {tmp}")
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
+            raise RuntimeError(f"could not write {tmp}")
     return path
 
 

@@ -18,9 +18,6 @@ import io
 import json
 import logging
 import math
-import os
-import shutil
-import tempfile
 import time
 import zipfile
 from dataclasses import replace
@@ -29,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..atomic import replacing
 from ..config import SynthConfig
 from ..constants import PAIR_NAMES, PAIRS, PAPER_PAIR_COUNTS
 from ..manifest import Event, assign_splits, write_manifest
@@ -86,6 +84,16 @@ def pair_counts(n_events: int, floor: float) -> list[int]:
 
 def case_id(i: int) -> str:
     return f"case{i:03d}"
+
+
+def event_rng(cfg: SynthConfig, case: int, event: int) -> np.random.Generator:
+    """The generator of event `event` of case `case`: its plan, then its rendering."""
+    return np.random.default_rng([cfg.seed, case, event + 1])
+
+
+def noise_for(cfg: SynthConfig, height: int, width: int):
+    """The sensor-noise bank every video of the benchmark draws from."""
+    return noise_bank(np.random.default_rng([cfg.seed, 0x5E5]), height, width)
 
 
 def case_rng(seed: int, case: int) -> np.random.Generator:
@@ -197,13 +205,12 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
     log.info("pairs: %s; occluded events: %d; smoke-outs: %d",
              ", ".join(f"{PAIR_NAMES[i]} {c}" for i, c in enumerate(counts)),
              sum(bool(o) for s in occl for o in s), sum(o for s in smoky for o in s))
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     t0 = time.perf_counter()
-    try:
+    with replacing(out, folder=True) as tmp:
         (tmp / "videos").mkdir()
         (tmp / "tracks").mkdir()
         events, meta, tips = [], {}, {}
-        noise = noise_bank(np.random.default_rng([cfg.seed, 0x5E5]), H, W)
+        noise = noise_for(cfg, H, W)
         ws = world_scale(W)
         for ci in range(cfg.cases):
             crng = case_rng(cfg.seed, ci)
@@ -211,10 +218,12 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
             world, spec = render_world(anat, crng, ws)
             soft = crng.uniform(0.5, 0.9) * ws / 0.75   # this scope's base blur, texture px
             world4 = world_rgba(world, spec, blur=soft)
+            if ci and ci % max(1, cfg.cases // 10) == 0:
+                log.info("synthesize: case %d/%d (%.0f s)", ci, cfg.cases, time.perf_counter() - t0)
             for ei, pair in enumerate(slots[ci]):
                 action, tool = PAIRS[pair]
                 eid = f"{case_id(ci)}_e{ei:02d}"
-                erng = np.random.default_rng([cfg.seed, ci, ei + 1])
+                erng = event_rng(cfg, ci, ei)
                 plan = plan_event(anat, pair, occl[ci][ei], erng, n, first, onset, cfg.fps, W, H,
                                   smokeout=smoky[ci][ei])
                 ok = inside_view(plan.track[first:onset + 1], W, H, plan.camera.radius, MARGIN_PX - 0.5)
@@ -251,10 +260,6 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
         info = {"n_frames": n, "first_frame": first, "onset_frame": onset, "pair_counts": dict(zip(PAIR_NAMES, map(int, counts))),
                 "tool_order": "tools.npz rows follow 'tools' here (drawing order)", "events": meta}
         (tmp / "synth_meta.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
-        _swap_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     dt = time.perf_counter() - t0
     log.info("wrote %d events (%d frames) to %s in %.1f s (%.0f frames/s)", len(events), len(events) * n, out, dt,
              len(events) * n / max(dt, 1e-9))
@@ -273,20 +278,3 @@ def _save_npz(path: Path, arrays: dict) -> None:
 def _rebase(e: Event, old: Path, new: Path) -> Event:
     return replace(e, video=str(new / Path(e.video).relative_to(old)),
                    track=str(new / Path(e.track).relative_to(old)) if e.track else "")
-
-
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    """Rename tmp to out; an existing out is moved aside first and removed only afterwards."""
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.rmdir(old)
-        os.rename(out, old)
-    try:
-        os.rename(tmp, out)
-    except BaseException:
-        if old is not None:
-            os.rename(old, out)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

@@ -1,0 +1,147 @@
+"""Decoder checkpoints: safetensors weights with the model's arguments and the provenance of
+the caches it was trained on in the metadata, and the checks a consumer runs against it.
+
+`save_checkpoint` writes byte-identical files for identical weights and metadata (the header's
+keys sorted; safetensors itself orders them by a hash map) with the umask's permissions, at a
+temporary path renamed into place. `load_checkpoint` rebuilds the decoder from the file alone.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from . import __version__
+from .atomic import write_bytes
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read (missing metadata, truncated, not safetensors)."""
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint was trained on other encoders, weights, prompts or clip settings."""
+
+
+def _canonical(data: bytes) -> bytes:
+    """safetensors bytes with the JSON header's keys sorted (the tensor bytes are unchanged:
+    their offsets are relative to the end of the header)."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header with spaces to 8 bytes
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
+
+
+def save_checkpoint(path, model, model_args: dict, meta: dict) -> None:
+    """Weights as safetensors; model arguments and provenance in its metadata (atomically)."""
+    from safetensors.torch import save
+
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    data = save(state, metadata={"model_args": json.dumps(model_args, sort_keys=True),
+                                 "meta": json.dumps(meta, sort_keys=True), "code_version": __version__})
+    write_bytes(path, _canonical(data))
+
+
+def read_metadata(path) -> dict:
+    """(model_args, meta) of a checkpoint; CheckpointError naming the file when unreadable."""
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path} (run the train stage)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            md = f.metadata() or {}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({e}); it may be truncated: "
+                              f"re-run the train stage") from None
+    if "model_args" not in md:
+        raise CheckpointError(f"{path}: not an AffordTissue checkpoint (no model_args metadata)")
+    return json.loads(md["model_args"]), json.loads(md.get("meta", "{}"))
+
+
+def load_checkpoint(path, device="cpu"):
+    """Rebuild a decoder from a checkpoint alone: (model in eval mode, model_args, meta)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from .models import build_decoder
+
+    model_args, meta = read_metadata(path)
+    model = build_decoder(**model_args)
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: weights unreadable ({e}); re-run the train stage") from None
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the decoder its metadata describes: {e}") from None
+    return model.to(device).eval(), model_args, meta
+
+
+def checkpoint_meta(data, prompt_drop, history, train_cfg, region) -> dict:
+    """Provenance a checkpoint carries: which caches, encoders, clip and prompt it was trained on,
+    and the region rule (regions.RegionRule) its metrics were scored with."""
+    best = next((h for h in reversed(history) if h.get("best")), history[-1])
+    return {
+        "video_store": data.video_attrs, "text_store": data.text_attrs,
+        "prompt_drop": list(prompt_drop),
+        "samples": {**data.index.attrs.get("params", {}), "targets": data.index.attrs.get("targets")},
+        "samples_fingerprint": data.index.attrs.get("fingerprint"),
+        "best_epoch": best["epoch"], "best": {k: v for k, v in best.items() if k.startswith("val_")},
+        "train": asdict(train_cfg), "region": region.as_dict(),
+    }
+
+
+# ---- what a checkpoint was trained with ------------------------------------------------------
+
+
+def clip_of_meta(meta: dict) -> dict:
+    clip = (meta.get("samples") or {}).get("clip")
+    if not clip:
+        raise CheckpointMismatch("checkpoint metadata has no samples.clip (the decode settings it was "
+                                 "trained on); it was saved without checkpoint.checkpoint_meta")
+    return {"frames": int(clip["frames"]), "stride": int(clip["stride"]), "size": [int(v) for v in clip["size"]]}
+
+
+def _norm(v):
+    return json.loads(json.dumps(v, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
+
+
+def expectations_from_params(params: dict) -> dict:
+    """The settings of a params.yaml a checkpoint must have been trained with, as dotted keys."""
+    from .config import section
+
+    clip, v, t = section(params, "clip"), section(params, "vision_encoder"), section(params, "text_encoder")
+    return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.size": list(clip.size),
+            "vision_encoder.name": v.name, "vision_encoder.context": v.context,
+            "vision_encoder.weights": v.weights_for(v.name), "text_encoder.name": t.name,
+            "prompt.drop": list(section(params, "prompt").drop)}
+
+
+def trained_settings(meta: dict) -> dict:
+    """The checkpoint's settings under the same dotted keys as expectations_from_params."""
+    clip, vs, ts = clip_of_meta(meta), meta.get("video_store") or {}, meta.get("text_store") or {}
+    # The pixels control has no weights to name (its store says so in words).
+    weights = "none" if vs.get("encoder") == "pixels" else vs.get("weights")
+    return {"clip.frames": clip["frames"], "clip.stride": clip["stride"], "clip.size": clip["size"],
+            "vision_encoder.name": vs.get("encoder"), "vision_encoder.context": vs.get("context", "clip"),
+            "vision_encoder.weights": weights, "text_encoder.name": ts.get("encoder"),
+            "prompt.drop": list(meta.get("prompt_drop", []))}
+
+
+def check_expectations(meta: dict, expect: dict | None) -> None:
+    """CheckpointMismatch naming every dotted setting of `expect` the checkpoint differs on."""
+    if not expect:
+        return
+    have = trained_settings(meta)
+    unknown = sorted(set(expect) - set(have))
+    if unknown:
+        raise ValueError(f"cannot check {unknown}; checkable settings: {sorted(have)}")
+    bad = [f"{k}: checkpoint {have[k]!r}, expected {_norm(v)!r}" for k, v in expect.items()
+           if _norm(have[k]) != _norm(v)]
+    if bad:
+        raise CheckpointMismatch("checkpoint was trained with other settings:\n  " + "\n  ".join(bad))

@@ -1,0 +1,66 @@
+"""One check of cache compatibility for every consumer (train, evaluate, ablate, predict).
+
+A video store's features depend on the attributes in `VIDEO_FEATURE_KEYS`, a text store's on
+`TEXT_FEATURE_KEYS`. A consumer states what it expects (from params, from a checkpoint's record
+of the stores it trained on, or from a live encoder) and `check` refuses any difference, naming
+each one as `attribute: stored X, expected Y`.
+"""
+
+from __future__ import annotations
+
+import json
+
+# Everything that changes the features a video store holds.
+VIDEO_FEATURE_KEYS = (
+    "encoder", "weights", "weights_sha256", "state_sha256", "seed", "stages", "clip_frames",
+    "clip_stride", "clip_size", "context", "amp", "preprocessing", "mean", "std", "fingerprint",
+)
+# Everything that changes a text store's rows.
+TEXT_FEATURE_KEYS = ("encoder", "weights", "weights_sha256", "revision", "dim", "template", "surgery", "prompts")
+
+
+class Incompatible(ValueError):
+    """Stored attributes differ from what the consumer expects."""
+
+
+def _norm(v):
+    return json.loads(json.dumps(v, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
+
+
+def differences(stored: dict, expected: dict, keys=None) -> list[str]:
+    """'key: stored X, expected Y' for each key of `expected` (restricted to `keys` when given)
+    whose stored value differs or is not stored."""
+    out = []
+    for key, want in expected.items():
+        if keys is not None and key not in keys:
+            continue
+        if key not in stored:
+            out.append(f"{key}: not stored, expected {_norm(want)!r}")
+        elif _norm(stored[key]) != _norm(want):
+            out.append(f"{key}: stored {_norm(stored[key])!r}, expected {_norm(want)!r}")
+    return out
+
+
+def check(what: str, stored: dict, expected: dict, keys=None, fix: str = "", error=Incompatible) -> None:
+    """Raise `error` naming `what` and every difference (see `differences`)."""
+    bad = differences(stored, expected, keys)
+    if bad:
+        raise error(f"{what} does not match what this run expects{f' ({fix})' if fix else ''}:\n  "
+                    + "\n  ".join(bad))
+
+
+def video_expectation(params: dict, encoder: str, context: str) -> dict:
+    """What params say a video store for `encoder`/`context` must record."""
+    from .config import section
+
+    v, clip = section(params, "vision_encoder"), section(params, "clip")
+    out = {"encoder": encoder, "context": context, "clip_frames": clip.frames, "clip_stride": clip.stride,
+           "clip_size": list(clip.size), "stages": v.stages_for(encoder)}
+    if encoder != "pixels":
+        out.update(weights=v.weights_for(encoder), seed=v.seed)
+    return out
+
+
+def recorded(attrs: dict, keys) -> dict:
+    """The feature attributes a record (a checkpoint's copy of a store's attributes) holds."""
+    return {k: attrs[k] for k in keys if k in attrs}

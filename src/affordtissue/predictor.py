@@ -1,0 +1,354 @@
+"""Live inference from a trained checkpoint (docs/design.md 7): video + tool + action -> heatmaps.
+
+`AffordancePredictor.from_checkpoint(path)` rebuilds the decoder and the frozen encoders the
+checkpoint's caches were made with, and refuses to run when the live encoders or clip settings
+differ from those (naming each mismatch, `compat`). The live path is the cache path, shared code
+and not a copy: `video_io.preprocess_frames` (the decode stage's resize), `sampling.context_indices`
+(the decode stage's context frames, start-padded with the first frame),
+`encoders.video.VideoEncoder.embed` (the embed stage's context selection, normalisation and
+autocast), features rounded to float16 as the video store holds them, and the text prompt from
+`encoders.text.build_prompt`. The decoder's (h, w) logits become probabilities (sigmoid) and are
+resized to the frame with `targets.resize_heatmap`, as `metrics.score_frames` does.
+`predictor.region` is the region rule the checkpoint was scored with (`regions.RegionRule`).
+
+Python API::
+
+    from affordtissue.predictor import AffordancePredictor
+    from affordtissue.regions import region_polygon
+    predictor = AffordancePredictor.from_checkpoint("models/full/model.safetensors")
+    heatmap = predictor.predict(frames, "hook", "dissect")  # frames (N, H, W, 3) uint8 RGB up to t0
+    polygon = region_polygon(heatmap, predictor.region)      # (K, 2) x, y px, or None
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
+from .compat import differences
+from .constants import ACTIONS, PAIRS, TOOLS
+from .regions import RegionRule
+from .decode import context_indices  # TODO(merge): sampling
+from .targets import resize_heatmap
+from .video_io import FrameSource, VideoReadError, preprocess_frames
+
+log = logging.getLogger(__name__)
+
+# What must agree between the store a checkpoint was trained on and the live encoder.
+VISION_KEYS = ("encoder", "weights_sha256", "state_sha256", "stages", "amp", "mean", "std")
+TEXT_KEYS = ("encoder", "weights_sha256", "revision", "dim")
+
+
+class PredictError(ValueError):
+    """Bad prediction input: an unknown tool or action, mismatched frame sizes, no frames."""
+
+
+@dataclass(frozen=True)
+class ClipSpec:
+    """The trained context: `frames` frames at `stride`, ending at t0, resized to `size` (h, w)."""
+
+    frames: int
+    stride: int
+    size: tuple
+    context: str = "clip"
+
+    @property
+    def span(self) -> int:
+        """Source frames from the first context frame to t0 inclusive."""
+        return (self.frames - 1) * self.stride + 1
+
+
+def check_pair(tool: str, action: str) -> int:
+    """Index of (action, tool) in constants.PAIRS; PredictError listing the valid ones otherwise."""
+    if tool not in TOOLS:
+        raise PredictError(f"unknown tool {tool!r}; valid tools: {', '.join(TOOLS)}")
+    if action not in ACTIONS:
+        raise PredictError(f"unknown action {action!r}; valid actions: {', '.join(ACTIONS)}")
+    if (action, tool) not in PAIRS:
+        raise PredictError(f"the {tool} does not {action} in this model; valid tool/action pairs: "
+                           + ", ".join(f"{t}/{a}" for a, t in PAIRS))
+    return PAIRS.index((action, tool))
+
+
+
+# ---------------------------------------------------------------------------------------------
+# The predictor
+
+
+@dataclass
+class FramePrediction:
+    """One predicted frame of a source: t0, its original frame and the decoder-size probabilities."""
+
+    t0: int
+    frame: np.ndarray          # (H, W, 3) uint8 RGB, the target frame
+    probs: np.ndarray          # (h, w) float32 sigmoid probabilities at targets.size
+
+    @property
+    def heatmap(self) -> np.ndarray:
+        """(H, W) float32 probabilities at the frame's size (targets.resize_heatmap)."""
+        return resize_heatmap(self.probs, *self.frame.shape[:2])
+
+
+@dataclass
+class Timings:
+    """Seconds spent per stage by the last call (encoder: preprocess + backbone; decoder)."""
+
+    encoder_s: float = 0.0
+    decoder_s: float = 0.0
+    clips: int = 0
+
+
+class AffordancePredictor:
+    """A trained decoder with its frozen encoders, run live on raw frames."""
+
+    def __init__(self, model, model_args: dict, meta: dict, video_encoder, text_encoder, device="cpu"):
+        self.model, self.model_args, self.meta = model.eval(), model_args, meta
+        self.video_encoder, self.text_encoder = video_encoder, text_encoder
+        self.device = torch.device(device)
+        c = clip_of_meta(meta)
+        vs = meta.get("video_store") or {}
+        self.clip = ClipSpec(c["frames"], c["stride"], tuple(c["size"]), vs.get("context", "clip"))
+        targets = (meta.get("samples") or {}).get("targets") or {}
+        self.target_size = tuple(int(v) for v in targets["size"]) if "size" in targets else None
+        self.prompt_drop = tuple(meta.get("prompt_drop", ()))
+        self.feature_dtype = torch.float16 if str(vs.get("dtype", "float16")) == "float16" else None
+        self.region = RegionRule.from_meta(meta)  # the rule the checkpoint's metrics were scored with
+        self.timings = Timings()
+        self._text: dict[int, torch.Tensor] = {}
+
+    # -- construction -------------------------------------------------------------------------
+
+    @classmethod
+    def from_checkpoint(cls, path, device="cpu", *, vision_weights: str | None = None,
+                        siglip2_model: str | None = None, expect: dict | None = None) -> "AffordancePredictor":
+        """Load a checkpoint and the encoders its caches were built with.
+
+        vision_weights / siglip2_model: where the encoder weights are on this machine when not
+        where the checkpoint's stores recorded them (their sha256 must still match).
+        expect: dotted settings the checkpoint must have been trained with (see
+        `expectations_from_params`), e.g. {"clip.frames": 8}. Raises FileNotFoundError for a
+        missing checkpoint, CheckpointMismatch when the checkpoint and the live encoders differ.
+        """
+        from .checkpoint import load_checkpoint
+        from .encoders.text import load_text_encoder
+        from .encoders.video import load_video_encoder
+
+        path = Path(path)
+        device = torch.device(device)
+        model, model_args, meta = load_checkpoint(path, device)
+        for key in ("video_store", "text_store"):
+            if not meta.get(key):
+                raise CheckpointMismatch(f"{path}: checkpoint metadata has no {key!r}; it cannot say which "
+                                         f"encoders to run (save it with checkpoint.checkpoint_meta)")
+        check_expectations(meta, expect)
+        vs, ts = meta["video_store"], meta["text_store"]
+        clip = clip_of_meta(meta)
+        problems = differences({k: vs[f"clip_{k}"] for k in clip if f"clip_{k}" in vs}, clip)
+        venc = load_video_encoder(vs["encoder"], vision_weights or vs.get("weights", "none"),
+                                  vs.get("stages"), int(vs.get("seed", 0)), device, vs.get("amp", "none"))
+        problems += ["vision " + d for d in differences(venc.info, {k: vs[k] for k in VISION_KEYS if k in vs and k in venc.info})]
+        text_source = siglip2_model or (ts.get("weights") if ts.get("encoder") == "siglip2" else "")
+        tenc = load_text_encoder(ts["encoder"], text_source or "", device)
+        problems += ["text " + d for d in differences(tenc.info, {k: ts[k] for k in TEXT_KEYS if k in ts and k in tenc.info})]
+        if problems:  # 'stored' is the live encoder, 'expected' what the checkpoint trained on
+            raise CheckpointMismatch(f"{path}: checkpoint was trained on other encoders or clip settings "
+                                     f"than this run would use (stored: live, expected: checkpoint):\n  "
+                                     + "\n  ".join(problems))
+        self = cls(model, model_args, meta, venc, tenc, device)
+        self._check_shapes(path)
+        log.info("predictor: %s decoder from %s; vision %s (%s), text %s; clip %d frames x stride %d at %s",
+                 model_args.get("decoder"), path, vs["encoder"], venc.info.get("weights"), ts["encoder"],
+                 self.clip.frames, self.clip.stride, tuple(self.clip.size))
+        return self
+
+    def _check_shapes(self, path) -> None:
+        shapes = self.video_encoder.feature_shapes(self.clip.frames, self.clip.size, self.clip.context)
+        channels = [s[0] for s in shapes]
+        want = [int(c) for c in self.model_args["feat_channels"]]
+        if channels != want:
+            raise CheckpointMismatch(f"{path}: live encoder gives feature channels {channels}, the decoder "
+                                     f"was trained on {want}")
+        grid = shapes[-1 if self.model_args.get("tokens", "fine") == "coarse" else 0][1:]  # the token grid
+        out = (grid[0] * int(self.model_args.get("patch", 1)), grid[1] * int(self.model_args.get("patch", 1)))
+        if self.target_size is not None and tuple(out) != tuple(self.target_size):
+            raise CheckpointMismatch(f"{path}: decoder output {out} differs from the trained targets.size "
+                                     f"{self.target_size}")
+        self.target_size = tuple(out)
+
+    # -- the pieces ---------------------------------------------------------------------------
+
+    def prompt(self, tool: str, action: str) -> str:
+        """The prompt the text store holds for this pair (encoders.text.build_prompt)."""
+        from .encoders.text import build_prompt, prompt_row
+
+        pair = check_pair(tool, action)
+        ts = self.meta["text_store"]
+        stored = ts.get("prompts")
+        row = prompt_row(pair, self.prompt_drop)
+        if "template" in ts and "surgery" in ts:
+            text = build_prompt(ts["template"], ts["surgery"], tool, action, self.prompt_drop)
+            if stored is not None and stored[row] != text:
+                raise CheckpointMismatch(f"prompt for {tool}/{action}: text store {stored[row]!r}, "
+                                         f"build_prompt gives {text!r}")
+            return text
+        if stored is None:
+            raise CheckpointMismatch("checkpoint's text store records neither the prompt template nor the prompts")
+        return stored[row]
+
+    def text_embedding(self, tool: str, action: str) -> torch.Tensor:
+        """(1, D) float32 embedding of the pair's prompt, computed once per pair."""
+        pair = check_pair(tool, action)
+        if pair not in self._text:
+            emb = self.text_encoder.encode([self.prompt(tool, action)])
+            self._text[pair] = torch.as_tensor(np.asarray(emb, np.float32)).to(self.device)
+        return self._text[pair]
+
+    def resize(self, frames) -> np.ndarray:
+        """(T, H, W, 3) uint8 source frames -> (T, h, w, 3) at clip.size (the decode stage's resize)."""
+        return preprocess_frames(np.asarray(frames), self.clip.size)
+
+    @torch.inference_mode()
+    def features(self, clips: np.ndarray) -> list[torch.Tensor]:
+        """(B, F, h, w, 3) uint8 resized clips -> [(B, C, h', w') float32], rounded as the cache is."""
+        feats = self.video_encoder.embed(clips, self.clip.context)
+        if self.feature_dtype is not None:
+            feats = [f.to(self.feature_dtype).float() for f in feats]
+        return feats
+
+    @torch.inference_mode()
+    def predict_clips(self, clips: np.ndarray, tool: str, action: str) -> np.ndarray:
+        """(B, F, h, w, 3) uint8 resized context clips -> (B, h_t, w_t) float32 probabilities."""
+        clips = np.asarray(clips)
+        if clips.ndim != 5 or clips.shape[1] != self.clip.frames or tuple(clips.shape[2:4]) != tuple(self.clip.size):
+            raise PredictError(f"clips must be (B, {self.clip.frames}, {self.clip.size[0]}, {self.clip.size[1]}, 3) "
+                               f"uint8, got {clips.shape}")
+        text = self.text_embedding(tool, action)
+        t0 = time.perf_counter()
+        feats = self.features(clips)
+        t1 = time.perf_counter()
+        logits = self.model(feats, text.expand(len(clips), -1))  # (B, h, w)
+        probs = torch.sigmoid(logits.float()).cpu().numpy()
+        t2 = time.perf_counter()
+        self.timings = Timings(t1 - t0, t2 - t1, len(clips))
+        return probs
+
+    def context(self, n_frames: int, t0: int | None = None, first: int = 0) -> list[int]:
+        """Indices of the context frames of t0 (default: the last) in a sequence of n_frames."""
+        t0 = n_frames - 1 if t0 is None else int(t0)
+        if not first <= t0 < first + n_frames:
+            raise PredictError(f"t0 = {t0} is outside the {n_frames} frames given")
+        return context_indices(t0, self.clip.frames, self.clip.stride, first)
+
+    def predict(self, frames, tool: str, action: str, t0: int | None = None, full_size: bool = True) -> np.ndarray:
+        """Heatmap for the target frame t0 (default: the last) of consecutive video frames.
+
+        frames: (N, H, W, 3) uint8 RGB array or list of frames, in order, ending at or after t0;
+        context frames before the first one repeat it (as the decode stage pads). Returns (H, W)
+        float32 probabilities at the frames' size, or (h, w) at the decoder's when not full_size.
+        """
+        check_pair(tool, action)
+        frames = _as_frames(frames)
+        idx = self.context(len(frames), t0)
+        probs = self.predict_clips(self.resize(frames[idx])[None], tool, action)[0]
+        return resize_heatmap(probs, *frames.shape[1:3]) if full_size else probs
+
+    def predict_source(self, source, tool: str, action: str, times: Iterable[int] | None = None,
+                       batch_size: int = 8, every: int = 1) -> Iterator[FramePrediction]:
+        """Predictions for frames `times` (default: every `every`-th frame from the first) of a
+        video file or frame folder, in order, decoding the source once; `source` is a path or an
+        open video_io.FrameSource. Errors are raised before the first prediction is yielded
+        where they can be (unknown pair, unreadable source)."""
+        check_pair(tool, action)
+        if every < 1:
+            raise PredictError(f"every must be >= 1, got {every}")
+        src = source if isinstance(source, FrameSource) else FrameSource.open(source)
+        try:
+            yield from self._predict_stream(src, tool, action, times, batch_size, every)
+        finally:
+            if src is not source:
+                src.close()
+
+    def _predict_stream(self, src: FrameSource, tool, action, times, batch_size, every):
+        first = src.first_index
+        wanted = None if times is None else sorted({int(t) for t in times})
+        if wanted is not None:
+            if not wanted:
+                raise PredictError("no frames to predict (empty list of times)")
+            if wanted[0] < first:
+                raise PredictError(f"{src.path}: frame {wanted[0]} requested but the source starts at frame {first}")
+        stop = None if wanted is None else wanted[-1]
+        small: deque = deque(maxlen=self.clip.span)  # (index, resized frame)
+        pending: list = []
+
+        def flush():
+            probs = self.predict_clips(np.stack([c for _, _, c in pending]), tool, action)
+            out = [FramePrediction(t, f, p) for (t, f, _), p in zip(pending, probs)]
+            pending.clear()
+            return out
+
+        want = set(wanted) if wanted is not None else None
+        for i, frame in iter_source(src, stop):
+            small.append((i, self.resize(frame[None])[0]))
+            if (i not in want) if want is not None else (i - first) % every:
+                continue
+            by_index = dict(small)
+            idx = context_indices(i, self.clip.frames, self.clip.stride, first)
+            pending.append((i, frame, np.stack([by_index[j] for j in idx])))
+            if len(pending) >= batch_size:
+                yield from flush()
+        if pending:
+            yield from flush()
+
+
+def _as_frames(frames) -> np.ndarray:
+    """(N, H, W, 3) uint8 from an array or a list of frames; PredictError on empty or mixed sizes."""
+    if isinstance(frames, np.ndarray):
+        arr = frames
+    else:
+        frames = list(frames)
+        if not frames:
+            raise PredictError("no frames given")
+        sizes = [np.asarray(f).shape for f in frames]
+        for k, s in enumerate(sizes):
+            if s != sizes[0]:
+                raise PredictError(f"frame {k} has shape {s}, frame 0 had {sizes[0]}: all frames of a video "
+                                   f"must have the same size")
+        arr = np.stack([np.asarray(f) for f in frames])
+    if arr.ndim == 3 and arr.shape[-1] == 3:
+        arr = arr[None]
+    if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+        raise PredictError(f"frames must be (N, H, W, 3) uint8 RGB, got {arr.shape} {arr.dtype}")
+    if len(arr) == 0:
+        raise PredictError("no frames given")
+    return arr
+
+
+def iter_source(src: FrameSource, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """(index, frame) from the source's first frame to `stop` (inclusive; default: its end).
+
+    A video file's end is where decoding ends (its frame count is not trusted): a failed read
+    of the next frame ends the stream; a requested `stop` past the end is an error.
+    """
+    i = src.first_index
+    while stop is None or i <= stop:
+        if src.last_index is not None and i > src.last_index and stop is None:
+            return
+        try:
+            for item in src.iter_frames([i]):
+                yield item
+        except VideoReadError:
+            if src.last_index is not None and i == src.last_index + 1:
+                if stop is None:
+                    return
+                raise VideoReadError(f"{src.path}: frame {stop} requested but the source ends at frame "
+                                     f"{src.last_index}") from None
+            raise
+        i += 1

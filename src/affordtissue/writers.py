@@ -1,0 +1,107 @@
+"""The outputs of `affordtissue predict`, written into one folder built beside its final place
+and renamed there only when complete (so a failure leaves nothing behind): `heatmaps.npy`
+(T, H, W) float16 probabilities (or `heatmaps.h5` with a `frames` dataset), `regions.json` (per
+frame: the region polygon under the checkpoint's region rule, its area, the peak and its
+probability) and `overlay.mp4` (or `overlay/<frame>.png`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from .atomic import replacing
+from .predictor import FramePrediction, PredictError
+from .regions import RegionRule, region_record
+from .targets import resize_heatmap
+
+
+def _frames_json(doc: dict) -> str:
+    """JSON with one line per frame record (a long video stays greppable)."""
+    head = json.dumps({k: v for k, v in doc.items() if k != "frames"}, indent=1)[:-2]
+    body = ",\n".join("  " + json.dumps(r) for r in doc["frames"])
+    return head + ',\n "frames": [\n' + body + "\n ]\n}\n"
+
+
+def check_output(out, overwrite: bool) -> Path:
+    """`out` as a Path; FileExistsError when it holds something and `overwrite` is not set."""
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    return out
+
+
+def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRule, *,
+                     heatmap_format: str = "npy", overlay: str = "mp4", fps: float | None = None,
+                     meta: dict | None = None, overwrite: bool = False) -> dict:
+    """Write heatmaps, regions.json (regions under `rule`) and an overlay for a stream of
+    predictions into folder `out`; returns the regions record.
+
+    Everything is built in a temporary folder beside `out` and renamed into place at the end,
+    so an error (a bad video, an interrupt) leaves no partial output.
+    """
+    from .figures import overlay as draw_overlay, write_png
+
+    if heatmap_format not in ("npy", "h5"):
+        raise ValueError(f"heatmap format {heatmap_format!r}; choose npy or h5")
+    if overlay not in ("mp4", "png", "none"):
+        raise ValueError(f"overlay {overlay!r}; choose mp4, png or none")
+    out = check_output(out, overwrite)
+    writer = None
+    with replacing(out, folder=True) as work:
+        try:
+            lowres, frames_idx, records, size = [], [], [], None
+            for p in predictions:
+                hm = p.heatmap
+                if size is None:
+                    size = hm.shape
+                rec = {"frame": int(p.t0), **region_record(hm, rule)}
+                if fps:
+                    rec["time_s"] = round(p.t0 / fps, 4)
+                records.append(rec)
+                lowres.append(p.probs.astype(np.float32))
+                frames_idx.append(int(p.t0))
+                if overlay != "none":
+                    img = draw_overlay(p.frame, hm, rule)
+                    if overlay == "png":
+                        write_png(work / "overlay" / f"{p.t0:06d}.png", img)
+                    else:
+                        if writer is None:
+                            writer = cv2.VideoWriter(str(work / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
+                                                     float(fps or 25.0), (size[1], size[0]))
+                            if not writer.isOpened():
+                                raise RuntimeError(f"cannot open an mp4 writer in {work}")
+                        writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        finally:
+            if writer is not None:
+                writer.release()
+        if not records:
+            raise PredictError("no frames were predicted")
+        # Full-size heatmaps from the kept decoder-size maps: memory holds one frame at a time.
+        n, (height, width) = len(lowres), size
+        if heatmap_format == "npy":
+            arr = np.lib.format.open_memmap(work / "heatmaps.npy", mode="w+", dtype=np.float16, shape=(n, height, width))
+            for k, lr in enumerate(lowres):
+                arr[k] = resize_heatmap(lr, height, width)
+            arr.flush()
+            del arr
+        else:
+            import h5py
+
+            with h5py.File(work / "heatmaps.h5", "w") as f:
+                d = f.create_dataset("heatmaps", shape=(n, height, width), dtype=np.float16,
+                                     chunks=(1, height, width), compression="gzip", compression_opts=4)
+                for k, lr in enumerate(lowres):
+                    d[k] = resize_heatmap(lr, height, width)
+                f.create_dataset("frames", data=np.array(frames_idx, np.int64))
+                f.attrs["threshold"] = rule.threshold
+                f.attrs["threshold_mode"] = rule.mode
+                f.attrs["meta"] = json.dumps(meta or {})
+        doc = {**(meta or {}), **rule.as_dict(), "frame_size": [int(height), int(width)],
+               "heatmaps": f"heatmaps.{heatmap_format}", "frames": records}
+        (work / "regions.json").write_text(_frames_json(doc))
+    return doc
