@@ -1,7 +1,7 @@
 """The `decode` stage: manifest events -> one HDF5 store of model-ready samples and targets.
 
 The store layout is `samples.py`'s. Per event (docs/design.md 3):
-- target frames t0 in the pre-action range [first_frame, onset): `sampling.train_frames`
+- target frames t0 in the pre-action range [first_frame, onset) (the rules: sampling.py): `sampling.train_frames`
   random draws for train events (the cache turns "random target frames" into K draws), and
   deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
 - the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
@@ -43,6 +43,8 @@ from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, Sp
 from .constants import SPLITS
 from .manifest import Event, _read_rows, load_manifest
 from .samples import INT_COLUMNS, STR_COLUMNS, fingerprint
+# The sampling rules live in sampling.py; these names stay importable from decode.
+from .sampling import context_indices, eval_target_frames, event_rng, train_target_frames  # noqa: F401
 from .targets import polygon_centroid
 from .video_io import FrameSource, VideoReadError, first_index, preprocess_frames
 
@@ -56,43 +58,7 @@ class DecodeError(ValueError):
     """An event cannot be sampled as the manifest says; the message names the manifest row."""
 
 
-# ---------------------------------------------------------------------------------------------
-# Frame sampling
-
-
-def context_indices(t0: int, frames: int, stride: int, first: int = 0) -> list[int]:
-    """[t0 - (frames-1)*stride, ..., t0 - stride, t0], indices before `first` set to `first`."""
-    return [max(int(t0) - k * int(stride), int(first)) for k in range(int(frames) - 1, -1, -1)]
-
-
-def train_target_frames(first: int, onset: int, k: int, rng: np.random.Generator) -> list[int]:
-    """k distinct frames drawn uniformly in [first, onset), sorted; all of them when fewer."""
-    n = int(onset) - int(first)
-    k = min(int(k), n)
-    return sorted(int(first) + int(i) for i in rng.choice(n, size=k, replace=False))
-
-
-def eval_target_frames(first: int, onset: int, n: int, bias: float) -> list[int]:
-    """n distinct frames of [first, onset) at quantiles ((i + 0.5) / n) ** bias; deterministic.
-
-    bias > 1 prefers early frames (the paper evaluates on early pre-action frames). Where
-    quantiles collide, a frame moves to the next free one; a range shorter than n gives all of
-    its frames (`sampling.min_pre_action` decides which events are long enough to keep).
-    """
-    length = int(onset) - int(first)
-    n = min(int(n), length)
-    picks, prev = [], -1
-    for i in range(n):
-        q = ((i + 0.5) / n) ** float(bias)
-        r = min(max(int(np.floor(q * length)), prev + 1), length - (n - i))
-        picks.append(int(first) + r)
-        prev = r
-    return picks
-
-
-def _event_rng(seed: int, purpose: str, event_id: str) -> np.random.Generator:
-    h = int.from_bytes(hashlib.sha256(f"{purpose}:{event_id}".encode()).digest()[:8], "little")
-    return np.random.default_rng([int(seed), h])
+_event_rng = event_rng  # the name before sampling.py
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,7 +117,7 @@ def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_
             continue
         if ev.split == "train":
             t0s = train_target_frames(ev.first_frame, ev.onset_frame, train_frames,
-                                      _event_rng(seed, "train_frames", ev.event_id))
+                                      event_rng(seed, "train_frames", ev.event_id))
         elif ev.split in per_split:
             t0s = eval_target_frames(ev.first_frame, ev.onset_frame, per_split[ev.split], eval_bias)
         else:
@@ -303,10 +269,10 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
 
 def _code_version() -> str:
     """Package version plus a hash of the code that shapes the store's pixels and targets."""
-    from . import samples, targets, video_io
+    from . import samples, sampling, targets, video_io
 
     h = hashlib.sha256()
-    for mod in (video_io, aug, targets, samples):
+    for mod in (video_io, aug, targets, samples, sampling):
         h.update(Path(mod.__file__).read_bytes())
     h.update(Path(__file__).read_bytes())
     return f"{__version__}+{h.hexdigest()[:12]}"
