@@ -61,6 +61,7 @@ augment:
 
 decode:
   on_bad_video: error          # error | skip
+  missing_frames: error        # error | hold: a gap in a numbered frame folder fails, or the last earlier frame stands in (counted per sample)
 
 # Text encoders with a store (one embed_text stage each) and video stores (one embed_video each).
 stores:

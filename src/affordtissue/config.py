@@ -82,6 +82,7 @@ class AugmentConfig:
 @dataclass(frozen=True)
 class DecodeConfig:
     on_bad_video: str = "error"
+    missing_frames: str = "error"
 
 
 @dataclass(frozen=True)
@@ -185,6 +186,7 @@ CHOICES = {
     ("train", "select_metric"): ("last", "loss", "dice", "pck@0.05", "pck@0.1"),
     ("eval", "threshold_mode"): ("relative", "absolute"),
     ("decode", "on_bad_video"): ("error", "skip"),
+    ("decode", "missing_frames"): ("error", "hold"),
 }
 
 

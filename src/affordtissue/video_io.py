@@ -4,7 +4,14 @@
 frames by index, decoding a video file in one forward pass (`grab()` past unneeded frames,
 `retrieve()` only the needed ones). Indices before the first available frame repeat the first
 frame (docs/design.md 3, sampling). The container's frame count is never trusted: a video ends where
-decoding ends, and asking past that end is an error naming the file and the last frame decoded.
+decoding ends, and asking past that end is an error naming the file and the last frame decoded;
+`end_index()` gives the last real frame (for a video file, by decoding on to its end once).
+
+Frame folders named by frame number may have gaps (CholecT50 keeps only its labelled 1 fps
+frames). `missing_frames` decides what a gap means: "error" (the default) refuses the folder,
+naming the first missing frame; "hold" lets the last earlier frame on disk stand in for each
+missing one. `held(indices)` counts the stand-ins among a list of indices and `last_held` those
+of the last `read()`, so callers can record how much of a clip was held over.
 
 `preprocess_frames` is the single resize from source frames to the encoder input; the decode
 stage and the live predictor both call it so cached and live inputs are the same pixels.
@@ -12,6 +19,7 @@ stage and the live predictor both call it so cached and live inputs are the same
 
 from __future__ import annotations
 
+import bisect
 import logging
 import os
 from pathlib import Path
@@ -25,18 +33,37 @@ log = logging.getLogger(__name__)
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 # Relative fps disagreement tolerated between a container and the manifest (29.97 vs 30 passes).
 FPS_TOLERANCE = 0.01
+# What a missing frame of a numbered frame folder means (decode.missing_frames).
+MISSING_FRAMES = ("error", "hold")
 
 
 class VideoReadError(RuntimeError):
     """A video file or frame folder is unreadable, truncated, or disagrees with the manifest."""
 
 
+def _check_policy(missing_frames: str) -> None:
+    if missing_frames not in MISSING_FRAMES:
+        raise ValueError(f"missing_frames = {missing_frames!r}; choose one of {list(MISSING_FRAMES)}")
+
+
 def list_frame_files(folder: str | Path) -> tuple[list[Path], int]:
-    """Image files of a frame folder in frame order, and the index of the first one.
+    """Image files of a gap-free frame folder in frame order, and the index of the first one.
 
     When every stem is an integer the frame index is that integer (`000612.png` is frame 612)
     and the numbering must be gap-free; otherwise frames are numbered by sorted position from 0.
     """
+    indices, files = scan_frame_folder(folder, "error")
+    return files, indices[0]
+
+
+def scan_frame_folder(folder: str | Path, missing_frames: str = "error") -> tuple[list[int], list[Path]]:
+    """(frame indices, image files) of a frame folder in frame order.
+
+    Integer stems are frame indices (`000612.png` is frame 612); a gap in them is an error
+    naming the first missing frame unless `missing_frames` is "hold". Otherwise frames are
+    numbered by sorted name from 0.
+    """
+    _check_policy(missing_frames)
     folder = Path(folder)
     files = [Path(e.path) for e in os.scandir(folder)
              if e.is_file() and not e.name.startswith(".") and e.name.lower().endswith(IMAGE_EXTS)]
@@ -44,24 +71,26 @@ def list_frame_files(folder: str | Path) -> tuple[list[Path], int]:
         raise VideoReadError(f"{folder}: frame folder holds no images ({', '.join(IMAGE_EXTS)})")
     stems = [f.stem for f in files]
     if not all(s.isdigit() for s in stems):
-        return sorted(files, key=lambda f: f.name), 0
+        files = sorted(files, key=lambda f: f.name)
+        return list(range(len(files))), files
     numbered = sorted(zip((int(s) for s in stems), files))
     idx = [i for i, _ in numbered]
     for (a, fa), (b, fb) in zip(numbered, numbered[1:]):
         if a == b:
             raise VideoReadError(f"{folder}: frame {a} appears twice ({fa.name}, {fb.name})")
-        if b != a + 1:
+        if b != a + 1 and missing_frames == "error":
             raise VideoReadError(
                 f"{folder}: frame {a + 1} is missing (frames are numbered {idx[0]}..{idx[-1]}; "
-                f"{b - a - 1} missing after {fa.name})"
+                f"{b - a - 1} missing after {fa.name}; decode.missing_frames: hold lets the last "
+                f"earlier frame stand in)"
             )
-    return [f for _, f in numbered], idx[0]
+    return idx, [f for _, f in numbered]
 
 
-def first_index(path: str | Path) -> int:
+def first_index(path: str | Path, missing_frames: str = "error") -> int:
     """Index of the first available frame: 0 for a video file, the first stem for a folder."""
     path = Path(path)
-    return list_frame_files(path)[1] if path.is_dir() else 0
+    return scan_frame_folder(path, missing_frames)[0][0] if path.is_dir() else 0
 
 
 def _check_size(path, size, expected_size):
@@ -80,14 +109,21 @@ class FrameSource:
     size: tuple            # (height, width)
     first_index: int
     last_index: int | None  # None for a video file until decoding reaches its end
+    missing_frames: str = "error"
+    missing: int = 0        # frames missing between first_index and last_index (held over)
+    last_held: int = 0      # held-over stand-ins among the indices of the last read()
 
     @classmethod
     def open(cls, path: str | Path, expected_fps: float | None = None,
-             expected_size: tuple | None = None) -> "FrameSource":
-        """Open and validate a source; `expected_size` is (height, width) as in the manifest."""
+             expected_size: tuple | None = None, missing_frames: str = "error") -> "FrameSource":
+        """Open and validate a source; `expected_size` is (height, width) as in the manifest.
+
+        `missing_frames` ("error" | "hold") is the policy for gaps in a numbered frame folder.
+        """
         path = Path(path)
+        _check_policy(missing_frames)
         if path.is_dir():
-            return _FolderSource(path, expected_size)
+            return _FolderSource(path, expected_size, missing_frames)
         return _VideoFileSource(path, expected_fps, expected_size)
 
     def iter_frames(self, indices: Iterable[int]) -> Iterator[tuple[int, np.ndarray]]:
@@ -95,10 +131,26 @@ class FrameSource:
         raise NotImplementedError
 
     def read(self, indices: Iterable[int]) -> dict[int, np.ndarray]:
-        """{index: (H, W, 3) RGB uint8} for every requested index (before-start ones padded)."""
+        """{index: (H, W, 3) RGB uint8} for every requested index (before-start ones padded,
+        missing ones held over; `last_held` then counts the held ones)."""
         indices = [int(i) for i in indices]
         got = dict(self.iter_frames(indices))
+        self.last_held = self.held(indices)
         return {i: got[max(i, self.first_index)] for i in indices}
+
+    def source_index(self, i: int) -> int:
+        """The frame on disk that stands for index i: the first frame for indices before it,
+        the last earlier frame on disk for a missing one, else i itself."""
+        return max(int(i), self.first_index)
+
+    def held(self, indices: Iterable[int]) -> int:
+        """How many of `indices` (counted with repeats) are missing frames a held-over earlier
+        frame stands in for; start padding is not holding. 0 for a video file."""
+        return 0
+
+    def end_index(self) -> int:
+        """Index of the last real frame (a video file is decoded on to its end, once)."""
+        raise NotImplementedError
 
     def close(self) -> None:
         pass
@@ -111,10 +163,13 @@ class FrameSource:
 
 
 class _FolderSource(FrameSource):
-    def __init__(self, path: Path, expected_size):
+    def __init__(self, path: Path, expected_size, missing_frames: str = "error"):
         self.path = path
-        self.files, self.first_index = list_frame_files(path)
-        self.last_index = self.first_index + len(self.files) - 1
+        self.missing_frames = missing_frames
+        self.indices, self.files = scan_frame_folder(path, missing_frames)
+        self._on_disk = set(self.indices)
+        self.first_index, self.last_index = self.indices[0], self.indices[-1]
+        self.missing = self.last_index - self.first_index + 1 - len(self.files)
         self.fps = None
         first = self._imread(self.files[0])
         self.size = first.shape[:2]
@@ -126,19 +181,41 @@ class _FolderSource(FrameSource):
             raise VideoReadError(f"{f}: unreadable image in frame folder {self.path}")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
+    def _position(self, i: int) -> int:
+        """Position in self.files of the frame standing for index i (i >= first_index)."""
+        if i > self.last_index:
+            raise VideoReadError(
+                f"{self.path}: frame {i} requested but the folder ends at frame {self.last_index} "
+                f"({self.files[-1].name})"
+            )
+        if not self.missing:
+            return i - self.first_index
+        return bisect.bisect_right(self.indices, i) - 1
+
+    def source_index(self, i: int) -> int:
+        return self.indices[self._position(max(int(i), self.first_index))]
+
+    def held(self, indices) -> int:
+        if not self.missing:
+            return 0
+        return sum(1 for i in indices
+                   if int(i) > self.first_index and int(i) <= self.last_index and int(i) not in self._on_disk)
+
+    def end_index(self) -> int:
+        return self.last_index
+
     def iter_frames(self, indices):
+        prev_pos, img = None, None
         for i in sorted({max(int(i), self.first_index) for i in indices}):
-            if i > self.last_index:
-                raise VideoReadError(
-                    f"{self.path}: frame {i} requested but the folder ends at frame {self.last_index} "
-                    f"({self.files[-1].name})"
-                )
-            img = self._imread(self.files[i - self.first_index])
-            if img.shape[:2] != self.size:
-                raise VideoReadError(
-                    f"{self.files[i - self.first_index]}: frame size {img.shape[1]}x{img.shape[0]} "
-                    f"differs from the folder's first frame {self.size[1]}x{self.size[0]}"
-                )
+            pos = self._position(i)
+            if pos != prev_pos:  # a run of missing frames reads its stand-in once
+                img = self._imread(self.files[pos])
+                if img.shape[:2] != self.size:
+                    raise VideoReadError(
+                        f"{self.files[pos]}: frame size {img.shape[1]}x{img.shape[0]} "
+                        f"differs from the folder's first frame {self.size[1]}x{self.size[0]}"
+                    )
+                prev_pos = pos
             yield i, img
 
 
@@ -203,6 +280,15 @@ class _VideoFileSource(FrameSource):
                 raise VideoReadError(f"{self.path}: frame {i} has size {frame.shape[1]}x{frame.shape[0]}, "
                                      f"frame 0 had {self.size[1]}x{self.size[0]}")
             yield i, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+    def end_index(self) -> int:
+        if self.last_index is None:
+            if self._cap is None:
+                self._open()
+            while self._cap.grab():  # on from where reading stopped; no pixels are converted
+                self._pos += 1
+            self.last_index = self._pos - 1
+        return self.last_index
 
     def _truncated(self, i):
         self.last_index = self._pos - 1
