@@ -1,6 +1,9 @@
 """The event manifest (docs/design.md section 3): one row per annotated tool-action event.
 
-A manifest is a CSV or JSONL file. Paths inside it are relative to the manifest's folder.
+A manifest is a CSV or JSONL file. Paths inside it are relative to the manifest's folder, and
+every video and track must resolve (`..` and symlinks followed) inside the data root: params
+`data.root`, the folder DVC hashes for the decode stage, or the manifest's folder when no root
+is given. A file outside it would change without DVC noticing, so it is an error.
 Fields (CSV keypoints and tracks are JSON text):
 
 | field | meaning |
@@ -88,8 +91,30 @@ def _read_rows(path: Path) -> list[dict]:
         return [(i, dict(r)) for i, r in enumerate(reader, start=2)]
 
 
-def _parse_row(path: Path, i: int, raw: dict) -> Event:
+@dataclass(frozen=True)
+class _Root:
+    path: Path      # resolved
+    shown: str      # as given, for messages
+    label: str      # "data.root" or "the manifest's folder"
+
+
+def _contained(path: Path, i: int, raw: dict, name: str, root: _Root) -> Path:
+    """The resolved path of field `name`; an error when it resolves outside the root."""
+    given = str(raw[name])
+    resolved = (path.parent / given).resolve()
+    if not resolved.is_relative_to(root.path):
+        via = "" if str(resolved) == given else f" (it resolves to {resolved})"
+        what = "videos" if name == "video" else "tracks"
+        raise ManifestError(
+            f"{path}: row {i} (event {str(raw.get('event_id'))!r}) field {name}: {given} resolves outside "
+            f"{root.label} {root.shown}{via}; put the {what} under it")
+    return resolved
+
+
+def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Event:
     base = path.parent
+    if root is None:
+        root = _Root(base.resolve(), str(base), "the manifest's folder")
     missing = [k for k in FIELDS if k not in OPTIONAL and (k not in raw or raw[k] in (None, ""))]
     if missing:
         raise _err(path, i, missing[0], "missing value")
@@ -146,12 +171,12 @@ def _parse_row(path: Path, i: int, raw: dict) -> Event:
             raise _err(path, i, "keypoints",
                        f"point ({x}, {y}) lies outside the {width}x{height} frame")
 
-    video = (base / str(raw["video"])).resolve()
+    video = _contained(path, i, raw, "video", root)
     if not video.exists():
         raise _err(path, i, "video", f"not found: {video}")
     track = ""
     if raw.get("track"):
-        t = (base / str(raw["track"])).resolve()
+        t = _contained(path, i, raw, "track", root)
         if not t.exists():
             raise _err(path, i, "track", f"not found: {t}")
         track = str(t)
@@ -182,17 +207,28 @@ def assign_splits(case_ids, seed: int, fractions: dict) -> dict[str, str]:
     return out
 
 
-def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict | None = None) -> list[Event]:
-    """Read and validate every row; assign splits by case where the manifest has none."""
+def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict | None = None,
+                  root: str | Path | None = None) -> list[Event]:
+    """Read and validate every row; assign splits by case where the manifest has none.
+
+    `root` (params `data.root`): the folder every video and track must resolve inside;
+    None takes the manifest's folder.
+    """
     path = Path(path)
     if not path.exists():
         raise ManifestError(f"{path}: manifest not found")
+    if root is None:
+        where = _Root(path.parent.resolve(), str(path.parent), "the manifest's folder")
+    else:
+        if not Path(root).is_dir():
+            raise ManifestError(f"{path}: data.root {root} is not a folder")
+        where = _Root(Path(root).resolve(), str(root), "data.root")
     rows = _read_rows(path)
     if not rows:
         raise ManifestError(f"{path}: manifest has no rows")
     events, seen, case_split = [], {}, {}
     for i, raw in rows:
-        ev = _parse_row(path, i, raw)
+        ev = _parse_row(path, i, raw, where)
         if ev.event_id in seen:
             raise _err(path, i, "event_id", f"duplicate event id {ev.event_id!r} (first on row {seen[ev.event_id]})")
         seen[ev.event_id] = i
