@@ -14,8 +14,15 @@ The store layout is `samples.py`'s. Per event (docs/design.md 3):
 
 Each video is opened once and decoded in one forward pass; a sample is written as soon as its
 t0 is decoded and frames are dropped after their last use, so memory holds one context span.
+The pass goes on to the video's real end (its container's frame count is not trusted): an
+event whose onset or annotated frame lies past it is a bad video naming the manifest row and
+field, and the real frames per video are recorded in the `videos` attribute.
+Gaps in a numbered frame folder fail unless `decode.missing_frames: hold`, where the last earlier
+frame stands in; the index column `held` counts the stand-ins of each sample (its t0 included).
 Rows are ordered by (split, manifest order, t0, view) whatever order videos finish in. The store
-is built in a temporary file beside the output and renamed into place only when complete.
+is built in a temporary file beside the output (`.<name>.p<pid>.*.tmp`) and renamed into place
+only when complete; a run first removes such files that a killed run left behind.
+Every video and track must lie under `data.root` (manifest.load_manifest's `root`).
 """
 
 from __future__ import annotations
@@ -52,6 +59,9 @@ log = logging.getLogger(__name__)
 
 # params.yaml sections this stage reads (dvc.yaml lists the same keys).
 READS = ("clip", "sampling", "augment", "decode", "split")
+# Index columns this stage writes beyond samples.INT_COLUMNS: `held`, how many of a sample's
+# context frames (the target frame included) are held-over stand-ins for missing frames.
+EXTRA_INT_COLUMNS = ("held",)
 
 
 class DecodeError(ValueError):
@@ -171,6 +181,7 @@ class _Store:
         self.centroids = np.zeros((n, 2), np.float32)
         self.frame_size = np.zeros((n, 2), np.int32)
         self.aug = [""] * n
+        self.held = np.zeros(n, np.int64)   # held-over stand-ins among each sample's frames
         self.written = np.zeros(n, bool)
 
 
@@ -260,11 +271,28 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
                 store.polygons[i] = poly
                 store.centroids[i] = polygon_centroid(poly)
                 store.frame_size[i] = (height, width)
+                store.held[i] = src.held(r.frames)
                 store.written[i] = True
             for f in [f for f in small if last_use[f] <= idx]:
                 del small[f]
     assert k == len(items), f"{src.path}: {len(items) - k} samples were not decoded"
     return max(last_use) + 1 - src.first_index
+
+
+def _check_end(src: FrameSource, items: list, manifest: str, row_numbers: dict) -> int:
+    """The video's last real frame, once decoded (a video file is decoded on to its end: its
+    container's frame count is not trusted); an event whose onset or annotated frame lies
+    past it is a VideoReadError naming the manifest row and field."""
+    last = src.end_index()
+    events = sorted({r.event for _, r in items}, key=lambda e: (e.onset_frame, e.event_id))
+    for ev in events:
+        for name in ("onset_frame", "annot_frame"):
+            value = getattr(ev, name)
+            if value > last:
+                raise VideoReadError(
+                    f"{_where(manifest, row_numbers, ev)}: field {name}: frame {value} is past the "
+                    f"last real frame {last} of {src.path} (where decoding ended)")
+    return last
 
 
 def _code_version() -> str:
@@ -288,11 +316,12 @@ def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store)
         "pair": [r.event.pair for r in kept], "view": [r.view for r in kept],
         "t0": [r.t0 for r in kept], "onset": [r.event.onset_frame for r in kept],
         "first_frame": [r.event.first_frame for r in kept],
+        "held": store.held[keep],
     }
     g = f.create_group("index")
     for c in STR_COLUMNS:
         g.create_dataset(c, data=np.array(cols[c], dtype=object), dtype=h5py.string_dtype())
-    for c in INT_COLUMNS:
+    for c in (*INT_COLUMNS, *(c for c in EXTRA_INT_COLUMNS if c not in INT_COLUMNS)):
         g.create_dataset(c, data=np.array(cols[c], dtype=np.int64))
     f.create_dataset("polygons", data=store.polygons[keep])
     f.create_dataset("centroids", data=store.centroids[keep])
@@ -300,7 +329,8 @@ def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store)
     f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
 
 
-def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool):
+def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool,
+                  missing_frames: str = "error"):
     """Per video (first-appearance order): its events agree, and its first frame on disk.
 
     Returns (first frame index by video, bad videos found already). Cheap: lists frame folders,
@@ -318,7 +348,7 @@ def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_ba
                     f"{ev.width}x{ev.height} here but {evs[0].fps:g}, {evs[0].width}x{evs[0].height} "
                     f"on {_where(manifest, row_numbers, evs[0])}")
         try:
-            first_of[video] = first_index(video)
+            first_of[video] = first_index(video, missing_frames)
             late = [ev for ev in evs if ev.first_frame < first_of[video]]
             if late:
                 raise VideoReadError(f"{video}: first frame on disk is {first_of[video]}, but "
@@ -341,7 +371,7 @@ def _compact(store: _Store, keep: np.ndarray, path: Path) -> h5py.File:
 
 
 def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
-                 skipped: list, bad_videos: dict) -> None:
+                 skipped: list, bad_videos: dict, videos: dict) -> None:
     import cv2
 
     f.attrs["params"] = json.dumps(params, sort_keys=True)
@@ -356,15 +386,56 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["skipped"] = json.dumps(skipped + [
         {"video": v, "reason": "bad_video", "detail": b["detail"], "events": b["events"]}
         for v, b in bad_videos.items()], sort_keys=True)
+    # Per decoded video (its path as the manifest writes it): the real frames, decoded once.
+    f.attrs["videos"] = json.dumps(videos, sort_keys=True)
+
+
+def _temp_prefix(out: Path) -> str:
+    return f".{out.name}."
 
 
 def _mkstemp(out: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    # The writer's pid is in the name, so a later run can tell a live run's file from a stale one.
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f"{_temp_prefix(out)}p{os.getpid()}.", suffix=".tmp")
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a store is an ordinary file
     return Path(tmp)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(out: str | Path) -> list[Path]:
+    """Remove the temporary files an interrupted run (kill -9, power loss) left beside `out`.
+
+    Those are `.<out name>.*.tmp` in out's folder. A file whose name carries the pid of a
+    process still running is left alone (another run writing now). Returns the removed paths.
+    """
+    out = Path(out)
+    if not out.parent.is_dir():
+        return []
+    prefix, removed = _temp_prefix(out), []
+    for p in sorted(out.parent.glob(f"{prefix}*.tmp")):
+        tag = p.name[len(prefix):].split(".", 1)[0]
+        if tag[:1] == "p" and tag[1:].isdigit() and int(tag[1:]) != os.getpid() and _pid_alive(int(tag[1:])):
+            log.warning("decode: leaving %s: its writer (pid %s) is still running", p, tag[1:])
+            continue
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            continue
+        removed.append(p)
+        log.warning("decode: removed a stale temporary file of an interrupted run: %s", p)
+    return removed
 
 
 def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
@@ -380,7 +451,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
     params = json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in params.items()}))
     skip_bad = decode.on_bad_video == "skip"
 
-    first_of, bad_videos = _check_videos(events, manifest, row_numbers, skip_bad)
+    first_of, bad_videos = _check_videos(events, manifest, row_numbers, skip_bad, decode.missing_frames)
     good = [ev for ev in events if ev.video not in bad_videos]
     rows, skipped = plan_rows(
         good, clip_frames=clip.frames, clip_stride=clip.stride, train_frames=sampling.train_frames,
@@ -395,6 +466,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
                           f"({len(skipped)} short events, {len(bad_videos)} bad videos skipped)")
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)
     tmp = _mkstemp(out)
     final_tmp, store, dst = tmp, None, None
     try:
@@ -402,13 +474,20 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
-        source_frames = 0
+        source_frames, videos = 0, {}
+        base = Path(manifest_path).resolve().parent if manifest_path else None
         for video, items in items_of.items():
             ev = items[0][1].event
             try:
-                with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width)) as src:
+                with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width),
+                                      missing_frames=decode.missing_frames) as src:
                     source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.size),
                                                    augment=augment)
+                    last = _check_end(src, items, manifest, row_numbers)
+                    name = os.path.relpath(video, base) if base is not None else str(video)
+                    videos[name] = {"first_frame": int(src.first_index), "last_frame": int(last),
+                                    "frames": int(last - src.first_index + 1 - src.missing),
+                                    "missing": int(src.missing)}
             except VideoReadError as e:
                 evs = sorted({r.event for _, r in items}, key=lambda e_: e_.event_id)
                 bad_videos[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
@@ -427,8 +506,11 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
             store.f.close()
         kept_rows = [r for r, k in zip(rows, keep) if k]
         counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)
+        counts["held_frames"] = int(store.held[keep].sum())
+        counts["held_samples"] = int((store.held[keep] > 0).sum())
         _write_index(f, rows, keep, store)
-        _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos)
+        _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
+                     videos)
         f.close()
         os.replace(final_tmp, out)
     finally:
@@ -473,12 +555,19 @@ def _log_counts(out: Path, c: dict) -> None:
     log.info("  skipped: %d short events, %d bad videos (%d events); %d source frames decoded",
              c["skipped_short_events"], c["skipped_bad_videos"], c["skipped_bad_video_events"],
              c["source_frames"])
+    log.info("  held over: %d missing frames stood in for, in %d samples (decode.missing_frames)",
+             c.get("held_frames", 0), c.get("held_samples", 0))
 
 
-def decode_manifest(manifest: str | Path, out: str | Path, params: dict) -> dict:
-    """Validate a manifest and decode it with the params sections this stage reads."""
+def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
+                    root: str | Path | None = None) -> dict:
+    """Validate a manifest and decode it with the params sections this stage reads.
+
+    `root`: the folder every video and track must lie in (params `data.root`; the CLI passes
+    it); None takes the manifest's folder.
+    """
     cfg = {name: section(params, name) for name in READS}
-    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions))
+    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions), root=root)
     log.info("decode: %d events from %s", len(events), manifest)
     return decode_events(events, out, clip=cfg["clip"],
                          sampling=cfg["sampling"], augment=cfg["augment"], decode=cfg["decode"],
@@ -492,5 +581,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    decode_manifest(args.manifest, args.out, load_params(args.params))
+    params = load_params(args.params)
+    data = params.get("data") or {}
+    root = data.get("root") if isinstance(data, dict) else None
+    decode_manifest(args.manifest, args.out, params, root=root)
     return 0
