@@ -107,6 +107,7 @@ class AugmentConfig:
 @dataclass(frozen=True)
 class DecodeConfig:
     on_bad_video: str = _f(choices=("error", "skip"))
+    missing_frames: str = _f(choices=("error", "hold"))
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The `decode` stage: manifest events -> one HDF5 store of model-ready samples and targets.
 
 The store layout is `samples.py`'s. Per event (docs/design.md 3):
-- target frames t0 in the pre-action range [first_frame, onset): `sampling.train_frames`
+- target frames t0 in the pre-action range [first_frame, onset) (the rules: sampling.py): `sampling.train_frames`
   random draws for train events (the cache turns "random target frames" into K draws), and
   deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
 - the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
@@ -14,8 +14,15 @@ The store layout is `samples.py`'s. Per event (docs/design.md 3):
 
 Each video is opened once and decoded in one forward pass; a sample is written as soon as its
 t0 is decoded and frames are dropped after their last use, so memory holds one context span.
+The pass goes on to the video's real end (its container's frame count is not trusted): an
+event whose onset or annotated frame lies past it is a bad video naming the manifest row and
+field, and the real frames per video are recorded in the `videos` attribute.
+Gaps in a numbered frame folder fail unless `decode.missing_frames: hold`, where the last earlier
+frame stands in; the index column `held` counts the stand-ins of each sample (its t0 included).
 Rows are ordered by (split, manifest order, t0, view) whatever order videos finish in. The store
-is built in a temporary file beside the output and renamed into place only when complete.
+is built in a temporary file beside the output (`.<name>.p<pid>.*.tmp`) and renamed into place
+only when complete; a run first removes such files that a killed run left behind.
+Every video and track must lie under `data.root` (manifest.load_manifest's `root`).
 """
 
 from __future__ import annotations
@@ -43,6 +50,8 @@ from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, Sp
 from .constants import SPLITS
 from .manifest import Event, _read_rows, load_manifest
 from .samples import INT_COLUMNS, STR_COLUMNS, fingerprint
+# The sampling rules live in sampling.py; these names stay importable from decode.
+from .sampling import context_indices, eval_target_frames, event_rng, train_target_frames  # noqa: F401
 from .targets import polygon_centroid
 from .video_io import FrameSource, VideoReadError, first_index, preprocess_frames
 
@@ -50,49 +59,16 @@ log = logging.getLogger(__name__)
 
 # params.yaml sections this stage reads (dvc.yaml lists the same keys).
 READS = ("clip", "sampling", "augment", "decode", "split")
+# Index columns this stage writes beyond samples.INT_COLUMNS: `held`, how many of a sample's
+# context frames (the target frame included) are held-over stand-ins for missing frames.
+EXTRA_INT_COLUMNS = ("held",)
 
 
 class DecodeError(ValueError):
     """An event cannot be sampled as the manifest says; the message names the manifest row."""
 
 
-# ---------------------------------------------------------------------------------------------
-# Frame sampling
-
-
-def context_indices(t0: int, frames: int, stride: int, first: int = 0) -> list[int]:
-    """[t0 - (frames-1)*stride, ..., t0 - stride, t0], indices before `first` set to `first`."""
-    return [max(int(t0) - k * int(stride), int(first)) for k in range(int(frames) - 1, -1, -1)]
-
-
-def train_target_frames(first: int, onset: int, k: int, rng: np.random.Generator) -> list[int]:
-    """k distinct frames drawn uniformly in [first, onset), sorted; all of them when fewer."""
-    n = int(onset) - int(first)
-    k = min(int(k), n)
-    return sorted(int(first) + int(i) for i in rng.choice(n, size=k, replace=False))
-
-
-def eval_target_frames(first: int, onset: int, n: int, bias: float) -> list[int]:
-    """n distinct frames of [first, onset) at quantiles ((i + 0.5) / n) ** bias; deterministic.
-
-    bias > 1 prefers early frames (the paper evaluates on early pre-action frames). Where
-    quantiles collide, a frame moves to the next free one; a range shorter than n gives all of
-    its frames (`sampling.min_pre_action` decides which events are long enough to keep).
-    """
-    length = int(onset) - int(first)
-    n = min(int(n), length)
-    picks, prev = [], -1
-    for i in range(n):
-        q = ((i + 0.5) / n) ** float(bias)
-        r = min(max(int(np.floor(q * length)), prev + 1), length - (n - i))
-        picks.append(int(first) + r)
-        prev = r
-    return picks
-
-
-def _event_rng(seed: int, purpose: str, event_id: str) -> np.random.Generator:
-    h = int.from_bytes(hashlib.sha256(f"{purpose}:{event_id}".encode()).digest()[:8], "little")
-    return np.random.default_rng([int(seed), h])
+_event_rng = event_rng  # the name before sampling.py
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,7 +127,7 @@ def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_
             continue
         if ev.split == "train":
             t0s = train_target_frames(ev.first_frame, ev.onset_frame, train_frames,
-                                      _event_rng(seed, "train_frames", ev.event_id))
+                                      event_rng(seed, "train_frames", ev.event_id))
         elif ev.split in per_split:
             t0s = eval_target_frames(ev.first_frame, ev.onset_frame, per_split[ev.split], eval_bias)
         else:
@@ -205,6 +181,7 @@ class _Store:
         self.centroids = np.zeros((n, 2), np.float32)
         self.frame_size = np.zeros((n, 2), np.int32)
         self.aug = [""] * n
+        self.held = np.zeros(n, np.int64)   # held-over stand-ins among each sample's frames
         self.written = np.zeros(n, bool)
 
 
@@ -294,6 +271,7 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
                 store.polygons[i] = poly
                 store.centroids[i] = polygon_centroid(poly)
                 store.frame_size[i] = (height, width)
+                store.held[i] = src.held(r.frames)
                 store.written[i] = True
             for f in [f for f in small if last_use[f] <= idx]:
                 del small[f]
@@ -301,12 +279,28 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     return max(last_use) + 1 - src.first_index
 
 
+def _check_end(src: FrameSource, items: list, manifest: str, row_numbers: dict) -> int:
+    """The video's last real frame, once decoded (a video file is decoded on to its end: its
+    container's frame count is not trusted); an event whose onset or annotated frame lies
+    past it is a VideoReadError naming the manifest row and field."""
+    last = src.end_index()
+    events = sorted({r.event for _, r in items}, key=lambda e: (e.onset_frame, e.event_id))
+    for ev in events:
+        for name in ("onset_frame", "annot_frame"):
+            value = getattr(ev, name)
+            if value > last:
+                raise VideoReadError(
+                    f"{_where(manifest, row_numbers, ev)}: field {name}: frame {value} is past the "
+                    f"last real frame {last} of {src.path} (where decoding ended)")
+    return last
+
+
 def _code_version() -> str:
     """Package version plus a hash of the code that shapes the store's pixels and targets."""
-    from . import samples, targets, video_io
+    from . import samples, sampling, targets, video_io
 
     h = hashlib.sha256()
-    for mod in (video_io, aug, targets, samples):
+    for mod in (video_io, aug, targets, samples, sampling):
         h.update(Path(mod.__file__).read_bytes())
     h.update(Path(__file__).read_bytes())
     return f"{__version__}+{h.hexdigest()[:12]}"
@@ -322,11 +316,12 @@ def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store)
         "pair": [r.event.pair for r in kept], "view": [r.view for r in kept],
         "t0": [r.t0 for r in kept], "onset": [r.event.onset_frame for r in kept],
         "first_frame": [r.event.first_frame for r in kept],
+        "held": store.held[keep],
     }
     g = f.create_group("index")
     for c in STR_COLUMNS:
         g.create_dataset(c, data=np.array(cols[c], dtype=object), dtype=h5py.string_dtype())
-    for c in INT_COLUMNS:
+    for c in (*INT_COLUMNS, *(c for c in EXTRA_INT_COLUMNS if c not in INT_COLUMNS)):
         g.create_dataset(c, data=np.array(cols[c], dtype=np.int64))
     f.create_dataset("polygons", data=store.polygons[keep])
     f.create_dataset("centroids", data=store.centroids[keep])
@@ -334,7 +329,8 @@ def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store)
     f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
 
 
-def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool):
+def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool,
+                  missing_frames: str = "error"):
     """Per video (first-appearance order): its events agree, and its first frame on disk.
 
     Returns (first frame index by video, bad videos found already). Cheap: lists frame folders,
@@ -352,7 +348,7 @@ def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_ba
                     f"{ev.width}x{ev.height} here but {evs[0].fps:g}, {evs[0].width}x{evs[0].height} "
                     f"on {_where(manifest, row_numbers, evs[0])}")
         try:
-            first_of[video] = first_index(video)
+            first_of[video] = first_index(video, missing_frames)
             late = [ev for ev in evs if ev.first_frame < first_of[video]]
             if late:
                 raise VideoReadError(f"{video}: first frame on disk is {first_of[video]}, but "
@@ -375,7 +371,7 @@ def _compact(store: _Store, keep: np.ndarray, path: Path) -> h5py.File:
 
 
 def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
-                 skipped: list, bad_videos: dict) -> None:
+                 skipped: list, bad_videos: dict, videos: dict) -> None:
     import cv2
 
     f.attrs["params"] = json.dumps(params, sort_keys=True)
@@ -390,15 +386,56 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["skipped"] = json.dumps(skipped + [
         {"video": v, "reason": "bad_video", "detail": b["detail"], "events": b["events"]}
         for v, b in bad_videos.items()], sort_keys=True)
+    # Per decoded video (its path as the manifest writes it): the real frames, decoded once.
+    f.attrs["videos"] = json.dumps(videos, sort_keys=True)
+
+
+def _temp_prefix(out: Path) -> str:
+    return f".{out.name}."
 
 
 def _mkstemp(out: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    # The writer's pid is in the name, so a later run can tell a live run's file from a stale one.
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f"{_temp_prefix(out)}p{os.getpid()}.", suffix=".tmp")
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a store is an ordinary file
     return Path(tmp)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(out: str | Path) -> list[Path]:
+    """Remove the temporary files an interrupted run (kill -9, power loss) left beside `out`.
+
+    Those are `.<out name>.*.tmp` in out's folder. A file whose name carries the pid of a
+    process still running is left alone (another run writing now). Returns the removed paths.
+    """
+    out = Path(out)
+    if not out.parent.is_dir():
+        return []
+    prefix, removed = _temp_prefix(out), []
+    for p in sorted(out.parent.glob(f"{prefix}*.tmp")):
+        tag = p.name[len(prefix):].split(".", 1)[0]
+        if tag[:1] == "p" and tag[1:].isdigit() and int(tag[1:]) != os.getpid() and _pid_alive(int(tag[1:])):
+            log.warning("decode: leaving %s: its writer (pid %s) is still running", p, tag[1:])
+            continue
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            continue
+        removed.append(p)
+        log.warning("decode: removed a stale temporary file of an interrupted run: %s", p)
+    return removed
 
 
 def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
@@ -414,7 +451,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
     params = json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in params.items()}))
     skip_bad = decode.on_bad_video == "skip"
 
-    first_of, bad_videos = _check_videos(events, manifest, row_numbers, skip_bad)
+    first_of, bad_videos = _check_videos(events, manifest, row_numbers, skip_bad, decode.missing_frames)
     good = [ev for ev in events if ev.video not in bad_videos]
     rows, skipped = plan_rows(
         good, clip_frames=clip.frames, clip_stride=clip.stride, train_frames=sampling.train_frames,
@@ -429,6 +466,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
                           f"({len(skipped)} short events, {len(bad_videos)} bad videos skipped)")
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)
     tmp = _mkstemp(out)
     final_tmp, store, dst = tmp, None, None
     try:
@@ -436,13 +474,20 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
-        source_frames = 0
+        source_frames, videos = 0, {}
+        base = Path(manifest_path).resolve().parent if manifest_path else None
         for video, items in items_of.items():
             ev = items[0][1].event
             try:
-                with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width)) as src:
+                with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width),
+                                      missing_frames=decode.missing_frames) as src:
                     source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.size),
                                                    augment=augment)
+                    last = _check_end(src, items, manifest, row_numbers)
+                    name = os.path.relpath(video, base) if base is not None else str(video)
+                    videos[name] = {"first_frame": int(src.first_index), "last_frame": int(last),
+                                    "frames": int(last - src.first_index + 1 - src.missing),
+                                    "missing": int(src.missing)}
             except VideoReadError as e:
                 evs = sorted({r.event for _, r in items}, key=lambda e_: e_.event_id)
                 bad_videos[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
@@ -461,8 +506,11 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
             store.f.close()
         kept_rows = [r for r, k in zip(rows, keep) if k]
         counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)
+        counts["held_frames"] = int(store.held[keep].sum())
+        counts["held_samples"] = int((store.held[keep] > 0).sum())
         _write_index(f, rows, keep, store)
-        _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos)
+        _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
+                     videos)
         f.close()
         os.replace(final_tmp, out)
     finally:
@@ -507,12 +555,19 @@ def _log_counts(out: Path, c: dict) -> None:
     log.info("  skipped: %d short events, %d bad videos (%d events); %d source frames decoded",
              c["skipped_short_events"], c["skipped_bad_videos"], c["skipped_bad_video_events"],
              c["source_frames"])
+    log.info("  held over: %d missing frames stood in for, in %d samples (decode.missing_frames)",
+             c.get("held_frames", 0), c.get("held_samples", 0))
 
 
-def decode_manifest(manifest: str | Path, out: str | Path, params: dict) -> dict:
-    """Validate a manifest and decode it with the params sections this stage reads."""
+def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
+                    root: str | Path | None = None) -> dict:
+    """Validate a manifest and decode it with the params sections this stage reads.
+
+    `root`: the folder every video and track must lie in (params `data.root`; the CLI passes
+    it); None takes the manifest's folder.
+    """
     cfg = {name: section(params, name) for name in READS}
-    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions))
+    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions), root=root)
     log.info("decode: %d events from %s", len(events), manifest)
     return decode_events(events, out, clip=cfg["clip"],
                          sampling=cfg["sampling"], augment=cfg["augment"], decode=cfg["decode"],
@@ -526,5 +581,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    decode_manifest(args.manifest, args.out, load_params(args.params))
+    params = load_params(args.params)
+    data = params.get("data") or {}
+    root = data.get("root") if isinstance(data, dict) else None
+    decode_manifest(args.manifest, args.out, params, root=root)
     return 0
