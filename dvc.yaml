@@ -39,6 +39,7 @@ stages:
     - src/affordtissue/decode.py
     - src/affordtissue/manifest.py
     - src/affordtissue/samples.py
+    - src/affordtissue/sampling.py
     - src/affordtissue/targets.py
     - src/affordtissue/video_io.py
     params:

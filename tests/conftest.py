@@ -20,6 +20,7 @@ read-only: copy what a test needs to modify.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,38 @@ TINY_SAMPLING = dict(train_frames=2, val_frames=2, eval_frames=2, min_pre_action
 TINY_MODEL = dict(dim=32, depth=1, heads=2, text_hidden=32)
 TINY_TRAIN = dict(epochs=8, batch_size=8, lr=1e-3, seed=0)
 TINY_VISION = dict(name="swin3d_t", weights="none", stages=[2, 3], seed=0, amp="bf16", context="clip")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def repo_params() -> dict:
+    """The repository's params.yaml, validated: the only place defaults live."""
+    from affordtissue.config import load_params
+
+    return load_params(REPO / "params.yaml")
+
+
+def cfg_of(name: str, params: dict | None = None, **overrides):
+    """The typed section `name` of params (the repository's by default) with `overrides`."""
+    import dataclasses
+
+    from affordtissue.config import section
+
+    return dataclasses.replace(section(params or repo_params(), name), **overrides)
+
+
+def tiny_params() -> dict:
+    """The repository's params with the tiny run's settings (a whole, valid params mapping)."""
+    from affordtissue.config import apply_overrides
+
+    over = {f"{sec}.{k}": list(v) if isinstance(v, tuple) else v
+            for sec, vals in (("synth", TINY_SYNTH), ("clip", TINY_CLIP), ("targets", TINY_TARGETS),
+                              ("sampling", TINY_SAMPLING), ("model", TINY_MODEL), ("train", TINY_TRAIN))
+            for k, v in vals.items()}
+    over.update({"vision_encoder.weights": {"swin3d_t": "none", "r3d_18": "none"},
+                 "vision_encoder.amp": TINY_VISION["amp"], "vision_encoder.seed": TINY_VISION["seed"],
+                 "vision_encoder.stages": {"swin3d_t": TINY_VISION["stages"], "r3d_18": [3, 4], "pixels": [0, 1]},
+                 "device": "cpu"})
+    return apply_overrides(repo_params(), over)
 
 
 @dataclass
@@ -53,14 +86,16 @@ class TinyRun:
     model_args: dict
     meta: dict                 # the checkpoint's metadata (train.checkpoint_meta)
     configs: dict = field(default_factory=dict)  # the typed configs used: synth, clip, targets, ...
+    params: dict = field(default_factory=dict)   # the whole params mapping (tiny_params())
     seconds: dict = field(default_factory=dict)  # build time per step
 
 
 def build_tiny_run(root: Path) -> TinyRun:
     """Build the tiny run under `root` (see the module docstring)."""
     from affordtissue import train as tr
-    from affordtissue.config import (AugmentConfig, ClipConfig, DecodeConfig, LossConfig, ModelConfig,
-                                     SamplingConfig, SplitConfig, SynthConfig, TargetConfig, TrainConfig)
+    from affordtissue.cache import load_for_params
+    from affordtissue.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
+    from affordtissue.config import section
     from affordtissue.decode import decode_events
     from affordtissue.embed import embed_text_store, embed_video_store
     from affordtissue.manifest import load_manifest
@@ -74,12 +109,9 @@ def build_tiny_run(root: Path) -> TinyRun:
         secs[name] = round(now - t, 2)
         t = now
 
-    cfg = {
-        "synth": SynthConfig(**TINY_SYNTH), "clip": ClipConfig(**TINY_CLIP),
-        "targets": TargetConfig(**TINY_TARGETS), "sampling": SamplingConfig(**TINY_SAMPLING),
-        "augment": AugmentConfig(), "decode": DecodeConfig(), "split": SplitConfig(),
-        "model": ModelConfig(**TINY_MODEL), "loss": LossConfig(), "train": TrainConfig(**TINY_TRAIN),
-    }
+    params = tiny_params()
+    cfg = {name: section(params, name) for name in ("synth", "clip", "targets", "sampling", "augment", "decode",
+                                                     "split", "model", "loss", "train", "text_encoder", "eval")}
     synth_dir = root / "synthetic"
     synthesize(cfg["synth"], synth_dir)
     manifest = synth_dir / "manifest.csv"
@@ -90,21 +122,20 @@ def build_tiny_run(root: Path) -> TinyRun:
                   augment=cfg["augment"], decode=cfg["decode"], split=cfg["split"], manifest_path=manifest)
     lap("decode")
     text_store, video_store = root / "text_minilm.zarr", root / "video_swin3d_t_clip.zarr"
-    embed_text_store(text_store, name="minilm")
+    embed_text_store(text_store, **{**dataclasses.asdict(cfg["text_encoder"]), "name": "minilm"})
     v = TINY_VISION
     embed_video_store(samples, video_store, name=v["name"], weights=v["weights"], stages=v["stages"],
                       seed=v["seed"], context=v["context"], amp=v["amp"], batch_size=16, clip_cfg=cfg["clip"])
     lap("embed")
-    data = tr.load_cached(samples, text_store, video_store, (), vision={"encoder": "swin3d_t", "context": "clip"},
-                          text_encoder="minilm", targets=cfg["targets"])
+    data = load_for_params(params, samples, root)
     model, model_args, history = tr.train_decoder(data, "adaln", cfg["model"], cfg["loss"], cfg["train"], "cpu")
     checkpoint = root / "model.safetensors"
-    tr.save_checkpoint(checkpoint, model, model_args, tr.checkpoint_meta(data, (), history, cfg["train"]))
-    _, _, meta = tr.load_checkpoint(checkpoint)
+    save_checkpoint(checkpoint, model, model_args, checkpoint_meta(data, (), history, cfg["train"], tr.region_rule(params)))
+    _, _, meta = load_checkpoint(checkpoint)
     lap("train")
     return TinyRun(root=root, synth_dir=synth_dir, manifest=manifest, samples=samples, text_store=text_store,
                    video_store=video_store, checkpoint=checkpoint, events=events, data=data, model=model,
-                   model_args=model_args, meta=meta, configs=cfg, seconds=secs)
+                   model_args=model_args, meta=meta, configs=cfg, params=params, seconds=secs)
 
 
 @pytest.fixture(scope="session")

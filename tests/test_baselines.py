@@ -1,4 +1,5 @@
-"""affordtissue.baselines (priors, external adapter, both commands) and affordtissue.figures."""
+"""affordtissue.baselines (priors), affordtissue.external (the external adapter), both commands,
+and affordtissue.figures."""
 
 import json
 
@@ -8,13 +9,19 @@ import numpy as np
 import pytest
 
 from affordtissue import cli
-from affordtissue.baselines import (ExternalError, centre_prior, external_heatmap, external_predictions,
-                                    pair_prior, score_external)
-from affordtissue.config import TargetConfig
+import yaml
+
+from affordtissue.baselines import centre_prior, pair_prior
+from affordtissue.config import TargetConfig, apply_overrides
+from affordtissue.external import ExternalError, external_heatmap, external_predictions, score_external
+from affordtissue.regions import RegionRule
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.figures import figure_grid, overlay
 from affordtissue.samples import STR_COLUMNS, SampleIndex, load_index
 from affordtissue.targets import gaussian_heatmap, polygon_heatmap, resize_heatmap
+from conftest import repo_params
+
+RULE = RegionRule(0.5, "relative")
 
 CFG = TargetConfig(sigma_scale=1.0, sigma_min_px=1.0, size=(8, 8))
 
@@ -75,7 +82,7 @@ def test_external_heatmap_polygon_mask_point(tmp_path):
     np.testing.assert_allclose(external_heatmap({"mask": "m.png"}, (h, w), CFG, base_dir=tmp_path), want, rtol=1e-5)
     np.testing.assert_allclose(external_heatmap({"mask": mask}, (h, w), CFG), want, rtol=1e-5)
     # sigma_min_px floors the mask sigma; an empty mask is an empty prediction.
-    floored = TargetConfig(sigma_scale=0.1, sigma_min_px=2.0)
+    floored = TargetConfig(sigma_scale=0.1, sigma_min_px=2.0, size=(8, 8))
     np.testing.assert_allclose(external_heatmap({"mask": mask}, (h, w), floored), gauss(6.0, 3.0, 2.0, h, w), rtol=1e-5)
     assert not external_heatmap({"mask": np.zeros((h, w))}, (h, w), CFG).any()
     # Point: sigma_min_px (or point_sigma).
@@ -117,7 +124,9 @@ def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
 
 
 def write_params(path, threshold=0.5):
-    path.write_text(f"targets: {{sigma_scale: 0.5, sigma_min_px: 4.0, size: [8, 8]}}\neval: {{threshold: {threshold}}}\n")
+    params = apply_overrides(repo_params(), {"targets.sigma_scale": 0.5, "targets.sigma_min_px": 4.0,
+                                             "targets.size": [8, 8], "eval.threshold": threshold})
+    path.write_text(yaml.safe_dump(params))
 
 
 def test_baselines_command(tmp_path):
@@ -152,7 +161,7 @@ def test_score_external_command_and_errors(tmp_path):
     maps = external_predictions(pred, idx, test, targets)
     np.testing.assert_allclose(maps[0], gaussian_heatmap(idx.centroids[4], float(idx.sigmas[4]), H, W), atol=1e-5)
     assert maps[2].argmax() == np.ravel_multi_index((int(idx.centroids[6][1]), int(idx.centroids[6][0])), (H, W))
-    s = score_external(pred, idx, targets, 0.5)
+    s = score_external(pred, idx, targets, RULE)
     g = maps[0].astype(np.float64)  # soft Dice of a heatmap with itself is sum(g^2) / sum(g), not 1
     own = s["per_pair"][PAIR_NAMES[4]]
     assert own["dice"] == pytest.approx((g**2).sum() / g.sum(), abs=1e-5) and own["hd"] == 0.0 and own["pck@0.05"] == 1
@@ -191,12 +200,12 @@ def test_overlay_and_figure_grid(tmp_path):
     gt = gauss(20, 15, 5, h, w)
     pred = gauss(30, 20, 6, h, w)
     poly = np.array([[15, 10], [25, 10], [25, 20], [15, 20]], float)
-    img = overlay(frame, pred[::2, ::2], poly)  # heatmap resized to the frame
+    img = overlay(frame, pred[::2, ::2], RULE, poly)  # heatmap resized to the frame
     assert img.shape == (h, w, 3) and img.dtype == np.uint8 and (img != 90).any()
     rows = [[(frame, gt, pred, poly, "dissect-hook -1.0s"), (frame, gt, pred, poly, "-0.5s")],
             [(np.zeros((30, 30, 3), np.uint8), gt, pred, poly, "grasp-grasper")]]
     out = tmp_path / "fig" / "grid.png"
-    grid = figure_grid(rows, out, cell_width=120)
+    grid = figure_grid(rows, out, RULE, cell_width=120)
     back = cv2.imread(str(out))
     assert back.shape == grid.shape and grid.shape[1] == 2 * 120 + 3 * 4
-    assert figure_grid([], tmp_path / "empty.png").ndim == 3
+    assert figure_grid([], tmp_path / "empty.png", RULE).ndim == 3

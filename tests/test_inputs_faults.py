@@ -20,7 +20,8 @@ import pytest
 import yaml
 
 from affordtissue.cli import main as cli_main
-from affordtissue.decode import decode_manifest, remove_stale_temps
+from affordtissue.atomic import stale_temps
+from affordtissue.decode import decode_manifest
 from affordtissue.manifest import ManifestError, load_manifest, write_manifest
 from affordtissue.samples import load_index, read_clips
 from affordtissue.sampling import context_indices
@@ -179,40 +180,28 @@ def test_kill_9_leftover_is_removed_by_the_next_run(tmp_path, caplog):
     write_manifest([good], tmp_path / "m.csv")
     out = tmp_path / "out" / "samples.h5"
     out.parent.mkdir()
-    # A real kill -9 of a process holding the decode stage's temporary file.
+    # A real kill -9 of a process writing the decode stage's output (the one atomic writer).
     code = textwrap.dedent(f"""
-        import os, signal, sys
-        from pathlib import Path
-        from affordtissue.decode import _mkstemp
-        tmp = _mkstemp(Path({str(out)!r}))
-        tmp.write_bytes(b"half a store")
-        print(tmp, flush=True)
-        os.kill(os.getpid(), signal.SIGKILL)
+        import os, signal
+        from affordtissue.atomic import replacing
+        with replacing({str(out)!r}) as tmp:
+            tmp.write_bytes(b"half a store")
+            print(tmp, flush=True)
+            os.kill(os.getpid(), signal.SIGKILL)
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert proc.returncode == -signal.SIGKILL
     left = Path(proc.stdout.strip())
-    assert left.exists() and left.name.startswith(".samples.h5.p") and left.name.endswith(".tmp")
-    old_style = out.parent / ".samples.h5.k2j3h4.tmp"       # a name from before pids were in it
-    old_style.write_bytes(b"x")
-    other = out.parent / ".other.h5.abc.tmp"                # another output's: not ours to remove
+    assert left.exists() and left.name.startswith(".samples.h5.tmp-")
+    other = out.parent / ".other.h5.tmp-abc.h5"             # another output's: not ours to remove
     other.write_bytes(b"x")
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    try:
-        live = out.parent / f".samples.h5.p{sleeper.pid}.abcd.tmp"  # a run still writing
-        live.write_bytes(b"x")
-        with caplog.at_level(logging.INFO, logger="affordtissue.decode"):
-            decode_manifest(tmp_path / "m.csv", out, tiny_params())
-        assert not left.exists() and not old_style.exists()
-        assert other.exists() and live.exists()
-        assert f"removed a stale temporary file of an interrupted run: {left}" in caplog.text
-        assert f"leaving {live}" in caplog.text
-    finally:
-        sleeper.kill()
-        sleeper.wait()
-    assert remove_stale_temps(out) == [live]
-    assert sorted(p.name for p in out.parent.iterdir()) == [".other.h5.abc.tmp", "samples.h5"]
+    with caplog.at_level(logging.INFO, logger="affordtissue.atomic"):
+        decode_manifest(tmp_path / "m.csv", out, tiny_params())
+    assert not left.exists() and other.exists()
+    assert f"removing {left}, left by an interrupted write of {out}" in caplog.text
+    assert stale_temps(out) == []
+    assert sorted(p.name for p in out.parent.iterdir()) == [".other.h5.tmp-abc.h5", "samples.h5"]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -16,7 +16,6 @@ def test_decode_uses_the_sampling_module():
     assert decode.context_indices is sampling.context_indices
     assert decode.train_target_frames is sampling.train_target_frames
     assert decode.eval_target_frames is sampling.eval_target_frames
-    assert decode._event_rng is sampling.event_rng
 
 
 def test_context_indices_hand_computed():

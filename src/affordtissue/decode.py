@@ -33,7 +33,6 @@ import json
 import logging
 import os
 import queue
-import tempfile
 import threading
 import time
 from collections import Counter, defaultdict
@@ -45,13 +44,14 @@ import numpy as np
 
 from . import __version__
 from . import augment as aug
+from .atomic import replacing
 from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, SplitConfig,
                      load_params, section)
 from .constants import SPLITS
 from .manifest import Event, _read_rows, load_manifest
 from .samples import INT_COLUMNS, STR_COLUMNS, fingerprint
 # The sampling rules live in sampling.py; these names stay importable from decode.
-from .sampling import context_indices, eval_target_frames, event_rng, train_target_frames  # noqa: F401
+from .sampling import context_indices, eval_target_frames, event_rng, train_target_frames
 from .targets import polygon_centroid
 from .video_io import FrameSource, VideoReadError, first_index, preprocess_frames
 
@@ -68,7 +68,6 @@ class DecodeError(ValueError):
     """An event cannot be sampled as the manifest says; the message names the manifest row."""
 
 
-_event_rng = event_rng  # the name before sampling.py
 
 
 # ---------------------------------------------------------------------------------------------
@@ -390,64 +389,16 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["videos"] = json.dumps(videos, sort_keys=True)
 
 
-def _temp_prefix(out: Path) -> str:
-    return f".{out.name}."
-
-
-def _mkstemp(out: Path) -> Path:
-    # The writer's pid is in the name, so a later run can tell a live run's file from a stale one.
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f"{_temp_prefix(out)}p{os.getpid()}.", suffix=".tmp")
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a store is an ordinary file
-    return Path(tmp)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def remove_stale_temps(out: str | Path) -> list[Path]:
-    """Remove the temporary files an interrupted run (kill -9, power loss) left beside `out`.
-
-    Those are `.<out name>.*.tmp` in out's folder. A file whose name carries the pid of a
-    process still running is left alone (another run writing now). Returns the removed paths.
-    """
-    out = Path(out)
-    if not out.parent.is_dir():
-        return []
-    prefix, removed = _temp_prefix(out), []
-    for p in sorted(out.parent.glob(f"{prefix}*.tmp")):
-        tag = p.name[len(prefix):].split(".", 1)[0]
-        if tag[:1] == "p" and tag[1:].isdigit() and int(tag[1:]) != os.getpid() and _pid_alive(int(tag[1:])):
-            log.warning("decode: leaving %s: its writer (pid %s) is still running", p, tag[1:])
-            continue
-        try:
-            p.unlink()
-        except FileNotFoundError:
-            continue
-        removed.append(p)
-        log.warning("decode: removed a stale temporary file of an interrupted run: %s", p)
-    return removed
-
-
 def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
                   sampling: SamplingConfig, augment: AugmentConfig, decode: DecodeConfig,
-                  split: SplitConfig | None = None, manifest_path: str | Path | None = None) -> dict:
+                  split: SplitConfig, manifest_path: str | Path | None = None) -> dict:
     """Decode validated events into the store at `out`; returns the counts (also in attrs)."""
     t_start = time.perf_counter()
     out = Path(out)
     manifest = str(manifest_path or "")
     row_numbers = _manifest_rows(manifest_path)
     params = {"clip": clip, "sampling": sampling, "augment": augment,
-              "decode": decode, "split": split or SplitConfig()}
+              "decode": decode, "split": split}
     params = json.loads(json.dumps({k: dataclasses.asdict(v) for k, v in params.items()}))
     skip_bad = decode.on_bad_video == "skip"
 
@@ -465,12 +416,22 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
         raise DecodeError(f"{manifest or 'events'}: no samples to decode "
                           f"({len(skipped)} short events, {len(bad_videos)} bad videos skipped)")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(out)
-    tmp = _mkstemp(out)
-    final_tmp, store, dst = tmp, None, None
+    with replacing(out) as final:  # removes what an interrupted run left, then builds beside `out`
+        counts = _decode_into(final, rows, tracks, events, skipped, bad_videos, params, clip, augment, decode,
+                              manifest, manifest_path, row_numbers, skip_bad)
+    counts["seconds"] = round(time.perf_counter() - t_start, 3)
+    _log_counts(out, counts)
+    return counts
+
+
+def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params, clip, augment, decode,
+                 manifest, manifest_path, row_numbers, skip_bad) -> dict:
+    """Decode `rows` into a new store at `final`; a first pass writes a scratch store beside it,
+    compacted into `final` when bad videos left rows unwritten."""
+    scratch = final.with_name(final.name + ".scratch")
+    store = dst = None
     try:
-        store = _Store(tmp, len(rows), clip.frames, tuple(clip.size))
+        store = _Store(scratch, len(rows), clip.frames, tuple(clip.size))
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
@@ -501,8 +462,7 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
         if keep.all():
             f = store.f
         else:
-            final_tmp = _mkstemp(out)
-            f = dst = _compact(store, keep, final_tmp)
+            f = dst = _compact(store, keep, final)
             store.f.close()
         kept_rows = [r for r, k in zip(rows, keep) if k]
         counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)
@@ -512,17 +472,15 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
         _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
                      videos)
         f.close()
-        os.replace(final_tmp, out)
+        if dst is None:
+            os.replace(scratch, final)
+        return counts
     finally:
         for h in (store.f if store is not None else None, dst):
             if h is not None:
                 h.close()
-        for p in {tmp, final_tmp}:
-            if p.exists():
-                p.unlink()
-    counts["seconds"] = round(time.perf_counter() - t_start, 3)
-    _log_counts(out, counts)
-    return counts
+        if scratch.exists():
+            scratch.unlink()
 
 
 def _bad_video(e: Exception, evs: list[Event], manifest: str, row_numbers: dict, skip: bool) -> dict:

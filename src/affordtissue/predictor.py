@@ -36,7 +36,7 @@ from .checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
 from .compat import differences
 from .constants import ACTIONS, PAIRS, TOOLS
 from .regions import RegionRule
-from .decode import context_indices  # TODO(merge): sampling
+from .sampling import context_indices
 from .targets import resize_heatmap
 from .video_io import FrameSource, VideoReadError, preprocess_frames
 
