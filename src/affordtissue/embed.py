@@ -6,6 +6,12 @@ feature-extraction habit: assert every row was written). A build happens at `<ou
 and is renamed to `<out>` once complete; a re-run with the same attributes resumes at the first
 unwritten block and ends byte-identical to a clean run, because batches are laid out from the
 block start and the encoder is deterministic; any other attributes start from scratch.
+
+Each block's file checksums are recorded right after it is written (stores module docstring). A
+resumed build, and a complete store found damaged (a file missing, truncated or altered), keep
+only the blocks whose files match their checksums: the others are dropped and rebuilt, damaged
+array metadata is rewritten from a fresh layout, and the store ends byte-identical to a clean
+build. A complete store is verified before "nothing to do".
 """
 
 from __future__ import annotations
@@ -27,8 +33,9 @@ from .constants import PAIRS
 from .encoders import code_version
 from .encoders.video import MIN_FRAMES
 from .stores import (
-    DEFAULT_SHARD_ROWS, PROGRESS_ATTRS, create_video_store, mismatches, move_into_place,
-    partial_path, read_attrs, write_text_store,
+    CHECKSUMS, DEFAULT_SHARD_ROWS, META, PROGRESS_ATTRS, block_files, create_video_store, file_digest,
+    mismatches, move_into_place, partial_path, read_attrs, record_blocks, store_damage, unrecorded_blocks,
+    write_text_store,
 )
 
 log = logging.getLogger(__name__)
@@ -114,7 +121,8 @@ def _check_clips(clips_shape, samples_attrs, clip_fields, samples_path) -> None:
 
 def _prepare(out: Path, attrs: dict, n: int, shapes: dict, shard_rows: int):
     """(group, written mask, resumed?) of the store to build in: resume a matching partial build
-    (or an incomplete store at `out`), else start a fresh one at `<out>.partial`."""
+    (or an incomplete store at `out`), keeping only its blocks whose files match their recorded
+    checksums, else start a fresh one at `<out>.partial`."""
     import shutil
 
     import zarr
@@ -126,19 +134,72 @@ def _prepare(out: Path, attrs: dict, n: int, shapes: dict, shard_rows: int):
             out.rename(work)  # an interrupted build left in place: resume it
     if work.exists():
         stored = read_attrs(work)
-        if stored is not None and not _differs(stored, attrs, n, shard_rows):
+        why = "unreadable" if stored is None else "; ".join(_differs(stored, attrs, n, shard_rows))
+        why = why or _restore_metadata(work, stored, n, shapes, shard_rows)
+        if not why:
             g = zarr.open_group(str(work), mode="r+")
+            _drop_unverified_blocks(out, g, work, [*shapes, "written"])
             return g, g["written"][:], True
-        log.info("discarding partial store %s: %s", work,
-                 "unreadable" if stored is None else "; ".join(_differs(stored, attrs, n, shard_rows)))
+        log.info("discarding partial store %s: %s", work, why)
         shutil.rmtree(work)
     g = create_video_store(work, n, shapes, attrs, shard_rows)
     return g, np.zeros(n, bool), False
 
 
+def _restore_metadata(work: Path, stored: dict, n: int, shapes: dict, shard_rows: int) -> str:
+    """Rewrite missing or altered array metadata of `work` from a fresh empty store of the same
+    layout; why the store cannot be resumed ("" when it can)."""
+    import shutil
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="affordtissue-layout-") as tmp:
+        fresh = Path(tmp) / "fresh.zarr"
+        ref = dict(create_video_store(fresh, n, shapes, {}, shard_rows).attrs)[CHECKSUMS]
+        sums = stored.get(CHECKSUMS)
+        if list(sums) != list(ref):
+            return "its recorded files are not the layout of these arrays"
+        for rel, digest in ref.items():
+            if not rel.endswith("/" + META):
+                continue
+            if sums[rel] != digest:  # another Zarr writes other metadata: a resume would differ
+                return f"{rel} was recorded as sha256 {sums[rel]}, a fresh layout writes {digest}"
+            if file_digest(work / rel) != digest:
+                log.warning("store %s: %s is missing or altered; rewriting it from a fresh layout", work, rel)
+                shutil.copyfile(fresh / rel, work / rel)
+    return ""
+
+
+def _drop_unverified_blocks(out: Path, g, work: Path, names: list[str]) -> None:
+    """Mark unwritten (delete the files of, null the checksums of) every block of a store being
+    resumed whose files do not all match their recorded checksums, so the build rebuilds it."""
+    damage = store_damage(work, names)
+    sums = dict(g.attrs[CHECKSUMS])
+    files = {name: block_files(g[name], name)[1:] for name in names}
+    rows = int(g.attrs["shard_rows"])
+    drop = []
+    for b in range(len(files["written"])):
+        rels = [files[name][b] for name in names]
+        bad = [str(d) for d in damage if d.file in rels]
+        if bad:
+            log.warning("video store %s: rebuilding the damaged block of rows %d..%d (%s)", out, b * rows,
+                        min(len(g["written"]), (b + 1) * rows) - 1, "; ".join(bad))
+        if bad or any(sums[r] is None for r in rels):
+            drop += rels
+    drop = [r for r in drop if sums[r] is not None or (work / r).exists()]
+    if not drop:
+        return
+    # checksums first: a crash between the two leaves recorded files missing, found again next run
+    g.attrs.update({"complete": False, CHECKSUMS: {k: None if k in drop else v for k, v in sums.items()}})
+    for r in drop:
+        (work / r).unlink(missing_ok=True)
+
+
 def _differs(stored: dict, attrs: dict, n: int, shard_rows: int) -> list[str]:
     want = {**attrs, "n": n, "shard_rows": max(1, min(shard_rows, n))}
-    return mismatches({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
+    out = mismatches({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
+    if not isinstance(stored.get(CHECKSUMS), dict):
+        out.append(f"{CHECKSUMS}: no file checksums recorded (a store from before verified stores)")
+    return out
 
 
 def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: str = "none", stages=None,
@@ -164,9 +225,20 @@ def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: s
     attrs = video_store_attrs(encoder, clips_shape, samples_attrs, context, clip_cfg, batch_size, shapes)
 
     stored = read_attrs(out) if out.exists() else None
+    if out.exists() and stored is None:
+        log.warning("video store %s has no readable group metadata (%s/zarr.json); rebuilding it", out, out)
     if stored is not None and stored.get("complete") and not _differs(stored, attrs, n, shard_rows):
-        log.info("video store %s is complete and up to date; nothing to do", out)
-        return stored
+        damage = store_damage(out)
+        if not damage:
+            log.info("video store %s is complete, up to date and verified; nothing to do", out)
+            return stored
+        log.warning("video store %s is damaged (%d files differ from their checksums); repairing it:\n  %s",
+                    out, len(damage), "\n  ".join(map(str, damage)))
+        work = partial_path(out)
+        if work.exists():
+            import shutil
+            shutil.rmtree(work)
+        out.rename(work)  # repaired where builds happen, then renamed back
     arrays = {f"stage{s}": sh for s, sh in zip(encoder.stages, shapes)}
     g, written, resumed = _prepare(out, attrs, n, arrays, shard_rows)
     rows = int(g.attrs["shard_rows"])
@@ -197,10 +269,11 @@ def embed_video_store(samples_path, out_path, name: str = "swin3d_t", weights: s
                         f"cast (float16 max is 65504): the encoder's activations overflow")
                 g[k][start:stop] = arr
             g["written"][start:stop] = True
+            record_blocks(g, partial_path(out), start // rows, [*arrays, "written"])
             written[start:stop] = True
 
-    if not written.all() or not g["written"][:].all():
-        raise RuntimeError(f"{out}: {int((~written).sum())} rows were never written")
+    if not written.all() or not g["written"][:].all() or unrecorded_blocks(dict(g.attrs), [*arrays, "written"]):
+        raise RuntimeError(f"{out}: {int((~written).sum())} rows were never written or recorded")
     g.attrs["complete"] = True
     move_into_place(partial_path(out), out)
     dt = time.perf_counter() - t0

@@ -2,25 +2,48 @@
 
 Video store (`<name>.zarr`, N decoded samples; one group):
 
-| array | shape, dtype | chunks / shards |
-|---|---|---|
-| stage{k} | (N, C_k, h_k, w_k) float16 | chunk (1, C, h, w) inside shards of `shard_rows` rows (one file each) |
-| written | (N,) bool | one chunk per shard block: True once that row's features are stored |
+| array | shape, dtype | chunks / shards | files |
+|---|---|---|---|
+| stage{k} | (N, C_k, h_k, w_k) float16 | chunk (1, C, h, w) inside shards of `shard_rows` rows | `stage{k}/c.<b>.0.0.0`, one per block b |
+| written | (N,) bool | one chunk per shard block: True once that row's features are stored | `written/c.<b>` |
 
-Text store: `embeddings` (P, D) float32, one chunk; attrs `prompts` and `keys`
-("<action>-<tool>|<variant>", row order of encoders.text.prompt_row).
+Text store: `embeddings` (P, D) float32, one chunk (`embeddings/c.0.0`); attrs `prompts` and
+`keys` ("<action>-<tool>|<variant>", row order of encoders.text.prompt_row).
 
 Both record in their attributes the encoder, weights (+ sha256), revision, preprocessing, dtype,
 code_version and `complete` (true only after every row is written); video stores add stages,
 clip frames/stride/size, context and the decoded store's `fingerprint`. Chunk keys are flat
 (`c.0.0.0.0`, not nested folders) and rows are sharded, so a thousand samples are a handful of
 files per array (docs/design.md section 3: DVC hashes every file).
+
+Verified stores. The group attribute `sha256` maps every file of the store but the group's own
+`zarr.json` (relative path, e.g. `stage2/zarr.json`, `stage2/c.3.0.0.0`, `written/c.3`) to the
+sha256 of its bytes, in a fixed order laid out when the store is created:
+
+| value | meaning |
+|---|---|
+| 64 hex digits | the file's bytes when its block was written (array metadata: when the array was created) |
+| `"absent"` | the block was written but Zarr stored no file (every value the fill value) |
+| null | the block is not written yet (a build in progress) |
+
+A block's entries (one per array) are recorded in one attribute write right after its features
+and its `written` flags, so the record is part of the build: resuming or repairing ends with
+the same bytes as a clean build. open_video_store / open_text_store read the group metadata,
+then check every array metadata file and every recorded shard/chunk file they read (a sha256
+over bytes the reader loads anyway; once per open, per file) before decoding anything, and
+never write. A missing, truncated or altered file, a file where none was written, or a missing
+or unreadable `zarr.json` raises StoreDamaged (a StoreMismatch, so a ValueError) naming the
+store, the file, the array and the rows of the damaged block, and the fix: re-run the embed
+stage, which rebuilds the damaged blocks only (embed.embed_video_store; a text store, one
+chunk, is rebuilt whole). Without these checks a missing chunk would read back as zeros.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +55,9 @@ DEFAULT_SHARD_ROWS = 128
 READ_BLOCK_BYTES = 256 << 20  # readers load this much per zarr call
 # Attributes that say how far a build got, not what it holds: resuming ignores them.
 PROGRESS_ATTRS = ("complete",)
+CHECKSUMS = "sha256"   # attribute: {relative file: sha256 hex | ABSENT | None (not written yet)}
+ABSENT = "absent"
+META = "zarr.json"
 
 
 class StoreMismatch(ValueError):
@@ -40,6 +66,30 @@ class StoreMismatch(ValueError):
 
 class StoreIncomplete(StoreMismatch):
     """A store whose build did not finish (rows unwritten or `complete` false)."""
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One damaged file of a store: `file` relative to the store; rows [start, stop) of `array`
+    (None for metadata); `problem` in words."""
+
+    array: str
+    file: str
+    problem: str
+    start: int | None = None
+    stop: int | None = None
+
+    def __str__(self) -> str:
+        rows = f" rows {self.start}..{self.stop - 1}" if self.start is not None else " metadata"
+        return f"{self.array or 'group'}{rows}: {self.file} {self.problem}"
+
+
+class StoreDamaged(StoreMismatch):
+    """A store's files differ from the checksums recorded when they were written (or are missing)."""
+
+    def __init__(self, message: str, path: Path, damage: list[Damage]):
+        super().__init__(message)
+        self.path, self.damage = Path(path), list(damage)
 
 
 def jsonable(value):
@@ -68,15 +118,152 @@ def read_attrs(path: str | Path) -> dict | None:
     """A store's attributes, or None when there is no readable store at `path`."""
     try:
         return dict(zarr.open_group(str(path), mode="r").attrs)
-    except (FileNotFoundError, zarr.errors.GroupNotFoundError, zarr.errors.NodeTypeValidationError):
+    except (OSError, ValueError, KeyError, zarr.errors.BaseZarrError):
         return None
 
+
+# ---- checksums ----
+
+def file_digest(path: Path) -> str:
+    """sha256 hex of a file's bytes, or ABSENT when there is no file."""
+    try:
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+    except FileNotFoundError:
+        return ABSENT
+
+
+def block_files(array: zarr.Array, name: str) -> list[str]:
+    """The storage files of `array` (metadata first, then one per block of rows), relative to the
+    group: every array here is chunked (or sharded) along rows only."""
+    rows = (array.shards or array.chunks)[0]
+    nblocks = -(-array.shape[0] // rows) if array.shape[0] else 0
+    tail = (0,) * (array.ndim - 1)
+    return [f"{name}/{META}"] + [f"{name}/{array.metadata.encode_chunk_key((b, *tail))}" for b in range(nblocks)]
+
+
+def checksum_layout(group: zarr.Group, root: Path, names) -> dict:
+    """The CHECKSUMS attribute of a new store at `root`: metadata recorded now, blocks not written yet."""
+    out = {}
+    for name in names:
+        for rel in block_files(group[name], name):
+            out[rel] = file_digest(root / rel) if rel.endswith("/" + META) else None
+    return out
+
+
+def record_blocks(group: zarr.Group, root: Path, block: int, names) -> None:
+    """Record the checksums of block `block` of arrays `names` (one attribute write)."""
+    sums = dict(group.attrs[CHECKSUMS])
+    for name in names:
+        rel = block_files(group[name], name)[1 + block]
+        sums[rel] = file_digest(root / rel)
+    group.attrs[CHECKSUMS] = sums
+
+
+def _block_rows(meta: dict, rel: str) -> tuple[int, int]:
+    """Rows [start, stop) of the block stored in file `rel` (`<array>/c.<b>...`)."""
+    n = int(meta["shape"][0])
+    rows = int(meta["chunk_grid"]["configuration"]["chunk_shape"][0])
+    b = int(rel.split("/", 1)[1].split(".")[1])
+    return b * rows, min(n, (b + 1) * rows)
+
+
+def _problem(recorded: str, found: str) -> str | None:
+    if recorded is None or recorded == found:
+        return None
+    if found == ABSENT:
+        return "is missing"
+    if recorded == ABSENT:
+        return "exists, but none was written (no file was stored for this block)"
+    return f"has changed since it was written (sha256 {found[:12]}, recorded {recorded[:12]}: truncated or altered)"
+
+
+def _read_meta(path: Path, rel: str, kind: str, what: str) -> dict:
+    """The JSON of metadata file `rel`; StoreDamaged naming it when it is missing or unreadable."""
+    f = path / rel
+    try:
+        meta = json.loads(f.read_bytes())
+        if not isinstance(meta, dict) or meta.get("zarr_format") != 3:
+            raise ValueError("not Zarr v3 metadata")
+        return meta
+    except FileNotFoundError:
+        problem = "is missing"
+    except (OSError, ValueError) as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        problem = f"is unreadable ({err})"
+    array = "" if rel == META else rel.split("/", 1)[0]
+    raise _damaged(kind, path, [Damage(array, rel, f"({what}) {problem}")], {})
+
+
+def fix_hint(kind: str, path: Path, attrs: dict, whole: bool = False) -> str:
+    """What to run to repair a damaged store."""
+    if kind == "video":
+        flags = "".join(f" --{k} {attrs[v]}" for k, v in (("encoder", "encoder"), ("context", "context")) if v in attrs)
+        what = "which rebuilds the store" if whole else "which rebuilds the damaged blocks only"
+        return f"re-run the embed_video stage (affordtissue embed-video{flags} --out {path}), {what}"
+    flags = f" --encoder {attrs['encoder']}" if "encoder" in attrs else ""
+    return f"re-run the embed_text stage (affordtissue embed-text{flags} --out {path}), which rebuilds it"
+
+
+def _damaged(kind: str, path: Path, damage: list[Damage], attrs: dict) -> StoreDamaged:
+    whole = any(d.file == META for d in damage) or not attrs
+    lines = "\n  ".join(str(d) for d in damage)
+    return StoreDamaged(f"{kind} store {path} is damaged: its files differ from the checksums recorded "
+                        f"when they were written:\n  {lines}\n{fix_hint(kind, path, attrs, whole)}", path, damage)
+
+
+def store_damage(path: str | Path, names=None, kind: str = "video") -> list[Damage]:
+    """Every damaged file of arrays `names` (default: every array recorded) of the store at `path`:
+    metadata missing, unreadable or changed, and recorded blocks whose bytes differ. Blocks not
+    recorded yet (a build in progress) are not damage. Reads only. StoreDamaged when the group
+    metadata itself is unreadable; StoreMismatch when the store records no checksums."""
+    path = Path(path)
+    attrs = _read_meta(path, META, kind, "group metadata").get("attributes", {})
+    sums = attrs.get(CHECKSUMS)
+    if not isinstance(sums, dict):
+        raise StoreMismatch(f"{kind} store {path} records no checksums (built before verified stores, code "
+                            f"version {attrs.get('code_version')!r}): {fix_hint(kind, path, attrs, True)}")
+    if names is None:
+        names = list(dict.fromkeys(rel.split("/", 1)[0] for rel in sums))
+    damage = []
+    for name in names:
+        rel = f"{name}/{META}"
+        if rel not in sums:
+            raise StoreMismatch(f"{kind} store {path} records no array {name!r} (has "
+                                f"{sorted({r.split('/', 1)[0] for r in sums})})")
+        try:
+            meta = _read_meta(path, rel, kind, "array metadata")
+        except StoreDamaged as err:
+            damage += err.damage
+            continue
+        problem = _problem(sums[rel], file_digest(path / rel))
+        if problem:
+            damage.append(Damage(name, rel, f"(array metadata) {problem}"))
+            continue
+        for key, recorded in sums.items():
+            if key.startswith(name + "/") and key != rel:
+                problem = _problem(recorded, file_digest(path / key))
+                if problem:
+                    damage.append(Damage(name, key, problem, *_block_rows(meta, key)))
+    return damage
+
+
+def unrecorded_blocks(attrs: dict, names) -> int:
+    """How many file entries of arrays `names` are still null (blocks not written yet)."""
+    sums = attrs.get(CHECKSUMS) or {}
+    return sum(v is None for k, v in sums.items() if k.split("/", 1)[0] in names)
+
+
+# ---- readers ----
 
 def _open(kind: str, path: Path, expect: dict | None):
     if not Path(path).exists():
         raise FileNotFoundError(f"{kind} store not found: {path} (run the embed_{kind} stage)")
-    g = zarr.open_group(str(path), mode="r")
-    attrs = dict(g.attrs)
+    _read_meta(path, META, kind, "group metadata")  # a named StoreDamaged, not zarr's error
+    try:
+        g = zarr.open_group(str(path), mode="r")
+        attrs = dict(g.attrs)
+    except (OSError, ValueError, KeyError, zarr.errors.BaseZarrError) as err:
+        raise _damaged(kind, path, [Damage("", META, f"(group metadata) is unreadable ({err})")], {}) from err
     bad = mismatches(attrs, expect or {})
     if bad:
         raise StoreMismatch(f"{kind} store {path} does not match what this run expects (re-run "
@@ -84,24 +271,35 @@ def _open(kind: str, path: Path, expect: dict | None):
     return g, attrs
 
 
-def _check_complete(kind: str, path: Path, attrs: dict, written: np.ndarray | None = None) -> None:
+def _verify(kind: str, path: Path, attrs: dict, names) -> None:
+    damage = store_damage(path, names, kind)
+    if damage:
+        raise _damaged(kind, path, damage, attrs)
+
+
+def _check_complete(kind: str, path: Path, attrs: dict, written: np.ndarray | None = None, names=()) -> None:
     done = int(written.sum()) if written is not None else None
-    if not attrs.get("complete", False) or (written is not None and done != len(written)):
+    pending = unrecorded_blocks(attrs, names)
+    if not attrs.get("complete", False) or pending or (written is not None and done != len(written)):
         rows = f"{done}/{len(written)} rows written, " if written is not None else ""
-        raise StoreIncomplete(f"{kind} store {path} is incomplete ({rows}complete={attrs.get('complete')!r}): "
+        raise StoreIncomplete(f"{kind} store {path} is incomplete ({rows}complete={attrs.get('complete')!r}"
+                              f"{f', {pending} block files unrecorded' if pending else ''}): "
                               f"its build stopped early; re-run embed_{kind} to resume it")
 
 
 def open_video_store(path: str | Path, expect: dict | None = None, stages=None):
     """([stage arrays (N, C, h, w) float16, finest first], attrs); StoreMismatch if an attribute in
-    `expect` differs, StoreIncomplete if any row is unwritten. `stages` picks a subset."""
+    `expect` differs, StoreDamaged if a file of the arrays read differs from its recorded checksum
+    (module docstring), StoreIncomplete if any row is unwritten. `stages` picks a subset. Reads only."""
     path = Path(path)
     g, attrs = _open("video", path, expect)
-    _check_complete("video", path, attrs, g["written"][:])
     want = [int(s) for s in (attrs["stages"] if stages is None else stages)]
     missing = [s for s in want if s not in attrs["stages"]]
     if missing:
         raise StoreMismatch(f"video store {path} has stages {attrs['stages']}, not {missing}")
+    names = ["written", *(f"stage{s}" for s in want)]
+    _verify("video", path, attrs, names)
+    _check_complete("video", path, attrs, g["written"][:], names)
     feats = []
     for s in want:
         a = g[f"stage{s}"]
@@ -119,9 +317,12 @@ def open_text_store(path: str | Path, expect: dict | None = None):
     """((P, D) float32 embeddings, attrs) with the same refusals as open_video_store."""
     path = Path(path)
     g, attrs = _open("text", path, expect)
-    _check_complete("text", path, attrs)
+    _verify("text", path, attrs, ["embeddings"])
+    _check_complete("text", path, attrs, names=["embeddings"])
     return np.asarray(g["embeddings"][:], np.float32), attrs
 
+
+# ---- writers ----
 
 def create_video_store(path: str | Path, n: int, shapes: dict, attrs: dict,
                        shard_rows: int = DEFAULT_SHARD_ROWS) -> zarr.Group:
@@ -136,7 +337,8 @@ def create_video_store(path: str | Path, n: int, shapes: dict, attrs: dict,
     # One mask chunk per shard block: writers of disjoint blocks touch disjoint files.
     g.create_array("written", shape=(n,), dtype="bool", chunks=(rows,),
                    chunk_key_encoding=FLAT_KEYS, fill_value=False)
-    g.attrs.update(jsonable({**attrs, "n": n, "shard_rows": rows, "complete": False}))
+    sums = checksum_layout(g, Path(path), [*shapes, "written"])
+    g.attrs.update(jsonable({**attrs, "n": n, "shard_rows": rows, "complete": False, CHECKSUMS: sums}))
     return g
 
 
@@ -150,7 +352,9 @@ def write_text_store(path: str | Path, embeddings: np.ndarray, attrs: dict) -> N
     g.create_array("embeddings", shape=emb.shape, dtype="float32", chunks=emb.shape,
                    chunk_key_encoding=FLAT_KEYS, compressors=ZstdCodec(level=3), fill_value=0)
     g["embeddings"][:] = emb
-    g.attrs.update(jsonable({**attrs, "complete": True}))  # after the data: a crash leaves no "complete"
+    sums = {rel: file_digest(work / rel) for rel in block_files(g["embeddings"], "embeddings")}
+    # after the data: a crash leaves no "complete"
+    g.attrs.update(jsonable({**attrs, "complete": True, CHECKSUMS: sums}))
     move_into_place(work, path)
 
 
