@@ -33,9 +33,9 @@ from .constants import PAIRS
 from .encoders import code_version
 from .encoders.video import MIN_FRAMES
 from .stores import (
-    CHECKSUMS, DEFAULT_SHARD_ROWS, META, PROGRESS_ATTRS, block_files, create_video_store, file_digest,
-    mismatches, move_into_place, partial_path, read_attrs, record_blocks, store_damage, unrecorded_blocks,
-    write_text_store,
+    ATTRS_DIGEST, CHECKSUMS, DEFAULT_SHARD_ROWS, META, PROGRESS_ATTRS, attrs_digest, block_files,
+    create_video_store, file_digest, mismatches, move_into_place, partial_path, read_attrs, record_blocks,
+    store_damage, unrecorded_blocks, write_text_store,
 )
 
 log = logging.getLogger(__name__)
@@ -182,7 +182,7 @@ def _drop_unverified_blocks(out: Path, g, work: Path, names: list[str]) -> None:
         bad = [str(d) for d in damage if d.file in rels]
         if bad:
             log.warning("video store %s: rebuilding the damaged block of rows %d..%d (%s)", out, b * rows,
-                        min(len(g["written"]), (b + 1) * rows) - 1, "; ".join(bad))
+                        min(g["written"].shape[0], (b + 1) * rows) - 1, "; ".join(bad))
         if bad or any(sums[r] is None for r in rels):
             drop += rels
     drop = [r for r in drop if sums[r] is not None or (work / r).exists()]
@@ -197,8 +197,10 @@ def _drop_unverified_blocks(out: Path, g, work: Path, names: list[str]) -> None:
 def _differs(stored: dict, attrs: dict, n: int, shard_rows: int) -> list[str]:
     want = {**attrs, "n": n, "shard_rows": max(1, min(shard_rows, n))}
     out = mismatches({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
-    if not isinstance(stored.get(CHECKSUMS), dict):
+    if not isinstance(stored.get(CHECKSUMS), dict) or ATTRS_DIGEST not in stored:
         out.append(f"{CHECKSUMS}: no file checksums recorded (a store from before verified stores)")
+    elif attrs_digest(stored) != stored[ATTRS_DIGEST]:
+        out.append(f"{ATTRS_DIGEST}: the attributes have changed since the store was created")
     return out
 
 

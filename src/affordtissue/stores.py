@@ -16,26 +16,35 @@ clip frames/stride/size, context and the decoded store's `fingerprint`. Chunk ke
 (`c.0.0.0.0`, not nested folders) and rows are sharded, so a thousand samples are a handful of
 files per array (docs/design.md section 3: DVC hashes every file).
 
-Verified stores. The group attribute `sha256` maps every file of the store but the group's own
-`zarr.json` (relative path, e.g. `stage2/zarr.json`, `stage2/c.3.0.0.0`, `written/c.3`) to the
-sha256 of its bytes, in a fixed order laid out when the store is created:
+Verified stores (a missing chunk would otherwise read back as the fill value, zeros). Two
+more attributes, laid out when the store is created, in a fixed key order:
 
-| value | meaning |
+| attribute | holds |
 |---|---|
-| 64 hex digits | the file's bytes when its block was written (array metadata: when the array was created) |
-| `"absent"` | the block was written but Zarr stored no file (every value the fill value) |
-| null | the block is not written yet (a build in progress) |
+| `sha256` | every file but the group's `zarr.json` (relative path: `stage2/zarr.json`, `stage2/c.3.0.0.0`, `written/c.3`, `embeddings/c.0.0`) -> the sha256 of its bytes when written; `"absent"` where Zarr stored no file (all fill value); null while its block is not written yet |
+| `attrs_sha256` | the sha256 of the other attributes as canonical JSON, but `sha256` and `complete` (the two that change during a build) |
 
-A block's entries (one per array) are recorded in one attribute write right after its features
-and its `written` flags, so the record is part of the build: resuming or repairing ends with
-the same bytes as a clean build. open_video_store / open_text_store read the group metadata,
-then check every array metadata file and every recorded shard/chunk file they read (a sha256
-over bytes the reader loads anyway; once per open, per file) before decoding anything, and
-never write. A missing, truncated or altered file, a file where none was written, or a missing
-or unreadable `zarr.json` raises StoreDamaged (a StoreMismatch, so a ValueError) naming the
-store, the file, the array and the rows of the damaged block, and the fix: re-run the embed
-stage, which rebuilds the damaged blocks only (embed.embed_video_store; a text store, one
-chunk, is rebuilt whole). Without these checks a missing chunk would read back as zeros.
+A video block's entries (one per array) are recorded in one attribute write right after its
+features and its `written` flags, so the record is part of the build: a resumed or repaired
+build ends with the same bytes as a clean one.
+
+What is checked: open_video_store / open_text_store parse the group `zarr.json`, compare the
+attributes with `attrs_sha256`, then check the `zarr.json` and every recorded shard/chunk file
+of each array they read against `sha256` (the bytes the reader loads anyway, once per open,
+per file), before decoding anything; they never write. A missing, truncated or altered file, a
+file where none was written, a missing or unreadable `zarr.json` or altered attributes raise
+StoreDamaged (a StoreMismatch, so a ValueError; `.damage` lists a Damage per file), e.g.
+
+    video store data/embeddings/video_swin3d_t_clip.zarr is damaged: its files differ from the
+    checksums recorded when they were written:
+      stage2 rows 128..255: stage2/c.1.0.0.0 is missing
+    re-run the embed_video stage (affordtissue embed-video --encoder swin3d_t --context clip
+    --out data/embeddings/video_swin3d_t_clip.zarr), which rebuilds the damaged blocks only
+
+(embed.embed_video_store verifies a complete store before "nothing to do" and rebuilds only the
+damaged blocks; damaged group metadata or attributes rebuild the whole store, and a text
+store, one chunk, is always rebuilt whole). A store without these attributes (built before
+them) is a StoreMismatch: rebuild it.
 """
 
 from __future__ import annotations
@@ -58,6 +67,7 @@ PROGRESS_ATTRS = ("complete",)
 CHECKSUMS = "sha256"   # attribute: {relative file: sha256 hex | ABSENT | None (not written yet)}
 ABSENT = "absent"
 META = "zarr.json"
+ATTRS_DIGEST = "attrs_sha256"  # sha256 of the attributes but itself, CHECKSUMS and PROGRESS_ATTRS
 
 
 class StoreMismatch(ValueError):
@@ -131,6 +141,20 @@ def file_digest(path: Path) -> str:
             return hashlib.file_digest(f, "sha256").hexdigest()
     except FileNotFoundError:
         return ABSENT
+
+
+def attrs_digest(attrs: dict) -> str:
+    """sha256 of a store's attributes other than ATTRS_DIGEST, CHECKSUMS and PROGRESS_ATTRS (the
+    ones that change during a build), as canonical JSON."""
+    fixed = {k: v for k, v in jsonable(attrs).items() if k not in (ATTRS_DIGEST, CHECKSUMS, *PROGRESS_ATTRS)}
+    return hashlib.sha256(json.dumps(fixed, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def sealed(attrs: dict) -> dict:
+    """`attrs` as stored, with their ATTRS_DIGEST."""
+    out = jsonable(attrs)
+    out[ATTRS_DIGEST] = attrs_digest(out)
+    return out
 
 
 def block_files(array: zarr.Array, name: str) -> list[str]:
@@ -219,9 +243,13 @@ def store_damage(path: str | Path, names=None, kind: str = "video") -> list[Dama
     path = Path(path)
     attrs = _read_meta(path, META, kind, "group metadata").get("attributes", {})
     sums = attrs.get(CHECKSUMS)
-    if not isinstance(sums, dict):
+    if not isinstance(sums, dict) or ATTRS_DIGEST not in attrs:
         raise StoreMismatch(f"{kind} store {path} records no checksums (built before verified stores, code "
                             f"version {attrs.get('code_version')!r}): {fix_hint(kind, path, attrs, True)}")
+    found = attrs_digest(attrs)
+    if found != attrs[ATTRS_DIGEST]:
+        return [Damage("", META, f"(group attributes) have changed since the store was created "
+                                 f"({ATTRS_DIGEST} {found[:12]}, recorded {str(attrs[ATTRS_DIGEST])[:12]})")]
     if names is None:
         names = list(dict.fromkeys(rel.split("/", 1)[0] for rel in sums))
     damage = []
@@ -338,7 +366,7 @@ def create_video_store(path: str | Path, n: int, shapes: dict, attrs: dict,
     g.create_array("written", shape=(n,), dtype="bool", chunks=(rows,),
                    chunk_key_encoding=FLAT_KEYS, fill_value=False)
     sums = checksum_layout(g, Path(path), [*shapes, "written"])
-    g.attrs.update(jsonable({**attrs, "n": n, "shard_rows": rows, "complete": False, CHECKSUMS: sums}))
+    g.attrs.update(sealed({**attrs, "n": n, "shard_rows": rows, "complete": False, CHECKSUMS: sums}))
     return g
 
 
@@ -354,7 +382,7 @@ def write_text_store(path: str | Path, embeddings: np.ndarray, attrs: dict) -> N
     g["embeddings"][:] = emb
     sums = {rel: file_digest(work / rel) for rel in block_files(g["embeddings"], "embeddings")}
     # after the data: a crash leaves no "complete"
-    g.attrs.update(jsonable({**attrs, "complete": True, CHECKSUMS: sums}))
+    g.attrs.update(sealed({**attrs, "complete": True, CHECKSUMS: sums}))
     move_into_place(work, path)
 
 
