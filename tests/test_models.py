@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from affordtissue.config import LossConfig, ModelConfig, TrainConfig
+from affordtissue.cache import CachedData, predict_logits
+from affordtissue.checkpoint import load_checkpoint, save_checkpoint
 from affordtissue.models import DECODERS, build_decoder, count_parameters, heatmap_loss
 from affordtissue.samples import SampleIndex
 from affordtissue.targets import gaussian_heatmap
-from affordtissue.train import CachedData, load_checkpoint, predict_logits, save_checkpoint, train_decoder
+from affordtissue.train import train_decoder
+from conftest import cfg_of, repo_params
 
 torch.set_num_threads(1)
 TINY = dict(dim=32, depth=2, heads=2, mlp_ratio=2.0, text_hidden=32, patch=4)
@@ -78,7 +80,7 @@ def test_every_trainable_parameter_gets_a_gradient(decoder):
 
 def test_parameter_counts_are_comparable():
     counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]],
-                                                text_dim=384, **ModelConfig().__dict__))
+                                                text_dim=384, **cfg_of("model").__dict__))
               for d in DECODERS}
     ratio = counts["cross_attn"] / counts["adaln"]
     assert 0.6 < ratio < 1.4, counts
@@ -108,12 +110,12 @@ def tiny_data(n_train=16, n_val=6, grid=7, seed=0) -> CachedData:
                       video_attrs={"encoder": "test"}, text_attrs={"encoder": "test"})
 
 
-FAST = TrainConfig(epochs=40, batch_size=8, lr=3e-3, warmup_epochs=1, weight_decay=0.0)
+FAST = cfg_of("train", epochs=40, batch_size=8, lr=3e-3, warmup_epochs=1, weight_decay=0.0)
 
 
 def test_tiny_batch_overfits():
     data = tiny_data()
-    model, _, hist = train_decoder(data, "adaln", ModelConfig(**TINY), LossConfig(), FAST, "cpu")
+    model, _, hist = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"), FAST, "cpu")
     first, last = hist[0]["train_loss"], min(h["train_loss"] for h in hist)
     # Soft IoU against a Gaussian target cannot reach 0 (at p == g it is 2/3), so the bound is
     # relative: the loss at zero logits (0.69 BCE + ~0.96 soft IoU) must at least halve.
@@ -123,10 +125,10 @@ def test_tiny_batch_overfits():
 
 def test_same_seed_gives_same_weights():
     data = tiny_data()
-    cfg = TrainConfig(epochs=2, batch_size=8, lr=1e-3)
-    a, _, _ = train_decoder(data, "cross_attn", ModelConfig(**TINY), LossConfig(), cfg, "cpu")
-    b, _, _ = train_decoder(data, "cross_attn", ModelConfig(**TINY), LossConfig(), cfg, "cpu")
-    c, _, _ = train_decoder(data, "cross_attn", ModelConfig(**TINY), LossConfig(), cfg, "cpu", seed=1)
+    cfg = cfg_of("train", epochs=2, batch_size=8, lr=1e-3)
+    a, _, _ = train_decoder(data, "cross_attn", cfg_of("model", **TINY), cfg_of("loss"), cfg, "cpu")
+    b, _, _ = train_decoder(data, "cross_attn", cfg_of("model", **TINY), cfg_of("loss"), cfg, "cpu")
+    c, _, _ = train_decoder(data, "cross_attn", cfg_of("model", **TINY), cfg_of("loss"), cfg, "cpu", seed=1)
     sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
@@ -139,7 +141,7 @@ def test_checkpoint_selection():
     data = tiny_data()
     cfg = dataclasses.replace(FAST, epochs=6)
     for metric in ("last", "pck@0.1", "loss"):
-        model, _, hist = train_decoder(data, "adaln", ModelConfig(**TINY), LossConfig(),
+        model, _, hist = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"),
                                        dataclasses.replace(cfg, select_metric=metric), "cpu")
         kept = [h for h in hist if h.get("best")][-1]
         if metric == "last":
@@ -155,13 +157,15 @@ def test_checkpoint_selection():
         assert float(loss) == pytest.approx(kept["val_loss"], rel=1e-5)
     assert selection_score({"epoch": 3, "train_loss": 1.0}, "pck@0.1") == -1.0  # no validation split
     with pytest.raises(ConfigError, match="select_metric"):
-        section({"train": {"select_metric": "pck@01"}}, "train")
+        bad = repo_params()
+        bad["train"]["select_metric"] = "pck@01"
+        section(bad, "train")
 
 
 def test_checkpoint_rebuilds_and_predicts_identically(tmp_path):
     data = tiny_data()
-    model, args, _ = train_decoder(data, "adaln", ModelConfig(**TINY), LossConfig(),
-                                   TrainConfig(epochs=2, batch_size=8, lr=1e-3), "cpu")
+    model, args, _ = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"),
+                                   cfg_of("train", epochs=2, batch_size=8, lr=1e-3), "cpu")
     path = tmp_path / "m.safetensors"
     save_checkpoint(path, model, args, {"note": "test"})
     loaded, args2, meta = load_checkpoint(path)
@@ -185,6 +189,38 @@ def test_prompts_are_standardised_with_the_training_prompts():
     # text encoder none: one constant prompt; centred to zero, scale left at 1
     proj.set_prompt_stats(torch.ones(1, 4))
     assert float(proj.prompt_scale) == 1.0 and torch.equal(proj.prompt_mean, torch.ones(4))
+
+
+def test_identical_trainings_write_identical_checkpoints(tmp_path):
+    import os
+
+    data = tiny_data()
+    old = os.umask(0o022)
+    try:
+        for name in ("a", "b"):
+            model, args, _ = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"),
+                                           cfg_of("train", epochs=2, batch_size=8, lr=1e-3), "cpu")
+            save_checkpoint(tmp_path / f"{name}.safetensors", model, args,
+                            {"z": 1, "a": {"y": [1, 2], "b": "x"}, "m": None})
+    finally:
+        os.umask(old)
+    a, b = (tmp_path / f"{n}.safetensors" for n in "ab")
+    assert a.read_bytes() == b.read_bytes()  # safetensors alone orders its header by a hash map
+    assert (a.stat().st_mode & 0o777) == 0o644  # the umask's, not mkstemp's 0600
+    assert load_checkpoint(a)[2] == {"z": 1, "a": {"y": [1, 2], "b": "x"}, "m": None}
+
+
+def test_truncated_checkpoint_is_named(tmp_path):
+    from affordtissue.checkpoint import CheckpointError
+
+    data = tiny_data()
+    model, args, _ = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"),
+                                   cfg_of("train", epochs=1, batch_size=8, lr=1e-3), "cpu")
+    path = tmp_path / "m.safetensors"
+    save_checkpoint(path, model, args, {})
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match="m.safetensors.*truncated|m.safetensors: weights unreadable"):
+        load_checkpoint(path)
 
 
 def test_missing_checkpoint_is_named(tmp_path):

@@ -12,10 +12,10 @@ import torch
 import yaml
 
 from affordtissue import cli
-from affordtissue import train as tr
-from affordtissue.evaluate import evaluate_model
-from affordtissue.predict import (AffordancePredictor, CheckpointMismatch, PredictError, region_polygon,
-                                  trained_settings)
+from affordtissue.checkpoint import CheckpointMismatch, save_checkpoint, trained_settings
+from affordtissue.predictor import AffordancePredictor, PredictError
+from affordtissue.regions import RegionRule, region_polygon
+from affordtissue.scoring import evaluate_model
 from affordtissue.samples import read_clips
 from affordtissue.targets import resize_heatmap
 from affordtissue.video_io import FrameSource, VideoReadError
@@ -36,7 +36,7 @@ def read_all(video, stop):
 
 
 def test_predict_equals_evaluate_stage(tiny_run, predictor):
-    summary, records, probs, rows = evaluate_model(tiny_run.model, tiny_run.data, "cpu", threshold=0.5)
+    summary, records, probs, rows = evaluate_model(tiny_run.model, tiny_run.data, "cpu", predictor.region)
     idx = tiny_run.data.index
     events = {e.event_id: e for e in tiny_run.events}
     assert len(rows) >= 2
@@ -81,12 +81,15 @@ def test_region_polygon():
     yy, xx = np.mgrid[0:96, 0:160] + 0.5
     heat = np.exp(-((xx - 100) ** 2 + (yy - 40) ** 2) / (2 * 12.0**2)).astype(np.float32)
     heat += 0.8 * np.exp(-((xx - 30) ** 2 + (yy - 70) ** 2) / (2 * 4.0**2))
-    poly = region_polygon(heat, 0.5)
+    poly = region_polygon(heat, RegionRule(0.5, "absolute"))
     area = cv2.contourArea(poly.astype(np.float32))
     want = np.pi * (12.0 * np.sqrt(2 * np.log(2))) ** 2  # the Gaussian's half-maximum disc
     assert abs(area - want) / want < 0.1
     assert np.allclose(poly.mean(axis=0), (100, 40), atol=1.5)  # the larger blob, not the small one
-    assert region_polygon(heat * 0.4, 0.5) is None
+    assert region_polygon(heat * 0.4, RegionRule(0.5, "absolute")) is None
+    # relative: the region of a low but well-placed heatmap is where it is highest
+    low = region_polygon(heat * 0.4, RegionRule(0.5, "relative"))
+    assert np.allclose(low, poly)
 
 
 def predict_cli(tiny_run, tmp_path, *extra, video=None, out="out"):
@@ -225,15 +228,15 @@ def tampered(tiny_run, tmp_path, edit) -> Path:
     meta = copy.deepcopy(tiny_run.meta)
     edit(meta)
     path = tmp_path / "tampered.safetensors"
-    tr.save_checkpoint(path, tiny_run.model, tiny_run.model_args, meta)
+    save_checkpoint(path, tiny_run.model, tiny_run.model_args, meta)
     return path
 
 
 @pytest.mark.parametrize("edit,message", [
-    (lambda m: m["video_store"].update(seed=1), "vision state_sha256: checkpoint"),
-    (lambda m: m["video_store"].update(mean=[0.5, 0.5, 0.5]), r"vision mean: checkpoint \[0.5, 0.5, 0.5\], live \[0.43216"),
-    (lambda m: m["text_store"].update(weights_sha256="0" * 64), "text weights_sha256: checkpoint '0000"),
-    (lambda m: m["video_store"].update(clip_stride=3), "clip stride: decoded samples 2, video store 3"),
+    (lambda m: m["video_store"].update(seed=1), "vision state_sha256: live '.*', checkpoint"),
+    (lambda m: m["video_store"].update(mean=[0.5, 0.5, 0.5]), r"vision mean: live \[0.43216.*checkpoint \[0.5, 0.5, 0.5\]"),
+    (lambda m: m["text_store"].update(weights_sha256="0" * 64), "text weights_sha256: live .*, checkpoint '0000"),
+    (lambda m: m["video_store"].update(clip_stride=3), "clip stride: video store 3, decoded samples 2"),
     (lambda m: m["video_store"].update(stages=[3]), "feature channels|vision stages"),
     (lambda m: m.pop("video_store"), "no 'video_store'"),
 ])

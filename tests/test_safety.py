@@ -14,7 +14,8 @@ import pytest
 import yaml
 
 from affordtissue import cli
-from affordtissue.predict import ClipSpec, PredictError
+from affordtissue.predictor import ClipSpec, PredictError
+from affordtissue.regions import RegionRule
 from affordtissue.safety import MonitorConfig, SafetyMonitor
 from affordtissue.video_io import FrameSource, preprocess_frames
 
@@ -25,8 +26,8 @@ CENTRE, RADIUS = (110.0, 48.0), 10.0
 class DiscPredictor:
     """Stub with the predictor interface the monitor uses: a disc of probability 0.9 (or `peak`)."""
 
-    def __init__(self, peak=0.9, clip=ClipSpec(4, 2, (16, 16))):
-        self.clip, self.peak, self.calls = clip, peak, []
+    def __init__(self, peak=0.9, clip=ClipSpec(4, 2, (16, 16)), region=RegionRule(0.5, "absolute")):
+        self.clip, self.peak, self.calls, self.region = clip, peak, [], region
         ys, xs = np.mgrid[0:32, 0:32] + 0.5
         scale = np.array([W / 32, H / 32])
         d = np.hypot(xs * scale[0] - CENTRE[0], ys * scale[1] - CENTRE[1])
@@ -174,13 +175,25 @@ def test_bad_input():
         m.update(np.zeros((96, 160), np.uint8), None)
     with pytest.raises(ValueError, match="trigger_frames must be >= 1"):
         MonitorConfig(trigger_frames=0)
+    with pytest.raises(ValueError, match="no region rule"):
+        SafetyMonitor(DiscPredictor(region=None), "hook", "dissect")
+
+
+def test_the_monitor_acts_on_the_predictors_region_rule():
+    # peak 0.3: no region under the absolute rule at 0.5, the disc under the relative rule
+    assert SafetyMonitor(DiscPredictor(peak=0.3), "hook", "dissect").update(frame(), CENTRE).status == "unknown"
+    rel = SafetyMonitor(DiscPredictor(peak=0.3, region=RegionRule(0.5, "relative")), "hook", "dissect")
+    assert rel.rule == RegionRule(0.5, "relative") and rel.update(frame(), CENTRE).status == "inside"
+    over = SafetyMonitor(DiscPredictor(region=RegionRule(0.5, "relative")), "hook", "dissect",
+                         threshold=0.95, threshold_mode="absolute")
+    assert over.rule == RegionRule(0.95, "absolute") and over.update(frame(), CENTRE).status == "unknown"
 
 
 # ---- with the tiny trained run (conftest.py) ----
 
 
 def test_monitor_predicts_what_the_predictor_does(tiny_run):
-    from affordtissue.predict import AffordancePredictor
+    from affordtissue.predictor import AffordancePredictor
 
     predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
     ev = tiny_run.events[0]
@@ -193,6 +206,7 @@ def test_monitor_predicts_what_the_predictor_does(tiny_run):
             np.testing.assert_allclose(m.heatmap, predictor.predict(frames[:i + 1], ev.tool, ev.action), atol=1e-4)
     assert [i for i in range(12) if i % 5 == 0] == [0, 5, 10]
     assert s.timings["total"] > 0 and s.prediction_age == 1
+    assert m.rule == predictor.region == RegionRule(0.5, "relative")  # the rule evaluate scored
 
 
 def test_monitor_demo_stops_before_contact_on_the_veer_and_not_on_the_clean_approach(tiny_run, tmp_path):

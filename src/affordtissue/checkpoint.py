@@ -86,8 +86,10 @@ def checkpoint_meta(data, prompt_drop, history, train_cfg, region) -> dict:
     """Provenance a checkpoint carries: which caches, encoders, clip and prompt it was trained on,
     and the region rule (regions.RegionRule) its metrics were scored with."""
     best = next((h for h in reversed(history) if h.get("best")), history[-1])
+    # The stores' per-file checksums stay with the stores; their attrs_sha256 names the build.
+    video, text = ({k: v for k, v in a.items() if k != "sha256"} for a in (data.video_attrs, data.text_attrs))
     return {
-        "video_store": data.video_attrs, "text_store": data.text_attrs,
+        "video_store": video, "text_store": text,
         "prompt_drop": list(prompt_drop),
         "samples": {**data.index.attrs.get("params", {}), "targets": data.index.attrs.get("targets")},
         "samples_fingerprint": data.index.attrs.get("fingerprint"),

@@ -27,17 +27,18 @@ def _norm(v):
     return json.loads(json.dumps(v, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
 
 
-def differences(stored: dict, expected: dict, keys=None) -> list[str]:
+def differences(stored: dict, expected: dict, keys=None, labels=("stored", "expected")) -> list[str]:
     """'key: stored X, expected Y' for each key of `expected` (restricted to `keys` when given)
-    whose stored value differs or is not stored."""
+    whose stored value differs or is not stored; `labels` names the two sides."""
+    have, want_label = labels
     out = []
     for key, want in expected.items():
         if keys is not None and key not in keys:
             continue
         if key not in stored:
-            out.append(f"{key}: not stored, expected {_norm(want)!r}")
+            out.append(f"{key}: not {have}, {want_label} {_norm(want)!r}")
         elif _norm(stored[key]) != _norm(want):
-            out.append(f"{key}: stored {_norm(stored[key])!r}, expected {_norm(want)!r}")
+            out.append(f"{key}: {have} {_norm(stored[key])!r}, {want_label} {_norm(want)!r}")
     return out
 
 

@@ -151,17 +151,19 @@ class AffordancePredictor:
         check_expectations(meta, expect)
         vs, ts = meta["video_store"], meta["text_store"]
         clip = clip_of_meta(meta)
-        problems = differences({k: vs[f"clip_{k}"] for k in clip if f"clip_{k}" in vs}, clip)
+        problems = ["clip " + d for d in differences({k: vs[f"clip_{k}"] for k in clip if f"clip_{k}" in vs}, clip,
+                                                     labels=("video store", "decoded samples"))]
         venc = load_video_encoder(vs["encoder"], vision_weights or vs.get("weights", "none"),
                                   vs.get("stages"), int(vs.get("seed", 0)), device, vs.get("amp", "none"))
-        problems += ["vision " + d for d in differences(venc.info, {k: vs[k] for k in VISION_KEYS if k in vs and k in venc.info})]
+        problems += ["vision " + d for d in differences(venc.info, {k: vs[k] for k in VISION_KEYS if k in vs and k in venc.info},
+                                                      labels=("live", "checkpoint"))]
         text_source = siglip2_model or (ts.get("weights") if ts.get("encoder") == "siglip2" else "")
         tenc = load_text_encoder(ts["encoder"], text_source or "", device)
-        problems += ["text " + d for d in differences(tenc.info, {k: ts[k] for k in TEXT_KEYS if k in ts and k in tenc.info})]
-        if problems:  # 'stored' is the live encoder, 'expected' what the checkpoint trained on
+        problems += ["text " + d for d in differences(tenc.info, {k: ts[k] for k in TEXT_KEYS if k in ts and k in tenc.info},
+                                                    labels=("live", "checkpoint"))]
+        if problems:
             raise CheckpointMismatch(f"{path}: checkpoint was trained on other encoders or clip settings "
-                                     f"than this run would use (stored: live, expected: checkpoint):\n  "
-                                     + "\n  ".join(problems))
+                                     f"than this run would use:\n  " + "\n  ".join(problems))
         self = cls(model, model_args, meta, venc, tenc, device)
         self._check_shapes(path)
         log.info("predictor: %s decoder from %s; vision %s (%s), text %s; clip %d frames x stride %d at %s",
