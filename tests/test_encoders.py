@@ -111,11 +111,15 @@ def test_siglip2_loads_the_text_tower_of_a_full_checkpoint(tmp_path):
 
 def test_siglip2_missing_weights_say_what_was_tried(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("AFFORDTISSUE_OFFLINE", "1")
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
     for model in ("google/siglip2-so400m-patch14-384", str(tmp_path / "no-such-folder")):
         with pytest.raises(EncoderWeightsMissing) as err:
             load_text_encoder("siglip2", model, "cpu")
         assert model in str(err.value) and "minilm" in str(err.value)
-    assert os.environ["HF_HUB_OFFLINE"] == "1"
+    assert "fetch-weights --params params.yaml" in str(
+        pytest.raises(EncoderWeightsMissing, load_text_encoder, "siglip2", "google/siglip2-so400m-patch14-384", "cpu").value)
+    assert "HF_HUB_OFFLINE" not in os.environ  # the loader never switches the user's hub client off
 
 
 def test_minilm_matches_sentence_transformers():
@@ -238,15 +242,32 @@ def test_safetensors_file_and_bad_files(tmp_path):
         load_video_encoder("r3d_18", "none", [5])
 
 
-def test_kinetics_weights_come_only_from_the_hub_cache(tmp_path, monkeypatch, swin_file):
-    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+def test_kinetics_weights_offline_come_only_from_the_hub_cache(tmp_path, monkeypatch, swin_file):
+    """Offline, KINETICS400_V1 is read from torch.hub.get_dir()/checkpoints (TORCH_HOME) only; a
+    file there is checked against the sha256 prefix in its name. (Downloads: tests/test_weights.py.)"""
+    import shutil
+
+    from torchvision.models.video import Swin3D_T_Weights
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.setenv("AFFORDTISSUE_OFFLINE", "1")
     with pytest.raises(EncoderWeightsMissing) as err:
         load_video_encoder("swin3d_t", "KINETICS400_V1", [2])
-    assert str(tmp_path / "checkpoints" / "swin3d_t-7615ae03.pth") in str(err.value)
-    (tmp_path / "checkpoints").mkdir()
-    (tmp_path / "checkpoints" / "swin3d_t-7615ae03.pth").symlink_to(swin_file)
+    assert str(tmp_path / "hub" / "checkpoints" / "swin3d_t-7615ae03.pth") in str(err.value)
+    assert "affordtissue fetch-weights --params params.yaml" in str(err.value)
+    (tmp_path / "hub" / "checkpoints").mkdir(parents=True)
+    wrong = tmp_path / "hub" / "checkpoints" / "swin3d_t-7615ae03.pth"
+    wrong.symlink_to(swin_file)  # not the published file: its hash does not match the name
+    with pytest.raises(ValueError, match="does not start with 7615ae03"):
+        load_video_encoder("swin3d_t", "KINETICS400_V1", [2])
+    wrong.unlink()
+    # A file whose name carries its own hash prefix, as torchvision's do.
+    name = f"swin3d_t-{file_sha256(swin_file)[:8]}.pth"
+    shutil.copy(swin_file, tmp_path / "hub" / "checkpoints" / name)
+    monkeypatch.setattr(Swin3D_T_Weights.KINETICS400_V1.value, "url", f"https://example.invalid/models/{name}")
     enc = load_video_encoder("swin3d_t", "KINETICS400_V1", [2])
     assert enc.info["weights"] == "KINETICS400_V1" and enc.info["weights_sha256"] == file_sha256(swin_file)
+    assert enc.info["revision"] == name
     # torchvision publishes ImageNet statistics for these weights; we use what it says.
     assert enc.mean == pytest.approx((0.485, 0.456, 0.406))
 
@@ -259,7 +280,7 @@ def test_bf16_autocast_is_close_to_fp32():
         assert g.dtype == torch.float32
         rel = (f - g).norm() / f.norm()
         assert rel < 0.05, float(rel)
-    assert b.info["amp"] == "bf16" and not any(p.requires_grad for p in b.parameters())
+    assert b.info["amp"] == "bf16" == b.info["amp_requested"] and not any(p.requires_grad for p in b.parameters())
     assert not b.training
 
 

@@ -25,6 +25,7 @@ COMMANDS = {
     "report": ("affordtissue.report", "write reports/results.md and reports/ablations.md next to the paper's tables"),
     "predict": ("affordtissue.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
     "monitor-demo": ("affordtissue.safety", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
+    "fetch-weights": ("affordtissue.weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),
     "import-cholect50": ("affordtissue.importers.cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
 }
 

@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import file_sha256
+from . import FETCH_COMMAND, EncoderWeightsMissing, autocast, file_sha256, offline, offline_reason, resolve_amp
 
 log = logging.getLogger(__name__)
 
@@ -231,6 +231,64 @@ def state_sha256(module: nn.Module) -> str:
     return h.hexdigest()
 
 
+def torchvision_weights_path(name: str, weights: str) -> tuple[Path, str, str | None]:
+    """(cache path, url, sha256 prefix from the file name) of a torchvision weights enum name.
+
+    The cache is torchvision's own: torch.hub.get_dir()/checkpoints (TORCH_HOME/hub/checkpoints).
+    """
+    _, enum = _torchvision(name)
+    if weights not in enum.__members__:
+        raise ValueError(f"{name}: {weights!r} is not a torchvision weights name ({', '.join(enum.__members__)})")
+    url = enum[weights].url
+    filename = Path(urlparse(url).path).name
+    m = torch.hub.HASH_REGEX.search(filename)
+    return Path(torch.hub.get_dir()) / "checkpoints" / filename, url, (m.group(1) if m else None)
+
+
+def _check_prefix(path: Path, prefix: str | None, what: str) -> str:
+    digest = file_sha256(path)
+    if prefix and not digest.startswith(prefix):
+        raise ValueError(f"{path}: sha256 {digest[:16]}... does not start with {prefix}, the hash in its "
+                         f"name ({what}); the file is corrupt or not the published one: delete it and "
+                         f"run `{FETCH_COMMAND}` again")
+    return digest
+
+
+def fetch_torchvision_weights(name: str, weights: str, progress: bool = False) -> Path:
+    """The hash-checked file of torchvision weights `name`/`weights` in the torch hub cache,
+    downloaded there first when missing (torch.hub.download_url_to_file with the sha256 prefix
+    of the file name: a file that fails the check is deleted, never left in the cache).
+
+    Offline (encoders.offline()) a missing file raises EncoderWeightsMissing; a cached file is
+    checked against its name's hash prefix either way.
+    """
+    path, url, prefix = torchvision_weights_path(name, weights)
+    if not path.is_file():
+        if offline():
+            raise EncoderWeightsMissing(
+                f"{name} {weights} weights missing: {path.name} is not in the torch hub cache "
+                f"(looked for {path}) and {offline_reason()}. On a connected machine run "
+                f"`{FETCH_COMMAND}`, then copy its {path.parent} folder (torch.hub.get_dir()/checkpoints, "
+                f"moved by TORCH_HOME) to the same place here; or set vision_encoder.weights to a local "
+                f"state-dict file or to none (seeded random init). Source: {url}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        log.info("downloading %s %s weights: %s -> %s", name, weights, url, path)
+        try:
+            torch.hub.download_url_to_file(url, str(path), hash_prefix=prefix, progress=progress)
+        except RuntimeError as e:  # torch's "invalid hash value"; its temp file is already gone
+            path.unlink(missing_ok=True)
+            raise ValueError(f"{url}: downloaded file failed its hash check ({e}); nothing was "
+                             f"kept in {path.parent}") from None
+        except OSError as e:  # URLError, refused connections, full disks
+            path.unlink(missing_ok=True)
+            raise EncoderWeightsMissing(
+                f"{name} {weights} weights: could not download {url} to {path} ({type(e).__name__}: {e}). "
+                f"On a machine without internet set AFFORDTISSUE_OFFLINE=1 and copy the file there "
+                f"(`{FETCH_COMMAND}` fetches it on a connected one)") from None
+    _check_prefix(path, prefix, url)
+    return path
+
+
 def build_torchvision(name: str, weights: str, seed: int):
     """(full torchvision model, weights info, (mean, std)) from a weights enum name, a file, or none."""
     builder, enum = _torchvision(name)
@@ -243,23 +301,13 @@ def build_torchvision(name: str, weights: str, seed: int):
         return net, {"weights": "none", "weights_sha256": f"random-init seed {seed}"}, (mean, std)
     if weights in enum.__members__:
         w = enum[weights]
-        path = Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(w.url).path).name
-        if not path.is_file():
-            from .text import EncoderWeightsMissing
-
-            raise EncoderWeightsMissing(
-                f"{name} {weights} weights are not in the torch hub cache (looked for {path}); this "
-                f"machine downloads nothing. Copy {Path(w.url).name} there, or set "
-                f"vision_encoder.weights to a local state-dict file or to none (seeded random init)."
-            )
+        path = fetch_torchvision_weights(name, weights)
         # The published transforms of these weights say which statistics they were trained with.
         t = w.transforms()
         mean, std = tuple(float(v) for v in t.mean), tuple(float(v) for v in t.std)
     else:
         path = Path(weights)
         if not path.is_file():
-            from .text import EncoderWeightsMissing
-
             raise EncoderWeightsMissing(
                 f"vision_encoder.weights = {weights!r} is neither a torchvision weights name "
                 f"({', '.join(enum.__members__)}) nor an existing state-dict file, nor none"
@@ -273,7 +321,8 @@ def build_torchvision(name: str, weights: str, seed: int):
             f"{path}: state dict does not fit torchvision {name}: {len(bad_missing)} missing "
             f"(e.g. {bad_missing[:3]}), {len(unexpected)} unexpected (e.g. {list(unexpected)[:3]})"
         )
-    info = {"weights": str(weights), "weights_file": str(path), "weights_sha256": file_sha256(path)}
+    info = {"weights": str(weights), "weights_file": str(path), "weights_sha256": file_sha256(path),
+            "revision": path.name}  # torchvision's file names carry their sha256 prefix
     return net, info, (mean, std)
 
 
@@ -282,15 +331,15 @@ class VideoEncoder(nn.Module):
 
     def __init__(self, backbone: nn.Module, name: str, stages, amp: str, device, info: dict, mean, std):
         super().__init__()
-        if amp not in ("bf16", "none"):
-            raise ValueError(f"amp {amp!r}; choose bf16 or none")
+        self.amp_requested = str(amp)
+        amp = resolve_amp(amp, device)  # auto -> bf16 | fp16 | none for this device
         self.backbone = backbone.to(device).eval().requires_grad_(False)
         self.name, self.stages, self.amp = name, list(stages), amp
         self.t0_patch = TEMPORAL_PATCH.get(name, 1)
         self.device = torch.device(device)
         self.mean, self.std = tuple(mean), tuple(std)
         self.info = {
-            **info, "encoder": name, "stages": self.stages, "amp": amp,
+            **info, "encoder": name, "stages": self.stages, "amp": amp, "amp_requested": self.amp_requested,
             "params": sum(p.numel() for p in self.backbone.parameters()),
             "preprocessing": (
                 f"uint8 RGB (B,T,H,W,3) -> float /255, normalise mean {list(self.mean)} std {list(self.std)} "
@@ -305,7 +354,7 @@ class VideoEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """(B, 3, T, H, W) normalised float -> [(B, C_k, h_k, w_k) float32 for k in stages]."""
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp == "bf16"):
+        with autocast(self.amp, self.device):
             return [f.float() for f in self.backbone(x)]
 
     @torch.inference_mode()
@@ -324,8 +373,10 @@ class VideoEncoder(nn.Module):
 
 def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int = 0, device="cpu",
                        amp: str = "none") -> VideoEncoder:
-    """swin3d_t | r3d_18 (torchvision; weights KINETICS400_V1 from the hub cache, a state-dict
-    file, or none = seeded random init) | pixels; returning `stages` (default: all)."""
+    """swin3d_t | r3d_18 (torchvision; weights KINETICS400_V1, fetched into the torch hub cache
+    unless offline, a state-dict file, or none = seeded random init) | pixels; returning `stages`
+    (default: all). amp: auto | bf16 | fp16 | none (encoders.resolve_amp); info["amp"] is the
+    dtype used, info["amp_requested"] what was asked."""
     import torchvision
 
     if name not in STAGES:
@@ -345,6 +396,7 @@ def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int 
         backbone = (SwinStages if name == "swin3d_t" else ResNetStages)(net, stages)
     info.update({"torchvision": torchvision.__version__, "torch": torch.__version__, "seed": int(seed),
                  "params_full": total})
+    info.setdefault("revision", f"torchvision {torchvision.__version__}")  # what embed's store attrs say
     enc = VideoEncoder(backbone, name, stages, amp, device, info, mean, std)
     log.info("video encoder %s: weights %s (%s); %s parameters used of %s; stages %s",
              name, info["weights"], info["weights_sha256"][:24], f"{enc.info['params']:,}", f"{total:,}", stages)
