@@ -408,3 +408,31 @@ def test_autocast_context_and_the_recorded_amp(monkeypatch):
     assert enc.info["amp"] == "bf16" and enc.info["amp_requested"] == "auto"
     with pytest.raises(ValueError, match="amp"):
         load_video_encoder("pixels", "none", [0], amp="fp8")
+
+
+# ---- benchmarks/gpu_check.py stays runnable where there is no GPU ----
+
+def _gpu_check():
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "benchmarks" / "gpu_check.py"
+    spec = importlib.util.spec_from_file_location("gpu_check", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_gpu_check_without_a_gpu_says_so_and_exits_0(monkeypatch, capsys):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert _gpu_check().main([]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and "no CUDA device" in out[0]
+
+
+def test_gpu_check_cpu_parts_run_tiny(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))  # weights auto -> none (nothing cached here)
+    rc = _gpu_check().main(["--device", "cpu", "--clips", "4", "--frames", "8", "--size", "64",
+                            "--cpu-clips", "2", "--batch", "2", "--steps", "30", "--amp", "none"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "gpu_check: ok" in out and "clips/s" in out and "steps/s" in out
+    assert "weights none" in out and out.count("parity stage") == 2
