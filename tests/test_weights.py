@@ -284,6 +284,12 @@ def test_siglip2_offline_reads_the_cache_and_touches_no_network(tmp_path, monkey
         load_text_encoder("siglip2", REPO, "cpu", revision=other)
     msg = str(err.value)
     assert "config.json" in msg and other in msg and REPO in msg and FETCH in msg and str(tmp_path / "hf" / "hub") in msg
+    # The weights file gone from the snapshot (a partial copy): named too.
+    snapshot = tmp_path / "hf" / "hub" / f"models--{REPO.replace('/', '--')}" / "snapshots" / COMMIT
+    (snapshot / "model.safetensors").unlink()
+    with pytest.raises(EncoderWeightsMissing) as err:
+        load_text_encoder("siglip2", REPO, "cpu", revision=COMMIT)
+    assert "model.safetensors" in str(err.value) and FETCH in str(err.value) and COMMIT in str(err.value)
     assert attempts == [] and len(server.requests) == n
     # The guard would have seen hub traffic: huggingface_hub's own HTTP session is refused by it.
     from huggingface_hub.utils import get_session

@@ -32,7 +32,8 @@ VARIANT_NAMES = tuple(PROMPT_VARIANTS)
 SIGLIP2_MAX_LENGTH = 64  # SigLIP 2 was trained on text padded to 64 tokens
 
 
-__all__ = ["EncoderWeightsMissing"]  # re-exported: it lives in the package now (video uses it too)
+# EncoderWeightsMissing is imported above from the package (video raises it too) and stays
+# importable from here: `from affordtissue.encoders.text import EncoderWeightsMissing`.
 
 
 def build_prompt(template: str, surgery: str, tool: str, action: str, drop=()) -> str:
@@ -221,7 +222,7 @@ def load_siglip2(model: str, device, batch_size: int = 16, revision: str | None 
     except OSError as e:  # a file the cache lacks (offline) or the download failed
         if isinstance(e, EncoderWeightsMissing) or source == str(folder):
             raise
-        raise _missing_hf(model, revision, hf_cache_dir(), f"a file of snapshot {commit}", e) from None
+        raise _missing_hf(model, revision, hf_cache_dir(), f"a file (named below) of snapshot {folder}", e) from None
     finally:
         hf_logging.set_verbosity(level)
     if loading.get("missing_keys") or loading.get("mismatched_keys"):
