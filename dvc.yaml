@@ -18,7 +18,7 @@ stages:
     - src/affordtissue/video_io.py
     params:
     - synth
-    - data.source
+    - data
     outs:
     - data/synthetic
     plots:
@@ -185,6 +185,7 @@ stages:
     - src/affordtissue/targets.py
     - src/affordtissue/video_io.py
     params:
+    - data.root
     - clip
     - text_encoder.name
     - vision_encoder

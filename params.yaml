@@ -73,9 +73,9 @@ stores:
     pixels_clip: {encoder: pixels, context: clip}
 
 text_encoder:
-  name: minilm                 # siglip2 | minilm | none (SigLIP 2 weights are not on this machine)
+  name: minilm                 # siglip2 (the paper's; fetched from the hub) | minilm (ships with its package) | none
   siglip2_model: google/siglip2-so400m-patch14-384   # hub id or local folder
-  siglip2_revision: main       # the hub revision (pin a commit id for a reproducible store)
+  siglip2_revision: main       # hub revision (branch, tag or commit id; the store records the commit it resolved to)
   surgery: laparoscopic cholecystectomy
   template: "{surgery}: the {tool} will {action} tissue. predict where the {tool} will {action} on the tissue."
   batch_size: 16
@@ -92,7 +92,7 @@ vision_encoder:
     r3d_18: [3, 4]
     pixels: [0, 1]
   batch_size: 8
-  amp: bf16                    # auto (bf16 only where the hardware has it, fp16 on CUDA without) | bf16 | fp16 | none
+  amp: auto                    # auto (bf16 only where the CPU/GPU has it natively, fp16 on CUDA without) | bf16 | fp16 | none
 
 prompt:
   drop: []                     # [] | [tool] | [action]

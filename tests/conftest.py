@@ -54,6 +54,11 @@ def cfg_of(name: str, params: dict | None = None, **overrides):
     return dataclasses.replace(section(params or repo_params(), name), **overrides)
 
 
+def text_args(name: str) -> dict:
+    """Keyword arguments of embed.embed_text_store for encoder `name`, the rest from params.yaml."""
+    return {**dataclasses.asdict(cfg_of("text_encoder")), "name": name}
+
+
 def tiny_params() -> dict:
     """The repository's params with the tiny run's settings (a whole, valid params mapping)."""
     from affordtissue.config import apply_overrides

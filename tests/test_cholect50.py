@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from affordtissue.cli import main as cli_main
+from affordtissue.config import apply_overrides, section
 from affordtissue.decode import decode_manifest
 from affordtissue.importers.cholect50 import import_cholect50, instance_runs
 from affordtissue.manifest import load_manifest
 from affordtissue.samples import load_index, read_clips
+from conftest import repo_params
 
 SAMPLE = Path("/work/shared/realdata/cholect50-sample")
 needs_sample = pytest.mark.skipif(not (SAMPLE / "VID70" / "VID70.json").exists(),
@@ -40,7 +42,7 @@ EXPECTED = [
 @needs_sample
 def test_sample_events_by_hand(tmp_path):
     summary = import_cholect50(SAMPLE / "VID70" / "VID70.json", SAMPLE, tmp_path / "manifest.csv", anticipation_s=5)
-    events = load_manifest(tmp_path / "manifest.csv")  # passes the validator
+    events = load_manifest(tmp_path / "manifest.csv", root=SAMPLE)  # passes the validator
     got = [(e.event_id, e.onset_frame, e.first_frame, [list(p) for p in e.keypoints]) for e in events]
     assert got == [(i, o, f, [[float(x), float(y)] for x, y in kp]) for i, o, f, kp in EXPECTED]
     for e in events:
@@ -59,23 +61,19 @@ def test_sample_events_by_hand(tmp_path):
 def test_anticipation_window_and_folder_argument(tmp_path):
     # Two seconds of anticipation; labels given as a folder, frames root as the video folder.
     summary = import_cholect50([SAMPLE], SAMPLE, tmp_path / "m.csv", anticipation_s=2)
-    assert [(e.onset_frame, e.first_frame) for e in load_manifest(tmp_path / "m.csv")] == [(621, 619), (630, 628)]
+    assert [(e.onset_frame, e.first_frame) for e in load_manifest(tmp_path / "m.csv", root=SAMPLE)] == [(621, 619), (630, 628)]
     assert summary["anticipation_s"] == 2
 
 
 @needs_sample
 def test_decode_runs_on_the_import(tmp_path):
     import_cholect50(SAMPLE, SAMPLE, tmp_path / "manifest.csv", anticipation_s=5)
-    params = {
-        "clip": {"frames": 4, "stride": 2, "size": [48, 84]},
-        "targets": {"size": [24, 42]},
-        "sampling": {"train_frames": 3, "val_frames": 2, "eval_frames": 4, "min_pre_action": 5},
-        "augment": {"views": 1},
-        "decode": {},
-        "split": {},
-    }
-    counts = decode_manifest(tmp_path / "manifest.csv", tmp_path / "samples.h5", params)
-    ix = load_index(tmp_path / "samples.h5")
+    params = apply_overrides(repo_params(), {
+        "clip.frames": 4, "clip.stride": 2, "clip.size": [48, 84], "targets.size": [24, 42],
+        "sampling.train_frames": 3, "sampling.val_frames": 2, "sampling.eval_frames": 4,
+        "sampling.min_pre_action": 5, "augment.views": 1})
+    counts = decode_manifest(tmp_path / "manifest.csv", tmp_path / "samples.h5", params, root=SAMPLE)
+    ix = load_index(tmp_path / "samples.h5", section(params, "targets"))
     assert counts["events"]["train"] == 2 and len(ix) == 2 * 3 * 2   # one case: all train
     assert set(ix.columns["source"]) == {"cholect50"} and (ix.frame_size == [344, 612]).all()
     clips = read_clips(ix.path, 0, len(ix))
@@ -95,7 +93,14 @@ def test_cli(tmp_path, capsys):
     assert rc == 0 and "2 events" in out and "cut-scissors" in out and "unmapped:grasper-retract" in out
     rc = cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(tmp_path),
                    "--out", str(tmp_path / "none.csv")])
-    assert rc == 1 and not (tmp_path / "none.csv").exists()
+    assert rc == 2 and not (tmp_path / "none.csv").exists()
+    assert "import-cholect50: error: no events found" in capsys.readouterr().err
+    rc = cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(SAMPLE),
+                   "--out", str(tmp_path / "s.csv"), "--split", "VID70=test"])
+    assert rc == 0 and {e.split for e in load_manifest(tmp_path / "s.csv", root=SAMPLE)} == {"test"}
+    assert cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(SAMPLE),
+                     "--out", str(tmp_path / "x.csv"), "--split", "VID70=holdout"]) == 2
+    assert "unknown splits {'VID70': 'holdout'}" in capsys.readouterr().err
 
 
 def _row(triplet, instrument, verb, target, box=(0.1, 0.1, 0.2, 0.2)):
@@ -134,7 +139,7 @@ def test_synthetic_labels_skips_and_clipping(tmp_path):
     ann["106"] = ann["106"] + [_row(60, 2, 2, 0, (0.9, 0.5, 0.3, 0.25))]
     (tmp_path / "VID01.json").write_text(json.dumps({"video": 1, "fps": 1, "annotations": ann}))
     s = import_cholect50(tmp_path / "VID01.json", tmp_path, tmp_path / "m.csv", anticipation_s=3)
-    (ev,) = load_manifest(tmp_path / "m.csv")
+    (ev,) = load_manifest(tmp_path / "m.csv", root=tmp_path)
     assert (ev.event_id, ev.onset_frame, ev.first_frame, ev.width, ev.height) == ("VID01-000104-dissect-hook-t60", 104, 101, 80, 40)
     np.testing.assert_allclose(ev.keypoints, [[72, 20], [80, 20], [80, 30], [72, 30]])
     assert s["skipped"] == {"no_tip_box": 1, "no_pre_action_on_disk": 1, "unmapped:bipolar-coagulate": 1}

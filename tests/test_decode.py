@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import repo_params
+
 from affordtissue import augment as aug
 from affordtissue.cli import main as cli_main
 from affordtissue.decode import (DecodeError, context_indices, decode_manifest, eval_target_frames,
@@ -28,7 +30,9 @@ TARGETS = TargetConfig(sigma_scale=0.5, sigma_min_px=2.0, size=(30, 40))
 
 
 def tiny_params(**overrides) -> dict:
-    p = {
+    """The repository's params (the only defaults) with the tiny decode settings below."""
+    p = repo_params()
+    for sec, vals in {
         "clip": {"frames": 4, "stride": 2, "size": [60, 80]},
         "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "size": [30, 40]},
         "sampling": {"train_frames": 3, "val_frames": 2, "eval_frames": 4, "eval_bias": 2.0,
@@ -37,7 +41,8 @@ def tiny_params(**overrides) -> dict:
                     "rotate_deg": 10.0, "translate": 0.06, "brightness": 0.15, "contrast": 0.15},
         "decode": {"on_bad_video": "error"},
         "split": {"seed": 0, "fractions": {"train": 0.6, "val": 0.2, "test": 0.2}},
-    }
+    }.items():
+        p[sec].update(vals)
     for dotted, v in overrides.items():
         sec, key = dotted.split(".")
         p[sec][key] = v
@@ -394,7 +399,9 @@ def test_skip_mode_counts_and_records_skips(tmp_path):
 
 def test_cli_decode(four_sources, tmp_path):
     manifest, _ = four_sources
-    (tmp_path / "params.yaml").write_text(yaml.safe_dump({**tiny_params(), "decoder": "adaln"}))
+    params = tiny_params()
+    params["data"]["root"] = str(tmp_path)  # the folder holding the manifest's videos
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     out = tmp_path / "data" / "decoded" / "samples.h5"
     rc = cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(manifest), "--out", str(out)])
     assert rc == 0

@@ -12,6 +12,8 @@ import pytest
 import torch
 import yaml
 
+from conftest import repo_params, text_args
+from affordtissue.config import apply_overrides
 from affordtissue import embed
 from affordtissue.config import ClipConfig
 from affordtissue.constants import PAIRS
@@ -181,7 +183,7 @@ def test_frame_context_and_pixels(samples, tmp_path):
 
 def test_text_store_rows_follow_prompt_row(tmp_path):
     out = tmp_path / "text.zarr"
-    embed.embed_text_store(out, name="none")
+    embed.embed_text_store(out, **text_args("none"))
     emb, attrs = open_text_store(out, {"encoder": "none"})
     assert emb.shape == (len(PAIRS) * len(PROMPT_VARIANTS), 1) and emb.dtype == np.float32
     assert attrs["keys"][prompt_row(3, ("action",))] == "grasp-grasper|no_action"
@@ -195,7 +197,7 @@ def test_incomplete_text_store_is_refused(tmp_path):
     import zarr
 
     out = tmp_path / "text.zarr"
-    embed.embed_text_store(out, name="none")
+    embed.embed_text_store(out, **text_args("none"))
     zarr.open_group(str(out), mode="r+").attrs["complete"] = False
     with pytest.raises(StoreIncomplete, match="incomplete"):
         open_text_store(out)
@@ -204,10 +206,11 @@ def test_incomplete_text_store_is_refused(tmp_path):
 def test_cli_embeds_both_stores(samples, tmp_path):
     from affordtissue.cli import main
 
-    params = {"device": "cpu", "clip": {"frames": 4, "stride": 2, "size": [32, 32]},
-              "text_encoder": {"name": "none"},
-              "vision_encoder": {"name": "r3d_18", "weights": "none", "amp": "bf16", "batch_size": 4,
-                                 "stages": {"r3d_18": [3], "swin3d_t": [2], "pixels": [0]}}}
+    params = apply_overrides(repo_params(), {
+        "device": "cpu", "clip.frames": 4, "clip.stride": 2, "clip.size": [32, 32], "text_encoder.name": "none",
+        "vision_encoder.name": "r3d_18", "vision_encoder.weights": {"r3d_18": "none", "swin3d_t": "none"},
+        "vision_encoder.amp": "bf16", "vision_encoder.batch_size": 4,
+        "vision_encoder.stages": {"r3d_18": [3], "swin3d_t": [2], "pixels": [0]}})
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     video, text = tmp_path / "v.zarr", tmp_path / "t.zarr"
     assert main(["embed-video", "--params", str(tmp_path / "params.yaml"), "--samples", str(samples),

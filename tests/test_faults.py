@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import text_args
 from affordtissue import embed
 from affordtissue.encoders.video import VideoEncoder
 from affordtissue.stores import (
@@ -117,7 +118,7 @@ def test_every_damaged_block_is_named_and_unread_stages_are_not_checked(fault_cl
 
 def test_a_file_where_none_was_written_is_damage(tmp_path):
     out = tmp_path / "text.zarr"
-    embed.embed_text_store(out, name="none")  # all-zero embeddings: Zarr stores no chunk file
+    embed.embed_text_store(out, **text_args("none"))  # all-zero embeddings: Zarr stores no chunk file
     assert not (out / "embeddings" / "c.0.0").exists()
     assert open_text_store(out)[0].shape == (18, 1)
     (out / "embeddings" / "c.0.0").write_bytes(b"\x00" * 16)
@@ -154,7 +155,7 @@ def test_damaged_video_metadata_is_named_not_a_key_error(fault_clean, copy_of, r
 @pytest.mark.parametrize("rel", ["zarr.json", "embeddings/zarr.json"])
 def test_missing_text_metadata_is_named(tmp_path, rel):
     out = tmp_path / "text.zarr"
-    embed.embed_text_store(out, name="none")
+    embed.embed_text_store(out, **text_args("none"))
     (out / rel).unlink()
     with pytest.raises(StoreDamaged, match="is missing") as err:
         open_text_store(out)
@@ -163,7 +164,7 @@ def test_missing_text_metadata_is_named(tmp_path, rel):
 
 def test_altered_attributes_are_damage(tmp_path, fault_clean, fault_samples, copy_of):
     out = tmp_path / "text.zarr"
-    embed.embed_text_store(out, name="none")
+    embed.embed_text_store(out, **text_args("none"))
     meta = json.loads((out / "zarr.json").read_text())
     meta["attributes"]["prompts"][0] = "cut the artery"
     (out / "zarr.json").write_text(json.dumps(meta))
@@ -181,12 +182,12 @@ def test_altered_attributes_are_damage(tmp_path, fault_clean, fault_samples, cop
 
 def test_damaged_text_store_is_rebuilt(tmp_path):
     out, ref = tmp_path / "text.zarr", tmp_path / "ref.zarr"
-    embed.embed_text_store(ref, name="none")
-    embed.embed_text_store(out, name="none")
+    embed.embed_text_store(ref, **text_args("none"))
+    embed.embed_text_store(out, **text_args("none"))
     (out / "zarr.json").unlink()
     with pytest.raises(StoreDamaged, match="zarr.json"):
         open_text_store(out)
-    embed.embed_text_store(out, name="none")
+    embed.embed_text_store(out, **text_args("none"))
     assert _files(out) == _files(ref)
 
 
@@ -259,3 +260,217 @@ def test_an_unrecorded_block_is_incomplete_not_damaged(fault_clean, copy_of):
     g.attrs["sha256"] = sums
     with pytest.raises(StoreIncomplete, match="unrecorded"):
         open_video_store(store)
+
+
+# ---- damaged or mismatched caches at their consumers (train, evaluate, predict) ----
+
+
+def _project(tiny_run, tmp_path, **overrides):
+    """A copy of the tiny run's caches and a params file naming them (`overrides` dotted)."""
+    import yaml
+
+    from affordtissue.config import apply_overrides
+    from conftest import tiny_params
+
+    stores = tmp_path / "embeddings"
+    stores.mkdir()
+    for src in (tiny_run.text_store, tiny_run.video_store):
+        shutil.copytree(src, stores / src.name)
+    # the tiny run embedded in batches of 16: the same attributes, so a repair is byte-identical
+    params = apply_overrides(tiny_params(), {"vision_encoder.batch_size": 16, **overrides})
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    return tmp_path / "params.yaml", stores
+
+
+def _train(params, stores, tiny_run, out):
+    from affordtissue.cli import main
+
+    return main(["train", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(stores),
+                 "--out", str(out), "--live", ""])
+
+
+def _evaluate(params, stores, tiny_run, checkpoint, out):
+    from affordtissue.cli import main
+
+    d = out.parent
+    return main(["evaluate", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(stores),
+                 "--checkpoint", str(checkpoint), "--out", str(out), "--frames-out", str(d / "frames.csv"),
+                 "--curve-out", str(d / "curve.csv"), "--predictions", str(d / "pred.npz"),
+                 "--figure", str(d / "fig.png")])
+
+
+@pytest.mark.parametrize("store,rel", [("video_swin3d_t_clip.zarr", "stage3/c.0.0.0.0"),
+                                       ("video_swin3d_t_clip.zarr", "written/c.0"),
+                                       ("text_minilm.zarr", "embeddings/c.0.0")])
+def test_a_deleted_store_file_stops_train_and_evaluate_and_keeps_their_outputs(tiny_run, tmp_path, capsys,
+                                                                                store, rel):
+    from affordtissue.cli import main
+
+    params, stores = _project(tiny_run, tmp_path)
+    ckpt, metrics = tmp_path / "model.safetensors", tmp_path / "m" / "full.json"
+    assert _train(params, stores, tiny_run, ckpt) == 0
+    assert _evaluate(params, stores, tiny_run, ckpt, metrics) == 0
+    before = {p: p.read_bytes() for p in (ckpt, metrics)}
+    (stores / store / rel).unlink()
+    capsys.readouterr()
+    assert _train(params, stores, tiny_run, ckpt) == 2
+    assert _evaluate(params, stores, tiny_run, ckpt, metrics) == 2
+    err = capsys.readouterr().err
+    assert err.count(f"{stores / store} is damaged") == 2 and rel in err
+    assert {p: p.read_bytes() for p in before} == before  # the previous outputs stay as they were
+    # the embed stage repairs the store, and training runs again, to the same weights
+    cmd = (["embed-video", "--encoder", "swin3d_t", "--context", "clip", "--samples", str(tiny_run.samples)]
+           if store.startswith("video") else ["embed-text", "--encoder", "minilm"])
+    assert main([*cmd, "--params", str(params), "--out", str(stores / store)]) == 0
+    assert _train(params, stores, tiny_run, ckpt) == 0 and ckpt.read_bytes() == before[ckpt]
+
+
+def test_evaluate_refuses_a_store_other_than_the_one_the_checkpoint_trained_on(tiny_run, tmp_path, capsys):
+    # The same samples embedded with a seed-1 random encoder: same encoder name, other features.
+    params, stores = _project(tiny_run, tmp_path)
+    store = stores / "video_swin3d_t_clip.zarr"
+    shutil.rmtree(store)
+    embed.embed_video_store(tiny_run.samples, store, **{**SWIN_TINY, "seed": 1})
+    metrics = tmp_path / "m" / "full.json"
+    assert _evaluate(params, stores, tiny_run, tiny_run.checkpoint, metrics) == 2
+    err = capsys.readouterr().err
+    assert "state_sha256: stored" in err and "seed: stored 1, expected 0" in err
+    assert not metrics.exists()
+
+
+@pytest.mark.parametrize("override,named", [
+    ({"clip.size": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
+    ({"vision_encoder.seed": 1}, "seed: stored 0, expected 1"),
+    ({"vision_encoder.stages": {"swin3d_t": [3], "r3d_18": [3, 4], "pixels": [0, 1]}}, "stages: stored [2, 3], expected [3]"),
+    ({"vision_encoder.amp": "none"}, "amp_requested: stored 'bf16', expected 'none'"),
+])
+def test_train_refuses_caches_made_with_other_settings_naming_the_attribute(tiny_run, tmp_path, capsys,
+                                                                            override, named):
+    params, stores = _project(tiny_run, tmp_path, **override)
+    assert _train(params, stores, tiny_run, tmp_path / "model.safetensors") == 2
+    err = capsys.readouterr().err
+    assert named in err and "re-run the embed stages" in err
+    assert not (tmp_path / "model.safetensors").exists()
+
+
+SWIN_TINY = dict(name="swin3d_t", weights="none", stages=[2, 3], seed=0, context="clip", batch_size=16,
+                 amp="bf16", clip_cfg=None)
+
+
+@pytest.fixture(autouse=True)
+def _tiny_clip(request):
+    if "tiny_run" in request.fixturenames:
+        SWIN_TINY["clip_cfg"] = request.getfixturevalue("tiny_run").configs["clip"]
+
+
+def test_a_matching_pixels_checkpoint_is_accepted_with_params(tiny_run, tmp_path, capsys):
+    import yaml
+
+    from affordtissue.cli import main
+
+    params, stores = _project(tiny_run, tmp_path, **{"vision_encoder.name": "pixels",
+                                                     "vision_encoder.stages": {"swin3d_t": [2, 3], "r3d_18": [3, 4],
+                                                                               "pixels": [1]}})
+    embed.embed_video_store(tiny_run.samples, stores / "video_pixels_clip.zarr",
+                            **{**SWIN_TINY, "name": "pixels", "stages": [1]})
+    ckpt = tmp_path / "pixels.safetensors"
+    assert _train(params, stores, tiny_run, ckpt) == 0
+    ev = tiny_run.events[0]
+    argv = ["predict", "--checkpoint", str(ckpt), "--video", ev.video, "--tool", ev.tool, "--action", ev.action,
+            "--frames", "5", "--overlay", "none", "--params", str(params), "--out", str(tmp_path / "out")]
+    assert main(argv) == 0, capsys.readouterr().err
+    # and a params file naming another encoder is refused, naming it
+    p = yaml.safe_load(params.read_text())
+    p["vision_encoder"]["name"] = "swin3d_t"
+    params.write_text(yaml.safe_dump(p))
+    assert main([*argv[:-2], "--out", str(tmp_path / "out2"), "--overwrite"]) == 2
+    assert "vision_encoder.name: checkpoint 'pixels', expected 'swin3d_t'" in capsys.readouterr().err
+
+
+# ---- bad params and inputs: one line naming the key, exit 2 ----
+
+
+def _params_with(tmp_path, edit):
+    import yaml
+
+    from conftest import repo_params
+
+    p = repo_params()
+    edit(p)
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(p))
+    return path
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda p: p["clip"].update(size=[112]), "clip.size = [112]: expected a list of 2 values"),
+    (lambda p: p["clip"].update(frames=0), "clip.frames = 0: must be >= 1"),
+    (lambda p: p.update(trian=p.pop("train")), "unknown sections ['trian']"),
+    (lambda p: p["train"].pop("lr"), "params section 'train': missing keys ['lr']"),
+    (lambda p: p["train"].update(lr="fast"), "train.lr = 'fast': expected a number"),
+    (lambda p: p.update(decoder="unet"), "decoder = 'unet': choose one of ['adaln', 'cross_attn']"),
+    (lambda p: p.update(device="gpu"), "device = 'gpu'"),
+    (lambda p: p["data"].update(source="s3"), "data.source = 's3': choose one of ['synthetic', 'manifest']"),
+    (lambda p: p["stores"]["video"].update(x={"encoder": "vit", "context": "clip"}), "stores.video.x.encoder = 'vit'"),
+    (lambda p: p["ablations"]["variants"].update(bad={"train.lrr": 1}), "ablations.variants.bad: override 'train.lrr'"),
+    (lambda p: p["vision_encoder"]["weights"].update(resnet="none"), "vision_encoder.weights.resnet: unknown encoder"),
+])
+def test_bad_params_are_one_line_naming_the_key(tmp_path, capsys, edit, message):
+    from affordtissue.cli import main
+
+    params = _params_with(tmp_path, edit)
+    assert main(["baselines", "--params", str(params), "--samples", str(tmp_path / "none.h5"),
+                 "--out", str(tmp_path / "b.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue baselines: error: ") and message in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_numbers_written_as_yaml_strings_are_numbers(tmp_path):
+    from affordtissue.config import load_params, section
+
+    path = _params_with(tmp_path, lambda p: p["train"].update(lr="3e-3", weight_decay="5e-2"))
+    assert "lr: 3e-3" in path.read_text().replace("'", "")  # YAML 1.1 reads 3e-3 as a string
+    train = section(load_params(path), "train")
+    assert train.lr == 0.003 and isinstance(train.lr, float) and train.weight_decay == 0.05
+
+
+def test_verbose_shows_the_traceback(tmp_path, capsys):
+    from affordtissue.cli import main
+
+    params = _params_with(tmp_path, lambda p: p["clip"].update(frames=0))
+    assert main(["-v", "baselines", "--params", str(params), "--samples", "x.h5", "--out", "b.json"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "affordtissue baselines: error: " in err
+
+
+def test_a_non_utf8_manifest_is_named(tmp_path, capsys):
+    from affordtissue.manifest import ManifestError, load_manifest
+
+    m = tmp_path / "m.csv"
+    m.write_bytes(b"event_id,case_id\n\xff\xfe,x\n")
+    with pytest.raises(ManifestError, match=r"m.csv: line 2: not UTF-8 text \(byte 0xff"):
+        load_manifest(m)
+
+
+def test_predict_every_zero_is_refused(tiny_run, tmp_path, capsys):
+    from affordtissue.cli import main
+
+    ev = tiny_run.events[0]
+    assert main(["predict", "--checkpoint", str(tiny_run.checkpoint), "--video", ev.video, "--tool", ev.tool,
+                 "--action", ev.action, "--every", "0", "--out", str(tmp_path / "out")]) == 2
+    assert "--every must be >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_truncated_checkpoint_in_predict_is_one_line(tiny_run, tmp_path, capsys):
+    from affordtissue.cli import main
+
+    bad = tmp_path / "bad.safetensors"
+    data = tiny_run.checkpoint.read_bytes()
+    bad.write_bytes(data[: len(data) // 3])
+    ev = tiny_run.events[0]
+    assert main(["predict", "--checkpoint", str(bad), "--video", ev.video, "--tool", ev.tool,
+                 "--action", ev.action, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.safetensors" in err and len(err.strip().splitlines()) == 1

@@ -98,7 +98,7 @@ def test_track_outside_root_is_refused(tmp_path):
         load_manifest(m)
 
 
-def test_root_wider_than_the_manifest_folder(tmp_path):
+def test_root_wider_than_the_manifest_folder(tmp_path, capsys):
     # Manifest in root/manifests/, videos in root/videos/: refused by default, fine with root.
     (tmp_path / "root" / "videos").mkdir(parents=True)
     video = write_mp4(tmp_path / "root" / "videos" / "v.mp4", 40)
@@ -111,15 +111,16 @@ def test_root_wider_than_the_manifest_folder(tmp_path):
     with pytest.raises(ManifestError, match="data.root .* is not a folder"):
         load_manifest(m, root=tmp_path / "nope")
     # The CLI takes the root from params data.root.
-    params = {**tiny_params(), "data": {"root": str(tmp_path / "root")}}
+    params = tiny_params()
+    params["data"]["root"] = str(tmp_path / "root")
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     out = tmp_path / "out" / "samples.h5"
     assert cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(m), "--out", str(out)]) == 0
     assert len(load_index(out, TARGETS)) == 4
     params["data"]["root"] = str(tmp_path / "root" / "manifests")   # too narrow: refused
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
-    with pytest.raises(ManifestError, match="resolves outside data.root"):
-        cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(m), "--out", str(out)])
+    assert cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(m), "--out", str(out)]) == 2
+    assert "resolves outside data.root" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------

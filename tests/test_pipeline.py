@@ -42,8 +42,9 @@ def tiny_params() -> dict:
 def make_project(tmp: Path, params: dict) -> Path:
     proj = tmp / "proj"
     proj.mkdir()
-    for name in ("dvc.yaml", "stages", "src"):
+    for name in ("dvc.yaml", "stages", "src", "metrics/external"):
         src = ROOT / name
+        (proj / name).parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / name)
     (proj / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     run(["git", "init", "-q"], proj)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import cfg_of, repo_params
 from affordtissue.config import SynthConfig
 from affordtissue.constants import PAIRS
 from affordtissue.manifest import load_manifest
@@ -41,7 +42,9 @@ def built(tmp_path_factory):
     """The tiny dataset, made through the CLI entry point (params file -> folder + contact sheet)."""
     root = tmp_path_factory.mktemp("synth")
     params = root / "params.yaml"
-    params.write_text(yaml.safe_dump({"synth": TINY}))
+    full = repo_params()
+    full["synth"].update(TINY)
+    params.write_text(yaml.safe_dump(full))
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
     args = parser.parse_args(["--params", str(params), "--out", str(root / "data"), "--figures", str(root / "fig")])
@@ -59,7 +62,7 @@ def test_cli_outputs(built):
 
 def test_manifest_loads_and_matches_config(built):
     events = load_manifest(built / "data" / "manifest.csv")
-    cfg = SynthConfig(**TINY)
+    cfg = cfg_of("synth", **TINY)
     n, first, onset = timing(cfg)
     assert len(events) == cfg.cases * cfg.events_per_case
     assert {(e.action, e.tool) for e in events} == set(PAIRS)
@@ -75,7 +78,7 @@ def test_manifest_loads_and_matches_config(built):
 
 def test_videos_decode_to_manifest_frame_count_and_fps(built):
     events = load_manifest(built / "data" / "manifest.csv")
-    n, _, _ = timing(SynthConfig(**TINY))
+    n, _, _ = timing(cfg_of("synth", **TINY))
     for e in events:
         cap = cv2.VideoCapture(e.video)
         assert cap.isOpened()
@@ -90,7 +93,7 @@ def test_videos_decode_to_manifest_frame_count_and_fps(built):
 def test_target_polygon_inside_frame_at_every_pre_action_frame(built):
     for e in load_manifest(built / "data" / "manifest.csv"):
         track = np.load(e.track)
-        n, _, _ = timing(SynthConfig(**TINY))
+        n, _, _ = timing(cfg_of("synth", **TINY))
         assert track.dtype == np.float32 and track.shape == (n, 4, 2)
         np.testing.assert_allclose(track[e.annot_frame], np.asarray(e.keypoints), atol=0.006)
         pre = track[e.first_frame:e.onset_frame + 1]
@@ -131,7 +134,7 @@ def test_smokeouts_hide_the_whole_view_then_clear(built, tmp_path):
     meta = json.loads((built / "data" / "synth_meta.json").read_text())["events"]
     assert sum(bool(m["smokeout_frames"]) for m in meta.values()) == round(TINY["smokeout_rate"] * len(meta))
     # longer clips than TINY's, so that there are clear frames on both sides of the smoke
-    cfg = SynthConfig(**{**TINY, "cases": 1, "pre_action_s": 2.4, "lead_in_s": 1.2, "smokeout_rate": 1.0,
+    cfg = cfg_of("synth", **{**TINY, "cases": 1, "pre_action_s": 2.4, "lead_in_s": 1.2, "smokeout_rate": 1.0,
                          "occlusion_rate": 0.0, "pair_floor": 0.0, "splits": {"train": 1.0}})
     events = synthesize(cfg, tmp_path / "smoky")
     meta = json.loads((tmp_path / "smoky" / "synth_meta.json").read_text())["events"]
@@ -150,7 +153,7 @@ def test_smokeouts_hide_the_whole_view_then_clear(built, tmp_path):
 
 
 def test_same_seed_gives_identical_dataset(built, tmp_path):
-    events = synthesize(SynthConfig(**TINY), tmp_path / "again")
+    events = synthesize(cfg_of("synth", **TINY), tmp_path / "again")
     a, b = built / "data", tmp_path / "again"
     assert (a / "manifest.csv").read_bytes() == (b / "manifest.csv").read_bytes()
     # every file, videos included, is byte-identical (DVC sees an unchanged output)
@@ -167,7 +170,7 @@ def test_different_seed_gives_different_layout(built, tmp_path):
     g0 = anatomy.make_anatomy(dataset.case_rng(0, 0)).gb.center
     g1 = anatomy.make_anatomy(dataset.case_rng(1, 0)).gb.center
     assert np.abs(g0 - g1).max() > 5.0
-    synthesize(SynthConfig(**{**TINY, "seed": 1}), tmp_path / "seed1")
+    synthesize(cfg_of("synth", **{**TINY, "seed": 1}), tmp_path / "seed1")
     k0 = {e.event_id: e.keypoints for e in load_manifest(built / "data" / "manifest.csv")}
     k1 = {e.event_id: e.keypoints for e in load_manifest(tmp_path / "seed1" / "manifest.csv")}
     assert all(np.abs(np.subtract(k0[i], k1[i])).max() > 1.0 for i in k0)
@@ -185,7 +188,7 @@ def test_pair_counts_follow_paper_with_floor():
 
 
 def test_default_assignment_is_deterministic_and_covers_every_split():
-    cfg = SynthConfig()
+    cfg = cfg_of("synth")
     slots, split = assign_pairs(cfg)
     assert slots == assign_pairs(cfg)[0]
     assert all(len(s) == cfg.events_per_case for s in slots)
@@ -201,7 +204,7 @@ def test_default_plans_keep_the_target_in_view_and_start_the_acting_tool_far():
     """Plans only (no pixels): many default-size events, every pre-action frame checked."""
     from affordtissue.synth.scene import inside_view, plan_event
 
-    n, first, onset = timing(SynthConfig())
+    n, first, onset = timing(cfg_of("synth"))
     for case in range(3):
         anat = anatomy.make_anatomy(dataset.case_rng(0, case))
         for pair in range(6):
@@ -219,7 +222,7 @@ def test_the_view_frames_the_targets_the_prompt_tells_apart():
     shares neither."""
     from affordtissue.synth.scene import apply, inside_view, plan_event
 
-    n, first, onset = timing(SynthConfig())
+    n, first, onset = timing(cfg_of("synth"))
     framed = []
     for case in range(4):
         anat = anatomy.make_anatomy(dataset.case_rng(0, case))
@@ -260,7 +263,7 @@ def test_the_duct_is_clipped_in_every_event_but_the_clippers():
 def test_camera_stands_still_through_a_smokeout():
     from affordtissue.synth.scene import SMOKEOUT_FALL_S, SMOKEOUT_PRE_HOLD_S, SMOKEOUT_RISE_S, plan_event
 
-    cfg = SynthConfig()
+    cfg = cfg_of("synth")
     n, first, onset = timing(cfg)
     anat = anatomy.make_anatomy(np.random.default_rng(7))
     plan = plan_event(anat, 0, "", np.random.default_rng(3), n, first, onset, cfg.fps, cfg.width, cfg.height,
@@ -291,7 +294,7 @@ def test_failed_run_keeps_previous_dataset(built, tmp_path, monkeypatch):
 
     monkeypatch.setattr(dataset, "render_event", flaky)
     with pytest.raises(RuntimeError, match="simulated"):
-        synthesize(SynthConfig(**{**TINY, "seed": 3}), out)
+        synthesize(cfg_of("synth", **{**TINY, "seed": 3}), out)
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before
     assert [p.name for p in tmp_path.iterdir()] == ["data"]  # the temporary folder is gone
@@ -302,7 +305,7 @@ def test_the_camera_holder_keeps_the_view_still_between_moves():
     show the scene where it is at t0) and moves in between (pan, zoom, roll all go on)."""
     from affordtissue.synth.scene import CAMERA_DWELL_S, plan_event
 
-    cfg = SynthConfig()
+    cfg = cfg_of("synth")
     n, first, onset = timing(cfg)
     anat = anatomy.make_anatomy(np.random.default_rng(11))
     still, moved = [], []

@@ -357,8 +357,8 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
     # Offline with the torchvision file gone: the error names it.
     moved = tmp_path / "moved.pth"
     shutil.move(ckpt, moved)
-    with pytest.raises(EncoderWeightsMissing, match=name):
-        main(["fetch-weights", "--params", str(params), "--quiet"])
+    assert main(["fetch-weights", "--params", str(params), "--quiet"]) == 2  # one line, exit 2
+    assert name in capsys.readouterr().err
 
 
 # ---- autocast ----

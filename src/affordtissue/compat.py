@@ -13,7 +13,7 @@ import json
 # Everything that changes the features a video store holds.
 VIDEO_FEATURE_KEYS = (
     "encoder", "weights", "weights_sha256", "state_sha256", "seed", "stages", "clip_frames",
-    "clip_stride", "clip_size", "context", "amp", "preprocessing", "mean", "std", "fingerprint",
+    "clip_stride", "clip_size", "context", "amp", "amp_requested", "preprocessing", "mean", "std", "fingerprint",
 )
 # Everything that changes a text store's rows.
 TEXT_FEATURE_KEYS = ("encoder", "weights", "weights_sha256", "revision", "dim", "template", "surgery", "prompts")
@@ -56,7 +56,7 @@ def video_expectation(params: dict, encoder: str, context: str) -> dict:
 
     v, clip = section(params, "vision_encoder"), section(params, "clip")
     out = {"encoder": encoder, "context": context, "clip_frames": clip.frames, "clip_stride": clip.stride,
-           "clip_size": list(clip.size), "stages": v.stages_for(encoder)}
+           "clip_size": list(clip.size), "stages": v.stages_for(encoder), "amp_requested": v.amp}
     if encoder != "pixels":
         out.update(weights=v.weights_for(encoder), seed=v.seed)
     return out

@@ -55,7 +55,7 @@ def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: 
     from .encoders.text import PROMPT_VARIANTS, all_prompts, load_text_encoder
 
     prompts, keys = all_prompts(template, surgery)
-    enc = load_text_encoder(name, siglip2_model, device, batch_size)
+    enc = load_text_encoder(name, siglip2_model, device, batch_size, revision=siglip2_revision)
     t0 = time.perf_counter()
     emb = enc.encode(prompts)
     if emb.shape != (len(prompts), enc.info["dim"]) or not np.isfinite(emb).all():
@@ -92,7 +92,8 @@ def video_store_attrs(encoder, clips_shape, samples_attrs: dict, context: str, c
         "state_sha256": info["state_sha256"], "revision": revision,
         "torchvision": info["torchvision"], "seed": info["seed"], "params": info["params"],
         "preprocessing": info["preprocessing"], "mean": info["mean"], "std": info["std"],
-        "amp": info["amp"], "dtype": "float16", "stages": info["stages"],
+        "amp": info["amp"], "amp_requested": info.get("amp_requested", info["amp"]), "dtype": "float16",
+        "stages": info["stages"],
         "feature_shapes": {f"stage{s}": list(sh) for s, sh in zip(info["stages"], shapes)},
         "context": context, "input_frames": int(clips_shape[1]) if context == "clip" else MIN_FRAMES,
         **_clip_fields(clip_cfg), "batch_size": int(batch_size),

@@ -33,13 +33,12 @@ log = logging.getLogger(__name__)
 FRAME_COLUMNS = ("sample_id", "event_id", "pair", "t0", "onset", "s_before_onset")
 
 
-def figure_rows(records, probs, data: CachedData, rows, manifest: str | None, per_pair: int = 4):
+def figure_rows(records, probs, data: CachedData, rows, events: dict, per_pair: int = 4):
     """Inputs of figures.figure_grid: per pair, one test clip at `per_pair` times before onset.
 
     Frames come from the manifest's videos; without a manifest, the encoder's view of the target
     frame (the clip's last frame) is upsampled to the frame size instead.
     """
-    events = {e.event_id: e for e in load_manifest(manifest)} if manifest else {}
     out = []
     for pair in PAIR_NAMES:
         mine = [i for i, r in enumerate(records) if r["pair"] == pair]
@@ -117,7 +116,9 @@ def run(args) -> int:
     video, text = recorded_stores(meta)
     data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
     rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
-    fps = {e.event_id: e.fps for e in load_manifest(args.manifest)} if args.manifest else None
+    events = ({e.event_id: e for e in load_manifest(args.manifest, root=section(params, "data").root)}
+              if args.manifest else {})
+    fps = {k: e.fps for k, e in events.items()} or None
     summary, records, probs, rows = evaluate_model(model, data, device, rule, eval_cfg.batch_size,
                                                    split=eval_cfg.split, fps=fps)
     summary["model"] = {"decoder": model_args["decoder"], "best_epoch": meta.get("best_epoch"),
@@ -130,7 +131,7 @@ def run(args) -> int:
     write_csv(args.curve_out, pck_by_time(records))
     with replacing(args.predictions) as tmp:
         np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))
-    figure_grid(figure_rows(records, probs, data, rows, args.manifest), args.figure, rule)
+    figure_grid(figure_rows(records, probs, data, rows, events), args.figure, rule)
     o = summary["overall"]
     log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f", eval_cfg.split, o["n"], o["dice"],
              o["pck@0.05"], o["pck@0.1"], o["hd"], o["assd"])

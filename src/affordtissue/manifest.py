@@ -74,9 +74,18 @@ def _err(path, row, fieldname, msg) -> ManifestError:
 
 
 def _read_rows(path: Path) -> list[dict]:
+    try:
+        return _read_rows_utf8(path)
+    except UnicodeDecodeError as e:
+        line = path.read_bytes()[:e.start].count(b"\n") + 1
+        raise ManifestError(f"{path}: line {line}: not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset "
+                            f"{e.start}); save the manifest as UTF-8") from None
+
+
+def _read_rows_utf8(path: Path) -> list[dict]:
     if path.suffix.lower() in (".jsonl", ".json"):
         rows = []
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             for i, line in enumerate(f, start=1):
                 if not line.strip():
                     continue
@@ -85,7 +94,7 @@ def _read_rows(path: Path) -> list[dict]:
                 except json.JSONDecodeError as e:
                     raise ManifestError(f"{path}: row {i}: not valid JSON ({e})") from None
         return rows
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8") as f:
         reader = csv.DictReader(f)
         # Row numbers count the header as row 1, as a spreadsheet shows them.
         return [(i, dict(r)) for i, r in enumerate(reader, start=2)]

@@ -158,7 +158,8 @@ class AffordancePredictor:
         problems += ["vision " + d for d in differences(venc.info, {k: vs[k] for k in VISION_KEYS if k in vs and k in venc.info},
                                                       labels=("live", "checkpoint"))]
         text_source = siglip2_model or (ts.get("weights") if ts.get("encoder") == "siglip2" else "")
-        tenc = load_text_encoder(ts["encoder"], text_source or "", device)
+        revision = ts.get("revision") if ts.get("encoder") == "siglip2" and ts.get("revision") != "local folder" else None
+        tenc = load_text_encoder(ts["encoder"], text_source or "", device, revision=revision)
         problems += ["text " + d for d in differences(tenc.info, {k: ts[k] for k in TEXT_KEYS if k in ts and k in tenc.info},
                                                     labels=("live", "checkpoint"))]
         if problems:

@@ -36,9 +36,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..constants import PAIR_NAMES, PAIRS
+from ..constants import PAIR_NAMES, PAIRS, SPLITS
 from ..manifest import Event, load_manifest, write_manifest
-from ..video_io import FrameSource, VideoReadError, list_frame_files
+from ..video_io import FrameSource, VideoReadError, scan_frame_folder
 
 log = logging.getLogger(__name__)
 
@@ -176,15 +176,23 @@ def _label_paths(labels) -> list[tuple[Path, bool]]:
 
 
 def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
-                     anticipation_s: float = 5.0) -> dict:
+                     anticipation_s: float = 5.0, missing_frames: str = "hold",
+                     splits: dict | None = None) -> dict:
     """Write a manifest of CholecT50 action events; returns the summary (counts, skips).
 
     `labels`: label JSON files and/or folders holding them (searched recursively; JSON files
     without `annotations` are ignored). `frames_root`: folder holding <VIDxx>/frames (or
-    <VIDxx>) image folders named by frame number.
+    <VIDxx>) image folders named by frame number. `missing_frames`: `hold` reads the sparse
+    frame folders of the public snapshot (only labelled frames are on disk; decode must use the
+    same policy), `error` refuses a folder with a gap. `splits`: {video id: train|val|test}, the
+    case split written into the manifest (every imported video must have one); None leaves the
+    split to the pipeline's `split` params.
     """
     if anticipation_s <= 0:
         raise ValueError(f"anticipation_s must be positive, got {anticipation_s}")
+    bad = {v: s for v, s in (splits or {}).items() if s not in SPLITS}
+    if bad:
+        raise ValueError(f"--split: unknown splits {bad}; choose from {list(SPLITS)}")
     files = []
     for p, explicit in _label_paths(labels):
         try:
@@ -213,15 +221,17 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
             log.warning("%s: no frames folder under %s; video skipped", lf.video_id, frames_root)
             continue
         try:
-            files_on_disk, first = list_frame_files(folder)
-            with FrameSource.open(folder) as src:
+            indices, _ = scan_frame_folder(folder, missing_frames)
+            with FrameSource.open(folder, missing_frames=missing_frames) as src:
                 height, width = src.size
         except VideoReadError as e:
             summary["videos_skipped"][lf.video_id] = str(e)
             log.warning("%s: video skipped: %s", lf.video_id, e)
             continue
-        last = first + len(files_on_disk) - 1
-        summary["label_frames_not_on_disk"] += sum(1 for f in lf.frames if not first <= f <= last)
+        if splits is not None and lf.video_id not in splits:
+            raise ValueError(f"--split names no split for {lf.video_id} (given: {sorted(splits)})")
+        first, last, on_disk = indices[0], indices[-1], set(indices)
+        summary["label_frames_not_on_disk"] += sum(1 for f in lf.frames if f not in on_disk)
         window = max(1, int(round(anticipation_s * lf.fps)))
         runs = instance_runs(lf.frames)
         summary["runs"] += len(runs)
@@ -235,7 +245,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
                 continue
             onset = run.onset
             first_frame = max(first, onset - window)
-            if not (first_frame < onset and onset - 1 <= last):
+            if not (first_frame < onset <= last):
                 skipped["no_pre_action_on_disk"] += 1
                 continue
             box = run.boxes[0]
@@ -255,17 +265,19 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
                 event_id=eid, case_id=lf.video_id, source="cholect50", video=str(folder.resolve()),
                 fps=lf.fps, width=width, height=height, tool=tool, action=action, onset_frame=onset,
                 first_frame=first_frame, annot_frame=onset,
-                keypoints=((x1, y1), (x2, y1), (x2, y2), (x1, y2))))
+                keypoints=((x1, y1), (x2, y1), (x2, y2), (x1, y2)),
+                split=splits[lf.video_id] if splits is not None else ""))
             per_pair[f"{action}-{tool}"] += 1
 
     summary["events"] = len(events)
     summary["events_per_pair"] = {p: per_pair.get(p, 0) for p in PAIR_NAMES}
     summary["skipped"] = dict(sorted(skipped.items()))
     summary["anticipation_s"] = anticipation_s
+    summary["missing_frames"] = missing_frames
     if not events:
         raise ValueError(f"no events found; nothing written to {out_manifest}. Summary: {json.dumps(summary)}")
     write_manifest(events, out_manifest)
-    load_manifest(out_manifest)  # the manifest must pass the validator the pipeline uses
+    load_manifest(out_manifest, root=frames_root)  # the manifest must pass the pipeline's validator
     summary["manifest"] = str(out_manifest)
     return summary
 
@@ -290,13 +302,29 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="data/cholect50/manifest.csv", help="output manifest (CSV)")
     parser.add_argument("--anticipation-s", type=float, default=5.0,
                         help="seconds before onset that are target frames (default 5)")
+    parser.add_argument("--missing-frames", choices=("hold", "error"), default="hold",
+                        help="sparse frame folders (the public snapshot keeps labelled frames only): hold "
+                             "(the last earlier frame stands in; set decode.missing_frames: hold too) or error")
+    parser.add_argument("--split", nargs="+", metavar="VIDEO=SPLIT",
+                        help="the case split, e.g. VID68=train VID70=val VID73=test (default: the "
+                             "pipeline's split params assign it)")
+
+
+def parse_splits(items) -> dict | None:
+    """{video: split} from VIDEO=SPLIT items (None when not given)."""
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        video, sep, split = item.partition("=")
+        if not sep or not video or not split:
+            raise ValueError(f"--split {item!r}: expected VIDEO=SPLIT, e.g. VID68=train")
+        out[video] = split
+    return out
 
 
 def run(args) -> int:
-    try:
-        summary = import_cholect50(args.labels, args.frames_root, args.out, args.anticipation_s)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"import-cholect50: {e}")
-        return 1
+    summary = import_cholect50(args.labels, args.frames_root, args.out, args.anticipation_s,
+                               args.missing_frames, parse_splits(args.split))
     print(format_summary(summary))
     return 0

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "SKIPPED.txt").write_text("data.source is 'manifest': the synthetic benchmark was not rendered.\n")
-        events = load_manifest(data.manifest)
+        events = load_manifest(data.manifest, root=data.root)
         sheet = contact_sheet(events, Path(args.figures) / "contact_sheet.png")
         log.info("data.source is manifest: no synthetic data rendered; contact sheet of %s: %s", data.manifest, sheet)
         return 0
