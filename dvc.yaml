@@ -54,28 +54,28 @@ stages:
     - data/decoded/samples.h5
 
   embed_text:
-    foreach: ${stores.text}
-    do:
-      cmd: python stages/embed_text.py --params params.yaml --encoder ${item} --out data/embeddings/text_${item}.zarr
-      deps:
-      - stages/embed_text.py
-      - src/affordtissue/__init__.py
-      - src/affordtissue/atomic.py
-      - src/affordtissue/cli.py
-      - src/affordtissue/config.py
-      - src/affordtissue/constants.py
-      - src/affordtissue/embed.py
-      - src/affordtissue/encoders
-      - src/affordtissue/samples.py
-      - src/affordtissue/stores.py
-      - src/affordtissue/targets.py
-      params:
-      - text_encoder.siglip2_model
-      - text_encoder.siglip2_revision
-      - text_encoder.surgery
-      - text_encoder.template
-      outs:
-      - data/embeddings/text_${item}.zarr
+    # One store per text encoder the params need (the main model's and every ablation's): derived
+    # from params, so `dvc exp run -S text_encoder.name=siglip2` builds the store it trains on.
+    # persist: current stores are kept and verified, not re-encoded.
+    cmd: python stages/embed_text.py --params params.yaml --out-dir data/embeddings/text
+    deps:
+    - stages/embed_text.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/atomic.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/embed.py
+    - src/affordtissue/encoders
+    - src/affordtissue/samples.py
+    - src/affordtissue/stores.py
+    - src/affordtissue/targets.py
+    params:
+    - text_encoder
+    - ablations
+    outs:
+    - data/embeddings/text:
+        persist: true
 
   embed_video:
     foreach: ${stores.video}
@@ -112,7 +112,7 @@ stages:
       --stores data/embeddings --out models/full/model.safetensors --live dvclive/train
     deps:
     - data/decoded/samples.h5
-    - data/embeddings/text_${text_encoder.name}.zarr
+    - data/embeddings/text/${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
     - stages/train.py
     - src/affordtissue/__init__.py
@@ -161,7 +161,7 @@ stages:
     deps:
     - models/full/model.safetensors
     - data/decoded/samples.h5
-    - data/embeddings/text_${text_encoder.name}.zarr
+    - data/embeddings/text/${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
     - stages/evaluate.py
     - src/affordtissue/__init__.py
@@ -275,6 +275,7 @@ stages:
       - train.weight_decay
       - train.warmup_epochs
       - train.select_metric
+      - train.amp
       - eval
       outs:
       - metrics/ablation_runs/${key}.json:

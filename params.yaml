@@ -63,9 +63,9 @@ decode:
   on_bad_video: error          # error | skip
   missing_frames: error        # error | hold: a gap in a numbered frame folder fails, or the last earlier frame stands in (counted per sample)
 
-# Text encoders with a store (one embed_text stage each) and video stores (one embed_video each).
+# Video stores, one embed_video stage each. (Text stores are derived: the embed_text stage builds
+# one for text_encoder.name and for every ablation variant's text encoder.)
 stores:
-  text: [minilm, none]
   video:
     swin3d_t_clip: {encoder: swin3d_t, context: clip}
     swin3d_t_frame: {encoder: swin3d_t, context: frame}
@@ -128,6 +128,9 @@ train:
   # where the last epochs gave 0.42-0.48 (README, "Training at this scale").
   select_metric: last
   seed: 0
+  # Autocast of the decoder's forward pass: none keeps this small decoder in float32 (the
+  # metrics reported here); auto (bf16 where native, fp16 + loss scaling on CUDA without) | bf16 | fp16.
+  amp: none
 
 eval:
   # Regions for HD/ASSD: target >= threshold (a Gaussian with peak 1); prediction >= threshold x

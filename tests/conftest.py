@@ -82,7 +82,7 @@ class TinyRun:
     synth_dir: Path            # synthesize output: manifest.csv, videos/, tracks/, tools.npz, synth_meta.json
     manifest: Path
     samples: Path              # decoded HDF5 store
-    text_store: Path           # text_minilm.zarr
+    text_store: Path           # text/minilm.zarr
     video_store: Path          # video_swin3d_t_clip.zarr
     checkpoint: Path           # model.safetensors
     events: list               # manifest.Event, validated (with splits)
@@ -126,7 +126,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     decode_events(events, samples, clip=cfg["clip"], sampling=cfg["sampling"],
                   augment=cfg["augment"], decode=cfg["decode"], split=cfg["split"], manifest_path=manifest)
     lap("decode")
-    text_store, video_store = root / "text_minilm.zarr", root / "video_swin3d_t_clip.zarr"
+    text_store, video_store = root / "text" / "minilm.zarr", root / "video_swin3d_t_clip.zarr"
     embed_text_store(text_store, **{**dataclasses.asdict(cfg["text_encoder"]), "name": "minilm"})
     v = TINY_VISION
     embed_video_store(samples, video_store, name=v["name"], weights=v["weights"], stages=v["stages"],

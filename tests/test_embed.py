@@ -215,7 +215,33 @@ def test_cli_embeds_both_stores(samples, tmp_path):
     video, text = tmp_path / "v.zarr", tmp_path / "t.zarr"
     assert main(["embed-video", "--params", str(tmp_path / "params.yaml"), "--samples", str(samples),
                  "--context", "frame", "--out", str(video)]) == 0
-    assert main(["embed-text", "--params", str(tmp_path / "params.yaml"), "--out", str(text)]) == 0
+    assert main(["embed-text", "--params", str(tmp_path / "params.yaml"), "--encoder", "none", "--out", str(text)]) == 0
     (f,), attrs = open_video_store(video, {"encoder": "r3d_18", "context": "frame", "amp": "bf16"})
     assert f.shape == (N, 2 * 256, 4, 4) and attrs["batch_size"] == 4  # pool_time: mean + last
     assert open_text_store(text)[0].shape == (18, 1)
+
+
+def test_the_text_stores_are_derived_from_params(tmp_path, caplog):
+    """embed-text --out-dir builds the main model's and every ablation variant's text store, keeps
+    current ones, rebuilds damaged ones and removes those no params name."""
+    import logging
+
+    from affordtissue.cli import main
+    from affordtissue.config import text_encoders_needed
+
+    params = apply_overrides(repo_params(), {"device": "cpu", "text_encoder.name": "none", "ablations.variants":
+                                             {"full": {}, "no_language": {"text_encoder.name": "none"}}})
+    assert text_encoders_needed(params) == ["minilm", "none"]  # the base of the matrix is MiniLM
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    out = tmp_path / "text"
+    (out / "siglip2.zarr").mkdir(parents=True)  # left from another configuration
+    assert main(["embed-text", "--params", str(path), "--out-dir", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["minilm.zarr", "none.zarr"]
+    before = _files(out / "minilm.zarr")
+    (out / "none.zarr" / "zarr.json").unlink()
+    with caplog.at_level(logging.INFO, logger="affordtissue.embed"):
+        assert main(["embed-text", "--params", str(path), "--out-dir", str(out)]) == 0
+    assert "text store " + str(out / "minilm.zarr") + " is complete, current and verified; kept" in caplog.text
+    assert _files(out / "minilm.zarr") == before
+    assert open_text_store(out / "none.zarr")[1]["encoder"] == "none"  # rebuilt

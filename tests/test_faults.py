@@ -273,9 +273,8 @@ def _project(tiny_run, tmp_path, **overrides):
     from conftest import tiny_params
 
     stores = tmp_path / "embeddings"
-    stores.mkdir()
-    for src in (tiny_run.text_store, tiny_run.video_store):
-        shutil.copytree(src, stores / src.name)
+    shutil.copytree(tiny_run.text_store, stores / "text" / tiny_run.text_store.name)
+    shutil.copytree(tiny_run.video_store, stores / tiny_run.video_store.name)
     # the tiny run embedded in batches of 16: the same attributes, so a repair is byte-identical
     params = apply_overrides(tiny_params(), {"vision_encoder.batch_size": 16, **overrides})
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
@@ -301,7 +300,7 @@ def _evaluate(params, stores, tiny_run, checkpoint, out):
 
 @pytest.mark.parametrize("store,rel", [("video_swin3d_t_clip.zarr", "stage3/c.0.0.0.0"),
                                        ("video_swin3d_t_clip.zarr", "written/c.0"),
-                                       ("text_minilm.zarr", "embeddings/c.0.0")])
+                                       ("text/minilm.zarr", "embeddings/c.0.0")])
 def test_a_deleted_store_file_stops_train_and_evaluate_and_keeps_their_outputs(tiny_run, tmp_path, capsys,
                                                                                 store, rel):
     from affordtissue.cli import main

@@ -312,16 +312,24 @@ def test_minilm_loads_from_its_package_without_network(monkeypatch, no_network):
 def test_wanted_reads_plain_params():
     from affordtissue.weights import wanted
 
-    params = {"vision_encoder": {"name": "swin3d_t", "weights": "KINETICS400_V1"},
-              "stores": {"text": ["minilm"], "video": {"a": {"encoder": "r3d_18"}, "b": {"encoder": "pixels"}}},
-              "text_encoder": {"name": "minilm", "siglip2_model": REPO}}
+    from affordtissue.config import apply_overrides
+    from conftest import repo_params
+
+    kin = {"swin3d_t": "KINETICS400_V1", "r3d_18": "KINETICS400_V1"}
+    params = apply_overrides(repo_params(), {"vision_encoder.weights": kin, "text_encoder.siglip2_model": REPO})
     assert wanted(params) == [{"kind": "torchvision", "encoder": "swin3d_t", "weights": "KINETICS400_V1"},
                               {"kind": "torchvision", "encoder": "r3d_18", "weights": "KINETICS400_V1"}]
-    params["vision_encoder"]["weights"] = {"swin3d_t": "none", "r3d_18": "/some/file.pth"}
-    params["text_encoder"].update(name="siglip2", siglip2_revision=COMMIT)
+    # a store that no params use needs no weights
+    only = apply_overrides(params, {"stores.video": {"a": {"encoder": "swin3d_t", "context": "clip"}},
+                                    "ablations.variants": {"full": {}}})
+    assert [w["encoder"] for w in wanted(only)] == ["swin3d_t"]
+    params = apply_overrides(params, {"vision_encoder.weights": {"swin3d_t": "none", "r3d_18": "/some/file.pth"},
+                                      "text_encoder.name": "siglip2", "text_encoder.siglip2_revision": COMMIT})
     assert wanted(params) == [{"kind": "siglip2", "model": REPO, "revision": COMMIT}]
-    repo_params = yaml.safe_load((Path(__file__).parents[1] / "params.yaml").read_text())
-    assert all(w["kind"] in ("torchvision", "siglip2") for w in wanted(repo_params))
+    # an ablation variant on siglip2 needs it too
+    variant = apply_overrides(repo_params(), {"ablations.variants": {"full": {}, "s": {"text_encoder.name": "siglip2"}}})
+    assert [w["kind"] for w in wanted(variant)] == ["siglip2"]
+    assert wanted(repo_params()) == []  # the default pipeline runs offline
 
 
 def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypatch, server, swin_bytes, capsys):
@@ -336,11 +344,14 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
     cache = _use_hub(monkeypatch, server, tmp_path)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({
-        "stores": {"text": ["minilm", "siglip2"], "video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}}},
-        "text_encoder": {"name": "minilm", "siglip2_model": REPO, "siglip2_revision": COMMIT},
-        "vision_encoder": {"name": "swin3d_t", "weights": {"swin3d_t": "KINETICS400_V1", "r3d_18": "none"}},
-    }))
+    from affordtissue.config import apply_overrides
+    from conftest import repo_params
+
+    params.write_text(yaml.safe_dump(apply_overrides(repo_params(), {
+        "stores.video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}},
+        "ablations.variants": {"full": {}, "paper_text": {"text_encoder.name": "siglip2"}},
+        "text_encoder.siglip2_model": REPO, "text_encoder.siglip2_revision": COMMIT,
+        "vision_encoder.weights": {"swin3d_t": "KINETICS400_V1", "r3d_18": "none"}})))
     assert main(["fetch-weights", "--params", str(params), "--quiet"]) == 0
     out = capsys.readouterr().out
     ckpt = tmp_path / "torch" / "hub" / "checkpoints" / name

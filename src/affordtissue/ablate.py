@@ -14,23 +14,12 @@ import time
 
 from .atomic import write_json
 from .cache import load_for_params
-from .config import apply_overrides, device_of, load_params, section, top
+from .config import device_of, load_params, section, top, variant_params
 from .models import count_parameters
 from .scoring import evaluate_model
 from .train import region_rule, train_decoder
 
 log = logging.getLogger(__name__)
-
-
-def variant_params(params: dict, variant: str, seed: int) -> dict:
-    """params with the ablation base, the variant's overrides and the seed applied."""
-    ab = section(params, "ablations")
-    variants = ab.variants
-    if variant not in variants:
-        raise ValueError(f"unknown ablation variant {variant!r}; params.yaml has {sorted(variants)}")
-    out = apply_overrides(params, dict(ab.base))
-    out = apply_overrides(out, dict(variants[variant] or {}))
-    return apply_overrides(out, {"train.seed": int(seed)})
 
 
 def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str, device=None,

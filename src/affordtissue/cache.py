@@ -50,9 +50,9 @@ class CachedData:
 
 
 def store_path(root: str | Path, kind: str, name: str, context: str | None = None) -> Path:
-    """Where the embed stages write a store: text_<name>.zarr, video_<name>_<context>.zarr."""
+    """Where the embed stages write a store: text/<name>.zarr, video_<name>_<context>.zarr."""
     root = Path(root)
-    return root / (f"text_{name}.zarr" if kind == "text" else f"video_{name}_{context}.zarr")
+    return root / "text" / f"{name}.zarr" if kind == "text" else root / f"video_{name}_{context}.zarr"
 
 
 def load_cached(samples_path, text_store, video_store, prompt_drop, targets, expect_video: dict,

@@ -112,8 +112,7 @@ class DecodeConfig:
 
 @dataclass(frozen=True)
 class StoresConfig:
-    text: tuple = _f(items=("siglip2", "minilm", "none"))
-    video: dict = _f()
+    video: dict = _f()  # {store name: {encoder, context}}: one embed_video stage each
 
 
 @dataclass(frozen=True)
@@ -182,6 +181,7 @@ class TrainConfig:
     use_views: bool = _f()
     select_metric: str = _f(choices=("last", "loss", "dice", "pck@0.05", "pck@0.1"))
     seed: int = _f(min=0)
+    amp: str = _f(choices=("auto", "bf16", "fp16", "none"))
 
 
 @dataclass(frozen=True)
@@ -422,6 +422,25 @@ def apply_overrides(params: dict, overrides: dict, validate_result: bool = True)
     if validate_result:
         validate(out, cross=False)
     return out
+
+
+def variant_params(params: dict, variant: str, seed: int) -> dict:
+    """params with the ablation base, the variant's overrides and the seed applied."""
+    ab = section(params, "ablations")
+    if variant not in ab.variants:
+        raise ConfigError(f"unknown ablation variant {variant!r}; params.yaml has {sorted(ab.variants)}")
+    out = apply_overrides(params, dict(ab.base))
+    out = apply_overrides(out, dict(ab.variants[variant] or {}))
+    return apply_overrides(out, {"train.seed": int(seed)})
+
+
+def text_encoders_needed(params: dict) -> list[str]:
+    """The text stores the pipeline reads: the main model's and every ablation variant's (and
+    the w/o-language store `none`). The embed_text stage builds exactly these."""
+    names = {section(params, "text_encoder").name}
+    for v in section(params, "ablations").variants:
+        names.add(section(variant_params(params, v, 0), "text_encoder").name)
+    return sorted(names)
 
 
 def resolve_device(name: str):

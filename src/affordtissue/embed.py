@@ -21,6 +21,7 @@ import hashlib
 import json
 import logging
 import math
+import shutil
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -283,17 +284,67 @@ def embed_video_store(samples_path, out_path, *, name: str, weights: str, stages
 
 def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
-    p.add_argument("--encoder", choices=choices("text_encoder", "name"), help="default: text_encoder.name")
-    p.add_argument("--out", help="store path (default data/embeddings/text_<encoder>.zarr)")
+    p.add_argument("--out-dir", help="build every text store the params need here (<name>.zarr each; "
+                                     "config.text_encoders_needed), removing any other")
+    p.add_argument("--encoder", choices=choices("text_encoder", "name"), help="build one store (with --out)")
+    p.add_argument("--out", help="store path of --encoder's store")
+
+
+def text_store_current(path: Path, cfg) -> bool:
+    """Whether `path` holds a verified, complete text store of `cfg` (its name, prompt template,
+    surgery and, for siglip2, model and requested revision): nothing to rebuild."""
+    from .stores import open_text_store
+
+    attrs = read_attrs(path)
+    if attrs is None:
+        return False
+    want = {"encoder": cfg.name, "template": cfg.template, "surgery": cfg.surgery}
+    if cfg.name == "siglip2":
+        want.update(weights=cfg.siglip2_model, revision_requested=cfg.siglip2_revision)
+    if mismatches(attrs, want):
+        return False
+    try:
+        open_text_store(path)
+    except ValueError as e:  # damaged or incomplete: rebuilt
+        log.info("text store %s will be rebuilt: %s", path, str(e).splitlines()[0])
+        return False
+    return True
+
+
+def embed_text_stores(params: dict, out_dir) -> list[Path]:
+    """Every text store the params need (config.text_encoders_needed) in `out_dir`, building
+    only those missing, stale or damaged, and removing stores no longer needed."""
+    from .config import text_encoders_needed
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = section(params, "text_encoder")
+    names = text_encoders_needed(params)
+    paths = []
+    for name in names:
+        path, c = out_dir / f"{name}.zarr", replace(cfg, name=name)
+        if text_store_current(path, c):
+            log.info("text store %s is complete, current and verified; kept", path)
+        else:
+            embed_text_store(path, **asdict(c), device=device_of(params))
+        paths.append(path)
+    for extra in sorted(set(out_dir.iterdir()) - set(paths)):
+        log.info("removing %s: no params name its text encoder (needed: %s)", extra, names)
+        shutil.rmtree(extra) if extra.is_dir() else extra.unlink()
+    return paths
 
 
 def run_embed_text(args) -> int:
     params = load_params(args.params)
-    cfg = section(params, "text_encoder")
-    if args.encoder:
-        cfg = replace(cfg, name=args.encoder)
-    out = args.out or f"data/embeddings/text_{cfg.name}.zarr"
-    embed_text_store(out, **asdict(cfg), device=device_of(params))
+    if args.out_dir:
+        if args.encoder or args.out:
+            raise ValueError("--out-dir builds every needed store; --encoder/--out build one")
+        embed_text_stores(params, args.out_dir)
+        return 0
+    if not (args.encoder and args.out):
+        raise ValueError("give --out-dir, or --encoder and --out")
+    cfg = replace(section(params, "text_encoder"), name=args.encoder)
+    embed_text_store(args.out, **asdict(cfg), device=device_of(params))
     return 0
 
 

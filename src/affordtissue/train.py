@@ -19,6 +19,7 @@ import torch
 from .cache import CachedData, load_for_params, predict_logits
 from .checkpoint import checkpoint_meta, save_checkpoint
 from .config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
+from .encoders import autocast, resolve_amp
 from .models import build_decoder, count_parameters, heatmap_loss
 from .regions import RegionRule
 from .samples import SampleIndex
@@ -86,14 +87,17 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
             f"{out_size} (feature grid {grid} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
     model.text.set_prompt_stats(data.text_table[np.unique(data.text_rows[rows_tr])])
-    log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val",
-             decoder, count_parameters(model), len(rows_tr), train_cfg.use_views, len(rows_va))
+    log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val; autocast %s",
+             decoder, count_parameters(model), len(rows_tr), train_cfg.use_views, len(rows_va),
+             resolve_amp(train_cfg.amp, device))
     opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     steps_per_epoch = math.ceil(len(rows_tr) / train_cfg.batch_size)
     total = steps_per_epoch * train_cfg.epochs
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: cosine_lr(s, total, train_cfg.warmup_epochs * steps_per_epoch))
     gen = torch.Generator().manual_seed(seed)
+    amp = resolve_amp(train_cfg.amp, device)  # the decoder's forward pass; the loss stays float32
+    scaler = torch.amp.GradScaler(torch.device(device).type, enabled=amp == "fp16")
     best_score, best_state, history = -math.inf, None, []
     for epoch in range(train_cfg.epochs):
         model.train()
@@ -102,10 +106,13 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
         losses = []
         for i in range(0, len(perm), train_cfg.batch_size):
             feats, text, target = data.batch(perm[i:i + train_cfg.batch_size], device)
-            loss = heatmap_loss(model(feats, text), target, loss_cfg.bce, loss_cfg.soft_iou)
+            with autocast(amp, device):
+                logits = model(feats, text)
+            loss = heatmap_loss(logits.float(), target, loss_cfg.bce, loss_cfg.soft_iou)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
             sched.step()
             losses.append(loss.item())
         rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"],

@@ -5,15 +5,12 @@ On a connected machine this fills the two caches the encoders read:
 - torchvision video weights (vision_encoder.weights: KINETICS400_V1 for swin3d_t / r3d_18),
   hash-checked, into torch.hub.get_dir()/checkpoints (TORCH_HOME/hub/checkpoints);
 - the SigLIP 2 text model (text_encoder.siglip2_model at text_encoder.siglip2_revision) when
-  text_encoder.name is siglip2 or stores.text lists siglip2, into the Hugging Face cache
+  text_encoder.name or an ablation variant is siglip2, into the Hugging Face cache
   (HF_HUB_CACHE, or HF_HOME/hub), loaded once through the same code as the embed stage so a
   later offline load finds every file it needs.
 
 For a machine without internet, copy those folders there and set AFFORDTISSUE_OFFLINE=1. With
 the switch already on, this command only checks that the caches hold everything.
-
-The params file is read with yaml.safe_load and plain dict access (no typed config), so the
-command works across config changes.
 """
 
 from __future__ import annotations
@@ -22,7 +19,6 @@ import argparse
 import logging
 from pathlib import Path
 
-import yaml
 
 log = logging.getLogger(__name__)
 
@@ -31,25 +27,22 @@ TORCHVISION_ENCODERS = ("swin3d_t", "r3d_18")
 
 def wanted(params: dict) -> list[dict]:
     """What the params name: [{"kind": "torchvision", "encoder", "weights"} | {"kind": "siglip2",
-    "model", "revision"}], in that order, without duplicates."""
+    "model", "revision"}], in that order, without duplicates. Video: the Kinetics weights of every
+    encoder the main model or a video store uses; text: SigLIP 2 when the main model or an
+    ablation variant uses it (config.text_encoders_needed)."""
+    from .config import section, text_encoders_needed
     from .encoders.video import _torchvision
 
-    ve = params.get("vision_encoder") or {}
-    stores = params.get("stores") or {}
-    video_stores = stores.get("video") or {}
-    names = [ve.get("name")] + [(v or {}).get("encoder") for v in video_stores.values() if isinstance(v, dict)]
-    weights = ve.get("weights", "none")
-    per_encoder = dict(weights) if isinstance(weights, dict) else {n: weights for n in names if n}
+    ve = section(params, "vision_encoder")
+    used = {ve.name} | {s["encoder"] for s in section(params, "stores").video.values()}
     out = []
     for enc in TORCHVISION_ENCODERS:
-        w = str(per_encoder.get(enc, "none"))
-        if w in _torchvision(enc)[1].__members__:
+        w = ve.weights_for(enc)
+        if enc in used and w in _torchvision(enc)[1].__members__:
             out.append({"kind": "torchvision", "encoder": enc, "weights": w})
-    te = params.get("text_encoder") or {}
-    if te.get("name") == "siglip2" or "siglip2" in (stores.get("text") or []):
-        model = te.get("siglip2_model") or "google/siglip2-so400m-patch14-384"
-        revision = te.get("siglip2_revision")
-        out.append({"kind": "siglip2", "model": str(model), "revision": str(revision) if revision else None})
+    if "siglip2" in text_encoders_needed(params):
+        te = section(params, "text_encoder")
+        out.append({"kind": "siglip2", "model": te.siglip2_model, "revision": te.siglip2_revision})
     return out
 
 
@@ -90,8 +83,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from .encoders import offline, offline_reason
 
-    params = yaml.safe_load(Path(args.params).read_text()) or {}
-    items = wanted(params)
+    from .config import load_params
+
+    items = wanted(load_params(args.params))
     if not items:
         print(f"{args.params}: no pretrained weights named (vision_encoder.weights are files or none, "
               f"no siglip2 text encoder): nothing to fetch")
