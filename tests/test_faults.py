@@ -413,6 +413,8 @@ def _params_with(tmp_path, edit):
     (lambda p: p["stores"]["video"].update(x={"encoder": "vit", "context": "clip"}), "stores.video.x.encoder = 'vit'"),
     (lambda p: p["ablations"]["variants"].update(bad={"train.lrr": 1}), "ablations.variants.bad: override 'train.lrr'"),
     (lambda p: p["vision_encoder"]["weights"].update(resnet="none"), "vision_encoder.weights.resnet: unknown encoder"),
+    (lambda p: p["stores"]["video"].pop("r3d_18_clip"), "ablations.variants.vision_r3d_18 reads the r3d_18/clip video store"),
+    (lambda p: p["vision_encoder"].update(context="frame", name="pixels"), "vision_encoder pixels/frame: no video store"),
 ])
 def test_bad_params_are_one_line_naming_the_key(tmp_path, capsys, edit, message):
     from affordtissue.cli import main

@@ -42,7 +42,7 @@ def tiny_params() -> dict:
 def make_project(tmp: Path, params: dict) -> Path:
     proj = tmp / "proj"
     proj.mkdir()
-    for name in ("dvc.yaml", "stages", "src", "metrics/external"):
+    for name in ("dvc.yaml", "stages", "src", "metrics/external", "presets"):
         src = ROOT / name
         (proj / name).parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / name)
@@ -113,3 +113,47 @@ def test_own_manifest_from_the_cholect50_sample_runs_end_to_end(tmp_path):
     full = json.loads((proj / "metrics/full.json").read_text())
     assert full["overall"]["n"] == 4  # 2 events x 2 frames
     assert set(full["per_pair"]) >= {"cut-scissors"}
+
+
+@pytest.mark.slow
+def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tmp_path):
+    """`affordtissue exp-preset paper`, the command a user runs with the real weights, here with a
+    tiny local SigLIP 2 checkpoint and local Kinetics-shaped state dicts in their place (and the
+    tiny clip, model and schedule), offline."""
+    import torch
+    from torchvision.models.video import r3d_18, swin3d_t
+
+    from affordtissue.encoders.text import all_prompts
+    from test_encoders import _tiny_siglip2_folder
+
+    p = tiny_params()
+    proj = make_project(tmp_path, p)
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    torch.manual_seed(0)
+    torch.save(swin3d_t().state_dict(), weights / "swin3d_t.pth")
+    torch.save(r3d_18().state_dict(), weights / "r3d_18.pth")
+    _tiny_siglip2_folder(tmp_path / "siglip2", all_prompts(p["text_encoder"]["template"], p["text_encoder"]["surgery"])[0])
+    stand_in = [f"text_encoder.siglip2_model={tmp_path / 'siglip2'}",
+                f"vision_encoder.weights={{swin3d_t:{weights / 'swin3d_t.pth'},r3d_18:{weights / 'r3d_18.pth'}}}",
+                "clip.frames=4", "clip.stride=2", "clip.size=[32,32]", "model.patch=8", "train.epochs=2",
+                "ablations.seeds=[0]"]
+    cmd = [str(Path(sys.executable).with_name("affordtissue")), "exp-preset", "paper"]
+    for s in stand_in:
+        cmd += ["-S", s]
+    log = run(cmd, proj)
+    assert {"embed_text", "train", "evaluate", "report", "ablate@text_minilm", "ablate@full"} <= ran_stages(log)
+    params = yaml.safe_load((proj / "params.yaml").read_text())
+    assert params["text_encoder"]["name"] == "siglip2" and params["train"]["lr"] == 1e-4
+    assert params["ablations"]["base"]["text_encoder.name"] == "siglip2"
+    assert sorted(p.name for p in (proj / "data/embeddings/text").iterdir()) == ["minilm.zarr", "none.zarr", "siglip2.zarr"]
+    import zarr
+
+    text = dict(zarr.open_group(str(proj / "data/embeddings/text/siglip2.zarr"), mode="r").attrs)
+    video = dict(zarr.open_group(str(proj / "data/embeddings/video_swin3d_t_clip.zarr"), mode="r").attrs)
+    assert text["encoder"] == "siglip2" and video["weights"] == str(weights / "swin3d_t.pth")
+    full = json.loads((proj / "metrics/full.json").read_text())
+    assert full["model"]["text_encoder"] == "siglip2" and full["overall"]["n"] > 0
+    bert = json.loads((proj / "metrics/ablation_runs/text_minilm.json").read_text())
+    assert bert["runs"]["0"]["run"]["text_encoder"] == "minilm"  # the BERT row trained for real
+    assert "BERT-based text encoder | this run" in (proj / "reports/ablations.md").read_text()

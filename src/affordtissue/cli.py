@@ -28,6 +28,7 @@ COMMANDS = {
     "predict": ("affordtissue.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
     "monitor-demo": ("affordtissue.synth.monitor_demo", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
     "fetch-weights": ("affordtissue.weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),
+    "exp-preset": ("affordtissue.presets", "run a checked-in configuration (presets/<name>.yaml, e.g. the paper's) as one `dvc exp run`"),
     "import-cholect50": ("affordtissue.importers.cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
 }
 

@@ -341,6 +341,11 @@ def _check_cross(params: dict) -> None:
             raise ConfigError(f"{where} = {store!r}: expected {{encoder: ..., context: ...}}")
         _value(store["encoder"], str, f"{where}.encoder", {"choices": choices("vision_encoder", "name")})
         _value(store["context"], str, f"{where}.context", {"choices": choices("vision_encoder", "context")})
+    have = {(s["encoder"], s["context"]) for s in params["stores"]["video"].values()}
+    want = (params["vision_encoder"]["name"], params["vision_encoder"]["context"])
+    if want not in have:
+        raise ConfigError(f"vision_encoder {want[0]}/{want[1]}: no video store builds it; add "
+                          f"{{encoder: {want[0]}, context: {want[1]}}} to stores.video")
     ab = params["ablations"]
     for s in ab["seeds"]:
         _number(s, "ablations.seeds", int)
@@ -348,9 +353,16 @@ def _check_cross(params: dict) -> None:
         if not isinstance(overrides, dict):
             raise ConfigError(f"ablations.{name} = {overrides!r}: expected a mapping of dotted keys")
         try:
-            validate(apply_overrides(params, overrides, validate_result=False), cross=False)
+            v = validate(apply_overrides(params, overrides, validate_result=False), cross=False)
         except ConfigError as e:
             raise ConfigError(f"ablations.{name}: {e}") from None
+        if name != "base":
+            v = validate(apply_overrides(apply_overrides(params, ab["base"], validate_result=False), overrides,
+                                         validate_result=False), cross=False)
+            enc = (v["vision_encoder"]["name"], v["vision_encoder"]["context"])
+            if enc not in have:
+                raise ConfigError(f"ablations.{name} reads the {enc[0]}/{enc[1]} video store, which stores.video "
+                                  f"does not build; add {{encoder: {enc[0]}, context: {enc[1]}}} to it")
 
 
 def validate(params: Any, cross: bool = True) -> dict:
