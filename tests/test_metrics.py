@@ -9,7 +9,7 @@ import pytest
 from scipy import ndimage
 
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.metrics import METRIC_KEYS, boundary_distances, score_frame, score_frames, summarize
+from affordtissue.metrics import METRIC_KEYS, boundary_distances, kld, nss, score_frame, score_frames, sim, summarize
 from affordtissue.targets import gaussian_heatmap, resize_heatmap
 
 TOL = 1e-4  # px; MONAI computes its distances in float32
@@ -192,3 +192,115 @@ def test_relative_threshold_normalises_the_prediction():
     assert absolute["empty"] == 1.0 and absolute["hd"] == pytest.approx(np.hypot(100, 120))
     assert relative["empty"] == 0.0 and relative["hd"] == 0.0 and relative["assd"] == 0.0
     assert relative["dice"] == absolute["dice"]
+
+
+# ----------------------------------------------------------------------------- saliency metrics
+# Expected values below are worked out by hand from the definitions (docs/metrics.md), not by
+# calling the code under test.
+
+EPS = 2.2204e-16  # the MIT benchmark's (MATLAB) eps
+
+
+def test_sim_hand_computed():
+    # P = [.75, .25, 0, 0], Q = [.5, .5, 0, 0]: min = [.5, .25, 0, 0]
+    assert sim(np.array([[3.0, 1.0], [0.0, 0.0]]), np.array([[1.0, 1.0], [0.0, 0.0]])) == pytest.approx(0.75)
+    # P = [.5, 0, .25, .25], Q = [.5, .5, 0, 0]: min = [.5, 0, 0, 0]
+    assert sim(np.array([[2.0, 0.0], [1.0, 1.0]]), np.array([[1.0, 1.0], [0.0, 0.0]])) == pytest.approx(0.5)
+    # 3x3: P is all at the centre; Q = centre 2/6, four neighbours 1/6 each.
+    pred = np.zeros((3, 3)); pred[1, 1] = 9.0
+    target = np.array([[0.0, 1.0, 0.0], [1.0, 2.0, 1.0], [0.0, 1.0, 0.0]])
+    assert sim(pred, target) == pytest.approx(1 / 3)
+    assert sim(target, target) == pytest.approx(1.0)
+    # Disjoint supports: no overlap.
+    assert sim(np.array([[0.0, 0.0], [0.0, 1.0]]), np.array([[1.0, 0.0], [0.0, 0.0]])) == 0.0
+
+
+def test_kld_hand_computed():
+    q = np.array([[1.0, 1.0], [0.0, 0.0]])  # Q = [.5, .5, 0, 0]
+    # P = [.75, .25, 0, 0]: .5 log(.5 / .75) + .5 log(.5 / .25) = .5 log(4 / 3)
+    assert kld(np.array([[3.0, 1.0], [0.0, 0.0]]), q) == pytest.approx(0.5 * math.log(4 / 3), rel=1e-9)
+    # Uniform P = .25: 2 x .5 log(.5 / .25) = log 2
+    assert kld(np.full((2, 2), 0.7), q) == pytest.approx(math.log(2), rel=1e-9)
+    # P = [.5, 0, .25, .25]: .5 log(1) + .5 log(.5 / eps); the zero-Q pixels add nothing.
+    assert kld(np.array([[2.0, 0.0], [1.0, 1.0]]), q) == pytest.approx(0.5 * math.log(0.5 / EPS), rel=1e-9)
+    # 3x3: P = 1 at the centre; Q = 1/3 there, 1/6 at four pixels where P = 0.
+    pred = np.zeros((3, 3)); pred[1, 1] = 9.0
+    target = np.array([[0.0, 1.0, 0.0], [1.0, 2.0, 1.0], [0.0, 1.0, 0.0]])
+    want = (1 / 3) * math.log(1 / 3) + 4 * (1 / 6) * math.log((1 / 6) / EPS)
+    assert kld(pred, target) == pytest.approx(want, rel=1e-9)
+    assert kld(target, target) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_nss_hand_computed():
+    pred = np.array([[3.0, 1.0], [0.0, 0.0]])  # mean 1, deviations [2, 0, -1, -1], std sqrt(6 / 4)
+    std = math.sqrt(1.5)
+    # Fixations at half the target's maximum: 1.0 and 0.6 (>= 0.5).
+    assert nss(pred, np.array([[1.0, 0.6], [0.2, 0.0]])) == pytest.approx((2 + 0) / 2 / std)
+    # Relative to the peak: max 0.8, so 0.8 and 0.45 (>= 0.4) are fixations, 0.3 is not.
+    assert nss(pred, np.array([[0.8, 0.3], [0.45, 0.0]])) == pytest.approx((2 - 1) / 2 / std)
+    # 3x3: mean 1, deviations 8 at the centre and -1 at eight pixels: std sqrt(72 / 9) = 2 sqrt 2.
+    p3 = np.zeros((3, 3)); p3[1, 1] = 9.0
+    t3 = np.array([[0.0, 0.3, 0.0], [0.3, 1.0, 0.3], [0.0, 0.3, 0.0]])  # only the centre >= 0.5
+    assert nss(p3, t3) == pytest.approx(8 / (2 * math.sqrt(2)))
+    # A prediction high where the target is not: negative.
+    assert nss(p3, 1.0 - t3) == pytest.approx(-1 / (2 * math.sqrt(2)))
+
+
+def test_saliency_degenerate_maps_are_defined():
+    q = np.array([[1.0, 1.0], [0.0, 0.0]])
+    zero = np.zeros((2, 2))
+    # All-zero prediction: no mass, P = 0. SIM 0, NSS 0, KLD the formula's worst case.
+    assert sim(zero, q) == 0.0 and nss(zero, q) == 0.0
+    assert kld(zero, q) == pytest.approx(2 * 0.5 * math.log(0.5 / EPS), rel=1e-9)
+    # Constant prediction: NSS 0 (std 0); SIM and KLD see the uniform distribution.
+    flat = np.full((2, 2), 0.3)
+    assert nss(flat, q) == 0.0 and sim(flat, q) == pytest.approx(0.5)
+    # A float32 constant over a frame, whose float64 mean is not exactly the value: still 0, no NaN.
+    big = np.full((480, 640), 0.1, np.float32)
+    t = gaussian_heatmap((300.0, 200.0), 20.0, 480, 640)
+    assert nss(big, t) == 0.0
+    # All-zero target: no fixations, no mass.
+    assert (sim(q, zero), kld(q, zero), nss(q, zero)) == (0.0, 0.0, 0.0)
+    assert (sim(zero, zero), kld(zero, zero), nss(zero, zero)) == (0.0, 0.0, 0.0)
+    for rec in (score_frame(zero, q, (0.5, 0.5)), score_frame(flat, q, (0.5, 0.5)), score_frame(q, zero, (0.5, 0.5))):
+        assert all(math.isfinite(rec[k]) for k in ("sim", "nss", "kld"))
+    with pytest.raises(ValueError, match="pred has 1 negative"):
+        sim(np.array([[1.0, -0.1], [0.0, 0.0]]), q)
+
+
+def test_saliency_invariances():
+    rng = np.random.default_rng(7)
+    for pred, target in random_maps(rng, 20):
+        pred = pred + 0.01  # never all zero
+        base = (sim(pred, target), kld(pred, target), nss(pred, target))
+        for c in (1e-3, 0.37, 5.0):
+            assert sim(c * pred, target) == pytest.approx(base[0], rel=1e-9, abs=1e-12)
+            assert kld(c * pred, target) == pytest.approx(base[1], rel=1e-9, abs=1e-12)
+        for a, b in ((0.37, 0.2), (5.0, -3.0), (1.0, 100.0)):
+            assert nss(a * pred + b, target) == pytest.approx(base[2], rel=1e-7, abs=1e-9)
+        # The target's scale does not matter to any of them either (its peak defines the fixations).
+        assert sim(pred, 0.5 * target) == pytest.approx(base[0], rel=1e-9, abs=1e-12)
+        assert nss(pred, 0.5 * target) == pytest.approx(base[2], rel=1e-9, abs=1e-12)
+        assert 0.0 <= base[0] <= 1.0 + 1e-12 and base[1] >= -1e-12
+
+
+def test_saliency_metrics_rank_a_good_prediction_above_a_bad_one():
+    h, w = 60, 80
+    target = gaussian_heatmap((30.0, 25.0), 5.0, h, w)
+    near = gaussian_heatmap((32.0, 26.0), 6.0, h, w)
+    far = gaussian_heatmap((70.0, 50.0), 6.0, h, w)
+    good, bad = score_frame(near, target, (30.0, 25.0)), score_frame(far, target, (30.0, 25.0))
+    assert good["sim"] > bad["sim"] and good["nss"] > bad["nss"] and good["kld"] < bad["kld"]
+    assert {k: good[k] for k in ("sim", "nss", "kld")} == {"sim": sim(near, target), "nss": nss(near, target),
+                                                             "kld": kld(near, target)}
+    perfect = score_frame(target, target, (30.0, 25.0))
+    assert perfect["sim"] == pytest.approx(1.0) and perfect["kld"] == pytest.approx(0.0, abs=1e-9)
+    assert perfect["nss"] > 0
+
+
+def test_summaries_average_the_saliency_metrics():
+    recs = [dict.fromkeys(METRIC_KEYS, 0.0) for _ in range(2)]
+    recs[0].update(sim=0.2, nss=1.0, kld=3.0)
+    recs[1].update(sim=0.4, nss=2.0, kld=1.0)
+    s = summarize(recs, [0, 0])["overall"]
+    assert (s["sim"], s["nss"], s["kld"]) == (pytest.approx(0.3), pytest.approx(1.5), pytest.approx(2.0))

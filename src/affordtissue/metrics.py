@@ -25,6 +25,28 @@ Per frame (pred and target are (H, W) maps in [0, 1]):
   sqrt(H^2 + W^2); `empty` is 1.0 when the predicted region is empty, so it is counted.
 - `hd_norm`, `assd_norm`: hd and assd divided by the image diagonal, so that results at
   different resolutions compare.
+
+Saliency metrics (Bylinskii et al. 2019, "What do different evaluation metrics tell us about
+saliency models?"; the MIT saliency benchmark's code; as the affordance-hotspot papers report
+them), with P = pred / sum(pred) and Q = target / sum(target), in float64:
+
+- `sim`: histogram intersection sum(min(P, Q)), in [0, 1], 1 for identical distributions.
+- `kld`: KL(Q || P) = sum(Q * log(eps + Q / (P + eps))), eps = 2.2204e-16 (the
+  MATLAB `eps` of the MIT benchmark's KLdiv.m); 0 for identical distributions, lower is better.
+- `nss`: the prediction standardised over the frame, Z = (pred - mean(pred)) / std(pred)
+  (population std, ddof=0), averaged over the target's "fixations". The targets are Gaussians,
+  not fixations: the fixations are the target's half-maximum region `target >= 0.5 *
+  max(target)` (for the project's peak-1 targets, the disc `target >= 0.5`).
+- Only the maps' mass matters to `sim` and `kld` (scaling pred changes neither) and only its
+  shape to `nss` (unchanged under pred -> a * pred + b, a > 0). No min-max rescaling is applied
+  first (the MIT SIM.m rescales each map to [0, 1]; here pred is already a probability map).
+- Degenerate maps have defined values: an all-zero prediction is P = 0 everywhere (no mass), so
+  `sim` = 0 and `kld` = sum(Q * log(eps + Q / eps)), the largest value the formula gives for
+  that target (log(1 / eps) = 36.0 minus Q's entropy: 25-30 for frame-sized Gaussians); a
+  constant prediction (all-zero included) has `nss` = 0 (std 0); a constant non-zero
+  prediction is the uniform P. An all-zero target (never a Gaussian target)
+  is Q = 0: `sim` = `kld` = `nss` = 0. SIM and KLD refuse a map with negative values
+  (ValueError); NSS takes any real map.
 """
 
 from __future__ import annotations
@@ -43,8 +65,11 @@ from .targets import gaussian_heatmap, polygon_centroid, resize_heatmap
 log = logging.getLogger(__name__)
 
 PCK_ALPHAS = (0.05, 0.1)
-METRIC_KEYS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd", "hd_norm", "assd_norm", "empty")
+METRIC_KEYS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd", "hd_norm", "assd_norm", "empty",
+               "sim", "nss", "kld")
 _EPS = 1e-12
+KLD_EPS = 2.2204e-16  # MATLAB eps, as the MIT saliency benchmark's KLdiv.m
+NSS_FIXATION_LEVEL = 0.5  # fixations: target >= 0.5 * max(target), the half-maximum region
 
 
 def soft_dice(pred: np.ndarray, target: np.ndarray) -> float:
@@ -56,6 +81,73 @@ def soft_dice(pred: np.ndarray, target: np.ndarray) -> float:
     inter = np.multiply(pred, target).sum(dtype=np.float64)
     total = pred.sum(dtype=np.float64) + target.sum(dtype=np.float64)
     return float(2.0 * inter / max(total, _EPS))
+
+
+def _flat64(m: np.ndarray) -> np.ndarray:
+    return np.asarray(m, dtype=np.float64).ravel()
+
+
+def _distributions(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat float64 maps normalised to sum 1; a map with no mass becomes all zeros."""
+    out = []
+    for name, m in (("pred", p), ("target", q)):
+        if m.size and m.min() < 0:
+            raise ValueError(f"{name} has {int((m < 0).sum())} negative values of {m.size}: "
+                             "SIM and KLD need maps of mass >= 0")
+        total = float(m.sum())
+        out.append(m / total if total > 0 else np.zeros_like(m))
+    return out[0], out[1]
+
+
+def _sim(p: np.ndarray, q: np.ndarray) -> float:
+    return float(np.minimum(p, q).sum())
+
+
+def _kld(p: np.ndarray, q: np.ndarray, eps: float) -> float:
+    on = q > 0  # pixels with Q = 0 add exactly 0 to the sum
+    qs = q[on]
+    # einsum, not BLAS dot: the same sum, without BLAS threads (10x slower on a busy machine).
+    return float(np.einsum("i,i->", qs, np.log(eps + qs / (p[on] + eps)))) if qs.size else 0.0
+
+
+def _nss(p: np.ndarray, q: np.ndarray, level: float) -> float:
+    peak = float(q.max()) if q.size else 0.0
+    if peak <= 0 or p.max() == p.min():  # no fixations, or a constant map (std 0)
+        return 0.0
+    mu = p.mean()
+    z = p - mu
+    std = math.sqrt(float(np.einsum("i,i->", z, z)) / z.size)  # population std (ddof=0)
+    return float((p[q >= level * peak].mean() - mu) / std)
+
+
+def saliency_scores(pred: np.ndarray, target: np.ndarray, eps: float = KLD_EPS,
+                    level: float = NSS_FIXATION_LEVEL) -> dict:
+    """{"sim", "nss", "kld"} of one frame (module doc), sharing the float64 copies of both maps."""
+    pred, target = np.asarray(pred), np.asarray(target)
+    if pred.shape != target.shape:
+        raise ValueError(f"pred {pred.shape} and target {target.shape} must be the same shape")
+    p, q = _flat64(pred), _flat64(target)
+    nss_v = _nss(p, q, level)
+    p, q = _distributions(p, q)
+    return {"sim": _sim(p, q), "nss": nss_v, "kld": _kld(p, q, eps)}
+
+
+def sim(pred: np.ndarray, target: np.ndarray) -> float:
+    """Histogram intersection sum(min(P, Q)) of the sum-normalised maps; 0 when either has no mass."""
+    return _sim(*_distributions(_flat64(pred), _flat64(target)))
+
+
+def kld(pred: np.ndarray, target: np.ndarray, eps: float = KLD_EPS) -> float:
+    """sum(Q log(eps + Q / (P + eps))), P = pred and Q = target normalised to sum 1 (P = 0 with no mass)."""
+    return _kld(*_distributions(_flat64(pred), _flat64(target)), eps)
+
+
+def nss(pred: np.ndarray, target: np.ndarray, level: float = NSS_FIXATION_LEVEL) -> float:
+    """Mean of the standardised prediction over the fixations `target >= level * max(target)`.
+
+    Any real-valued prediction; 0.0 for a constant one (std 0) and for an all-zero target.
+    """
+    return _nss(_flat64(pred), _flat64(target), level)
 
 
 def argmax_point(heatmap: np.ndarray) -> np.ndarray:
@@ -117,6 +209,7 @@ def score_frame(pred: np.ndarray, target: np.ndarray, centroid, threshold: float
     else:
         hd, assd = boundary_distances(pred_region, target_region)
     out.update(hd=hd, assd=assd, hd_norm=hd / diag, assd_norm=assd / diag, empty=float(empty))
+    out.update(saliency_scores(pred, target))
     return out
 
 
