@@ -304,3 +304,32 @@ def test_summaries_average_the_saliency_metrics():
     recs[1].update(sim=0.4, nss=2.0, kld=1.0)
     s = summarize(recs, [0, 0])["overall"]
     assert (s["sim"], s["nss"], s["kld"]) == (pytest.approx(0.3), pytest.approx(1.5), pytest.approx(2.0))
+
+
+def test_results_table_has_saliency_columns_with_dashes_for_the_paper():
+    from affordtissue.report import ablations_md, results_md
+
+    def block(dice, sim_v):
+        return {**dict.fromkeys(METRIC_KEYS, 0.5), "dice": dice, "sim": sim_v, "nss": 1.25, "kld": 2.5, "n": 4}
+
+    full = {"overall": block(0.2, 0.4), "per_pair": {PAIR_NAMES[0]: block(0.2, 0.4)},
+            "model": {"text_encoder": "minilm", "decoder": "fusion"}}
+    run = {"text_encoder": "minilm", "text_weights": "x", "vision_encoder": "pixels", "vision_weights": "y",
+           "context": "clip", "parameters": 10}
+    ablations = {"full": {"seeds": [0, 1], "overrides": {}, "mean": block(0.3, 0.5),
+                          "std": {**dict.fromkeys(METRIC_KEYS, 0.0), "sim": 0.01}, "runs": {"0": {"run": run}}}}
+    old = {k: v for k, v in block(0.1, 0.1).items() if k not in ("sim", "nss", "kld")}  # metrics from before
+    baselines = {"pair_prior": {"overall": block(0.1, 0.3)}, "centre_prior": {"overall": old}}
+    md = results_md(full, baselines, ablations, {}, "figures")
+    table = [line for line in md.splitlines() if line.startswith("| ")][:9]
+    header, sep = table[0], md.splitlines()[md.splitlines().index(table[0]) + 1]
+    assert header.endswith("| ASSD px | SIM | NSS | KLD |") and sep.count("|") == header.count("|") == 11
+    rows = {line.split(" | ")[0][2:] + " / " + line.split(" | ")[1]: line for line in table[1:]}
+    assert all(line.count("|") == 11 for line in table)
+    assert rows["full model / paper"].endswith("| – | – | – |")
+    assert rows["full model (seed of `train.seed`) / this run"].endswith("| 0.400 | 1.25 | 2.50 |")
+    assert rows["full model, 2 seeds mean ± sd / this run"].endswith("| 0.500 ± 0.010 | 1.25 ± 0.00 | 2.50 ± 0.00 |")
+    assert rows["pair prior baseline / this run"].endswith("| 0.300 | 1.25 | 2.50 |")
+    assert rows["centre prior baseline / this run"].endswith("| – | – | – |")  # no saliency keys: dashes
+    # The ablation tables keep the paper's five columns.
+    assert "SIM" not in ablations_md(ablations)

@@ -39,7 +39,7 @@ them), with P = pred / sum(pred) and Q = target / sum(target), in float64:
   max(target)` (for the project's peak-1 targets, the disc `target >= 0.5`).
 - Only the maps' mass matters to `sim` and `kld` (scaling pred changes neither) and only its
   shape to `nss` (unchanged under pred -> a * pred + b, a > 0). No min-max rescaling is applied
-  first (the MIT SIM.m rescales each map to [0, 1]; here pred is already a probability map).
+  first (the MIT similarity.m rescales each map to [0, 1]; here pred is already a probability map).
 - Degenerate maps have defined values: an all-zero prediction is P = 0 everywhere (no mass), so
   `sim` = 0 and `kld` = sum(Q * log(eps + Q / eps)), the largest value the formula gives for
   that target (log(1 / eps) = 36.0 minus Q's entropy: 25-30 for frame-sized Gaussians); a

@@ -13,7 +13,10 @@ from .constants import PAIR_NAMES
 
 METRICS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd")
 HEADER = "| Dice | PCK@0.05 | PCK@0.1 | HD px | ASSD px |"
-LOWER_IS_BETTER = {"hd", "assd", "hd_norm", "assd_norm"}
+# Saliency metrics (docs/metrics.md), in the results table only; the paper reports none.
+SALIENCY = ("sim", "nss", "kld")
+SALIENCY_HEADER = " SIM | NSS | KLD |"
+LOWER_IS_BETTER = {"hd", "assd", "hd_norm", "assd_norm", "kld"}
 
 # AffordTissue paper, real data (103 videos): Table 2 and the ablation Tables 3-5.
 PAPER = {
@@ -63,12 +66,13 @@ def _rel(v, ref):
 
 
 def _fmt(v, m):
-    return f"{v:.1f}" if m in ("hd", "assd") else f"{v:.3f}"
+    return f"{v:.1f}" if m in ("hd", "assd") else f"{v:.2f}" if m in ("nss", "kld") else f"{v:.3f}"
 
 
-def row_cells(values: dict, ref: dict | None = None, std: dict | None = None) -> str:
+def row_cells(values: dict, ref: dict | None = None, std: dict | None = None, metrics=METRICS) -> str:
+    """One row's metric cells; '–' where a value is missing (the paper's saliency metrics)."""
     cells = []
-    for m in METRICS:
+    for m in metrics:
         v = values.get(m)
         if v is None:
             cells.append("–")
@@ -108,18 +112,22 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
              "pipeline ran on** (by default the synthetic benchmark of docs/design.md section 6, not real",
              "surgery), with " + describe_run(full) + ".",
              "The numbers answer the same questions; they are not comparable in absolute value.", "",
-             "| model | source " + HEADER, "|---|---|---|---|---|---|---|"]
+             "| model | source " + HEADER + SALIENCY_HEADER, "|---|---|---|---|---|---|---|---|---|---|"]
+    cols = METRICS + SALIENCY
     for row in ("full model", "SAM3 baseline", "Molmo-VLM baseline", "Qwen-VLM 8B baseline"):
-        lines.append(f"| {row} | paper " + row_cells(paper_values(row)))
-    lines.append(f"| full model (seed of `train.seed`) | this run " + row_cells(o))
+        lines.append(f"| {row} | paper " + row_cells(paper_values(row), metrics=cols))
+    lines.append(f"| full model (seed of `train.seed`) | this run " + row_cells(o, metrics=cols))
     if "full" in ablations:
         a = ablations["full"]
-        lines.append(f"| full model, {len(a['seeds'])} seeds mean ± sd | this run " + row_cells(a["mean"], std=a["std"]))
+        lines.append(f"| full model, {len(a['seeds'])} seeds mean ± sd | this run "
+                     + row_cells(a["mean"], std=a["std"], metrics=cols))
     for name, doc in (baselines or {}).items():
-        lines.append(f"| {name.replace('_', ' ')} baseline | this run " + row_cells(doc["overall"]))
+        lines.append(f"| {name.replace('_', ' ')} baseline | this run " + row_cells(doc["overall"], metrics=cols))
     for name, doc in externals.items():
-        lines.append(f"| external: {name} | this run " + row_cells(doc["overall"]))
-    lines += ["", f"Test frames: {o['n']}; empty predicted regions: {o.get('empty', 0):.3f} of frames "
+        lines.append(f"| external: {name} | this run " + row_cells(doc["overall"], metrics=cols))
+    lines += ["", "SIM (histogram intersection, higher is better), NSS (higher) and KLD (lower) are the",
+              "saliency metrics of the affordance-hotspot literature (docs/metrics.md); the paper reports",
+              "none of them (–).", "", f"Test frames: {o['n']}; empty predicted regions: {o.get('empty', 0):.3f} of frames "
               "(each scored the image diagonal). Normalised by the image diagonal: "
               f"HD {o.get('hd_norm', float('nan')):.4f}, ASSD {o.get('assd_norm', float('nan')):.4f}.", "",
               "## Per tool-action pair (full model)", "",
