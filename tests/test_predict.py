@@ -256,3 +256,75 @@ def test_checkpoint_not_matching_params_is_refused(tiny_run, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "vision_encoder.name: checkpoint 'swin3d_t', expected 'r3d_18'" in err and "clip.frames" not in err
     assert_nothing_written(tmp_path)
+
+
+def test_a_1_fps_checkpoint_on_a_25_fps_video_takes_frames_1_s_apart(tiny_run, tmp_path, capsys):
+    """Trained on 1 fps frames at stride 1 (CholecT50's labelled frames), run on a 25 fps
+    laparoscope: the context frames are 25 source frames apart, covering the trained 3 s."""
+    path = tampered(tiny_run, tmp_path, lambda m: (m.update(fps=1.0), m["samples"]["clip"].update(stride=1),
+                                                   m["video_store"].update(clip_stride=1)))
+    predictor = AffordancePredictor.from_checkpoint(path)
+    assert predictor.clip.fps == 1.0 and predictor.clip.span_s == 3.0
+    video = tmp_path / "laparoscope.mp4"
+    rng = np.random.default_rng(0)
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (64, 48))
+    for i in range(120):
+        f = np.full((48, 64, 3), (2 * i) % 256, np.uint8)
+        f[:, :, 1] = rng.integers(0, 255, (48, 64))
+        w.write(f)
+    w.release()
+    seen = []
+    real = predictor.predict_clips
+    predictor.predict_clips = lambda clips, tool, action: (seen.append(clips.copy()), real(clips, tool, action))[1]
+    (p,) = list(predictor.predict_source(video, "hook", "dissect", times=[110]))
+    frames = read_all(video, 110)
+    want = predictor.resize(frames[[35, 60, 85, 110]])  # 1 s apart at 25 fps
+    np.testing.assert_array_equal(seen[0][0], want)
+    assert predictor.context(111, fps=25.0) == [35, 60, 85, 110]
+    np.testing.assert_allclose(predictor.predict(frames, "hook", "dissect", fps=25.0), p.heatmap, atol=ATOL)
+    assert "25 source frames (1 s) apart" in predictor.describe_context(25.0)
+    # at the trained rate nothing changes; the CLI says what it took
+    assert predictor.context(111, fps=1.0) == predictor.context(111) == [107, 108, 109, 110]
+    argv = ["predict", "--checkpoint", str(path), "--video", str(video), "--tool", "hook", "--action", "dissect",
+            "--frames", "110", "--overlay", "none", "--out", str(tmp_path / "out")]
+    assert cli.main(argv) == 0
+    assert "the checkpoint was trained at 1 fps" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "out" / "regions.json").read_text())
+    assert doc["clip"]["trained_fps"] == 1.0 and "covering the trained 3 s" in doc["context_frames"]
+
+
+def test_the_monitor_takes_the_trained_time_span_too(tiny_run, tmp_path):
+    from affordtissue.safety import SafetyMonitor
+
+    path = tampered(tiny_run, tmp_path, lambda m: (m.update(fps=5.0), m["samples"]["clip"].update(stride=1),
+                                                   m["video_store"].update(clip_stride=1)))
+    predictor = AffordancePredictor.from_checkpoint(path)
+    seen = []
+    real = predictor.predict_clips
+    predictor.predict_clips = lambda clips, tool, action: (seen.append(clips.copy()), real(clips, tool, action))[1]
+    m = SafetyMonitor(predictor, "hook", "dissect", fps=10.0, refresh_every=1)
+    frames = [np.full((96, 160, 3), 10 * i, np.uint8) for i in range(8)]
+    for f in frames:
+        m.update(f, None)
+    # at 10 fps a 5 fps stride of 1 is 2 stream frames: frames 1, 3, 5, 7 for the 8th update
+    want = predictor.resize(np.stack([frames[i] for i in (1, 3, 5, 7)]))
+    np.testing.assert_array_equal(seen[-1][0], want)
+
+
+def test_predict_holds_gaps_of_a_sparse_frame_folder_as_the_checkpoint_was_decoded(tiny_run, tmp_path, capsys):
+    ev = tiny_run.events[0]
+    frames = read_all(ev.video, 12)
+    folder = tmp_path / "sparse"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        if i not in (4, 5, 9):  # the public CholecT50 snapshot keeps only labelled frames
+            cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    base = ["predict", "--video", str(folder), "--tool", ev.tool, "--action", ev.action, "--frames", "12",
+            "--overlay", "none"]
+    assert cli.main([*base, "--checkpoint", str(tiny_run.checkpoint), "--out", str(tmp_path / "a")]) == 2
+    assert "frame 4 is missing" in capsys.readouterr().err  # decoded with missing_frames: error
+    held = tampered(tiny_run, tmp_path, lambda m: m["samples"]["decode"].update(missing_frames="hold"))
+    assert cli.main([*base, "--checkpoint", str(held), "--out", str(tmp_path / "b")]) == 0
+    assert cli.main([*base, "--checkpoint", str(tiny_run.checkpoint), "--missing-frames", "hold",
+                     "--out", str(tmp_path / "c")]) == 0
+    np.testing.assert_array_equal(np.load(tmp_path / "b" / "heatmaps.npy"), np.load(tmp_path / "c" / "heatmaps.npy"))

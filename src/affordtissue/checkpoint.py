@@ -94,8 +94,19 @@ def checkpoint_meta(data, prompt_drop, history, train_cfg, region) -> dict:
         "samples": {**data.index.attrs.get("params", {}), "targets": data.index.attrs.get("targets")},
         "samples_fingerprint": data.index.attrs.get("fingerprint"),
         "best_epoch": best["epoch"], "best": {k: v for k, v in best.items() if k.startswith("val_")},
-        "train": asdict(train_cfg), "region": region.as_dict(),
+        "train": asdict(train_cfg), "region": region.as_dict(), "fps": training_fps(data),
     }
+
+
+def training_fps(data) -> float | list | None:
+    """The frame rate the context's stride counted frames at: one value when every training
+    event shares it (the predictor then resamples other videos to it), else the sorted list."""
+    import json
+
+    per_event = json.loads(data.index.attrs.get("event_fps") or "{}")
+    rows = data.index.select("train", views=False)
+    rates = sorted({per_event[e] for e in data.index.columns["event_id"][rows] if e in per_event})
+    return rates[0] if len(rates) == 1 else (rates or None)
 
 
 # ---- what a checkpoint was trained with ------------------------------------------------------

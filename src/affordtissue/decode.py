@@ -370,7 +370,7 @@ def _compact(store: _Store, keep: np.ndarray, path: Path) -> h5py.File:
 
 
 def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
-                 skipped: list, bad_videos: dict, videos: dict) -> None:
+                 skipped: list, bad_videos: dict, videos: dict, event_fps: dict) -> None:
     import cv2
 
     f.attrs["params"] = json.dumps(params, sort_keys=True)
@@ -387,6 +387,8 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
         for v, b in bad_videos.items()], sort_keys=True)
     # Per decoded video (its path as the manifest writes it): the real frames, decoded once.
     f.attrs["videos"] = json.dumps(videos, sort_keys=True)
+    # The time base of the context (clip.stride counts frames at this rate): per event.
+    f.attrs["event_fps"] = json.dumps(event_fps, sort_keys=True)
 
 
 def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
@@ -470,7 +472,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
         counts["held_samples"] = int((store.held[keep] > 0).sum())
         _write_index(f, rows, keep, store)
         _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
-                     videos)
+                     videos, {r.event.event_id: float(r.event.fps) for r in kept_rows})
         f.close()
         if dst is None:
             os.replace(scratch, final)

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 import time
 from pathlib import Path
 from typing import Sequence
 
-from .checkpoint import expectations_from_params
+from .checkpoint import expectations_from_params, read_metadata
 from .config import load_params, resolve_device
 from .constants import ACTIONS, TOOLS
 from .predictor import AffordancePredictor, PredictError, check_pair
@@ -53,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--missing-frames", choices=("error", "hold"), default=None,
+                   help="gaps in a numbered frame folder: hold (the last earlier frame stands in) or error "
+                        "(default: the checkpoint's decode.missing_frames)")
 
 
 def run(args) -> int:
@@ -65,7 +69,10 @@ def run(args) -> int:
     out = check_output(args.out, args.overwrite)
     if not Path(args.video).exists():
         raise VideoReadError(f"{args.video}: video file or frame folder not found")
-    with FrameSource.open(args.video) as src:
+    # Gaps in frame folders are held or refused as the checkpoint's data were (or as asked).
+    policy = args.missing_frames or ((read_metadata(args.checkpoint)[1].get("samples") or {}).get("decode") or {}).get(
+        "missing_frames", "error")
+    with FrameSource.open(args.video, missing_frames=policy) as src:
         fps = args.fps or src.fps or None
         times = parse_times(args.frames, args.seconds, fps)
         if times is not None and args.every:
@@ -76,12 +83,15 @@ def run(args) -> int:
             siglip2_model=args.siglip2_model, expect=expect)
         rule = RegionRule(args.threshold if args.threshold is not None else predictor.region.threshold,
                           args.threshold_mode or predictor.region.mode)
+        context = predictor.describe_context(fps)
+        print(context, file=sys.stderr)
         stream = predictor.predict_source(src, args.tool, args.action, times, args.batch_size,
-                                          every=args.every or 1)
+                                          every=args.every or 1, fps=fps)
         meta = {"checkpoint": str(args.checkpoint), "video": str(args.video), "tool": args.tool,
                 "action": args.action, "fps": fps,
                 "clip": {"frames": predictor.clip.frames, "stride": predictor.clip.stride,
-                         "size": list(predictor.clip.size), "context": predictor.clip.context}}
+                         "size": list(predictor.clip.size), "context": predictor.clip.context,
+                         "trained_fps": predictor.clip.fps}, "context_frames": context}
         t0 = time.perf_counter()
         doc = write_prediction(stream, out, rule, heatmap_format=args.heatmap_format,
                                overlay=args.overlay, fps=fps, meta=meta, overwrite=args.overwrite)

@@ -36,7 +36,7 @@ from .checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
 from .compat import differences
 from .constants import ACTIONS, PAIRS, TOOLS
 from .regions import RegionRule
-from .sampling import context_indices
+from .sampling import context_indices, context_indices_at
 from .targets import resize_heatmap
 from .video_io import FrameSource, VideoReadError, preprocess_frames
 
@@ -53,17 +53,39 @@ class PredictError(ValueError):
 
 @dataclass(frozen=True)
 class ClipSpec:
-    """The trained context: `frames` frames at `stride`, ending at t0, resized to `size` (h, w)."""
+    """The trained context: `frames` frames at `stride` frames of a `fps` video (None: unknown),
+    ending at t0, resized to `size` (h, w)."""
 
     frames: int
     stride: int
     size: tuple
     context: str = "clip"
+    fps: float | None = None
 
     @property
     def span(self) -> int:
         """Source frames from the first context frame to t0 inclusive."""
         return (self.frames - 1) * self.stride + 1
+
+    @property
+    def span_s(self) -> float | None:
+        """The context's time span in seconds (first context frame to t0)."""
+        return None if not self.fps else (self.frames - 1) * self.stride / self.fps
+
+    def resampled(self, fps: float | None) -> bool:
+        """Whether a video at `fps` needs its context frames picked by time (another rate)."""
+        return bool(fps and self.fps and float(fps) != float(self.fps))
+
+    def indices(self, t0: int, first: int = 0, fps: float | None = None) -> list[int]:
+        """Context frame indices of t0 in a video at `fps`: the trained time span (sampling.
+        context_indices_at) when its rate differs from the trained one, else the trained stride."""
+        if self.resampled(fps):
+            return context_indices_at(t0, self.frames, self.stride, first, self.fps, fps)
+        return context_indices(t0, self.frames, self.stride, first)
+
+    def span_at(self, fps: float | None) -> int:
+        """Frames of a video at `fps` from the first context frame to t0 inclusive."""
+        return self.indices(10 ** 9, 0, fps)[-1] - self.indices(10 ** 9, 0, fps)[0] + 1
 
 
 def check_pair(tool: str, action: str) -> int:
@@ -115,7 +137,11 @@ class AffordancePredictor:
         self.device = torch.device(device)
         c = clip_of_meta(meta)
         vs = meta.get("video_store") or {}
-        self.clip = ClipSpec(c["frames"], c["stride"], tuple(c["size"]), vs.get("context", "clip"))
+        fps = meta.get("fps")
+        self.clip = ClipSpec(c["frames"], c["stride"], tuple(c["size"]), vs.get("context", "clip"),
+                             float(fps) if isinstance(fps, (int, float)) else None)
+        decode = (meta.get("samples") or {}).get("decode") or {}
+        self.missing_frames = decode.get("missing_frames", "error")  # gaps in frame folders, as decode
         targets = (meta.get("samples") or {}).get("targets") or {}
         self.target_size = tuple(int(v) for v in targets["size"]) if "size" in targets else None
         self.prompt_drop = tuple(meta.get("prompt_drop", ()))
@@ -243,43 +269,65 @@ class AffordancePredictor:
         self.timings = Timings(t1 - t0, t2 - t1, len(clips))
         return probs
 
-    def context(self, n_frames: int, t0: int | None = None, first: int = 0) -> list[int]:
-        """Indices of the context frames of t0 (default: the last) in a sequence of n_frames."""
+    def context(self, n_frames: int, t0: int | None = None, first: int = 0, fps: float | None = None) -> list[int]:
+        """Indices of the context frames of t0 (default: the last) in a sequence of n_frames of
+        a video at `fps` (None: the trained rate)."""
         t0 = n_frames - 1 if t0 is None else int(t0)
         if not first <= t0 < first + n_frames:
             raise PredictError(f"t0 = {t0} is outside the {n_frames} frames given")
-        return context_indices(t0, self.clip.frames, self.clip.stride, first)
+        return self.clip.indices(t0, first, fps)
 
-    def predict(self, frames, tool: str, action: str, t0: int | None = None, full_size: bool = True) -> np.ndarray:
+    def predict(self, frames, tool: str, action: str, t0: int | None = None, full_size: bool = True,
+                fps: float | None = None) -> np.ndarray:
         """Heatmap for the target frame t0 (default: the last) of consecutive video frames.
 
         frames: (N, H, W, 3) uint8 RGB array or list of frames, in order, ending at or after t0;
-        context frames before the first one repeat it (as the decode stage pads). Returns (H, W)
-        float32 probabilities at the frames' size, or (h, w) at the decoder's when not full_size.
+        context frames before the first one repeat it (as the decode stage pads). fps: the
+        frames' rate, when it is not the trained one (the context then covers the trained time
+        span). Returns (H, W) float32 probabilities at the frames' size, or (h, w) at the
+        decoder's when not full_size.
         """
         check_pair(tool, action)
         frames = _as_frames(frames)
-        idx = self.context(len(frames), t0)
+        idx = self.context(len(frames), t0, fps=fps)
         probs = self.predict_clips(self.resize(frames[idx])[None], tool, action)[0]
         return resize_heatmap(probs, *frames.shape[1:3]) if full_size else probs
 
     def predict_source(self, source, tool: str, action: str, times: Iterable[int] | None = None,
-                       batch_size: int = 8, every: int = 1) -> Iterator[FramePrediction]:
+                       batch_size: int = 8, every: int = 1, fps: float | None = None) -> Iterator[FramePrediction]:
         """Predictions for frames `times` (default: every `every`-th frame from the first) of a
         video file or frame folder, in order, decoding the source once; `source` is a path or an
-        open video_io.FrameSource. Errors are raised before the first prediction is yielded
-        where they can be (unknown pair, unreadable source)."""
+        open video_io.FrameSource (a path opens with the checkpoint's decode.missing_frames
+        policy). fps: the source's frame rate when it records none (a frame folder); a rate
+        other than the trained one takes the frames that cover the trained time span. Errors
+        are raised before the first prediction is yielded where they can be."""
         check_pair(tool, action)
         if every < 1:
             raise PredictError(f"every must be >= 1, got {every}")
-        src = source if isinstance(source, FrameSource) else FrameSource.open(source)
+        src = source if isinstance(source, FrameSource) else FrameSource.open(source, missing_frames=self.missing_frames)
         try:
-            yield from self._predict_stream(src, tool, action, times, batch_size, every)
+            yield from self._predict_stream(src, tool, action, times, batch_size, every, fps or src.fps)
         finally:
             if src is not source:
                 src.close()
 
-    def _predict_stream(self, src: FrameSource, tool, action, times, batch_size, every):
+    def describe_context(self, fps: float | None) -> str:
+        """One line saying which frames the context takes at a source rate `fps`."""
+        c = self.clip
+        if not c.fps:
+            return (f"context: {c.frames} frames every {c.stride} frames (the checkpoint records no training "
+                    f"frame rate: frames are taken at the trained stride whatever the source's rate)")
+        if not fps:
+            return (f"context: {c.frames} frames every {c.stride} frames, trained at {c.fps:g} fps; the source's "
+                    f"rate is unknown (pass its fps), so it is taken to be {c.fps:g} fps")
+        if not c.resampled(fps):
+            return f"context: {c.frames} frames every {c.stride} frames ({c.span_s:g} s at {c.fps:g} fps)"
+        step = c.stride * fps / c.fps
+        return (f"context: the source runs at {fps:g} fps, the checkpoint was trained at {c.fps:g} fps: "
+                f"{c.frames} frames about {step:g} source frames ({c.stride / c.fps:g} s) apart, covering "
+                f"the trained {c.span_s:g} s")
+
+    def _predict_stream(self, src: FrameSource, tool, action, times, batch_size, every, fps=None):
         first = src.first_index
         wanted = None if times is None else sorted({int(t) for t in times})
         if wanted is not None:
@@ -288,7 +336,8 @@ class AffordancePredictor:
             if wanted[0] < first:
                 raise PredictError(f"{src.path}: frame {wanted[0]} requested but the source starts at frame {first}")
         stop = None if wanted is None else wanted[-1]
-        small: deque = deque(maxlen=self.clip.span)  # (index, resized frame)
+        log.info("%s", self.describe_context(fps))
+        small: deque = deque(maxlen=self.clip.span_at(fps))  # (index, resized frame)
         pending: list = []
 
         def flush():
@@ -303,7 +352,7 @@ class AffordancePredictor:
             if (i not in want) if want is not None else (i - first) % every:
                 continue
             by_index = dict(small)
-            idx = context_indices(i, self.clip.frames, self.clip.stride, first)
+            idx = self.clip.indices(i, first, fps)
             pending.append((i, frame, np.stack([by_index[j] for j in idx])))
             if len(pending) >= batch_size:
                 yield from flush()

@@ -34,9 +34,10 @@ The region is the one the checkpoint's metrics scored: the predictor's `region` 
 (`regions.RegionRule`, recorded in the checkpoint from `eval.threshold` / `eval.threshold_mode`),
 unless `MonitorConfig.threshold` / `threshold_mode` override it.
 
-Assumptions: the stream runs at the training videos' frame rate (the stride is in frames);
-the tip is the tool's working point (what `synth` calls tip); depth is unknown, so the monitor
-judges the 2D path only.
+Assumptions: the stream runs at the training videos' frame rate unless `fps` says otherwise (the
+checkpoint records the training rate; the context then covers the trained time span); the tip
+is the tool's working point (what `synth` calls tip); depth is unknown, so the monitor judges
+the 2D path only.
 """
 
 from __future__ import annotations
@@ -170,13 +171,15 @@ def monitor_rule(cfg: MonitorConfig, predictor_rule: RegionRule | None) -> Regio
 class SafetyMonitor:
     """Streaming early-stop monitor: feed frames (and tips) one at a time with `update`."""
 
-    def __init__(self, predictor, tool: str, action: str, config: MonitorConfig | None = None, **overrides):
+    def __init__(self, predictor, tool: str, action: str, config: MonitorConfig | None = None,
+                 fps: float | None = None, **overrides):
+        """fps: the stream's frame rate when it is not the checkpoint's training rate (the context
+        then takes the frames that cover the trained time span)."""
         check_pair(tool, action)
-        self.predictor, self.tool, self.action = predictor, tool, action
+        self.predictor, self.tool, self.action, self.fps = predictor, tool, action, fps
         cfg = config or MonitorConfig()
         self.config = MonitorConfig(**{**asdict(cfg), **overrides}) if overrides else cfg
-        clip = predictor.clip
-        self._span, self._frames, self._stride = clip.span, clip.frames, clip.stride
+        self._span = predictor.clip.span_at(fps)
         self.rule = monitor_rule(self.config, getattr(predictor, "region", None))
         self.reset()
 
@@ -194,11 +197,12 @@ class SafetyMonitor:
         self.stop = False
 
     def _context(self) -> np.ndarray:
-        """(F, h, w, 3): the buffered frames at the trained stride ending now, the stream's first
-        frame standing in for frames before it (decode.context_indices' padding)."""
-        last = len(self._small) - 1
-        idx = [max(last - k * self._stride, 0) for k in range(self._frames - 1, -1, -1)]
-        return np.stack([self._small[i] for i in idx])
+        """(F, h, w, 3): the buffered frames of the trained context ending now (at the trained
+        stride, or the trained time span when the stream runs at another rate), the stream's first
+        frame standing in for frames before it (sampling.context_indices' padding)."""
+        now, buffered = self.n, len(self._small)
+        idx = self.predictor.clip.indices(now, 0, self.fps)
+        return np.stack([self._small[j - (now - buffered + 1)] for j in idx])
 
     def _refresh(self, timings: dict) -> None:
         probs = self.predictor.predict_clips(self._context()[None], self.tool, self.action)[0]
