@@ -29,6 +29,7 @@ stages:
     cmd: python stages/decode.py --params params.yaml --manifest ${data.manifest} --out data/decoded/samples.h5
     deps:
     - ${data.root}
+    - ${data.manifest}
     - stages/decode.py
     - src/affordtissue/__init__.py
     - src/affordtissue/atomic.py
@@ -160,6 +161,7 @@ stages:
       --predictions data/predictions/full.npz --figure reports/figures/predictions.png
     deps:
     - models/full/model.safetensors
+    - ${data.manifest}
     - data/decoded/samples.h5
     - data/embeddings/text/${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr

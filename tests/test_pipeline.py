@@ -157,3 +157,30 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tmp_path):
     bert = json.loads((proj / "metrics/ablation_runs/text_minilm.json").read_text())
     assert bert["runs"]["0"]["run"]["text_encoder"] == "minilm"  # the BERT row trained for real
     assert "BERT-based text encoder | this run" in (proj / "reports/ablations.md").read_text()
+
+
+DEV = ROOT.parent / "shared" / "realdata" / "cholect50-dev"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not DEV.exists(), reason="the shared CholecT50 development videos are not beside the checkout")
+def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
+    """Label files + sparse 1 fps frame folders -> reports through the documented commands (the
+    import with a case split, then `exp-preset cholect50`), with tiny model settings."""
+    proj = make_project(tmp_path, tiny_params())
+    bin_ = Path(sys.executable).parent
+    out = run([str(bin_ / "affordtissue"), "import-cholect50", "--labels", str(DEV / "labels"),
+               "--frames-root", str(DEV / "videos"), "--out", "data/cholect50/manifest.csv",
+               "--split", "VID68=train", "VID70=val", "VID73=test"], proj)
+    assert "events from 3 videos" in out
+    tiny = ["clip.size=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
+            "ablations.seeds=[0]", "ablations.variants={full:{}}"]
+    cmd = [str(bin_ / "affordtissue"), "exp-preset", "cholect50"]
+    for s in tiny:
+        cmd += ["-S", s]
+    log = run(cmd, proj)
+    assert {"decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
+    assert "missing frames stood in for" in log  # the sparse folders were held, and it says so
+    full = json.loads((proj / "metrics/full.json").read_text())
+    assert full["overall"]["n"] > 0
+    assert "centre prior baseline" in (proj / "reports/results.md").read_text()
