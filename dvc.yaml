@@ -19,6 +19,7 @@ stages:
     params:
     - synth
     - data
+    - decode.missing_frames
     outs:
     - data/synthetic
     plots:
@@ -188,6 +189,7 @@ stages:
     - src/affordtissue/video_io.py
     params:
     - data.root
+    - decode.missing_frames
     - clip
     - text_encoder.name
     - vision_encoder

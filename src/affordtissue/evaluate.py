@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 FRAME_COLUMNS = ("sample_id", "event_id", "pair", "t0", "onset", "s_before_onset")
 
 
-def figure_rows(records, probs, data: CachedData, rows, events: dict, per_pair: int = 4):
+def figure_rows(records, probs, data: CachedData, rows, events: dict, per_pair: int = 4,
+                missing_frames: str = "error"):
     """Inputs of figures.figure_grid: per pair, one test clip at `per_pair` times before onset.
 
     Frames come from the manifest's videos; without a manifest, the encoder's view of the target
@@ -49,7 +50,7 @@ def figure_rows(records, probs, data: CachedData, rows, events: dict, per_pair: 
         pick = [chosen[j] for j in np.linspace(0, len(chosen) - 1, min(per_pair, len(chosen))).round().astype(int)]
         frames = {}
         if ev in events:
-            with FrameSource.open(events[ev].video) as src:
+            with FrameSource.open(events[ev].video, missing_frames=missing_frames) as src:
                 frames = src.read(sorted({records[i]["t0"] for i in pick}))
         row_imgs = []
         for i in pick:
@@ -131,7 +132,8 @@ def run(args) -> int:
     write_csv(args.curve_out, pck_by_time(records))
     with replacing(args.predictions) as tmp:
         np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))
-    figure_grid(figure_rows(records, probs, data, rows, events), args.figure, rule)
+    figure_grid(figure_rows(records, probs, data, rows, events,
+                            missing_frames=section(params, "decode").missing_frames), args.figure, rule)
     o = summary["overall"]
     log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f", eval_cfg.split, o["n"], o["dice"],
              o["pck@0.05"], o["pck@0.1"], o["hd"], o["assd"])

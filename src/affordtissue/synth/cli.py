@@ -30,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "SKIPPED.txt").write_text("data.source is 'manifest': the synthetic benchmark was not rendered.\n")
         events = load_manifest(data.manifest, root=data.root)
-        sheet = contact_sheet(events, Path(args.figures) / "contact_sheet.png")
+        sheet = contact_sheet(events, Path(args.figures) / "contact_sheet.png",
+                              missing_frames=section(params, "decode").missing_frames)
         log.info("data.source is manifest: no synthetic data rendered; contact sheet of %s: %s", data.manifest, sheet)
         return 0
     cfg = section(params, "synth")

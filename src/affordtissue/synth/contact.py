@@ -14,11 +14,12 @@ from ..constants import PAIRS
 BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped to first_frame)
 
 
-def read_frames(video: str, indices) -> dict[int, np.ndarray]:
-    """RGB frames of a video file or frames folder at the given indices (one sequential pass)."""
+def read_frames(video: str, indices, missing_frames: str = "error") -> dict[int, np.ndarray]:
+    """RGB frames of a video file or frames folder at the given indices (one sequential pass);
+    `missing_frames` as decode.missing_frames for gaps in a frame folder."""
     from ..video_io import FrameSource
 
-    with FrameSource.open(video) as src:
+    with FrameSource.open(video, missing_frames=missing_frames) as src:
         return src.read(sorted(set(int(i) for i in indices)))
 
 
@@ -40,13 +41,14 @@ def pick_events(events, meta: dict | None = None) -> list:
     return chosen
 
 
-def contact_sheet(events, path, meta: dict | None = None, before_s=BEFORE_S) -> Path:
-    """Write a PNG grid: rows = pairs, columns = times before onset, target polygon drawn."""
+def contact_sheet(events, path, meta: dict | None = None, before_s=BEFORE_S, missing_frames: str = "error") -> Path:
+    """Write a PNG grid: rows = pairs, columns = times before onset, target polygon drawn.
+    Videos of other sizes than the first row's are scaled to its width."""
     meta = meta or {}
     rows = []
     for e in pick_events(events, meta):
         idx = [max(e.first_frame, e.onset_frame - int(round(s * e.fps))) for s in before_s]
-        frames = read_frames(e.video, idx)
+        frames = read_frames(e.video, idx, missing_frames)
         track = np.load(e.track) if e.track else None
         cells = []
         for s, i in zip(before_s, idx):
@@ -73,7 +75,12 @@ def contact_sheet(events, path, meta: dict | None = None, before_s=BEFORE_S) -> 
         row = [cells[0]]
         for c in cells[1:]:
             row += [gap, c]
-        rows += [strip, np.concatenate(row, axis=1)]
+        row = np.concatenate(row, axis=1)
+        if rows and row.shape[1] != rows[0].shape[1]:  # another video size (real data)
+            w0 = rows[0].shape[1]
+            row = cv2.resize(row, (w0, max(1, round(row.shape[0] * w0 / row.shape[1]))), interpolation=cv2.INTER_AREA)
+            strip = cv2.resize(strip, (w0, strip.shape[0]), interpolation=cv2.INTER_AREA)
+        rows += [strip, row]
     if not rows:
         raise ValueError("contact sheet: no events")
     sheet = np.concatenate(rows, axis=0)
