@@ -65,6 +65,7 @@ stages:
     - src/affordtissue/__init__.py
     - src/affordtissue/atomic.py
     - src/affordtissue/cli.py
+    - src/affordtissue/compat.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
     - src/affordtissue/embed.py
@@ -91,6 +92,7 @@ stages:
       - src/affordtissue/__init__.py
       - src/affordtissue/atomic.py
       - src/affordtissue/cli.py
+      - src/affordtissue/compat.py
       - src/affordtissue/config.py
       - src/affordtissue/constants.py
       - src/affordtissue/embed.py

@@ -18,7 +18,7 @@ from affordtissue.stores import (
     StoreDamaged, StoreIncomplete, StoreMismatch, open_text_store, open_video_store, partial_path,
     write_text_store,
 )
-from test_embed import N, SWIN, _files, write_decoded
+from test_embed import SWIN, _files, write_decoded
 
 torch.set_num_threads(1)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
+
 import yaml
 
 from affordtissue import cli
@@ -328,3 +328,31 @@ def test_predict_holds_gaps_of_a_sparse_frame_folder_as_the_checkpoint_was_decod
     assert cli.main([*base, "--checkpoint", str(tiny_run.checkpoint), "--missing-frames", "hold",
                      "--out", str(tmp_path / "c")]) == 0
     np.testing.assert_array_equal(np.load(tmp_path / "b" / "heatmaps.npy"), np.load(tmp_path / "c" / "heatmaps.npy"))
+
+
+def test_predicts_region_is_the_region_evaluate_scored(tiny_run, tmp_path):
+    """One region rule: the checkpoint records eval's, and predict's regions.json draws it."""
+    from affordtissue.config import section
+    from affordtissue.metrics import score_frame
+    from affordtissue.targets import gaussian_heatmap
+
+    e = section(tiny_run.params, "eval")
+    scored = RegionRule(e.threshold, e.threshold_mode)
+    predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
+    assert predictor.region == scored
+    _, records, probs, rows = evaluate_model(tiny_run.model, tiny_run.data, "cpu", scored)
+    idx, r = tiny_run.data.index, rows[0]
+    ev = next(x for x in tiny_run.events if x.event_id == idx.columns["event_id"][r])
+    t0 = int(idx.columns["t0"][r])
+    pred = resize_heatmap(probs[0], ev.height, ev.width)
+    assert predict_cli(tiny_run, tmp_path, "--frames", str(t0), "--overlay", "none", video=ev.video) == 0
+    doc = json.loads((tmp_path / "out" / "regions.json").read_text())
+    (rec,) = doc["frames"]
+    assert doc["threshold_mode"] == scored.mode and doc["threshold"] == scored.threshold
+    live = np.load(tmp_path / "out" / "heatmaps.npy")[0].astype(np.float32)
+    assert np.array_equal(scored.mask(live), scored.mask(pred.astype(np.float16).astype(np.float32)))
+    assert rec["area_px"] == int(scored.mask(live).sum()) > 0
+    # and it is the region HD/ASSD were computed on
+    target = gaussian_heatmap(idx.centroids[r], float(idx.sigmas[r]), ev.height, ev.width)
+    again = score_frame(pred, target, idx.centroids[r], e.threshold, relative=scored.relative)
+    assert again["hd"] == pytest.approx(records[0]["hd"]) and again["empty"] == 0.0

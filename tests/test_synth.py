@@ -13,7 +13,6 @@ import pytest
 import yaml
 
 from conftest import cfg_of, repo_params
-from affordtissue.config import SynthConfig
 from affordtissue.constants import PAIRS
 from affordtissue.manifest import load_manifest
 from affordtissue.synth import anatomy, cli, dataset

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from . import __version__
 from .atomic import write_bytes
+from .compat import differences
 
 
 class CheckpointError(ValueError):
@@ -120,10 +121,6 @@ def clip_of_meta(meta: dict) -> dict:
     return {"frames": int(clip["frames"]), "stride": int(clip["stride"]), "size": [int(v) for v in clip["size"]]}
 
 
-def _norm(v):
-    return json.loads(json.dumps(v, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
-
-
 def expectations_from_params(params: dict) -> dict:
     """The settings of a params.yaml a checkpoint must have been trained with, as dotted keys."""
     from .config import section
@@ -154,7 +151,6 @@ def check_expectations(meta: dict, expect: dict | None) -> None:
     unknown = sorted(set(expect) - set(have))
     if unknown:
         raise ValueError(f"cannot check {unknown}; checkable settings: {sorted(have)}")
-    bad = [f"{k}: checkpoint {have[k]!r}, expected {_norm(v)!r}" for k, v in expect.items()
-           if _norm(have[k]) != _norm(v)]
+    bad = differences(have, expect, labels=("checkpoint", "expected"))
     if bad:
         raise CheckpointMismatch("checkpoint was trained with other settings:\n  " + "\n  ".join(bad))

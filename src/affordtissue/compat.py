@@ -19,12 +19,14 @@ VIDEO_FEATURE_KEYS = (
 TEXT_FEATURE_KEYS = ("encoder", "weights", "weights_sha256", "revision", "dim", "template", "surgery", "prompts")
 
 
+def jsonable(value):
+    """A value as JSON (and Zarr attributes) hold it (tuples become lists), so stored and
+    expected compare."""
+    return json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
+
+
 class Incompatible(ValueError):
     """Stored attributes differ from what the consumer expects."""
-
-
-def _norm(v):
-    return json.loads(json.dumps(v, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
 
 
 def differences(stored: dict, expected: dict, keys=None, labels=("stored", "expected")) -> list[str]:
@@ -36,9 +38,9 @@ def differences(stored: dict, expected: dict, keys=None, labels=("stored", "expe
         if keys is not None and key not in keys:
             continue
         if key not in stored:
-            out.append(f"{key}: not {have}, {want_label} {_norm(want)!r}")
-        elif _norm(stored[key]) != _norm(want):
-            out.append(f"{key}: {have} {_norm(stored[key])!r}, {want_label} {_norm(want)!r}")
+            out.append(f"{key}: not {have}, {want_label} {jsonable(want)!r}")
+        elif jsonable(stored[key]) != jsonable(want):
+            out.append(f"{key}: {have} {jsonable(stored[key])!r}, {want_label} {jsonable(want)!r}")
     return out
 
 
@@ -60,8 +62,3 @@ def video_expectation(params: dict, encoder: str, context: str) -> dict:
     if encoder != "pixels":
         out.update(weights=v.weights_for(encoder), seed=v.seed)
     return out
-
-
-def recorded(attrs: dict, keys) -> dict:
-    """The feature attributes a record (a checkpoint's copy of a store's attributes) holds."""
-    return {k: attrs[k] for k in keys if k in attrs}

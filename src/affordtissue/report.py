@@ -116,7 +116,7 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
     cols = METRICS + SALIENCY
     for row in ("full model", "SAM3 baseline", "Molmo-VLM baseline", "Qwen-VLM 8B baseline"):
         lines.append(f"| {row} | paper " + row_cells(paper_values(row), metrics=cols))
-    lines.append(f"| full model (seed of `train.seed`) | this run " + row_cells(o, metrics=cols))
+    lines.append("| full model (seed of `train.seed`) | this run " + row_cells(o, metrics=cols))
     if "full" in ablations:
         a = ablations["full"]
         lines.append(f"| full model, {len(a['seeds'])} seeds mean ± sd | this run "

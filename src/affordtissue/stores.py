@@ -59,6 +59,8 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from .compat import jsonable
+
 FLAT_KEYS = {"name": "default", "separator": "."}
 DEFAULT_SHARD_ROWS = 128
 READ_BLOCK_BYTES = 256 << 20  # readers load this much per zarr call
@@ -100,11 +102,6 @@ class StoreDamaged(StoreMismatch):
     def __init__(self, message: str, path: Path, damage: list[Damage]):
         super().__init__(message)
         self.path, self.damage = Path(path), list(damage)
-
-
-def jsonable(value):
-    """Attributes as Zarr stores them (tuples become lists), so stored and expected compare."""
-    return json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else list(o)))
 
 
 def partial_path(path: str | Path) -> Path:
