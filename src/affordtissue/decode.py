@@ -439,7 +439,11 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
             items_of[r.event.video].append((i, r))
         source_frames, videos = 0, {}
         base = Path(manifest_path).resolve().parent if manifest_path else None
-        for video, items in items_of.items():
+        t_start, every = time.perf_counter(), max(1, len(items_of) // 10)
+        for k, (video, items) in enumerate(items_of.items()):
+            if k and k % every == 0:  # a periodic line: the stage can run for minutes
+                log.info("decode: %d/%d videos, %d samples (%.0f s)", k, len(items_of),
+                         sum(len(v) for v in list(items_of.values())[:k]), time.perf_counter() - t_start)
             ev = items[0][1].event
             try:
                 with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width),
