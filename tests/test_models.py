@@ -8,7 +8,7 @@ import torch
 
 from affordtissue.cache import CachedData, predict_logits
 from affordtissue.checkpoint import load_checkpoint, save_checkpoint
-from affordtissue.models import DECODERS, build_decoder, count_parameters, heatmap_loss
+from affordtissue.models import DECODERS, HEADS, build_decoder, count_parameters, heatmap_loss
 from affordtissue.samples import SampleIndex
 from affordtissue.targets import gaussian_heatmap
 from affordtissue.train import train_decoder
@@ -26,13 +26,14 @@ def feats_for(channels, grids, n=2):
     return [torch.randn(n, c, g, g) for c, g in zip(channels, grids)]
 
 
+@pytest.mark.parametrize("head", HEADS)
 @pytest.mark.parametrize("decoder", sorted(DECODERS))
 @pytest.mark.parametrize("vision", sorted(VISION))
 @pytest.mark.parametrize("text", sorted(TEXT))
-def test_output_shape_every_encoder_combination(decoder, vision, text):
+def test_output_shape_every_encoder_combination(decoder, vision, text, head):
     channels, grids = VISION[vision]
     model = build_decoder(decoder, feat_channels=channels, feat_grids=[[g, g] for g in grids],
-                          text_dim=TEXT[text], **dict(TINY, patch=8, tokens="coarse"))
+                          text_dim=TEXT[text], **dict(TINY, patch=8, tokens="coarse", head=head))
     out = model(feats_for(channels, grids), torch.randn(2, TEXT[text]))
     assert out.shape == (2, 56, 56)
     assert torch.isfinite(out).all()
@@ -78,6 +79,58 @@ def test_every_trainable_parameter_gets_a_gradient(decoder):
     assert not missing
 
 
+@pytest.mark.parametrize("decoder", sorted(DECODERS))
+def test_skip_head_gradients_reach_every_parameter(decoder):
+    """Zero-initialised layers pass no gradient at the first step; after a few steps every
+    trainable parameter has a non-zero gradient (the skip head's included)."""
+    torch.manual_seed(0)
+    model = build_decoder(decoder, feat_channels=[16, 32], feat_grids=[[14, 14], [7, 7]], text_dim=8,
+                          **dict(TINY, patch=8, tokens="coarse", head="skip"))
+    feats = [torch.randn(4, 16, 14, 14), torch.randn(4, 32, 7, 7)]
+    text, target = torch.randn(4, 8), torch.rand(4, 56, 56)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(3):
+        opt.zero_grad()
+        heatmap_loss(model(feats, text), target, 1.0, 1.0).backward()
+        opt.step()
+    zero = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    assert not zero
+    assert model.final is None if decoder == "adaln" else model.head is None  # no unused linear head
+
+
+@pytest.mark.parametrize("decoder", sorted(DECODERS))
+def test_skip_head_starts_at_zero_logits_and_reads_the_fine_stage(decoder):
+    model = build_decoder(decoder, feat_channels=[16, 32], feat_grids=[[14, 14], [7, 7]], text_dim=8,
+                          **dict(TINY, patch=8, tokens="coarse", head="skip"))
+    feats = [torch.randn(2, 16, 14, 14), torch.randn(2, 32, 7, 7)]
+    assert torch.count_nonzero(model(feats, torch.randn(2, 8))) == 0
+    assert model.skip_head.factor == 2 and model.skip_head.sub == 4
+    # Through the skip, a change in one 14x14 cell of the finest stage reaches only the output
+    # pixels around it (one 3x3 convolution: the 3x3 cells about it, 4x4 pixels each).
+    head = model.skip_head
+    torch.nn.init.normal_(head.out.weight)
+    tokens, c = torch.randn(2, 49, TINY["dim"]), torch.zeros(2, TINY["dim"])
+    with torch.no_grad():
+        before = head(tokens, 7, 7, feats[0], c)
+        moved = feats[0].clone()
+        moved[:, :, 6, 6] += 5.0
+        changed = (head(tokens, 7, 7, moved, c) - before).abs().sum(0) > 0
+    ys, xs = changed.nonzero(as_tuple=True)
+    assert ys.min() >= 20 and ys.max() < 32 and xs.min() >= 20 and xs.max() < 32
+    with pytest.raises(ValueError, match="multiple"):
+        build_decoder(decoder, feat_channels=[16, 32], feat_grids=[[14, 14], [7, 7]], text_dim=8,
+                      **dict(TINY, patch=5, tokens="coarse", head="skip"))
+
+
+def test_cross_attn_blocks_start_as_identity():
+    """The cross-attention ablation's residual branches start at zero (as adaLN-Zero's gates):
+    without it the ungated blocks diverged at the shared lr (docs/training.md)."""
+    model = build_decoder("cross_attn", feat_channels=[16], text_dim=8, **TINY)
+    x, ctx = torch.randn(3, 49, TINY["dim"]), torch.randn(3, 4, TINY["dim"])
+    for block in model.blocks:
+        assert torch.equal(block(x, ctx), x)
+
+
 def test_parameter_counts_are_comparable():
     counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]],
                                                 text_dim=384, **cfg_of("model").__dict__))
@@ -113,13 +166,20 @@ def tiny_data(n_train=16, n_val=6, grid=7, seed=0) -> CachedData:
 FAST = cfg_of("train", epochs=40, batch_size=8, lr=3e-3, warmup_epochs=1, weight_decay=0.0)
 
 
-def test_tiny_batch_overfits():
+@pytest.mark.parametrize("head", HEADS)
+def test_tiny_batch_overfits(head, monkeypatch):
+    from affordtissue import train
+
+    monkeypatch.setattr(train, "OUTPUT_HEAD", head)
     data = tiny_data()
-    model, _, hist = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"), FAST, "cpu")
+    model, args, hist = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"), FAST, "cpu")
+    assert args["head"] == head
     first, last = hist[0]["train_loss"], min(h["train_loss"] for h in hist)
     # Soft IoU against a Gaussian target cannot reach 0 (at p == g it is 2/3), so the bound is
-    # relative: the loss at zero logits (0.69 BCE + ~0.96 soft IoU) must at least halve.
-    assert last < 0.5 * first, (first, last)
+    # relative: the loss at zero logits (0.69 BCE + ~0.96 soft IoU) must at least halve (the
+    # linear head; the skip head's deeper path, on this one-stage 7x7 task with nothing finer to
+    # read, gets to 0.6 of it in these 80 steps).
+    assert last < (0.5 if head == "linear" else 0.7) * first, (first, last)
     assert max(h.get("val_pck@0.1", 0) for h in hist) >= 0.8
 
 

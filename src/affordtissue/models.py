@@ -3,7 +3,9 @@
 `adaln` follows DiT's adaLN-Zero block (facebookresearch/DiT models.py): the projected text
 embedding regresses per-block shift, scale and gate; modulation and output layers start at zero,
 so every block is the identity at initialisation. `cross_attn` is the paper's ablation: video
-tokens attend to a few tokens made from the text embedding.
+tokens attend to a few tokens made from the text embedding. Both end in an output head (`HEADS`):
+`skip` (the default the training records, `train.OUTPUT_HEAD`) upsamples the coarse tokens with
+the finest stored feature stage; `linear` is DiT's per-token unpatchify.
 """
 
 from __future__ import annotations
@@ -146,8 +148,54 @@ class AdaLNFinal(nn.Module):
         return self.linear(modulate(self.norm(x), shift, scale))
 
 
+class SkipHead(nn.Module):
+    """Output head that upsamples the coarse tokens with the finest stored feature stage (a U-Net skip).
+
+    The tokens (N, h*w, D) are pixel-shuffled to the finest stage's grid (r = its grid / the
+    token grid: 14x14 / 7x7 = 2), added to a 1x1 projection of that stage's features, normalised,
+    modulated by the conditioning vector when there is one (adaLN, zero-initialised), mixed by a
+    3x3 convolution, and mapped per cell to (patch / r)^2 logits, pixel-shuffled to the output
+    (h*patch, w*patch). The logit layer starts at zero (zero logits, as the linear head's).
+    """
+
+    def __init__(self, dim: int, skip_channels: int, factor: int, patch: int, hidden: int, cond: bool):
+        super().__init__()
+        if patch % factor:
+            raise ValueError(f"model.patch {patch} is not a multiple of the skip stage's factor {factor}")
+        self.factor, self.sub = factor, patch // factor
+        self.up = nn.Linear(dim, hidden * factor * factor)
+        self.skip = nn.Conv2d(skip_channels, hidden, 1)
+        self.norm = nn.LayerNorm(hidden, elementwise_affine=not cond, eps=1e-6)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * hidden)) if cond else None
+        self.conv = nn.Conv2d(hidden, hidden, 3, padding=1)
+        self.out = nn.Conv2d(hidden, self.sub * self.sub, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        if cond:
+            nn.init.zeros_(self.adaLN_modulation[-1].weight)
+            nn.init.zeros_(self.adaLN_modulation[-1].bias)
+
+    def forward(self, x, h: int, w: int, skip: torch.Tensor, c=None):
+        n, r = x.shape[0], self.factor
+        y = self.up(x).transpose(1, 2).reshape(n, -1, h, w)              # (N, hid*r*r, h, w)
+        y = F.pixel_shuffle(y, r) if r > 1 else y                        # (N, hid, h*r, w*r)
+        y = (y + self.skip(skip)).permute(0, 2, 3, 1)                    # (N, H, W, hid)
+        y = self.norm(y)
+        if self.adaLN_modulation is not None:
+            shift, scale = self.adaLN_modulation(c).chunk(2, dim=1)
+            y = y * (1 + scale[:, None, None]) + shift[:, None, None]
+        y = F.gelu(self.conv(y.permute(0, 3, 1, 2)))                     # (N, hid, H, W)
+        y = self.out(y)                                                  # (N, sub*sub, H, W)
+        return F.pixel_shuffle(y, self.sub)[:, 0] if self.sub > 1 else y[:, 0]  # (N, H*sub, W*sub)
+
+
 class CrossAttnBlock(nn.Module):
-    """Pre-norm transformer block: self-attention, cross-attention to text tokens, MLP."""
+    """Pre-norm transformer block: self-attention, cross-attention to text tokens, MLP.
+
+    The text tokens are layer-normalised too (keys and values), and the decoder zero-initialises
+    every residual branch's output projection, so each block starts as the identity, as
+    adaLN-Zero's do. Without these the ablation ignored the prompt under the shared recipe
+    (test PCK@0.1 0.19, a w/o-language level; docs/training.md, "Localisation: what was tried")."""
 
     def __init__(self, dim: int, heads: int, mlp_ratio: float):
         super().__init__()
@@ -157,21 +205,42 @@ class CrossAttnBlock(nn.Module):
         self.cross = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.norm3 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
+        self.norm_ctx = nn.LayerNorm(dim)
 
     def forward(self, x, ctx):
         h = self.norm1(x)
         x = x + self.attn(h, h, h, need_weights=False)[0]
+        ctx = self.norm_ctx(ctx)  # the text tokens on the scale of the normalised video tokens
         x = x + self.cross(self.norm2(x), ctx, ctx, need_weights=False)[0]  # (N, L, D)
         return x + self.mlp(self.norm3(x))
 
 
+HEADS = ("linear", "skip")
+
+
 class _Decoder(nn.Module):
+    """`head`: `linear` maps each token to patch x patch logits (DiT's unpatchify); `skip` is
+    `SkipHead` (upsampling with the finest stored stage). Checkpoints without the argument were
+    written with the linear head."""
+
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, feat_grids=None, tokens="fine"):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear"):
         super().__init__()
-        self.patch = patch
+        if head not in HEADS:
+            raise ValueError(f"unknown head {head!r}; choose one of {list(HEADS)}")
+        self.patch, self.head_kind = patch, head
         self.embed = FeatureEmbed(list(feat_channels), dim, feat_grids, tokens)
         self.text = TextProjection(text_dim, text_hidden, dim)
+        self.skip_head = None
+        if head == "skip":
+            factor = self.embed.fold[0] if self.embed.fold else 1  # finest stage's grid / token grid
+            self.skip_head = SkipHead(dim, int(feat_channels[0]), factor, patch, max(16, dim // 2),
+                                      cond=self.conditions_head)
+
+    conditions_head = False
+
+    def skip_output(self, x, h, w, feats, c=None):
+        return self.skip_head(x, h, w, feats[0], c)  # (N, h*patch, w*patch)
 
     def unpatchify(self, x, h, w):
         p = self.patch
@@ -182,12 +251,14 @@ class _Decoder(nn.Module):
 class AdaLNDecoder(_Decoder):
     """The paper's decoder: text-conditioned adaLN-Zero transformer over video feature tokens."""
 
+    conditions_head = True
+
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, feat_grids=None, tokens="fine"):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear"):
         super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
-                         feat_grids, tokens)
+                         feat_grids, tokens, head)
         self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, mlp_ratio) for _ in range(depth))
-        self.final = AdaLNFinal(dim, patch)
+        self.final = AdaLNFinal(dim, patch) if head == "linear" else None
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -195,10 +266,11 @@ class AdaLNDecoder(_Decoder):
         for block in self.blocks:
             nn.init.zeros_(block.adaLN_modulation[-1].weight)
             nn.init.zeros_(block.adaLN_modulation[-1].bias)
-        nn.init.zeros_(self.final.adaLN_modulation[-1].weight)
-        nn.init.zeros_(self.final.adaLN_modulation[-1].bias)
-        nn.init.zeros_(self.final.linear.weight)
-        nn.init.zeros_(self.final.linear.bias)
+        if self.final is not None:
+            nn.init.zeros_(self.final.adaLN_modulation[-1].weight)
+            nn.init.zeros_(self.final.adaLN_modulation[-1].bias)
+            nn.init.zeros_(self.final.linear.weight)
+            nn.init.zeros_(self.final.linear.bias)
 
     def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
         h, w = self.embed.grid(feats)
@@ -206,6 +278,8 @@ class AdaLNDecoder(_Decoder):
         c = self.text(text)            # (N, D)
         for block in self.blocks:
             x = block(x, c)            # (N, h*w, D)
+        if self.skip_head is not None:
+            return self.skip_output(x, h, w, feats, c)  # (N, h*p, w*p) logits
         x = self.final(x, c)           # (N, h*w, p*p)
         return self.unpatchify(x, h, w)  # (N, h*p, w*p) logits
 
@@ -214,19 +288,24 @@ class CrossAttnDecoder(_Decoder):
     """Ablation: video tokens cross-attend to `text_tokens` tokens made from the text embedding."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", text_tokens=4):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", text_tokens=4):
         super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
-                         feat_grids, tokens)
+                         feat_grids, tokens, head)
         self.text_tokens = text_tokens
         self.text = TextProjection(text_dim, text_hidden, dim * text_tokens)
         self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
-        self.head = nn.Linear(dim, patch * patch)
+        self.head = nn.Linear(dim, patch * patch) if head == "linear" else None
         self.initialize_weights()
 
     def initialize_weights(self):
-        nn.init.zeros_(self.head.weight)
-        nn.init.zeros_(self.head.bias)
+        if self.head is not None:
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
+        for block in self.blocks:  # zero residual branches: every block starts as the identity
+            for lin in (block.attn.out_proj, block.cross.out_proj, block.mlp.fc2):
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
 
     def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
         h, w = self.embed.grid(feats)
@@ -234,6 +313,8 @@ class CrossAttnDecoder(_Decoder):
         ctx = self.text(text).reshape(text.shape[0], self.text_tokens, -1)  # (N, K, D)
         for block in self.blocks:
             x = block(x, ctx)
+        if self.skip_head is not None:
+            return self.skip_output(self.norm(x), h, w, feats)       # (N, h*p, w*p)
         x = self.head(self.norm(x))                                    # (N, h*w, p*p)
         return self.unpatchify(x, h, w)
 
