@@ -107,6 +107,11 @@ model:
   # the channels (space-to-depth). Measured: as accurate as 14x14 tokens at a third of the time.
   tokens: coarse               # coarse | fine
   patch: 8                     # output pixels per token: 7x7 tokens -> 56x56 heatmap (targets.size)
+  # Output head: linear (unpatchify each token to patch x patch pixels) | skip (tokens upsampled
+  # with the finest stored stage through a skip connection). skip with train.batch_size 32 gave
+  # PCK@0.1 0.486, PCK@0.05 0.264 (linear: 0.413, 0.156) but left w/o action and w/o previous
+  # frames within the seed spread, so the benchmark's default stays linear (docs/training.md).
+  head: linear
 
 loss:
   bce: 1.0

@@ -167,12 +167,9 @@ FAST = cfg_of("train", epochs=40, batch_size=8, lr=3e-3, warmup_epochs=1, weight
 
 
 @pytest.mark.parametrize("head", HEADS)
-def test_tiny_batch_overfits(head, monkeypatch):
-    from affordtissue import train
-
-    monkeypatch.setattr(train, "OUTPUT_HEAD", head)
+def test_tiny_batch_overfits(head):
     data = tiny_data()
-    model, args, hist = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"), FAST, "cpu")
+    model, args, hist = train_decoder(data, "adaln", cfg_of("model", **TINY, head=head), cfg_of("loss"), FAST, "cpu")
     assert args["head"] == head
     first, last = hist[0]["train_loss"], min(h["train_loss"] for h in hist)
     # Soft IoU against a Gaussian target cannot reach 0 (at p == g it is 2/3), so the bound is

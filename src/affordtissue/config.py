@@ -163,6 +163,7 @@ class ModelConfig:
     text_hidden: int = _f(min=1)
     tokens: str = _f(choices=("fine", "coarse"))
     patch: int = _f(min=1)
+    head: str = _f(choices=("linear", "skip"))
 
 
 @dataclass(frozen=True)

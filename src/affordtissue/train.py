@@ -26,10 +26,6 @@ from .samples import SampleIndex
 
 log = logging.getLogger(__name__)
 
-# The decoders' output head (models.HEADS), recorded in every checkpoint's model args. Not a
-# params key: `model` is validated by config.py, which the embed stages depend on.
-OUTPUT_HEAD = "skip"
-
 
 def cosine_lr(step: int, total: int, warmup: int) -> float:
     """Linear warm-up then cosine decay to zero, as a multiplier of the base lr."""
@@ -82,7 +78,7 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
     if len(rows_tr) == 0:
         raise ValueError(f"{data.index.path}: no training samples")
     model_args = dict(decoder=decoder, feat_channels=data.feat_channels, feat_grids=data.feat_grids,
-                      text_dim=int(data.text_table.shape[1]), head=OUTPUT_HEAD, **asdict(model_cfg))
+                      text_dim=int(data.text_table.shape[1]), **asdict(model_cfg))
     grid = tuple(data.feat_grids[-1 if model_cfg.tokens == "coarse" else 0])
     out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
     if tuple(data.heatmaps.shape[1:]) != out_size:
