@@ -151,6 +151,9 @@ def _use_hub(monkeypatch, server, tmp_path):
     from transformers.utils import hub as tf_hub
 
     monkeypatch.setattr(tf_hub, "_hf_api", None)  # transformers keeps one HfApi, made with the old endpoint
+    # huggingface_hub reads HF_HUB_OFFLINE once, at import (`make test` exports it): follow the
+    # environment this test set up instead.
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", os.environ.get("HF_HUB_OFFLINE", "").upper() in ("1", "ON", "YES", "TRUE"))
     monkeypatch.setattr(constants, "ENDPOINT", server.url)
     monkeypatch.setattr(constants, "HUGGINGFACE_CO_URL_TEMPLATE", server.url + "/{repo_id}/resolve/{revision}/{filename}")
     monkeypatch.setenv("HF_ENDPOINT", server.url)
