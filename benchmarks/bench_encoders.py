@@ -13,6 +13,7 @@ every stage, to choose which to store.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import copy
 import json
 import os
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from affordtissue.config import VisionEncoderConfig
+from affordtissue.config import load_params, section
 from affordtissue.encoders.video import STAGES, load_video_encoder
 
 CLIPS = {"default 8x112x112": (8, 112, 112), "paper 32x224x224": (32, 224, 224)}
@@ -71,7 +72,7 @@ def main() -> None:
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    stored = VisionEncoderConfig().stages
+    stored = section(load_params(Path(__file__).resolve().parents[1] / "params.yaml"), "vision_encoder").stages
 
     print(f"# encoder benchmark: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")

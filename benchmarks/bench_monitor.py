@@ -26,7 +26,7 @@ from affordtissue.config import load_params, resolve_device, section
 from affordtissue.encoders.text import load_text_encoder
 from affordtissue.encoders.video import load_video_encoder
 from affordtissue.models import build_decoder, count_parameters
-from affordtissue.predict import AffordancePredictor
+from affordtissue.predictor import AffordancePredictor
 from affordtissue.safety import MonitorConfig, SafetyMonitor
 
 PAPER_CLIP = {"frames": 32, "stride": 8, "size": [224, 224]}
@@ -35,10 +35,10 @@ PAPER_CLIP = {"frames": 32, "stride": 8, "size": [224, 224]}
 def build_predictor(clip: dict, params: dict, device) -> AffordancePredictor:
     """A predictor with a random-init decoder sized by params `model` for this clip's features."""
     v, m = section(params, "vision_encoder"), section(params, "model")
-    venc = load_video_encoder(v.name, v.weights_for(v.name), v.stages[v.name], v.seed, device, v.amp)
+    venc = load_video_encoder(v.name, v.weights_for(v.name), v.stages_for(v.name), v.seed, device, v.amp)
     shapes = venc.feature_shapes(clip["frames"], clip["size"], v.context)
     tenc = load_text_encoder(section(params, "text_encoder").name, "", device)
-    model_args = {"decoder": params.get("decoder", "adaln"), "feat_channels": [s[0] for s in shapes],
+    model_args = {"decoder": params["decoder"], "feat_channels": [s[0] for s in shapes],
                   "text_dim": int(tenc.info["dim"]), **asdict(m)}
     torch.manual_seed(0)
     model = build_decoder(**model_args).to(device).eval()
@@ -47,7 +47,8 @@ def build_predictor(clip: dict, params: dict, device) -> AffordancePredictor:
             "text_store": {**tenc.info, "template": section(params, "text_encoder").template,
                            "surgery": section(params, "text_encoder").surgery},
             "samples": {"clip": clip, "targets": {"size": [grid[0] * m.patch, grid[1] * m.patch]}},
-            "prompt_drop": []}
+            "prompt_drop": [], "region": {"threshold": section(params, "eval").threshold,
+                                          "threshold_mode": section(params, "eval").threshold_mode}}
     p = AffordancePredictor(model, model_args, meta, venc, tenc, device)
     p._check_shapes("benchmark")
     print(f"  encoder {v.name} ({venc.info['params']:,} params used, amp {v.amp}), features {shapes}; "

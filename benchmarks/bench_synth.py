@@ -16,7 +16,7 @@ from pathlib import Path
 
 import cv2
 
-from affordtissue.config import SynthConfig, load_params, section
+from affordtissue.config import load_params, section
 from affordtissue.synth import synthesize, timing
 
 
@@ -29,7 +29,7 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     cv2.setNumThreads(args.threads)
     p = Path(args.params)
-    cfg = section(load_params(p), "synth") if p.exists() else SynthConfig()
+    cfg = section(load_params(p), "synth")
     n, first, onset = timing(cfg)
     with tempfile.TemporaryDirectory(prefix="bench_synth_") as tmp:
         t0, c0 = time.perf_counter(), time.process_time()

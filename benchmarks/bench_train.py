@@ -24,7 +24,8 @@ from affordtissue.config import load_params, section  # noqa: E402
 from affordtissue.encoders.text import build_prompt, load_text_encoder  # noqa: E402
 from affordtissue.encoders.video import load_video_encoder  # noqa: E402
 from affordtissue.samples import read_clips  # noqa: E402
-from affordtissue.train import load_cached, store_path, train_decoder, train_rows  # noqa: E402
+from affordtissue.cache import load_for_params  # noqa: E402
+from affordtissue.train import train_decoder, train_rows  # noqa: E402
 
 
 def main() -> None:
@@ -38,10 +39,7 @@ def main() -> None:
     params = load_params(args.params)
     t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
     model_cfg, loss_cfg, train_cfg = section(params, "model"), section(params, "loss"), section(params, "train")
-    data = load_cached(args.samples, store_path(args.stores, "text", t_cfg.name),
-                       store_path(args.stores, "video", v_cfg.name, v_cfg.context), section(params, "prompt").drop,
-                       vision={"encoder": v_cfg.name, "context": v_cfg.context}, text_encoder=t_cfg.name,
-                       targets=section(params, "targets"))
+    data = load_for_params(params, args.samples, args.stores)
     rows = train_rows(data.index, train_cfg.use_views)
     bs = train_cfg.batch_size
     print(f"default data: {len(rows)} training samples, batch {bs}, {v_cfg.name} ({v_cfg.weights_for(v_cfg.name)}) + "
@@ -49,13 +47,13 @@ def main() -> None:
 
     # 1. The default training run, from the cache (its per-epoch times give the cached epoch).
     t0 = time.perf_counter()
-    _, _, hist = train_decoder(data, params.get("decoder", "adaln"), model_cfg, loss_cfg, train_cfg, "cpu")
+    _, _, hist = train_decoder(data, params["decoder"], model_cfg, loss_cfg, train_cfg, "cpu")
     total = time.perf_counter() - t0
     epoch_cached = float(np.median([h["epoch_s"] for h in hist]))
 
     # 2. The same epoch with the frozen encoders in the loop: encoder time per sample on a few
     # real batches, scaled to the epoch, plus the decoder's own epoch time.
-    venc = load_video_encoder(v_cfg.name, v_cfg.weights_for(v_cfg.name), v_cfg.stages[v_cfg.name], v_cfg.seed,
+    venc = load_video_encoder(v_cfg.name, v_cfg.weights_for(v_cfg.name), v_cfg.stages_for(v_cfg.name), v_cfg.seed,
                               "cpu", v_cfg.amp)
     tenc = load_text_encoder(t_cfg.name, t_cfg.siglip2_model, "cpu")
     n_live = min(len(rows), args.live_batches * bs)
