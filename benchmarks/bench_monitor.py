@@ -39,10 +39,11 @@ def build_predictor(clip: dict, params: dict, device) -> AffordancePredictor:
     shapes = venc.feature_shapes(clip["frames"], clip["size"], v.context)
     tenc = load_text_encoder(section(params, "text_encoder").name, "", device)
     model_args = {"decoder": params["decoder"], "feat_channels": [s[0] for s in shapes],
+                  "feat_grids": [list(s[1:]) for s in shapes],
                   "text_dim": int(tenc.info["dim"]), **asdict(m)}
     torch.manual_seed(0)
     model = build_decoder(**model_args).to(device).eval()
-    grid = shapes[0][1:]
+    grid = shapes[-1 if m.tokens == "coarse" else 0][1:]  # the token grid
     meta = {"video_store": {**venc.info, "context": v.context, "dtype": "float16"},
             "text_store": {**tenc.info, "template": section(params, "text_encoder").template,
                            "surgery": section(params, "text_encoder").surgery},
