@@ -120,7 +120,7 @@ loss:
 train:
   # The paper trains 100 epochs at lr 1e-4 on ~15k clips. At this scale (576 cached samples,
   # 9 steps an epoch) lr 1e-4 barely moves the adaLN-Zero decoder in 30 epochs (val PCK@0.1
-  # 0.16, a prior's level); 2e-3 to 3e-3 for 24 epochs converges (README, "Training at this scale").
+  # 0.16, a prior's level); 2e-3 to 3e-3 for 24 epochs converges (docs/training.md).
   epochs: 24
   batch_size: 64
   lr: 3.0e-3
@@ -130,7 +130,7 @@ train:
   # Which epoch's weights are kept: last (the cosine schedule ends at lr 0) | loss | dice |
   # pck@0.05 | pck@0.1 (best on the validation split). The 96 validation frames (4 patients) are
   # too few to choose by: picking by val PCK@0.1 left test PCK@0.1 spread 0.34-0.47 over seeds
-  # where the last epochs gave 0.42-0.48 (README, "Training at this scale").
+  # where the last epochs gave 0.42-0.48 (docs/training.md).
   select_metric: last
   seed: 0
   # Autocast of the decoder's forward pass: none keeps this small decoder in float32 (the
