@@ -17,7 +17,7 @@ from affordtissue.manifest import load_manifest
 from affordtissue.samples import load_index, read_clips
 from conftest import repo_params
 
-SAMPLE = Path("/work/shared/realdata/cholect50-sample")
+SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-sample"  # beside the checkout
 needs_sample = pytest.mark.skipif(not (SAMPLE / "VID70" / "VID70.json").exists(),
                                   reason="CholecT50 sample not present")
 

@@ -28,7 +28,7 @@ from affordtissue.sampling import context_indices
 from affordtissue.video_io import FrameSource, VideoReadError, scan_frame_folder
 from test_decode import TARGETS, event, textured, tiny_params, write_folder, write_mp4
 
-REALDATA = Path("/work/shared/realdata/cholect50-dev")
+REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-dev"  # beside the checkout
 
 
 def rgb(i: int, seed: int = 0) -> np.ndarray:
