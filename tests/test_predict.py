@@ -129,13 +129,19 @@ def test_cli_writes_heatmaps_regions_and_overlay(tiny_run, predictor, tmp_path):
     assert sorted(p.name for p in (tmp_path / "h5" / "overlay").iterdir())[0] == "000000.png"
 
 
+def write_frame_folder(folder, frames, leave_out=()) -> Path:
+    """RGB frames as a numbered PNG folder (frame i is 00000i.png), without `leave_out`."""
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        if i not in leave_out:
+            cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    return folder
+
+
 def test_frame_folder_gives_the_same_heatmaps(tiny_run, predictor, tmp_path):
     ev = tiny_run.events[0]
     frames = read_all(ev.video, 12)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i, f in enumerate(frames):
-        cv2.imwrite(str(folder / f"{i:05d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    folder = write_frame_folder(tmp_path / "frames", frames)
     got = list(predictor.predict_source(folder, ev.tool, ev.action))
     assert [p.t0 for p in got] == list(range(13))
     np.testing.assert_allclose(got[-1].heatmap, predictor.predict(frames, ev.tool, ev.action), atol=ATOL)
@@ -314,11 +320,8 @@ def test_the_monitor_takes_the_trained_time_span_too(tiny_run, tmp_path):
 def test_predict_holds_gaps_of_a_sparse_frame_folder_as_the_checkpoint_was_decoded(tiny_run, tmp_path, capsys):
     ev = tiny_run.events[0]
     frames = read_all(ev.video, 12)
-    folder = tmp_path / "sparse"
-    folder.mkdir()
-    for i, f in enumerate(frames):
-        if i not in (4, 5, 9):  # the public CholecT50 snapshot keeps only labelled frames
-            cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    # the public CholecT50 snapshot keeps only labelled frames
+    folder = write_frame_folder(tmp_path / "sparse", frames, leave_out=(4, 5, 9))
     base = ["predict", "--video", str(folder), "--tool", ev.tool, "--action", ev.action, "--frames", "12",
             "--overlay", "none"]
     assert cli.main([*base, "--checkpoint", str(tiny_run.checkpoint), "--out", str(tmp_path / "a")]) == 2

@@ -102,8 +102,6 @@ def checkpoint_meta(data, prompt_drop, history, train_cfg, region) -> dict:
 def training_fps(data) -> float | list | None:
     """The frame rate the context's stride counted frames at: one value when every training
     event shares it (the predictor then resamples other videos to it), else the sorted list."""
-    import json
-
     per_event = json.loads(data.index.attrs.get("event_fps") or "{}")
     rows = data.index.select("train", views=False)
     rates = sorted({per_event[e] for e in data.index.columns["event_id"][rows] if e in per_event})

@@ -85,7 +85,8 @@ class ClipSpec:
 
     def span_at(self, fps: float | None) -> int:
         """Frames of a video at `fps` from the first context frame to t0 inclusive."""
-        return self.indices(10 ** 9, 0, fps)[-1] - self.indices(10 ** 9, 0, fps)[0] + 1
+        idx = self.indices(10 ** 9, 0, fps)  # far from the start: no padding
+        return idx[-1] - idx[0] + 1
 
 
 def check_pair(tool: str, action: str) -> int:

@@ -46,16 +46,6 @@ def _check_policy(missing_frames: str) -> None:
         raise ValueError(f"missing_frames = {missing_frames!r}; choose one of {list(MISSING_FRAMES)}")
 
 
-def list_frame_files(folder: str | Path) -> tuple[list[Path], int]:
-    """Image files of a gap-free frame folder in frame order, and the index of the first one.
-
-    When every stem is an integer the frame index is that integer (`000612.png` is frame 612)
-    and the numbering must be gap-free; otherwise frames are numbered by sorted position from 0.
-    """
-    indices, files = scan_frame_folder(folder, "error")
-    return files, indices[0]
-
-
 def scan_frame_folder(folder: str | Path, missing_frames: str = "error") -> tuple[list[int], list[Path]]:
     """(frame indices, image files) of a frame folder in frame order.
 
