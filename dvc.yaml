@@ -84,7 +84,7 @@ stages:
     foreach: ${stores.video}
     do:
       cmd: >-
-        python stages/embed_video.py --params params.yaml --samples data/decoded/samples.h5
+        ${embed.launcher} stages/embed_video.py --params params.yaml --samples data/decoded/samples.h5
         --encoder ${item.encoder} --context ${item.context} --out data/embeddings/video_${key}.zarr
       deps:
       - data/decoded/samples.h5

@@ -72,6 +72,15 @@ stores:
     r3d_18_clip: {encoder: r3d_18, context: clip}
     pixels_clip: {encoder: pixels, context: clip}
 
+# How dvc.yaml starts the embed_video stage (`${embed.launcher} stages/embed_video.py ...`):
+# python (one process) or a torchrun command, one rank per GPU (or several CPU processes), e.g.
+#   torchrun --standalone --nproc-per-node 4                  (one node, 4 GPUs)
+#   torchrun --nnodes 2 --nproc-per-node 8 --node-rank $NODE_RANK --rdzv-backend c10d --rdzv-endpoint host:29500
+# (multi-node: the same command on every node; data/ on a filesystem every node sees). The store
+# does not depend on the number of ranks; the text store stays one process (docs/pipeline.md).
+embed:
+  launcher: python
+
 text_encoder:
   name: minilm                 # siglip2 (the paper's; fetched from the hub) | minilm (ships with its package) | none
   siglip2_model: google/siglip2-so400m-patch14-384   # hub id or local folder

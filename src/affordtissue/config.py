@@ -116,6 +116,19 @@ class StoresConfig:
 
 
 @dataclass(frozen=True)
+class EmbedConfig:
+    """How the embed_video stage is started: dvc.yaml runs `${embed.launcher} stages/embed_video.py`."""
+
+    launcher: str = _f()     # python | torchrun ... (several ranks: embed.Ranks)
+
+    def __post_init__(self):
+        words = self.launcher.split()
+        if not (self.launcher.strip() == "python" or (words and words[0] == "torchrun")):
+            raise ConfigError(f"embed.launcher = {self.launcher!r}: expected python, or a torchrun command such as "
+                              f"'torchrun --standalone --nproc-per-node 4' (docs/pipeline.md, Distributed embedding)")
+
+
+@dataclass(frozen=True)
 class TextEncoderConfig:
     name: str = _f(choices=("siglip2", "minilm", "none"))
     siglip2_model: str = _f()
@@ -216,6 +229,7 @@ SECTIONS: dict[str, type] = {
     "augment": AugmentConfig,
     "decode": DecodeConfig,
     "stores": StoresConfig,
+    "embed": EmbedConfig,
     "text_encoder": TextEncoderConfig,
     "vision_encoder": VisionEncoderConfig,
     "prompt": PromptConfig,

@@ -24,9 +24,18 @@ more attributes, laid out when the store is created, in a fixed key order:
 | `sha256` | every file but the group's `zarr.json` (relative path: `stage2/zarr.json`, `stage2/c.3.0.0.0`, `written/c.3`, `embeddings/c.0.0`) -> the sha256 of its bytes when written; `"absent"` where Zarr stored no file (all fill value); null while its block is not written yet |
 | `attrs_sha256` | the sha256 of the other attributes as canonical JSON, but `sha256` and `complete` (the two that change during a build) |
 
-A video block's entries (one per array) are recorded in one attribute write right after its
-features and its `written` flags, so the record is part of the build: a resumed or repaired
-build ends with the same bytes as a clean one.
+Block records (race-free, so several ranks can build one store). While a video store is being
+built at `<out>.partial`, its `sha256` attribute holds the metadata entries and null for every
+block, and the group `zarr.json` is written only twice, by one process: when the store is laid
+out and when it is finished. A block's entries (one per array) go instead into one small record
+file in the sidecar folder `<out>.partial.blocks/`, `block-<b>.json` = {"block", "rows",
+"files": {relative file: sha256}, "world", "rank"}, written atomically (a temporary file renamed)
+right after its features and its `written` flags, by the one process that wrote the block: no
+two writers ever touch the same file. Finishing verifies every block against its record, merges
+the records into `sha256` in one attribute write with `complete` true, removes the sidecar and
+renames the store into place, so a build by any number of processes, resumed or repaired or
+not, ends with the same bytes as a clean one-process build. store_damage reads the sidecar of a
+store being built, so a partial store's written blocks are checked as well.
 
 What is checked: open_video_store / open_text_store parse the group `zarr.json`, compare the
 attributes with `attrs_sha256`, then check the `zarr.json` and every recorded shard/chunk file
@@ -51,6 +60,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
+import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +73,8 @@ from zarr.codecs import ZstdCodec
 
 from .compat import jsonable
 
+log = logging.getLogger(__name__)
+
 FLAT_KEYS = {"name": "default", "separator": "."}
 DEFAULT_SHARD_ROWS = 128
 READ_BLOCK_BYTES = 256 << 20  # readers load this much per zarr call
@@ -70,6 +84,8 @@ CHECKSUMS = "sha256"   # attribute: {relative file: sha256 hex | ABSENT | None (
 ABSENT = "absent"
 META = "zarr.json"
 ATTRS_DIGEST = "attrs_sha256"  # sha256 of the attributes but itself, CHECKSUMS and PROGRESS_ATTRS
+RECORDS_SUFFIX = ".blocks"     # `<out>.partial.blocks/`: one record file per written block
+_RECORD_NAME = re.compile(r"block-(\d+)\.json")
 
 
 class StoreMismatch(ValueError):
@@ -94,6 +110,11 @@ class Damage:
     def __str__(self) -> str:
         rows = f" rows {self.start}..{self.stop - 1}" if self.start is not None else " metadata"
         return f"{self.array or 'group'}{rows}: {self.file} {self.problem}"
+
+
+class StoreWriteFailed(OSError):
+    """Writing a store failed (a full disk, a read-only or vanished folder): what was written and
+    recorded before is kept, and a re-run resumes there. `errno` is the underlying error's."""
 
 
 class StoreDamaged(StoreMismatch):
@@ -172,13 +193,87 @@ def checksum_layout(group: zarr.Group, root: Path, names) -> dict:
     return out
 
 
-def record_blocks(group: zarr.Group, root: Path, block: int, names) -> None:
-    """Record the checksums of block `block` of arrays `names` (one attribute write)."""
-    sums = dict(group.attrs[CHECKSUMS])
-    for name in names:
-        rel = block_files(group[name], name)[1 + block]
-        sums[rel] = file_digest(root / rel)
-    group.attrs[CHECKSUMS] = sums
+def records_path(work: str | Path) -> Path:
+    """The sidecar folder of block records of the store being built at `work`: `<work>.blocks`."""
+    work = Path(work)
+    return work.with_name(work.name + RECORDS_SUFFIX)
+
+
+def block_entries(group: zarr.Group, names, block: int) -> list[str]:
+    """The files of block `block` of arrays `names`, relative to the group."""
+    return [block_files(group[name], name)[1 + block] for name in names]
+
+
+def block_record_path(records: Path, block: int) -> Path:
+    """The record file of block `block` in sidecar folder `records`."""
+    return records / f"block-{block:06d}.json"
+
+
+def write_block_record(records: Path, block: int, rows: tuple[int, int], files: dict, world: int | None = 1,
+                       rank: int = 0) -> Path:
+    """Write block `block`'s record atomically (a temporary file in `records`, flushed, then
+    renamed): a crash leaves the old state or the whole record, never a part of one. `world`
+    and `rank` say which run wrote the block (world None: taken over from the attributes of a
+    store that was complete)."""
+    records.mkdir(parents=True, exist_ok=True)
+    path = block_record_path(records, block)
+    tmp = records / f".{path.name}.tmp-{os.getpid()}"
+    body = {"block": int(block), "rows": [int(rows[0]), int(rows[1])], "files": dict(files),
+            "world": None if world is None else int(world), "rank": int(rank)}
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(json.dumps(body, sort_keys=True, indent=1) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def record_block(group: zarr.Group, root: Path, block: int, names, world: int = 1, rank: int = 0) -> dict:
+    """Record the checksums of block `block` of arrays `names` of the store being built at `root`
+    (one record file in its sidecar folder; the group's attributes are not written); the record."""
+    files = {rel: file_digest(root / rel) for rel in block_entries(group, names, block)}
+    rows = int(group.attrs["shard_rows"])
+    span = (block * rows, min(int(group.attrs["n"]), (block + 1) * rows))
+    write_block_record(records_path(root), block, span, files, world, rank)
+    return files
+
+
+def read_block_records(records: Path) -> dict[int, dict]:
+    """{block: record} of the record files in `records` ({} when there is none). A record that
+    cannot be read or does not name its block is left out, with a warning: its block is rebuilt."""
+    out = {}
+    if not records.is_dir():
+        return out
+    for path in sorted(records.iterdir()):
+        m = _RECORD_NAME.fullmatch(path.name)
+        if not m:
+            continue
+        try:
+            rec = json.loads(path.read_text(encoding="utf-8"))
+            ok = (isinstance(rec, dict) and rec.get("block") == int(m.group(1)) and isinstance(rec.get("files"), dict)
+                  and all(isinstance(k, str) and isinstance(v, str) for k, v in rec["files"].items()))
+        except (OSError, ValueError) as err:
+            ok, rec = False, err
+        if not ok:
+            log.warning("block record %s is unreadable or malformed (%s); its block will be rebuilt", path,
+                        str(rec)[:200])
+            continue
+        out[int(m.group(1))] = rec
+    return out
+
+
+def with_records(sums: dict, records: dict[int, dict]) -> dict:
+    """The CHECKSUMS mapping `sums` (layout order kept) with the files of `records` filled in."""
+    out = dict(sums)
+    for rec in records.values():
+        for rel, digest in rec["files"].items():
+            if rel in out:
+                out[rel] = digest
+    return out
 
 
 def _block_rows(meta: dict, rel: str) -> tuple[int, int]:
@@ -189,7 +284,8 @@ def _block_rows(meta: dict, rel: str) -> tuple[int, int]:
     return b * rows, min(n, (b + 1) * rows)
 
 
-def _problem(recorded: str, found: str) -> str | None:
+def file_problem(recorded: str | None, found: str) -> str | None:
+    """What is wrong with a file whose recorded sha256 is `recorded` and found `found` (None: nothing)."""
     if recorded is None or recorded == found:
         return None
     if found == ABSENT:
@@ -234,7 +330,8 @@ def _damaged(kind: str, path: Path, damage: list[Damage], attrs: dict) -> StoreD
 
 def store_damage(path: str | Path, names=None, kind: str = "video") -> list[Damage]:
     """Every damaged file of arrays `names` (default: every array recorded) of the store at `path`:
-    metadata missing, unreadable or changed, and recorded blocks whose bytes differ. Blocks not
+    metadata missing, unreadable or changed, and recorded blocks whose bytes differ (recorded in
+    the attributes, or, for a store being built, in its sidecar block records). Blocks not
     recorded yet (a build in progress) are not damage. Reads only. StoreDamaged when the group
     metadata itself is unreadable; StoreMismatch when the store records no checksums."""
     path = Path(path)
@@ -243,6 +340,7 @@ def store_damage(path: str | Path, names=None, kind: str = "video") -> list[Dama
     if not isinstance(sums, dict) or ATTRS_DIGEST not in attrs:
         raise StoreMismatch(f"{kind} store {path} records no checksums (built before verified stores, code "
                             f"version {attrs.get('code_version')!r}): {fix_hint(kind, path, attrs, True)}")
+    sums = with_records(sums, read_block_records(records_path(path)))  # a store being built
     found = attrs_digest(attrs)
     if found != attrs[ATTRS_DIGEST]:
         return [Damage("", META, f"(group attributes) have changed since the store was created "
@@ -260,13 +358,13 @@ def store_damage(path: str | Path, names=None, kind: str = "video") -> list[Dama
         except StoreDamaged as err:
             damage += err.damage
             continue
-        problem = _problem(sums[rel], file_digest(path / rel))
+        problem = file_problem(sums[rel], file_digest(path / rel))
         if problem:
             damage.append(Damage(name, rel, f"(array metadata) {problem}"))
             continue
         for key, recorded in sums.items():
             if key.startswith(name + "/") and key != rel:
-                problem = _problem(recorded, file_digest(path / key))
+                problem = file_problem(recorded, file_digest(path / key))
                 if problem:
                     damage.append(Damage(name, key, problem, *_block_rows(meta, key)))
     return damage
