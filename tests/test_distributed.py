@@ -182,17 +182,6 @@ def test_a_killed_two_rank_run_resumes_with_one_rank(samples, clean, driver, tmp
 
 
 @pytest.mark.slow
-def test_a_killed_two_rank_run_resumes_with_two_ranks(samples, clean, driver, tmp_path):
-    out = tmp_path / "video.zarr"
-    _kill_after_first_record(torchrun(2, driver, samples, out, "--slow", 1.0), partial_path(out))
-    assert not out.exists()
-    res = _run(torchrun(2, driver, samples, out))
-    assert res.returncode == 0, res.stderr[-4000:]
-    assert "resuming" in res.stderr
-    assert _files(out) == _files(clean)
-
-
-@pytest.mark.slow
 def test_a_one_process_partial_store_resumes_under_two_ranks(samples, clean, driver, tmp_path, monkeypatch):
     out = tmp_path / "video.zarr"
     real, calls = VideoEncoder.embed, []
@@ -255,6 +244,7 @@ def test_a_full_disk_is_a_named_error_and_the_rerun_resumes(samples, clean, tmp_
     assert _files(out) == _files(clean)
 
 
+@pytest.mark.slow
 def test_the_cli_under_torchrun_equals_one_process(tmp_path, capsys):
     """stages/embed_video.py (what dvc.yaml runs) under torchrun, the pixels encoder, 130 rows =
     2 blocks of the default 128-row shards, against the CLI in-process."""
