@@ -313,3 +313,30 @@ def test_dvc_yaml_starts_embed_video_with_the_launcher():
     stage = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]["embed_video"]["do"]
     assert stage["cmd"].startswith("${embed.launcher} stages/embed_video.py ")
     assert section(repo_params(), "embed").launcher == "python"
+
+
+def test_an_unreadable_block_record_rebuilds_its_block(samples, clean, tmp_path, monkeypatch, caplog):
+    from affordtissue.stores import block_record_path
+
+    out = tmp_path / "video.zarr"
+    real, calls = VideoEncoder.embed, []
+
+    def dying(self, clips, context="clip"):
+        calls.append(len(clips))
+        if len(calls) == 6:  # the shape probe, blocks 0 and 1 (2 + 1 rows each, stored), then block 2 dies
+            raise KeyboardInterrupt("killed")
+        return real(self, clips, context)
+
+    monkeypatch.setattr(VideoEncoder, "embed", dying)
+    with pytest.raises(KeyboardInterrupt):
+        embed.embed_video_store(samples, out, **SWIN)
+    records = records_path(partial_path(out))
+    assert sorted(read_block_records(records)) == [0, 1]
+    block_record_path(records, 0).write_text('{"block": 0, "files": ')  # damaged on disk
+    calls.clear()
+    monkeypatch.setattr(VideoEncoder, "embed", lambda self, c, context="clip": (calls.append(len(c)), real(self, c, context))[1])
+    with caplog.at_level(logging.WARNING):
+        embed.embed_video_store(samples, out, **SWIN)
+    assert "block-000000.json is unreadable or malformed" in caplog.text
+    assert calls == [1, 2, 1, 2]  # the probe, block 0 again, block 2
+    assert _files(out) == _files(clean)
