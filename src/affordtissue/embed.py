@@ -7,11 +7,20 @@ and is renamed to `<out>` once complete; a re-run with the same attributes resum
 unwritten block and ends byte-identical to a clean run, because batches are laid out from the
 block start and the encoder is deterministic; any other attributes start from scratch.
 
-Each block's file checksums are recorded right after it is written (stores module docstring). A
-resumed build, and a complete store found damaged (a file missing, truncated or altered), keep
-only the blocks whose files match their checksums: the others are dropped and rebuilt, damaged
-array metadata is rewritten from a fresh layout, and the store ends byte-identical to a clean
-build. A complete store is verified before "nothing to do".
+Each block's file checksums are recorded right after it is written, in a record file of its own
+beside the store (stores module docstring, "Block records"). A resumed build, and a complete
+store found damaged (a file missing, truncated or altered), keep only the blocks whose files
+match their checksums: the others are dropped and rebuilt, damaged array metadata is rewritten
+from a fresh layout, and the store ends byte-identical to a clean build. A complete store is
+verified before "nothing to do".
+
+Under torchrun (WORLD_SIZE > 1: `Ranks`, `process_group`) the ranks build one store together:
+rank 0 alone prepares it (`_plan`) and tells every rank the blocks still to embed; rank r takes
+every world-th of them, writing only its blocks' files and records; once all are done rank 0
+verifies every block, writes the final attributes and renames the store into place
+(`_finish`). Blocks and batches do not depend on the number of ranks, so the bytes are those of
+a one-process build and a partial store resumes under any number of ranks (docs/pipeline.md,
+"Distributed embedding").
 """
 
 from __future__ import annotations
