@@ -1,11 +1,12 @@
 """embed-video throughput: one process against N torchrun ranks on the same machine, side by side.
 
 Builds a small decoded store (random clips: the speed does not depend on the pixels), then
-embeds it into a video store with `embed.embed_video_store` once as one process with T torch
-threads and once under `torchrun --standalone --nproc-per-node N` (gloo, CPU), each rank with
-T // N threads (AFFORDTISSUE_THREADS), and prints clips/s of each (rank 0's figure: all rows over
-the wall time from the plan to the rename), their ratio and whether the two stores are
-byte-identical (every file).
+embeds it into a video store with `embed.embed_video_store` as one process with T torch threads,
+as one process with T // N threads (one rank's share of the cores) and under `torchrun
+--standalone --nproc-per-node N` (gloo, CPU), each rank with T // N threads
+(AFFORDTISSUE_THREADS), and prints clips/s of each (rank 0's figure: all rows over the wall time
+from the plan to the rename), the ratios and whether the three stores are byte-identical (every
+file: thread counts and world sizes give the same bits).
 
     python benchmarks/bench_embed_dist.py [--clips 96] [--ranks 2] [--threads 2] [--encoder swin3d_t]
         [--frames 8 --size 112] [--shard-rows 16]
@@ -104,11 +105,16 @@ def main() -> None:
               f"cores visible")
         r1, w1 = run([sys.executable, driver, *[one if a is None else a for a in common]], one_env)
         print(f"1 process x {args.threads} threads:  {r1:8.2f} clips/s  (command wall {w1:.1f} s)")
+        small = tmp / "one_small.zarr"
+        small_env = dict(env, AFFORDTISSUE_THREADS=str(per_rank), OMP_NUM_THREADS=str(per_rank))
+        rs, ws = run([sys.executable, driver, *[small if a is None else a for a in common]], small_env)
+        print(f"1 process x {per_rank} threads:  {rs:8.2f} clips/s  (command wall {ws:.1f} s; one rank's share)")
         rn, wn = run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
                       str(args.ranks), driver, *[dist if a is None else a for a in common]], dist_env)
         print(f"{args.ranks} ranks x {per_rank} threads:    {rn:8.2f} clips/s  (command wall {wn:.1f} s)")
-        print(f"ratio {args.ranks} ranks / 1 process: {rn / r1:.2f}")
-        print(f"stores byte-identical: {files(one) == files(dist)}")
+        print(f"ratio {args.ranks} ranks / 1 process x {args.threads} threads: {rn / r1:.2f}; "
+              f"/ 1 process x {per_rank} threads: {rn / rs:.2f} (ideal {args.ranks})")
+        print(f"stores byte-identical (all three): {files(one) == files(dist) == files(small)}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
