@@ -146,6 +146,7 @@ stages:
     - train
     - eval.threshold
     - eval.threshold_mode
+    - cache
     outs:
     - models/full/model.safetensors
     metrics:
@@ -198,6 +199,7 @@ stages:
     - prompt
     - targets
     - eval
+    - cache
     outs:
     - data/predictions/full.npz
     - metrics/full_frames.csv:
@@ -283,6 +285,7 @@ stages:
       - train.select_metric
       - train.amp
       - eval
+      - cache
       outs:
       - metrics/ablation_runs/${key}.json:
           cache: false

@@ -146,8 +146,24 @@ eval:
   batch_size: 64
   split: test                  # scored split; train only for a smoke test on data with one case
 
+# How train, evaluate and ablate hold the cached tensors (docs/training.md, Streaming). When the
+# float32 cache of the whole video store plus its heatmap targets fits memory_budget_mb, it is
+# loaded into memory (the default benchmark's is 0.58 GB); otherwise the stages stream whole shards
+# from the store with a background reader, and training visits the shards in a seeded shuffled
+# order, shuffling rows within windows of window_shards shards (another order than in memory, so
+# other weights; evaluation scores the same either way). The budget is per process: ablations.workers
+# processes hold up to workers x the budget.
+cache:
+  memory_budget_mb: 4096
+  window_shards: 4             # shards whose rows one training shuffle mixes (~29 MB each at the default shapes)
+  prefetch_shards: 2           # shards the reader reads ahead of the consumer
+
 ablations:
   seeds: [0, 1, 2]
+  # Seeds of a variant run in this many worker processes (spawned), each on its own CUDA device
+  # when several exist (seed i -> cuda:(i % count)), on the CPU with the threads split between
+  # them; results equal the serial run (docs/training.md, Parallel seeds).
+  workers: 1
   # The full model every variant departs from; it pins what the variants change, so changing the
   # main model's choices (`dvc exp run -S decoder=cross_attn`) reruns train/evaluate, not this.
   base:

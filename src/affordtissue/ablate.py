@@ -4,13 +4,21 @@ Variants are named sets of dotted-key overrides in params.yaml `ablations.varian
 top of `ablations.base` (the full model as the paper defines it). The base pins every choice the
 variants change, so `dvc exp run -S decoder=cross_attn` (which changes the main model) does not
 rerun the ablation matrix.
+
+`ablations.workers` > 1 runs a variant's seeds in that many spawned worker processes: on several
+CUDA devices seed i (its position in the list) runs on cuda:(i % count); on the CPU the cores are
+split between the workers (torch threads cpu_count // workers each). Each seed's training and
+scoring are the same computation as in the serial run (docs/training.md, Parallel seeds).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 from .atomic import write_json
 from .cache import load_for_params
@@ -53,6 +61,57 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
     return (summary, records) if with_records else summary
 
 
+def seed_devices(device, n_seeds: int, cuda_count: int) -> list[str]:
+    """The device of each seed's worker: `auto`/`cuda` spread over the CUDA devices (seed i on
+    cuda:(i % count)); an explicit cuda:K or cpu pins every worker."""
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda" and device.index is None and cuda_count > 1:
+        return [f"cuda:{i % cuda_count}" for i in range(n_seeds)]
+    return [str(device)] * n_seeds
+
+
+def worker_threads(workers: int, cores: int | None = None) -> int:
+    """Torch CPU threads per worker: the cores split between the workers (at least 1)."""
+    return max(1, (cores or os.cpu_count() or 1) // workers)
+
+
+def _seed_worker(params: dict, variant: str, seed: int, samples: str, stores: str, device: str,
+                 threads: int | None):
+    """One seed in a spawned worker process (module-level, so spawn can import it)."""
+    import torch
+
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s [seed {seed}] %(name)s: %(message)s")
+    if threads:
+        torch.set_num_threads(threads)
+    if device.startswith("cuda"):
+        torch.cuda.set_device(torch.device(device))
+    return run_variant(params, variant, seed, samples, stores, device=device)
+
+
+def run_seeds(params: dict, variant: str, seeds, samples: str, stores: str, workers: int) -> dict:
+    """{str(seed): metrics document} of every seed, serially (workers 1) or in `workers` spawned
+    processes; the same documents either way (but train_s, the wall time)."""
+    import torch
+
+    if workers <= 1 or len(seeds) <= 1:
+        per_seed = {}
+        for k, s in enumerate(seeds):
+            log.info("%s: seed %d (%d of %d)", variant, s, k + 1, len(seeds))
+            per_seed[str(s)] = run_variant(params, variant, s, samples, stores)
+        return per_seed
+    n = min(workers, len(seeds))
+    devices = seed_devices(device_of(params), len(seeds), torch.cuda.device_count())
+    threads = worker_threads(n) if all(d == "cpu" for d in devices) else None
+    log.info("%s: %d seeds in %d worker processes on %s%s", variant, len(seeds), n, sorted(set(devices)),
+             f", {threads} torch threads each" if threads else "")
+    with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_seed_worker, params, variant, int(s), str(samples), str(stores), d, threads)
+                   for s, d in zip(seeds, devices)]
+        return {str(s): f.result() for s, f in zip(seeds, futures)}
+
+
 def aggregate(per_seed: dict) -> dict:
     """Mean and sample standard deviation over seeds of every overall metric."""
     import numpy as np
@@ -76,11 +135,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     params = load_params(args.params)
-    seeds = args.seeds if args.seeds else [int(s) for s in section(params, "ablations").seeds]
-    per_seed = {}
-    for k, s in enumerate(seeds):
-        log.info("%s: seed %d (%d of %d)", args.variant, s, k + 1, len(seeds))
-        per_seed[str(s)] = run_variant(params, args.variant, s, args.samples, args.stores)
+    ab = section(params, "ablations")
+    seeds = args.seeds if args.seeds else [int(s) for s in ab.seeds]
+    per_seed = run_seeds(params, args.variant, seeds, args.samples, args.stores, ab.workers)
     first = next(iter(per_seed.values()))
     # What `dvc metrics diff` / `dvc exp show` compare: the variant's mean and sd over seeds.
     write_json(args.out, {"seeds": len(seeds), **aggregate(per_seed)})

@@ -1,14 +1,33 @@
-"""The cached tensors the decoder trains and is scored on, loaded once into memory.
+"""The cached tensors the decoder trains and is scored on: in memory, or streamed from the store.
 
-The whole cache is loaded as float32 (it is small: the default's swin3d_t store is 1,248 x
-112,896 values, 0.56 GB), so the training loop neither touches the disk nor converts the stored
-float16 every step. Loading refuses stores that do not match what the caller expects
-(`compat.check`, naming each differing attribute) and damaged or incomplete stores (`stores`).
+When the float32 cache of the whole video store and its heatmap targets fits the memory budget
+(params `cache.memory_budget_mb`), it is loaded once as float32 (`CachedData`; the default's
+swin3d_t store is 1,248 x 112,896 values, 0.56 GB), so the training loop neither touches the disk
+nor converts the stored float16 every step. Otherwise `StreamedData` streams it: a background
+reader thread reads whole shards (zarr decompresses outside the GIL) at most
+`cache.prefetch_shards` ahead of the consumer, which gathers float16 batches from the shards it
+holds and converts them per batch; heatmap targets are made per batch from the polygons
+(`samples.batch_heatmaps`, bit for bit the precomputed ones), so memory does not grow with N.
+Training visits the shards in a seeded shuffled order and shuffles rows within windows of
+`cache.window_shards` shards (deterministic, but another order than in memory); scoring streams in
+row order with the same batches, so it gives exactly the in-memory metrics.
+
+Both expose the same interface to train/scoring: `index`, `text_table`, `text_rows`,
+`feat_channels`, `feat_grids`, `target_size`, `targets(rows)`, `epoch_order(rows, generator)`
+and `batches(rows, batch_size, device)`.
+
+Loading refuses stores that do not match what the caller expects (`compat.check`, naming each
+differing attribute) and damaged or incomplete stores (`stores`: every file's checksum is checked
+once, before anything is read). A streamed shard whose file changed after that check (size or
+mtime, then its sha256) or that does not decode is a StoreDamaged naming the file and rows.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import queue
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +35,7 @@ import numpy as np
 import torch
 
 from .compat import TEXT_FEATURE_KEYS, VIDEO_FEATURE_KEYS, check, video_expectation
-from .samples import SampleIndex, load_index
+from .samples import SampleIndex, batch_heatmaps, load_index
 from .stores import StoreMismatch
 
 log = logging.getLogger(__name__)
@@ -34,6 +53,8 @@ class CachedData:
     video_attrs: dict
     text_attrs: dict
 
+    streamed = False
+
     @property
     def feat_channels(self) -> list[int]:
         return [int(f.shape[1]) for f in self.feats]
@@ -42,11 +63,199 @@ class CachedData:
     def feat_grids(self) -> list[list[int]]:
         return [[int(v) for v in f.shape[-2:]] for f in self.feats]
 
+    @property
+    def target_size(self) -> tuple[int, int]:
+        return tuple(int(v) for v in self.heatmaps.shape[1:])
+
+    def targets(self, rows) -> torch.Tensor:
+        return self.heatmaps[torch.as_tensor(rows, dtype=torch.long)]
+
     def batch(self, rows, device):
         rows_t = torch.as_tensor(rows, dtype=torch.long)
         feats = [f[rows_t].to(device, torch.float32) for f in self.feats]
         text = self.text_table[torch.as_tensor(self.text_rows[rows], dtype=torch.long)].to(device)
         return feats, text, self.heatmaps[rows_t].to(device)
+
+    def epoch_order(self, rows: np.ndarray, gen: torch.Generator) -> np.ndarray:
+        """A training epoch's sample order: a seeded permutation of `rows`."""
+        return rows[torch.randperm(len(rows), generator=gen).numpy()]
+
+    def batches(self, rows, batch_size: int, device):
+        """(feats, text, targets) of rows[i:i + batch_size], in order."""
+        for i in range(0, len(rows), batch_size):
+            yield self.batch(rows[i:i + batch_size], device)
+
+
+class _ShardReader(threading.Thread):
+    """Reads the shards `blocks` of a StreamedData in order into a queue of at most `depth`."""
+
+    def __init__(self, data: "StreamedData", blocks, depth: int):
+        super().__init__(name="affordtissue-shard-reader", daemon=True)
+        self.data, self.blocks, self.q = data, [int(b) for b in blocks], queue.Queue(maxsize=depth)
+        self.stop = threading.Event()
+
+    def _put(self, item) -> bool:
+        while not self.stop.is_set():
+            try:
+                self.q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run(self) -> None:
+        for b in self.blocks:
+            if self.stop.is_set():
+                return
+            try:
+                item = (b, self.data.read_shard(b))
+            except BaseException as err:  # handed to the consumer, which raises it
+                self._put((b, err))
+                return
+            if not self._put(item):
+                return
+
+    def get(self):
+        b, item = self.q.get()
+        if isinstance(item, BaseException):
+            raise item
+        return b, item
+
+    def close(self) -> None:
+        self.stop.set()
+        self.join()
+
+
+@dataclass
+class StreamedData:
+    """The cache of a store too large for the memory budget: the index (without heatmaps), the
+    text table, and the verified store's arrays, read shard by shard (module docstring)."""
+
+    index: SampleIndex
+    arrays: list           # [zarr array (N, C_k, h_k, w_k) float16], finest first
+    text_table: torch.Tensor
+    text_rows: np.ndarray
+    video_attrs: dict
+    text_attrs: dict
+    store: Path
+    files: list            # per array: [(relative shard file, (size, mtime_ns) when verified)] per block
+    window_shards: int
+    prefetch_shards: int
+
+    streamed = True
+
+    @property
+    def feat_channels(self) -> list[int]:
+        return [int(a.shape[1]) for a in self.arrays]
+
+    @property
+    def feat_grids(self) -> list[list[int]]:
+        return [[int(v) for v in a.shape[-2:]] for a in self.arrays]
+
+    @property
+    def target_size(self) -> tuple[int, int]:
+        return tuple(int(v) for v in self.index.attrs["targets"]["size"])
+
+    @property
+    def shard_rows(self) -> int:
+        a = self.arrays[0]
+        return int((a.shards or a.chunks)[0])
+
+    def targets(self, rows) -> torch.Tensor:
+        return torch.from_numpy(batch_heatmaps(self.index, rows))
+
+    def _check_file(self, k: int, block: int) -> None:
+        """StoreDamaged when shard `block` of array `k` changed since the store was verified."""
+        from .stores import CHECKSUMS, Damage, _damaged, _problem, file_digest
+
+        rel, seen = self.files[k][block]
+        try:
+            st = os.stat(self.store / rel)
+            now = (st.st_size, st.st_mtime_ns)
+        except FileNotFoundError:
+            now = None
+        if now == seen:
+            return
+        problem = _problem(self.video_attrs[CHECKSUMS][rel], file_digest(self.store / rel))
+        if problem:
+            start = block * self.shard_rows
+            stop = min(start + self.shard_rows, int(self.arrays[k].shape[0]))
+            raise _damaged("video", self.store, [Damage(rel.split("/", 1)[0], rel, problem + " (found while streaming)",
+                                                        start, stop)], self.video_attrs)
+
+    def read_shard(self, block: int) -> list[np.ndarray]:
+        """Rows of shard `block` of every array, float16: one whole-shard read per array, then a
+        check that its file is still the one verified (a changed one is re-hashed)."""
+        from .stores import Damage, _damaged
+
+        start = block * self.shard_rows
+        out = []
+        for k, a in enumerate(self.arrays):
+            stop = min(start + self.shard_rows, int(a.shape[0]))
+            try:
+                out.append(np.asarray(a[start:stop], np.float16))
+            except Exception as err:  # noqa: BLE001 - a shard that does not decode
+                self._check_file(k, block)
+                rel = self.files[k][block][0]
+                raise _damaged("video", self.store, [Damage(rel.split("/", 1)[0], rel,
+                                                            f"is unreadable ({err}) (found while streaming)",
+                                                            start, stop)], self.video_attrs) from err
+            self._check_file(k, block)
+        return out
+
+    def epoch_order(self, rows: np.ndarray, gen: torch.Generator) -> np.ndarray:
+        """A training epoch's sample order: the shards holding `rows` in a seeded shuffled order,
+        rows shuffled within each window of `window_shards` consecutive shards of that order."""
+        rows = np.asarray(rows, np.int64)
+        shard_of = rows // self.shard_rows
+        shards = np.unique(shard_of)
+        shards = shards[torch.randperm(len(shards), generator=gen).numpy()]
+        out = []
+        for i in range(0, len(shards), self.window_shards):
+            mine = rows[np.isin(shard_of, shards[i:i + self.window_shards])]
+            out.append(mine[torch.randperm(len(mine), generator=gen).numpy()])
+        return np.concatenate(out) if out else rows[:0]
+
+    def batches(self, rows, batch_size: int, device):
+        """(feats, text, targets) of rows[i:i + batch_size], in order, with the shards they need
+        read ahead by a background thread and dropped once no later row needs them."""
+        rows = np.asarray(rows, np.int64)
+        sr = self.shard_rows
+        shard_of = rows // sr
+        blocks, first = np.unique(shard_of, return_index=True)
+        seq = blocks[np.argsort(first)]
+        last = {int(b): int(len(shard_of) - 1 - np.argmax(shard_of[::-1] == b)) for b in blocks}
+        reader = _ShardReader(self, seq, self.prefetch_shards)
+        reader.start()
+        held: dict[int, list[np.ndarray]] = {}
+        try:
+            for i in range(0, len(rows), batch_size):
+                chunk, where = rows[i:i + batch_size], shard_of[i:i + batch_size]
+                for b in np.unique(where):
+                    while int(b) not in held:
+                        got, block = reader.get()
+                        held[got] = block
+                feats = []
+                for k, a in enumerate(self.arrays):
+                    out = np.empty((len(chunk), *a.shape[1:]), np.float16)
+                    for b in np.unique(where):
+                        sel = where == b
+                        out[sel] = held[int(b)][k][chunk[sel] - int(b) * sr]
+                    feats.append(torch.from_numpy(out).to(device, torch.float32))
+                text = self.text_table[torch.as_tensor(self.text_rows[chunk], dtype=torch.long)].to(device)
+                target = self.targets(chunk).to(device)
+                end = i + len(chunk) - 1
+                for b in [b for b in held if last[b] <= end]:
+                    del held[b]
+                yield feats, text, target
+        finally:
+            reader.close()
+
+
+def cache_bytes(n: int, shapes, target_size) -> int:
+    """Bytes of the in-memory cache: n rows of float32 features of every stage and a float32 heatmap."""
+    per_row = sum(int(np.prod(s)) for s in shapes) + int(np.prod(target_size))
+    return int(n) * per_row * 4
 
 
 def store_path(root: str | Path, kind: str, name: str, context: str | None = None) -> Path:
@@ -56,29 +265,54 @@ def store_path(root: str | Path, kind: str, name: str, context: str | None = Non
 
 
 def load_cached(samples_path, text_store, video_store, prompt_drop, targets, expect_video: dict,
-                expect_text: dict) -> CachedData:
+                expect_text: dict, cache_cfg) -> CachedData | StreamedData:
     """Load the decoded index (targets made with `targets`), the video features and the text
     table; refuse stores whose attributes differ from `expect_video` / `expect_text` (the
-    decoded store's fingerprint is always expected of the video store)."""
+    decoded store's fingerprint is always expected of the video store). In memory when the
+    float32 cache fits `cache_cfg.memory_budget_mb` (a config.CacheConfig), else streamed."""
     from .encoders.text import prompt_row
-    from .stores import open_text_store, open_video_store
+    from .stores import open_text_store, open_video_arrays, read_video_arrays
 
-    index = load_index(samples_path, targets)
     fix = "re-run the embed stages with the current params"
-    feats, vattrs = open_video_store(video_store)
+    video_store = Path(video_store)
+    if not Path(samples_path).exists():
+        load_index(samples_path, targets)  # the named FileNotFoundError
+    arrays, vattrs = open_video_arrays(video_store)  # verified (every file's checksum), not read
+    n = int(arrays[0].shape[0])
+    need = cache_bytes(n, [a.shape[1:] for a in arrays], targets.size)
+    streamed = need > int(cache_cfg.memory_budget_mb * 2**20)
+    index = load_index(samples_path, targets, heatmaps=not streamed)
     check(f"video store {video_store}", vattrs, {**expect_video, "fingerprint": index.attrs["fingerprint"]},
           VIDEO_FEATURE_KEYS, fix, StoreMismatch)
     table, tattrs = open_text_store(text_store)
     check(f"text store {text_store}", tattrs, expect_text, TEXT_FEATURE_KEYS, fix, StoreMismatch)
     drop = tuple(prompt_drop)
     rows = np.array([prompt_row(int(p), drop) for p in index.columns["pair"]], dtype=np.int64)
-    log.info("cache: %d samples; video %s %s; text %s %s", len(index), vattrs.get("encoder"),
-             [tuple(f.shape[1:]) for f in feats], tattrs.get("encoder"), tuple(table.shape))
-    return CachedData(
-        index=index, feats=[torch.from_numpy(np.asarray(f, np.float32)) for f in feats],
-        text_table=torch.from_numpy(np.asarray(table, np.float32)), text_rows=rows,
-        heatmaps=torch.from_numpy(index.heatmaps), video_attrs=vattrs, text_attrs=tattrs,
-    )
+    log.info("cache: %d samples; video %s %s; text %s %s; float32 cache %.0f MB %s budget %.0f MB: %s",
+             len(index), vattrs.get("encoder"), [tuple(a.shape[1:]) for a in arrays], tattrs.get("encoder"),
+             tuple(table.shape), need / 2**20, ">" if streamed else "<=", cache_cfg.memory_budget_mb,
+             "streamed from the store" if streamed else "in memory")
+    text_table = torch.from_numpy(np.asarray(table, np.float32))
+    if not streamed:
+        feats = read_video_arrays(arrays)
+        return CachedData(
+            index=index, feats=[torch.from_numpy(np.asarray(f, np.float32)) for f in feats],
+            text_table=text_table, text_rows=rows,
+            heatmaps=torch.from_numpy(index.heatmaps), video_attrs=vattrs, text_attrs=tattrs,
+        )
+    from .stores import block_files
+
+    files = []
+    for k, a in enumerate(arrays):
+        name = a.basename
+        entries = []
+        for rel in block_files(a, name)[1:]:
+            st = os.stat(video_store / rel)  # verified just now: what a later change is detected against
+            entries.append((rel, (st.st_size, st.st_mtime_ns)))
+        files.append(entries)
+    return StreamedData(index=index, arrays=arrays, text_table=text_table, text_rows=rows, video_attrs=vattrs,
+                        text_attrs=tattrs, store=video_store, files=files, window_shards=cache_cfg.window_shards,
+                        prefetch_shards=cache_cfg.prefetch_shards)
 
 
 def load_for_params(params: dict, samples, stores, expect_video: dict | None = None,
@@ -93,7 +327,7 @@ def load_for_params(params: dict, samples, stores, expect_video: dict | None = N
     want_text = {"encoder": t_cfg.name, **(expect_text or {})}
     return load_cached(samples, store_path(stores, "text", t_cfg.name),
                        store_path(stores, "video", v_cfg.name, v_cfg.context), section(params, "prompt").drop,
-                       section(params, "targets"), want_video, want_text)
+                       section(params, "targets"), want_video, want_text, section(params, "cache"))
 
 
 def recorded_stores(meta: dict) -> tuple[dict, dict]:
@@ -103,11 +337,10 @@ def recorded_stores(meta: dict) -> tuple[dict, dict]:
 
 
 @torch.inference_mode()
-def predict_logits(model, data: CachedData, rows, device, batch_size: int = 64) -> torch.Tensor:
+def predict_logits(model, data: CachedData | StreamedData, rows, device, batch_size: int = 64) -> torch.Tensor:
     """(n, h, w) float32 logits for the given sample rows, on the CPU."""
     model.eval()
     out = []
-    for i in range(0, len(rows), batch_size):
-        feats, text, _ = data.batch(rows[i:i + batch_size], device)
+    for feats, text, _ in data.batches(rows, batch_size, device):
         out.append(model(feats, text).float().cpu())
     return torch.cat(out) if out else torch.zeros(0)

@@ -200,8 +200,18 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class CacheConfig:
+    """When the cached tensors are held in memory and when they are streamed (`cache`)."""
+
+    memory_budget_mb: float = _f(gt=0)
+    window_shards: int = _f(min=1)
+    prefetch_shards: int = _f(min=1)
+
+
+@dataclass(frozen=True)
 class AblationsConfig:
     seeds: tuple = _f()
+    workers: int = _f(min=1)
     base: dict = _f()
     variants: dict = _f()
 
@@ -223,6 +233,7 @@ SECTIONS: dict[str, type] = {
     "loss": LossConfig,
     "train": TrainConfig,
     "eval": EvalConfig,
+    "cache": CacheConfig,
     "ablations": AblationsConfig,
 }
 # Top-level scalars (`dvc exp run -S decoder=cross_attn`), with their rules.

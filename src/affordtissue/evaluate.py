@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .atomic import replacing, write_json, write_text
-from .cache import CachedData, load_for_params, recorded_stores
+from .cache import CachedData, StreamedData, load_for_params, recorded_stores
 from .checkpoint import check_expectations, load_checkpoint
 from .config import device_of, load_params, section
 from .constants import PAIR_NAMES
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 FRAME_COLUMNS = ("sample_id", "event_id", "pair", "t0", "onset", "s_before_onset")
 
 
-def figure_rows(records, probs, data: CachedData, rows, events: dict, per_pair: int = 4,
+def figure_rows(records, probs, data: CachedData | StreamedData, rows, events: dict, per_pair: int = 4,
                 missing_frames: str = "error"):
     """Inputs of figures.figure_grid: per pair, one test clip at `per_pair` times before onset.
 

@@ -41,7 +41,7 @@ class SampleIndex:
 
     path: str
     columns: dict          # name -> (N,) array (str columns as numpy str arrays)
-    heatmaps: np.ndarray   # (N, h, w) float32, made from the polygons with the targets params
+    heatmaps: np.ndarray | None  # (N, h, w) float32 from the polygons with the targets params (None: made per batch)
     polygons: np.ndarray   # (N, 4, 2) float32
     centroids: np.ndarray  # (N, 2) float32
     sigmas: np.ndarray     # (N,) float32, Gaussian sigma in original-frame pixels
@@ -70,10 +70,11 @@ def fingerprint(sample_ids, params: dict) -> str:
     return h.hexdigest()[:16]
 
 
-def load_index(path: str | Path, targets) -> SampleIndex:
+def load_index(path: str | Path, targets, heatmaps: bool = True) -> SampleIndex:
     """Read the index table, target geometry and attributes (not the clips) of a decoded store,
-    and make the heatmaps and sigmas with `targets` (a config.TargetConfig)."""
-    from .targets import sample_targets
+    and make the heatmaps and sigmas with `targets` (a config.TargetConfig). With `heatmaps`
+    False only the sigmas are made (`heatmaps` is None): `batch_heatmaps` makes a batch's."""
+    from .targets import polygon_sigma, sample_targets
 
     path = Path(path)
     if not path.exists():
@@ -88,11 +89,29 @@ def load_index(path: str | Path, targets) -> SampleIndex:
         polygons, frame_size = f["polygons"][:], f["frame_size"][:]
         centroids, frame_indices = f["centroids"][:], f["frame_indices"][:]
     attrs["targets"] = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(targets).items()}
-    heatmaps, sigmas, _ = sample_targets(polygons, frame_size, tuple(targets.size),
+    if heatmaps:
+        maps, sigmas, _ = sample_targets(polygons, frame_size, tuple(targets.size),
                                          targets.sigma_scale, targets.sigma_min_px)
-    return SampleIndex(path=str(path), columns=cols, heatmaps=heatmaps, polygons=polygons,
+    else:  # the sigmas of sample_targets, without the (N, h, w) maps
+        maps = None
+        sigmas = np.array([polygon_sigma(p, targets.sigma_scale, targets.sigma_min_px)
+                           for p in np.asarray(polygons, np.float64)], np.float32).reshape(len(polygons))
+    return SampleIndex(path=str(path), columns=cols, heatmaps=maps, polygons=polygons,
                        centroids=centroids, sigmas=sigmas, frame_size=frame_size,
                        frame_indices=frame_indices, attrs=attrs)
+
+
+def batch_heatmaps(index: SampleIndex, rows) -> np.ndarray:
+    """(n, h, w) float32 target heatmaps of `rows`, made from their polygons with the targets
+    params the index was loaded with: bit for bit the rows of load_index's precomputed maps
+    (sample_targets makes each row on its own)."""
+    from .targets import sample_targets
+
+    t = index.attrs["targets"]
+    rows = np.asarray(rows, np.int64)
+    maps, _, _ = sample_targets(index.polygons[rows], index.frame_size[rows], tuple(t["size"]),
+                                t["sigma_scale"], t["sigma_min_px"])
+    return maps
 
 
 def read_clips(path: str | Path, start: int, stop: int) -> np.ndarray:

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .cache import CachedData, predict_logits
+from .cache import CachedData, StreamedData, predict_logits
 from .constants import PAIR_NAMES
 from .regions import RegionRule
 
 
-def score_rows(probs: np.ndarray, data: CachedData, rows, rule: RegionRule, fps: dict | None = None):
+def score_rows(probs: np.ndarray, data: CachedData | StreamedData, rows, rule: RegionRule, fps: dict | None = None):
     """Per-frame metric records and their summary for predicted probabilities (n, h, w)."""
     from .metrics import score_frames, summarize
 
@@ -28,7 +28,7 @@ def score_rows(probs: np.ndarray, data: CachedData, rows, rule: RegionRule, fps:
     return records, summarize(records, [r["pair"] for r in records])
 
 
-def evaluate_model(model, data: CachedData, device, rule: RegionRule, batch_size: int = 64,
+def evaluate_model(model, data: CachedData | StreamedData, device, rule: RegionRule, batch_size: int = 64,
                    split: str = "test", fps: dict | None = None):
     """(summary, per-frame records, probabilities, rows) of a decoder on a split's view-0 samples."""
     rows = data.index.select(split, views=False)

@@ -312,10 +312,9 @@ def _check_complete(kind: str, path: Path, attrs: dict, written: np.ndarray | No
                               f"its build stopped early; re-run embed_{kind} to resume it")
 
 
-def open_video_store(path: str | Path, expect: dict | None = None, stages=None):
-    """([stage arrays (N, C, h, w) float16, finest first], attrs); StoreMismatch if an attribute in
-    `expect` differs, StoreDamaged if a file of the arrays read differs from its recorded checksum
-    (module docstring), StoreIncomplete if any row is unwritten. `stages` picks a subset. Reads only."""
+def open_video_arrays(path: str | Path, expect: dict | None = None, stages=None):
+    """([stage zarr arrays (N, C, h, w) float16, finest first], attrs), verified but not read: the
+    refusals of open_video_store, for a reader that streams the rows itself (`cache`)."""
     path = Path(path)
     g, attrs = _open("video", path, expect)
     want = [int(s) for s in (attrs["stages"] if stages is None else stages)]
@@ -325,9 +324,13 @@ def open_video_store(path: str | Path, expect: dict | None = None, stages=None):
     names = ["written", *(f"stage{s}" for s in want)]
     _verify("video", path, attrs, names)
     _check_complete("video", path, attrs, g["written"][:], names)
+    return [g[f"stage{s}"] for s in want], attrs
+
+
+def read_video_arrays(arrays) -> list[np.ndarray]:
+    """Every row of each array of open_video_arrays, as float16 numpy, in whole-shard block reads."""
     feats = []
-    for s in want:
-        a = g[f"stage{s}"]
+    for a in arrays:
         out = np.empty(a.shape, np.float16)
         row_bytes = max(1, int(np.prod(a.shape[1:])) * 2)
         shard = (a.shards or a.chunks)[0]
@@ -335,7 +338,15 @@ def open_video_store(path: str | Path, expect: dict | None = None, stages=None):
         for i in range(0, a.shape[0], block):
             out[i:i + block] = a[i:i + block]
         feats.append(out)
-    return feats, attrs
+    return feats
+
+
+def open_video_store(path: str | Path, expect: dict | None = None, stages=None):
+    """([stage arrays (N, C, h, w) float16, finest first], attrs); StoreMismatch if an attribute in
+    `expect` differs, StoreDamaged if a file of the arrays read differs from its recorded checksum
+    (module docstring), StoreIncomplete if any row is unwritten. `stages` picks a subset. Reads only."""
+    arrays, attrs = open_video_arrays(path, expect, stages)
+    return read_video_arrays(arrays), attrs
 
 
 def open_text_store(path: str | Path, expect: dict | None = None):

@@ -1,6 +1,7 @@
 """Train only the decoder, on the cached embeddings (the paper's recipe, docs/design.md section 1).
 
-The cache (`cache.load_for_params`) is held in memory; the checkpoint (`checkpoint`) records the
+The cache (`cache.load_for_params`) is held in memory, or streamed from the store when it does not
+fit `cache.memory_budget_mb` (another, shard-shuffled sample order: docs/training.md); the checkpoint (`checkpoint`) records the
 caches it was trained on and the region rule of `eval`, so every consumer draws the region the
 metrics scored.
 """
@@ -16,7 +17,7 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from .cache import CachedData, load_for_params, predict_logits
+from .cache import CachedData, StreamedData, load_for_params, predict_logits
 from .checkpoint import checkpoint_meta, save_checkpoint
 from .config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
 from .encoders import autocast, resolve_amp
@@ -35,9 +36,9 @@ def cosine_lr(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
-def quick_metrics(logits: torch.Tensor, data: CachedData, rows) -> dict:
+def quick_metrics(logits: torch.Tensor, data: CachedData | StreamedData, rows, target=None) -> dict:
     """Cheap validation metrics at the decoder's resolution: loss parts, soft Dice, PCK."""
-    target = data.heatmaps[torch.as_tensor(rows, dtype=torch.long)]
+    target = data.targets(rows) if target is None else target
     p = torch.sigmoid(logits)
     dice = (2 * (p * target).flatten(1).sum(1) / (p.flatten(1).sum(1) + target.flatten(1).sum(1) + 1e-6)).mean()
     n, h, w = logits.shape
@@ -68,7 +69,7 @@ def selection_score(rec: dict, select_metric: str) -> float:
     return rec.get(f"val_{select_metric}", -rec["train_loss"])
 
 
-def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_cfg: LossConfig,
+def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: ModelConfig, loss_cfg: LossConfig,
                   train_cfg: TrainConfig, device, live=None, seed: int | None = None):
     """Train a decoder; returns (best model, model args, history list of per-epoch dicts)."""
     seed = train_cfg.seed if seed is None else seed
@@ -81,9 +82,9 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
                       text_dim=int(data.text_table.shape[1]), **asdict(model_cfg))
     grid = tuple(data.feat_grids[-1 if model_cfg.tokens == "coarse" else 0])
     out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
-    if tuple(data.heatmaps.shape[1:]) != out_size:
+    if data.target_size != out_size:
         raise ValueError(
-            f"{data.index.path}: targets.size {tuple(data.heatmaps.shape[1:])} does not match the decoder output "
+            f"{data.index.path}: targets.size {data.target_size} does not match the decoder output "
             f"{out_size} (feature grid {grid} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
     model.text.set_prompt_stats(data.text_table[np.unique(data.text_rows[rows_tr])])
@@ -102,10 +103,9 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
     for epoch in range(train_cfg.epochs):
         model.train()
         t0 = time.perf_counter()
-        perm = rows_tr[torch.randperm(len(rows_tr), generator=gen).numpy()]
+        perm = data.epoch_order(rows_tr, gen)
         losses = []
-        for i in range(0, len(perm), train_cfg.batch_size):
-            feats, text, target = data.batch(perm[i:i + train_cfg.batch_size], device)
+        for feats, text, target in data.batches(perm, train_cfg.batch_size, device):
             with autocast(amp, device):
                 logits = model(feats, text)
             loss = heatmap_loss(logits.float(), target, loss_cfg.bce, loss_cfg.soft_iou)
@@ -119,9 +119,9 @@ def train_decoder(data: CachedData, decoder: str, model_cfg: ModelConfig, loss_c
                "epoch_s": time.perf_counter() - t0}
         if len(rows_va):
             logits = predict_logits(model, data, rows_va, device)
-            target = data.heatmaps[torch.as_tensor(rows_va, dtype=torch.long)]
+            target = data.targets(rows_va)
             rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg.bce, loss_cfg.soft_iou))
-            rec.update({f"val_{k}": v for k, v in quick_metrics(logits, data, rows_va).items()})
+            rec.update({f"val_{k}": v for k, v in quick_metrics(logits, data, rows_va, target).items()})
         score = selection_score(rec, train_cfg.select_metric)
         # Ties (PCK is coarse on small val sets) go to the later epoch: lower loss, same hits.
         if score >= best_score:
@@ -172,7 +172,10 @@ def run(args) -> int:
     log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
     if live is not None:
         live.end()
-    save_checkpoint(args.out, model, model_args,
-                    checkpoint_meta(data, prompt.drop, history, train_cfg, region_rule(params)))
+    meta = checkpoint_meta(data, prompt.drop, history, train_cfg, region_rule(params))
+    if data.streamed:  # the sample order the weights came from (in memory: a permutation per epoch)
+        c = section(params, "cache")
+        meta["streamed"] = {"window_shards": c.window_shards, "shard_rows": data.shard_rows}
+    save_checkpoint(args.out, model, model_args, meta)
     log.info("checkpoint: %s", args.out)
     return 0

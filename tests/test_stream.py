@@ -1,0 +1,231 @@
+"""Streaming the cache from the store (cache.StreamedData) and parallel ablation seeds.
+
+One module-scoped store: the tiny run's samples embedded again in shards of 8 rows (several
+shards, so shard order, windows and read-ahead matter), beside a copy of its text store. The same
+store is read in memory or streamed by choosing `cache.memory_budget_mb`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from affordtissue.cache import CachedData, StreamedData, cache_bytes, load_for_params, predict_logits
+from affordtissue.stores import StoreDamaged
+
+SHARD_ROWS = 8
+STORE = "video_swin3d_t_clip.zarr"
+
+
+@pytest.fixture(scope="module")
+def sharded(tiny_run, tmp_path_factory):
+    """A stores folder: the tiny run's samples embedded in shards of SHARD_ROWS rows + its text store."""
+    from affordtissue import embed
+
+    root = tmp_path_factory.mktemp("sharded")
+    shutil.copytree(tiny_run.text_store, root / "text" / tiny_run.text_store.name)
+    embed.embed_video_store(tiny_run.samples, root / STORE, name="swin3d_t", weights="none", stages=[2, 3],
+                            seed=0, context="clip", amp="bf16", batch_size=16, clip_cfg=tiny_run.configs["clip"],
+                            shard_rows=SHARD_ROWS)
+    return root
+
+
+def params_with(budget_mb: float, window: int = 2, prefetch: int = 1, **over) -> dict:
+    from affordtissue.config import apply_overrides
+    from conftest import tiny_params
+
+    return apply_overrides(tiny_params(), {"cache.memory_budget_mb": budget_mb, "cache.window_shards": window,
+                                           "cache.prefetch_shards": prefetch, **over})
+
+
+STREAM = 1e-6   # MB: nothing fits
+MEMORY = 1e6
+
+
+def load(tiny_run, stores, budget_mb, **kw):
+    return load_for_params(params_with(budget_mb, **kw), tiny_run.samples, stores)
+
+
+def readers() -> list:
+    return [t for t in threading.enumerate() if t.name == "affordtissue-shard-reader" and t.is_alive()]
+
+
+def test_the_budget_picks_memory_or_streaming_at_the_cache_size(tiny_run, sharded):
+    mem = load(tiny_run, sharded, MEMORY)
+    assert isinstance(mem, CachedData) and not mem.streamed
+    need = cache_bytes(len(mem.index), [f.shape[1:] for f in mem.feats], mem.target_size)
+    assert need == sum(f.numel() * 4 for f in mem.feats) + mem.heatmaps.numel() * 4
+    assert isinstance(load(tiny_run, sharded, need / 2**20), CachedData)         # exactly fits
+    st = load(tiny_run, sharded, (need - 1) / 2**20)                             # one byte over
+    assert isinstance(st, StreamedData) and st.streamed and st.index.heatmaps is None
+    assert st.shard_rows == SHARD_ROWS and len(st.files[0]) == -(-len(st.index) // SHARD_ROWS) > 2
+    assert st.feat_channels == mem.feat_channels and st.feat_grids == mem.feat_grids
+    assert st.target_size == mem.target_size
+    np.testing.assert_array_equal(st.index.sigmas, mem.index.sigmas)
+    # the repository's default budget holds the default benchmark's cache in memory
+    from affordtissue.config import section
+    from conftest import repo_params
+
+    default = cache_bytes(1248, [(384, 14, 14), (768, 7, 7)], (56, 56))
+    assert default <= section(repo_params(), "cache").memory_budget_mb * 2**20
+
+
+def test_streamed_batches_and_targets_are_the_in_memory_ones(tiny_run, sharded):
+    mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)
+    rows = np.arange(len(mem.index))
+    # per-batch heatmaps are the precomputed ones, bit for bit
+    assert torch.equal(st.targets(rows), mem.heatmaps)
+    order = np.random.default_rng(0).permutation(rows)  # any order, batches across shards
+    for (fa, ta, ha), (fb, tb, hb) in zip(mem.batches(order, 5, "cpu"), st.batches(order, 5, "cpu"), strict=True):
+        assert all(torch.equal(a, b) for a, b in zip(fa, fb)) and torch.equal(ta, tb) and torch.equal(ha, hb)
+    assert not readers()
+
+
+def test_streamed_evaluation_gives_the_in_memory_metrics(tiny_run, sharded):
+    from affordtissue.scoring import evaluate_model
+    from affordtissue.train import region_rule
+
+    rule = region_rule(tiny_run.params)
+    mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)
+    for split in ("test", "train"):  # the tiny test split is 4 frames; train's view-0 rows span shards
+        a = evaluate_model(tiny_run.model, mem, "cpu", rule, batch_size=8, split=split)
+        b = evaluate_model(tiny_run.model, st, "cpu", rule, batch_size=8, split=split)
+        assert a[0] == b[0] and a[1] == b[1]                  # summary and per-frame records
+        np.testing.assert_array_equal(a[2], b[2])             # probabilities, bit for bit
+        np.testing.assert_array_equal(a[3], b[3])
+    assert len(set(a[3] // SHARD_ROWS)) > 2
+
+
+def test_streamed_training_order_is_shard_windows_and_seeded(tiny_run, sharded):
+    st = load(tiny_run, sharded, STREAM, window=2)
+    rows = st.index.select("train", views=True)
+    one = st.epoch_order(rows, torch.Generator().manual_seed(0))
+    assert np.array_equal(one, st.epoch_order(rows, torch.Generator().manual_seed(0)))
+    assert not np.array_equal(one, st.epoch_order(rows, torch.Generator().manual_seed(1)))
+    assert sorted(one) == sorted(rows)
+    # consecutive windows of the order hold the rows of at most `window` shards each
+    shards = one // SHARD_ROWS
+    seen, windows = [], []
+    for s in shards:
+        if s not in seen:
+            seen.append(s)
+    for i in range(0, len(seen), 2):
+        windows.append(set(seen[i:i + 2]))
+    pos = 0
+    for w in windows:
+        n = int(np.isin(shards, list(w)).sum())
+        assert set(shards[pos:pos + n]) == w
+        pos += n
+
+
+def test_streamed_training_is_deterministic_and_learns(tiny_run, sharded):
+    from affordtissue.train import train_decoder
+
+    cfg = tiny_run.configs
+    train_cfg = dataclasses.replace(cfg["train"], epochs=6)
+
+    def run():
+        st = load(tiny_run, sharded, STREAM)
+        model, _, hist = train_decoder(st, "adaln", cfg["model"], cfg["loss"], train_cfg, "cpu")
+        return model.state_dict(), hist
+
+    (s1, h1), (s2, h2) = run(), run()
+    assert s1.keys() == s2.keys() and all(torch.equal(s1[k], s2[k]) for k in s1)
+    assert [h["train_loss"] for h in h1] == [h["train_loss"] for h in h2]
+    assert h1[-1]["train_loss"] < h1[0]["train_loss"]
+    assert not readers()
+
+
+def test_a_streamed_train_stage_writes_the_same_checkpoint_twice(tiny_run, sharded, tmp_path):
+    import yaml
+
+    from affordtissue.checkpoint import read_metadata
+    from affordtissue.cli import main
+
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(params_with(STREAM, **{"train.epochs": 2})))
+    outs = [tmp_path / f"m{i}.safetensors" for i in (1, 2)]
+    for out in outs:
+        assert main(["train", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(sharded),
+                     "--out", str(out), "--live", ""]) == 0
+    assert outs[0].read_bytes() == outs[1].read_bytes()
+    assert read_metadata(outs[0])[1]["streamed"] == {"window_shards": 2, "shard_rows": SHARD_ROWS}
+
+
+@pytest.mark.parametrize("how", ["flip", "truncate", "delete"])
+def test_a_shard_damaged_while_streaming_is_named(tiny_run, sharded, tmp_path, how):
+    from test_faults import _damage
+
+    stores = tmp_path / "stores"
+    shutil.copytree(sharded, stores)
+    st = load(tiny_run, stores, STREAM, prefetch=1)
+    rows = np.arange(len(st.index))
+    rel = "stage3/c.2.0.0.0"  # rows 16..23
+    _damage(stores / STORE / rel, how)
+    got = []
+    with pytest.raises(StoreDamaged, match=r"stage3 rows 16\.\.23: stage3/c\.2\.0\.0\.0 .*found while streaming") as err:
+        for batch in st.batches(rows, 4, "cpu"):
+            got.append(batch)
+    assert len(got) == 4          # the rows before the damaged shard were served
+    assert [d.file for d in err.value.damage] == [rel]
+    assert not readers()          # the reader thread stopped
+
+
+def test_a_shard_touched_but_unchanged_still_streams(tiny_run, sharded, tmp_path):
+    import os
+
+    stores = tmp_path / "stores"
+    shutil.copytree(sharded, stores)
+    st = load(tiny_run, stores, STREAM)
+    f = stores / STORE / "stage2/c.1.0.0.0"
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))  # re-hashed: same bytes
+    rows = np.arange(len(st.index))
+    assert torch.equal(torch.cat([b[0][0] for b in st.batches(rows, 8, "cpu")]),
+                       load(tiny_run, stores, MEMORY).feats[0])
+
+
+def test_a_shard_damaged_before_opening_is_refused_in_either_mode(tiny_run, sharded, tmp_path):
+    from test_faults import _damage
+
+    stores = tmp_path / "stores"
+    shutil.copytree(sharded, stores)
+    _damage(stores / STORE / "stage2/c.1.0.0.0", "flip")
+    for budget in (MEMORY, STREAM):
+        with pytest.raises(StoreDamaged, match=r"stage2 rows 8\.\.15: stage2/c\.1\.0\.0\.0 has changed"):
+            load(tiny_run, stores, budget)
+
+
+def test_predict_logits_is_the_same_streamed(tiny_run, sharded):
+    mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)
+    rows = mem.index.select("val", views=False)
+    assert torch.equal(predict_logits(tiny_run.model, mem, rows, "cpu", 4),
+                       predict_logits(tiny_run.model, st, rows, "cpu", 4))
+
+
+# ---- parallel ablation seeds ----
+
+def test_seed_devices_spread_over_cuda_and_pin_explicit_ones():
+    from affordtissue.ablate import seed_devices, worker_threads
+
+    assert seed_devices("cuda", 5, 2) == ["cuda:0", "cuda:1", "cuda:0", "cuda:1", "cuda:0"]
+    assert seed_devices("cuda:1", 3, 2) == ["cuda:1"] * 3
+    assert seed_devices("cuda", 2, 1) == ["cuda"] * 2
+    assert seed_devices("cpu", 2, 4) == ["cpu"] * 2
+    assert worker_threads(2, 16) == 8 and worker_threads(3, 2) == 1
+
+
+def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
+    from affordtissue.ablate import run_seeds
+
+    params = params_with(MEMORY, **{"train.epochs": 2, "ablations.seeds": [0, 1]})
+    serial = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
+    parallel = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=2)
+    for doc in (*serial.values(), *parallel.values()):
+        doc["run"].pop("train_s")  # wall time
+    assert list(parallel) == ["0", "1"] and parallel == serial
+    assert serial["0"]["overall"] != serial["1"]["overall"]
