@@ -8,10 +8,12 @@ float16 features at the default shapes (swin3d_t stages 2 and 3 at 112 px: (384,
 
 1. in-memory vs streamed epoch rate on the N store (the median `epoch_s` of `--epochs` epochs of
    train.train_decoder with the default params; target: streamed >= 0.5x in-memory);
-2. the peak RSS (os.wait4 ru_maxrss) of one streamed training epoch in a fresh subprocess at N
-   and 4N rows, and of the in-memory path at N for contrast (target: streamed flat in N).
+2. the peak RSS (os.wait4 ru_maxrss, and the child's own VmHWM) of one streamed training epoch
+   in a fresh subprocess at N and 4N rows, and of the in-memory path at N for contrast (target:
+   streamed flat in N). These run first, before this process loads a cache: ru_maxrss counts
+   the pages of the parent a child was forked from.
 
-    python benchmarks/bench_stream.py --work /tmp/bench_stream [--n 1248] [--epochs 2]
+    python benchmarks/bench_stream.py --work /tmp/bench_stream [--n 1248] [--epochs 2] [--only rate|rss]
 """
 
 from __future__ import annotations
@@ -137,11 +139,20 @@ def train_once(samples, stores, budget_mb: float, epochs: int) -> dict:
             "train_rows": int(len(data.index.select("train", views=True)))}
 
 
+def vm_hwm_mb() -> float:
+    """This process's peak RSS since exec (VmHWM; ru_maxrss also counts the forked parent's pages)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def child(args) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    print(json.dumps(train_once(args.samples, args.stores, args.budget, args.epochs)))
+    out = train_once(args.samples, args.stores, args.budget, args.epochs)
+    print(json.dumps({**out, "vm_hwm_mb": vm_hwm_mb()}))
 
 
 def peak_rss(samples, stores, budget_mb: float, epochs: int, threads: int) -> tuple[float, dict]:
@@ -162,6 +173,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1248, help="rows of the N store (default: the benchmark's 1,248)")
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--only", choices=("rate", "rss"), help="one half of the benchmark")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--samples", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--stores", type=Path, help=argparse.SUPPRESS)
@@ -169,28 +181,31 @@ def main() -> None:
     args = ap.parse_args()
     if args.child:
         return child(args)
-    import torch
-
-    torch.set_num_threads(args.threads)
     s1, st1 = build(args.work, args.n)
     s4, st4 = build(args.work, 4 * args.n)
-    print(f"torch threads {torch.get_num_threads()}, {os.cpu_count()} CPUs; store shapes {SHAPES}, shards of 128 rows")
-    mem = train_once(s1, st1, MEMORY_MB, args.epochs)
-    st = train_once(s1, st1, STREAM_MB, args.epochs)
-    assert not mem["streamed"] and st["streamed"]
-    em, es = float(np.median(mem["epoch_s"])), float(np.median(st["epoch_s"]))
-    print(f"N={args.n} ({mem['train_rows']} training rows), median of {args.epochs} epochs:")
-    print(f"  in memory: {em:7.2f} s/epoch  ({mem['train_rows'] / em:7.1f} samples/s; load {mem['load_s']:.1f} s)")
-    print(f"  streamed:  {es:7.2f} s/epoch  ({st['train_rows'] / es:7.1f} samples/s; open {st['load_s']:.1f} s)")
-    print(f"  streamed / in-memory epoch rate: {em / es:.2f}x (target >= 0.5x)")
-    rss = {}
-    for label, samples, stores, budget in (("streamed N", s1, st1, STREAM_MB), ("streamed 4N", s4, st4, STREAM_MB),
-                                           ("in memory N", s1, st1, MEMORY_MB)):
-        rss[label], res = peak_rss(samples, stores, budget, 1, args.threads)
-        print(f"  peak RSS, one training epoch in a fresh process, {label:12s} ({res['train_rows']:5d} training "
-              f"rows): {rss[label]:7.0f} MB", flush=True)
-    print(f"  streamed peak RSS 4N / N: {rss['streamed 4N'] / rss['streamed N']:.2f} (flat: ~1.0)")
+    print(f"{args.threads} torch threads, {os.cpu_count()} CPUs; store shapes {SHAPES}, shards of 128 rows", flush=True)
+    if args.only != "rate":
+        # First, while this process holds no cache: ru_maxrss counts the pages of the parent a
+        # child was forked from (VmHWM, printed beside it, starts at exec).
+        rss = {}
+        for label, samples, stores, budget in (("streamed N", s1, st1, STREAM_MB), ("streamed 4N", s4, st4, STREAM_MB),
+                                               ("in memory N", s1, st1, MEMORY_MB)):
+            rss[label], res = peak_rss(samples, stores, budget, 1, args.threads)
+            print(f"peak RSS, one training epoch in a fresh process, {label:12s} ({res['train_rows']:5d} training "
+                  f"rows): ru_maxrss {rss[label]:6.0f} MB, VmHWM {res['vm_hwm_mb']:6.0f} MB", flush=True)
+        print(f"streamed peak RSS 4N / N: {rss['streamed 4N'] / rss['streamed N']:.2f} (flat: ~1.0)", flush=True)
+    if args.only != "rss":
+        import torch
 
+        torch.set_num_threads(args.threads)
+        mem = train_once(s1, st1, MEMORY_MB, args.epochs)
+        st = train_once(s1, st1, STREAM_MB, args.epochs)
+        assert not mem["streamed"] and st["streamed"]
+        em, es = float(np.median(mem["epoch_s"])), float(np.median(st["epoch_s"]))
+        print(f"N={args.n} ({mem['train_rows']} training rows), median of {args.epochs} epochs:")
+        print(f"  in memory: {em:7.2f} s/epoch  ({mem['train_rows'] / em:7.1f} samples/s; load {mem['load_s']:.1f} s)")
+        print(f"  streamed:  {es:7.2f} s/epoch  ({st['train_rows'] / es:7.1f} samples/s; open {st['load_s']:.1f} s)")
+        print(f"  streamed / in-memory epoch rate: {em / es:.2f}x (target >= 0.5x)")
 
 if __name__ == "__main__":
     main()

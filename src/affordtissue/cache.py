@@ -138,7 +138,7 @@ class StreamedData:
     video_attrs: dict
     text_attrs: dict
     store: Path
-    files: list            # per array: [(relative shard file, (size, mtime_ns) when verified)] per block
+    files: list            # per array, per block: (shard file relative to the store, (size, mtime_ns) or None)
     window_shards: int
     prefetch_shards: int
 
@@ -264,6 +264,17 @@ def store_path(root: str | Path, kind: str, name: str, context: str | None = Non
     return root / "text" / f"{name}.zarr" if kind == "text" else root / f"video_{name}_{context}.zarr"
 
 
+def _file_stats(root: Path) -> dict:
+    """{file relative to `root`: (size, mtime_ns)} of every file of a store folder."""
+    out = {}
+    if root.is_dir():
+        for p in root.rglob("*"):
+            if p.is_file():
+                st = p.stat()
+                out[p.relative_to(root).as_posix()] = (st.st_size, st.st_mtime_ns)
+    return out
+
+
 def load_cached(samples_path, text_store, video_store, prompt_drop, targets, expect_video: dict,
                 expect_text: dict, cache_cfg) -> CachedData | StreamedData:
     """Load the decoded index (targets made with `targets`), the video features and the text
@@ -277,6 +288,9 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
     video_store = Path(video_store)
     if not Path(samples_path).exists():
         load_index(samples_path, targets)  # the named FileNotFoundError
+    # What a later change of a file is detected against: taken before the files are verified, so a
+    # change during or after the check differs from it (StreamedData re-hashes such a file).
+    seen = _file_stats(video_store)
     arrays, vattrs = open_video_arrays(video_store)  # verified (every file's checksum), not read
     n = int(arrays[0].shape[0])
     need = cache_bytes(n, [a.shape[1:] for a in arrays], targets.size)
@@ -302,14 +316,7 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
         )
     from .stores import block_files
 
-    files = []
-    for k, a in enumerate(arrays):
-        name = a.basename
-        entries = []
-        for rel in block_files(a, name)[1:]:
-            st = os.stat(video_store / rel)  # verified just now: what a later change is detected against
-            entries.append((rel, (st.st_size, st.st_mtime_ns)))
-        files.append(entries)
+    files = [[(rel, seen.get(rel)) for rel in block_files(a, a.basename)[1:]] for a in arrays]
     return StreamedData(index=index, arrays=arrays, text_table=text_table, text_rows=rows, video_attrs=vattrs,
                         text_attrs=tattrs, store=video_store, files=files, window_shards=cache_cfg.window_shards,
                         prefetch_shards=cache_cfg.prefetch_shards)

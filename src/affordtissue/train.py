@@ -1,9 +1,9 @@
 """Train only the decoder, on the cached embeddings (the paper's recipe, docs/design.md section 1).
 
 The cache (`cache.load_for_params`) is held in memory, or streamed from the store when it does not
-fit `cache.memory_budget_mb` (another, shard-shuffled sample order: docs/training.md); the checkpoint (`checkpoint`) records the
-caches it was trained on and the region rule of `eval`, so every consumer draws the region the
-metrics scored.
+fit `cache.memory_budget_mb` (another, shard-shuffled sample order: docs/training.md); the
+checkpoint (`checkpoint`) records the caches it was trained on and the region rule of `eval`, so
+every consumer draws the region the metrics scored.
 """
 
 from __future__ import annotations
