@@ -85,7 +85,7 @@ def _seed_worker(params: dict, variant: str, seed: int, samples: str, stores: st
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s [seed {seed}] %(name)s: %(message)s")
     if threads:
         torch.set_num_threads(threads)
-    if device.startswith("cuda"):
+    if torch.device(device).type == "cuda" and torch.device(device).index is not None:
         torch.cuda.set_device(torch.device(device))
     return run_variant(params, variant, seed, samples, stores, device=device)
 
