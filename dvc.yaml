@@ -64,6 +64,7 @@ stages:
     - stages/embed_text.py
     - src/affordtissue/__init__.py
     - src/affordtissue/atomic.py
+    - src/affordtissue/augment.py
     - src/affordtissue/cli.py
     - src/affordtissue/compat.py
     - src/affordtissue/config.py
@@ -91,6 +92,7 @@ stages:
       - stages/embed_video.py
       - src/affordtissue/__init__.py
       - src/affordtissue/atomic.py
+      - src/affordtissue/augment.py
       - src/affordtissue/cli.py
       - src/affordtissue/compat.py
       - src/affordtissue/config.py
@@ -121,6 +123,7 @@ stages:
     - stages/train.py
     - src/affordtissue/__init__.py
     - src/affordtissue/atomic.py
+    - src/affordtissue/augment.py
     - src/affordtissue/cache.py
     - src/affordtissue/checkpoint.py
     - src/affordtissue/cli.py
@@ -171,6 +174,7 @@ stages:
     - stages/evaluate.py
     - src/affordtissue/__init__.py
     - src/affordtissue/atomic.py
+    - src/affordtissue/augment.py
     - src/affordtissue/cache.py
     - src/affordtissue/checkpoint.py
     - src/affordtissue/cli.py
@@ -221,6 +225,7 @@ stages:
     - stages/baselines.py
     - src/affordtissue/__init__.py
     - src/affordtissue/atomic.py
+    - src/affordtissue/augment.py
     - src/affordtissue/baselines.py
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
@@ -249,6 +254,7 @@ stages:
       - src/affordtissue/__init__.py
       - src/affordtissue/ablate.py
       - src/affordtissue/atomic.py
+      - src/affordtissue/augment.py
       - src/affordtissue/cache.py
       - src/affordtissue/checkpoint.py
       - src/affordtissue/cli.py

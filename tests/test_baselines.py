@@ -17,7 +17,7 @@ from affordtissue.external import ExternalError, external_heatmap, external_pred
 from affordtissue.regions import RegionRule
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.figures import figure_grid, overlay
-from affordtissue.samples import STR_COLUMNS, SampleIndex, load_index
+from affordtissue.samples import STR_COLUMNS, SampleIndex, load_index, write_frames
 from affordtissue.targets import gaussian_heatmap, polygon_heatmap, resize_heatmap
 from conftest import repo_params
 
@@ -108,7 +108,7 @@ def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
     heat = np.stack([resize_heatmap(polygon_heatmap(p, H, W, 0.5, 4.0), *size) for p in polys])
     pairs = np.arange(n) % 6
     with h5py.File(path, "w") as f:
-        f["clips"] = np.zeros((n, 1, 4, 4, 3), np.uint8)
+        write_frames(f, np.zeros((1, 4, 4, 3), np.uint8), np.zeros((n, 1), np.int32))
         f["heatmaps"] = heat.astype(np.float16)
         f["polygons"], f["centroids"], f["sigmas"] = polys, cents, sig
         f["frame_size"] = np.tile(np.array(frame, np.int32), (n, 1))

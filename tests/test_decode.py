@@ -20,7 +20,7 @@ from affordtissue.decode import (DecodeError, context_indices, decode_manifest, 
                                  train_target_frames)
 from affordtissue.manifest import Event, load_manifest, write_manifest
 from affordtissue.config import TargetConfig
-from affordtissue.samples import fingerprint, load_index, read_clips
+from affordtissue.samples import LAYOUT, clip_shape, fingerprint, load_index, read_clips
 from affordtissue.targets import polygon_centroid, polygon_mask
 from affordtissue.video_io import FrameSource, VideoReadError, preprocess_frames
 
@@ -227,7 +227,11 @@ def test_store_frames_and_indices(four_sources, tmp_path):
         assert ix.frame_indices[r].tolist() == context_indices(cols["t0"][r], 4, 2, first[case])
     assert clips.shape == (22, 4, 60, 80, 3)
     with h5py.File(ix.path) as f:
-        assert f["clips"].chunks == (1, 4, 60, 80, 3)
+        assert f.attrs["layout"] == LAYOUT and clip_shape(f) == (22, 4, 60, 80, 3)
+        assert f["frames"].chunks == (1, 60, 80, 3) and f["clip_frames"].shape == (22, 4)
+        # Each needed source frame once: no two stored frames of a video are the same index.
+        assert len(f["frames"]) == len({(c, int(i)) for c, row in zip(cols["case_id"], ix.frame_indices)
+                                        for i in row})
     assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"])
     assert ix.attrs["params"]["clip"] == {"frames": 4, "stride": 2, "size": [60, 80]}
     assert set(ix.attrs["params"]) == {"clip", "sampling", "augment", "decode", "split"}
@@ -395,6 +399,11 @@ def test_skip_mode_counts_and_records_skips(tmp_path):
     assert (ref.columns["sample_id"] == ix.columns["sample_id"]).all()
     np.testing.assert_array_equal(read_clips(ix.path, 0, len(ix)), read_clips(ref.path, 0, len(ref)))
     np.testing.assert_array_equal(ix.heatmaps, ref.heatmaps)
+    # The truncated video's frames, written before it failed, were dropped and their space left behind.
+    with h5py.File(ix.path) as a, h5py.File(ref.path) as b:
+        np.testing.assert_array_equal(a["frames"][:], b["frames"][:])
+        np.testing.assert_array_equal(a["clip_frames"][:], b["clip_frames"][:])
+    assert (tmp_path / "s.h5").stat().st_size < (tmp_path / "g.h5").stat().st_size + 64 * 1024
 
 
 def test_cli_decode(four_sources, tmp_path):
@@ -433,3 +442,55 @@ def test_warp_conventions_exact():
     out = aug.warp_frames(small, shift, frame_size=(H, W))
     np.testing.assert_array_equal(out[:, 1:-1, 2:], small[:, 2:, :-2])
     np.testing.assert_allclose(aug.transform_points(shift, [[10, 10]]), [[14, 8]])
+
+
+def test_read_clips_equals_independent_reconstruction(tmp_path):
+    """The frame store is lossless: every row's clip, rebuilt on its own (FrameSource ->
+    preprocess_frames -> stack -> augment.apply_view for views), is what read_clips returns;
+    with overlapping contexts, start padding, held-over frames (a folder with a gap) and views."""
+    va = write_mp4(tmp_path / "a.mp4", 60, lambda i: textured(i, 1))
+    gappy = [i for i in range(0, 40) if i not in (9, 10, 11, 17)]  # held runs inside contexts
+    fg = write_folder(tmp_path / "g", gappy, lambda i: textured(i, 5))
+    events = [event(va, "a1", 40, 2, "train", case="A"), event(va, "a2", 55, 30, "train", case="A"),
+              event(fg, "g1", 35, 3, "test", case="G"), event(fg, "g2", 39, 30, "test", case="G")]
+    write_manifest(events, tmp_path / "m.csv")
+    params = tiny_params(**{"decode.missing_frames": "hold", "augment.views": 2})
+    decode_manifest(tmp_path / "m.csv", tmp_path / "s.h5", params)
+    ix = load_index(tmp_path / "s.h5", TARGETS)
+    cols = ix.columns
+    with h5py.File(tmp_path / "s.h5") as f:
+        held = f["index/held"][:]
+        n_frames = len(f["frames"])
+    assert held.sum() > 0 and (cols["view"] == 2).any()
+    assert (ix.frame_indices[:, 0] == ix.frame_indices[:, 1]).any()        # start padding
+    assert n_frames < ix.frame_indices.size // 2                           # shared frames
+    clips = read_clips(ix.path, 0, len(ix))
+    paths = {"A": va, "G": fg}
+    for r in range(len(ix)):
+        with FrameSource.open(paths[cols["case_id"][r]], missing_frames="hold") as src:
+            got = src.read(ix.frame_indices[r])
+            clip = preprocess_frames(np.stack([got[int(i)] for i in ix.frame_indices[r]]), (60, 80))
+        if cols["view"][r] > 0:
+            clip = aug.apply_view(clip, KP, json.loads(cols["aug"][r]), frame_size=(H, W))[0]
+        np.testing.assert_array_equal(clips[r], clip, err_msg=cols["sample_id"][r])
+        np.testing.assert_array_equal(read_clips(ix.path, r, r + 1)[0], clip)
+    # Any range, and slice semantics as the old clips dataset had.
+    np.testing.assert_array_equal(read_clips(ix.path, 3, 11), clips[3:11])
+    assert read_clips(ix.path, 5, 5).shape == (0, 4, 60, 80, 3)
+    np.testing.assert_array_equal(read_clips(ix.path, len(ix) - 2, len(ix) + 5), clips[-2:])
+
+
+def test_old_or_unknown_layout_is_refused(four_sources, tmp_path):
+    manifest, _ = four_sources
+    out = tmp_path / "s.h5"
+    decode_manifest(manifest, out, tiny_params())
+    with h5py.File(out, "a") as f:
+        f.attrs["layout"] = "frames/999"
+    with pytest.raises(ValueError, match=r"s\.h5.*layout 'frames/999'.*re-run decode"):
+        read_clips(out, 0, 1)
+    old = tmp_path / "old.h5"
+    with h5py.File(old, "w") as f:  # the previous layout: clips per sample, no layout attribute
+        f["clips"] = np.zeros((2, 4, 60, 80, 3), np.uint8)
+    for reader in (lambda: read_clips(old, 0, 1), lambda: load_index(old, TARGETS)):
+        with pytest.raises(ValueError, match=r"old\.h5.*old per-sample `clips` layout.*re-run decode"):
+            reader()

@@ -19,7 +19,7 @@ from affordtissue.config import ClipConfig
 from affordtissue.constants import PAIRS
 from affordtissue.encoders.text import PROMPT_VARIANTS, prompt_row
 from affordtissue.encoders.video import VideoEncoder, load_video_encoder
-from affordtissue.samples import INT_COLUMNS, STR_COLUMNS, fingerprint, read_clips
+from affordtissue.samples import INT_COLUMNS, STR_COLUMNS, fingerprint, read_clips, write_frames
 from affordtissue.stores import (
     StoreIncomplete, StoreMismatch, open_text_store, open_video_store, partial_path,
 )
@@ -40,7 +40,8 @@ def write_decoded(path: Path, n: int = N, clip: ClipConfig = CLIP, seed: int = 0
         yy, xx = np.mgrid[0:h, 0:w]
         base = np.stack([(xx * 4 + i * 9 + k * 3) % 256 for i in range(n) for k in range(t)]).reshape(n, t, h, w)
         clips = np.stack([base, (base + yy * 3) % 256, 255 - base], -1) + rng.integers(0, 20, (n, t, h, w, 3))
-        f["clips"] = np.clip(clips, 0, 255).astype(np.uint8)
+        clips = np.clip(clips, 0, 255).astype(np.uint8)
+        write_frames(f, clips.reshape(n * t, h, w, 3), np.arange(n * t).reshape(n, t))
         f["heatmaps"] = rng.random((n, 8, 8)).astype(np.float16)
         f["polygons"] = rng.random((n, 4, 2)).astype(np.float32) * 100
         f["centroids"] = rng.random((n, 2)).astype(np.float32) * 100

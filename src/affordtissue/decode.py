@@ -12,8 +12,11 @@ The store layout is `samples.py`'s. Per event (docs/design.md 3):
   retrains the decoder without re-decoding or re-embedding;
 - training samples only: `augment.views` seeded, recorded augmented views (`augment.py`).
 
-Each video is opened once and decoded in one forward pass; a sample is written as soon as its
-t0 is decoded and frames are dropped after their last use, so memory holds one context span.
+Each video is opened once and decoded in one forward pass. Every source frame some context
+needs is resized once and appended to the store's `frames` (samples.py's layout "frames/2"), so
+overlapping contexts, start padding and held-over stand-ins share one stored frame; a sample is
+its row of `clip_frames`. Frames go to disk in blocks as they are decoded (memory holds one
+block), and augmented views store only their record (pixels rebuilt at read time).
 The pass goes on to the video's real end (its container's frame count is not trusted): an
 event whose onset or annotated frame lies past it is a bad video naming the manifest row and
 field, and the real frames per video are recorded in the `videos` attribute.
@@ -49,7 +52,7 @@ from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, Sp
                      load_params, section)
 from .constants import SPLITS
 from .manifest import Event, _read_rows, load_manifest
-from .samples import INT_COLUMNS, STR_COLUMNS, fingerprint
+from .samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
 # The sampling rules live in sampling.py; these names stay importable from decode.
 from .sampling import context_indices, eval_target_frames, event_rng, train_target_frames
 from .targets import polygon_centroid
@@ -168,20 +171,51 @@ def target_polygon(ev: Event, t0: int, track: np.ndarray | None) -> np.ndarray:
 
 
 class _Store:
-    """The temporary HDF5 file being filled: clips on disk, small per-row arrays in memory."""
+    """The temporary HDF5 file being filled: frames on disk, small per-row arrays in memory."""
 
     def __init__(self, path: Path, n: int, clip_frames: int, clip_size: tuple):
         self.path = path
         self.f = h5py.File(path, "w", track_order=True)
         h, w = clip_size
-        self.clips = self.f.create_dataset(
-            "clips", shape=(n, clip_frames, h, w, 3), dtype=np.uint8, chunks=(1, clip_frames, h, w, 3))
+        self.frames = self.f.create_dataset(
+            "frames", shape=(0, h, w, 3), maxshape=(None, h, w, 3), dtype=np.uint8,
+            chunks=(1, h, w, 3), compression=FRAMES_FILTER)
+        self.n_frames = 0                   # rows of `frames` written (the dataset's length)
+        self.clip_frames = np.full((n, clip_frames), -1, np.int32)
         self.polygons = np.zeros((n, 4, 2), np.float32)
         self.centroids = np.zeros((n, 2), np.float32)
         self.frame_size = np.zeros((n, 2), np.int32)
         self.aug = [""] * n
         self.held = np.zeros(n, np.int64)   # held-over stand-ins among each sample's frames
         self.written = np.zeros(n, bool)
+        self.rolled_back = False            # a video failed after writing frames (see _compact)
+
+    def truncate(self, n_frames: int) -> None:
+        """Drop the frames written after the first `n_frames` (a video that failed mid-pass)."""
+        if self.n_frames != n_frames:
+            self.frames.resize(n_frames, axis=0)
+            self.n_frames = n_frames
+            self.rolled_back = True
+
+
+class _FrameWriter:
+    """Writes consecutive rows of `frames` in blocks (one HDF5 write per `block` frames)."""
+
+    def __init__(self, ds, start: int, block: int = 32):
+        self.ds, self.start, self.k = ds, start, 0
+        self.buf = np.empty((block, *ds.shape[1:]), np.uint8)
+
+    def add(self, frame: np.ndarray) -> None:
+        self.buf[self.k] = frame
+        self.k += 1
+        if self.k == len(self.buf):
+            self.flush()
+
+    def flush(self) -> None:
+        if self.k:
+            self.ds[self.start:self.start + self.k] = self.buf[:self.k]
+            self.start += self.k
+            self.k = 0
 
 
 class _Prefetch:
@@ -239,42 +273,48 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
                   augment: AugmentConfig) -> int:
     """Decode one video's rows (`items`: (store row, Row)) in one forward pass; frames decoded.
 
-    Frames are area-resized once as they arrive (shared by overlapping contexts and by the
-    augmented views, which warp the resized frames: see augment.py) and dropped after the last
-    t0 that uses them.
+    Every source frame a context needs is area-resized once and appended to `frames` (a start
+    pad or a held-over stand-in is the frame on disk that stands for it, stored once); a row is
+    its context's rows of `frames`. An augmented view draws its record and transforms its
+    polygon here; its pixels are rebuilt from the same frames when read (samples.read_clips).
+    The frames are written in decoding order, so the video's rows of `frames` are one range.
     """
     last_use: dict[int, int] = {}
     for _, r in items:
         for f in r.frames:
             last_use[f] = max(last_use.get(f, -1), r.t0)
-    items = sorted(items, key=lambda it: (it[1].t0, it[0]))
-    height, width = src.size
-    small, k = {}, 0
-    with _Prefetch(src.iter_frames(last_use)) as frames_in:
+    on_disk = {f: src.source_index(f) for f in last_use}
+    needed = sorted(set(on_disk.values()))
+    base = store.n_frames
+    row_of = {f: base + k for k, f in enumerate(needed)}
+    store.frames.resize(base + len(needed), axis=0)
+    store.n_frames = base + len(needed)
+    writer = _FrameWriter(store.frames, base)
+    expect = iter(needed)
+    with _Prefetch(src.iter_frames(needed)) as frames_in:
         for idx, frame in frames_in:
-            small[idx] = preprocess_frames(frame[None], clip_size)[0]
-            while k < len(items) and items[k][1].t0 == idx:
-                i, r = items[k]
-                k += 1
-                poly = target_polygon(r.event, r.t0, tracks.get(r.event.event_id))
-                clip = np.stack([small[f] for f in r.frames])
-                if r.view > 0:
-                    rec = aug.sample_view(
-                        aug.view_rng(augment.seed, r.event.event_id, r.t0, r.view), height, width,
-                        polygon_centroid(poly), hflip=augment.hflip, scale=augment.scale,
-                        rotate_deg=augment.rotate_deg, translate=augment.translate,
-                        brightness=augment.brightness, contrast=augment.contrast)
-                    clip, poly = aug.apply_view(clip, poly, rec, frame_size=(height, width))
-                    store.aug[i] = aug.record_json(rec)
-                store.clips[i] = clip
-                store.polygons[i] = poly
-                store.centroids[i] = polygon_centroid(poly)
-                store.frame_size[i] = (height, width)
-                store.held[i] = src.held(r.frames)
-                store.written[i] = True
-            for f in [f for f in small if last_use[f] <= idx]:
-                del small[f]
-    assert k == len(items), f"{src.path}: {len(items) - k} samples were not decoded"
+            assert idx == next(expect), f"{src.path}: frame {idx} out of order"
+            writer.add(preprocess_frames(frame[None], clip_size)[0])
+    writer.flush()
+    assert next(expect, None) is None, f"{src.path}: not every needed frame was decoded"
+    height, width = src.size
+    for i, r in sorted(items, key=lambda it: (it[1].t0, it[0])):
+        poly = target_polygon(r.event, r.t0, tracks.get(r.event.event_id))
+        if r.view > 0:
+            rec = aug.sample_view(
+                aug.view_rng(augment.seed, r.event.event_id, r.t0, r.view), height, width,
+                polygon_centroid(poly), hflip=augment.hflip, scale=augment.scale,
+                rotate_deg=augment.rotate_deg, translate=augment.translate,
+                brightness=augment.brightness, contrast=augment.contrast)
+            # aug.apply_view's polygon, without warping pixels nobody stores.
+            poly = aug.transform_points(np.asarray(rec["matrix"], np.float64), poly)
+            store.aug[i] = aug.record_json(rec)
+        store.clip_frames[i] = [row_of[on_disk[f]] for f in r.frames]
+        store.polygons[i] = poly
+        store.centroids[i] = polygon_centroid(poly)
+        store.frame_size[i] = (height, width)
+        store.held[i] = src.held(r.frames)
+        store.written[i] = True
     return max(last_use) + 1 - src.first_index
 
 
@@ -326,6 +366,7 @@ def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store)
     f.create_dataset("centroids", data=store.centroids[keep])
     f.create_dataset("frame_size", data=store.frame_size[keep])
     f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
+    f.create_dataset("clip_frames", data=store.clip_frames[keep])
 
 
 def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool,
@@ -358,14 +399,11 @@ def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_ba
     return first_of, bad
 
 
-def _compact(store: _Store, keep: np.ndarray, path: Path) -> h5py.File:
-    """A new file at `path` holding only the kept clips (skipped videos left holes)."""
-    c = store.clips
+def _compact(store: _Store, path: Path) -> h5py.File:
+    """A new file at `path` holding the store's frames (a video that failed mid-pass had its
+    frames dropped from `frames`; the copy leaves behind the file space they took)."""
     dst = h5py.File(path, "w", track_order=True)
-    clips = dst.create_dataset("clips", shape=(int(keep.sum()), *c.shape[1:]), dtype=np.uint8,
-                               chunks=(1, *c.shape[1:]))
-    for j, i in enumerate(np.flatnonzero(keep)):
-        clips[j] = c[i]
+    store.f.copy(store.frames, dst, name="frames")
     return dst
 
 
@@ -373,12 +411,14 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
                  skipped: list, bad_videos: dict, videos: dict, event_fps: dict) -> None:
     import cv2
 
+    f.attrs["layout"] = LAYOUT
     f.attrs["params"] = json.dumps(params, sort_keys=True)
     f.attrs["code_version"] = _code_version()
     f.attrs["fingerprint"] = fingerprint(sample_ids, params)
     f.attrs["manifest"] = manifest
-    f.attrs["preprocessing"] = ("RGB uint8 clips: video_io.preprocess_frames (cv2.INTER_AREA) to "
-                                "clip.size; targets are geometry only (polygon, centroid, frame size): "
+    f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: video_io.preprocess_frames "
+                                "(cv2.INTER_AREA) to clip.size; a sample is its clip_frames rows, an augmented "
+                                "view rebuilt from them by augment.apply_view at read time; targets are geometry only (polygon, centroid, frame size): "
                                 "heatmaps are made from them at load time with the targets params")
     f.attrs["opencv"] = cv2.__version__
     f.attrs["counts"] = json.dumps(counts, sort_keys=True)
@@ -445,6 +485,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
                 log.info("decode: %d/%d videos, %d samples (%.0f s)", k, len(items_of),
                          sum(len(v) for v in list(items_of.values())[:k]), time.perf_counter() - t_start)
             ev = items[0][1].event
+            frames_before = store.n_frames
             try:
                 with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width),
                                       missing_frames=decode.missing_frames) as src:
@@ -459,16 +500,17 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
                 evs = sorted({r.event for _, r in items}, key=lambda e_: e_.event_id)
                 bad_videos[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
                 store.written[[i for i, _ in items]] = False
+                store.truncate(frames_before)
 
         keep = store.written.copy()
         bad_ids = {eid for b in bad_videos.values() for eid in b["events"]}
         assert all(keep[i] or r.event.event_id in bad_ids for i, r in enumerate(rows)), "unwritten rows"
         if not keep.any():
             raise DecodeError(f"{manifest or 'events'}: every video was skipped as bad; no store written")
-        if keep.all():
+        if not store.rolled_back:
             f = store.f
         else:
-            f = dst = _compact(store, keep, final)
+            f = dst = _compact(store, final)
             store.f.close()
         kept_rows = [r for r, k in zip(rows, keep) if k]
         counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)

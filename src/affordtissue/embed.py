@@ -78,8 +78,10 @@ def _samples_info(samples_path) -> tuple[tuple, dict]:
     path = Path(samples_path)
     if not path.exists():
         raise FileNotFoundError(f"decoded store not found: {path} (run the decode stage)")
+    from .samples import clip_shape
+
     with h5py.File(path, "r") as f:
-        return tuple(f["clips"].shape), dict(f.attrs)
+        return clip_shape(f, path), dict(f.attrs)
 
 
 def video_store_attrs(encoder, clips_shape, samples_attrs: dict, context: str, clip_cfg, batch_size: int,

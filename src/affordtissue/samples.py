@@ -1,20 +1,31 @@
 """The decoded-sample store: one HDF5 file that every stage after `decode` reads.
 
-Layout (N samples; T = clip.frames; (H, W) = clip.size; (h, w) = targets.size):
+Layout "frames/2" (N samples; F stored frames; T = clip.frames; (H, W) = clip.size):
 
 | dataset | shape, dtype | meaning |
 |---|---|---|
-| clips | (N, T, H, W, 3) uint8 | RGB context frames ending at t0, resized to the encoder input |
+| frames | (F, H, W, 3) uint8 | every source frame some sample needs, once per video, RGB, resized to the encoder input by `video_io.preprocess_frames`; one chunk per frame (filter: `FRAMES_FILTER`) |
+| clip_frames | (N, T) int32 | row of `frames` for each context frame of each sample, oldest first, t0 last |
 | polygons | (N, 4, 2) float32 | target polygon in pixels of the (augmented) original frame |
 | centroids | (N, 2) float32 | polygon centroid (x, y), same pixels |
 | frame_size | (N, 2) int32 | original frame (height, width) |
 | frame_indices | (N, T) int32 | source frame index of each context frame (after start padding) |
-| index/<column> | (N,) | sample_id, event_id, case_id, source, tool, action, split, aug (str); pair, view, t0, onset, first_frame (int) |
+| index/<column> | (N,) | sample_id, event_id, case_id, source, tool, action, split, aug (str); pair, view, t0, onset, first_frame, held (int) |
 
-`view` 0 is the un-augmented sample; views >= 1 are augmented copies of a training sample,
-and `aug` holds the JSON of the transform that made them ("" for view 0).
-Attributes: `params` (JSON of the sections decode read), `code_version`, `fingerprint`
-(sha256 over sample ids and params: embedding stores copy it so a stale cache is detected).
+A sample's clip is `frames[clip_frames[i]]` (T, H, W, 3): overlapping context windows, start
+padding and held-over stand-ins for missing frames share one stored frame. `view` 0 is the
+un-augmented sample; views >= 1 are augmented copies of a training sample, and `aug` holds the
+JSON of the transform that made them ("" for view 0). A view's pixels are not stored: its
+`clip_frames` row is its view 0's, and `read_clips` rebuilds it with `augment.apply_view` from
+those frames, the `aug` record and `frame_size` (the same deterministic function decode applied
+to the same frames, so the same bytes; a view costs T small warps at read time instead of
+T * H * W * 3 stored bytes).
+`read_clips(path, start, stop)` returns clips (n, T, H, W, 3) uint8, views applied;
+`clip_shape(f)` their shape for all N rows.
+Attributes: `layout` (`LAYOUT`; a store without it is the old "clips" layout, refused with a
+call to re-run decode), `params` (JSON of the sections decode read), `code_version`,
+`fingerprint` (sha256 over sample ids and params: embedding stores copy it so a stale cache is
+detected).
 
 The store holds target *geometry* only. `load_index(path, targets)` makes the heatmaps (at
 `targets.size`) and sigmas from the polygons with the `targets` params, so the Gaussian's size is
@@ -33,6 +44,43 @@ import numpy as np
 
 STR_COLUMNS = ("sample_id", "event_id", "case_id", "source", "tool", "action", "split", "aug")
 INT_COLUMNS = ("pair", "view", "t0", "onset", "first_frame")
+# The store layout this code reads and decode writes (the `layout` attribute).
+LAYOUT = "frames/2"
+# HDF5 filter of `frames` (h5py compression argument; None: stored raw). Measured on the
+# synthetic benchmark's frames (docs/benchmarks.md, decode row): see FRAMES_FILTER's choice there.
+FRAMES_FILTER = None
+
+
+class StoreLayoutError(ValueError):
+    """A decoded store in another layout than `LAYOUT` (an old store, or an unknown one)."""
+
+
+def check_layout(f: h5py.File, path) -> None:
+    """Refuse a store whose `layout` attribute is not `LAYOUT`, naming the file."""
+    got = f.attrs.get("layout")
+    got = got.decode() if isinstance(got, bytes) else got
+    if got != LAYOUT:
+        what = ("the old per-sample `clips` layout" if got is None and "clips" in f
+                else f"layout {got!r}" if got is not None else "no `layout` attribute")
+        raise StoreLayoutError(f"{path}: decoded store has {what}; this code reads layout "
+                               f"{LAYOUT!r}: re-run decode (dvc repro decode)")
+
+
+def clip_shape(f: h5py.File, path=None) -> tuple:
+    """(N, T, H, W, 3): the shape of all the store's clips as `read_clips` returns them."""
+    check_layout(f, path or f.filename)
+    n, t = f["clip_frames"].shape
+    return (int(n), int(t), *(int(d) for d in f["frames"].shape[1:]))
+
+
+def write_frames(f: h5py.File, frames: np.ndarray, clip_frames: np.ndarray) -> None:
+    """Write `frames` (F, H, W, 3) uint8, `clip_frames` (N, T) and the layout attribute into an
+    open store (decode streams its frames itself; this is for small stores built in memory)."""
+    frames = np.asarray(frames, np.uint8)
+    ds = f.create_dataset("frames", data=frames, chunks=(1, *frames.shape[1:]), compression=FRAMES_FILTER)
+    del ds
+    f.create_dataset("clip_frames", data=np.asarray(clip_frames, np.int32))
+    f.attrs["layout"] = LAYOUT
 
 
 @dataclass
@@ -79,6 +127,7 @@ def load_index(path: str | Path, targets) -> SampleIndex:
     if not path.exists():
         raise FileNotFoundError(f"decoded store not found: {path} (run the decode stage)")
     with h5py.File(path, "r") as f:
+        check_layout(f, path)
         cols = {}
         for c in STR_COLUMNS:
             cols[c] = np.array([s.decode() if isinstance(s, bytes) else s for s in f["index"][c][:]], dtype=str)
@@ -95,7 +144,47 @@ def load_index(path: str | Path, targets) -> SampleIndex:
                        frame_indices=frame_indices, attrs=attrs)
 
 
+def _runs(rows: np.ndarray, gap: int = 2) -> list[tuple[int, int]]:
+    """[start, stop) ranges covering sorted unique `rows`, merging gaps of <= `gap` rows."""
+    cut = np.flatnonzero(np.diff(rows) > gap + 1) + 1
+    return [(int(r[0]), int(r[-1]) + 1) for r in np.split(rows, cut)]
+
+
 def read_clips(path: str | Path, start: int, stop: int) -> np.ndarray:
-    """Clips [start, stop) as (n, T, H, W, 3) uint8: one sequential block read."""
+    """Clips [start, stop) as (n, T, H, W, 3) uint8, augmented views applied.
+
+    The frames the rows use are read as contiguous row ranges of `frames` (one read each), then
+    gathered in memory; a view is rebuilt from its frames with `augment.apply_view`.
+    """
+    from . import augment
+
     with h5py.File(path, "r") as f:
-        return f["clips"][start:stop]
+        n_all, t, h, w, _ = clip_shape(f, path)
+        start, stop, _ = slice(start, stop).indices(n_all)
+        stop = max(start, stop)
+        rows = f["clip_frames"][start:stop]
+        if not len(rows):
+            return np.zeros((0, t, h, w, 3), np.uint8)
+        need = np.unique(rows)
+        frames = f["frames"]
+        if need[0] < 0 or need[-1] >= len(frames):
+            raise StoreLayoutError(f"{path}: clip_frames rows [{start}, {stop}) point at frame "
+                                   f"{int(need[0] if need[0] < 0 else need[-1])}, outside frames "
+                                   f"(0..{len(frames) - 1}): damaged store, re-run decode")
+        parts = [frames[a:b] for a, b in _runs(need)]
+        buf = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        first = np.concatenate([np.arange(a, b) for a, b in _runs(need)])
+        out = buf[np.searchsorted(first, rows)]                           # (n, T, H, W, 3)
+        views = f["index/view"][start:stop]
+        if (views > 0).any():
+            augs, sizes = f["index/aug"][start:stop], f["frame_size"][start:stop]
+            for j in np.flatnonzero(views > 0):
+                a = augs[j].decode() if isinstance(augs[j], bytes) else augs[j]
+                try:
+                    rec = json.loads(a)
+                except ValueError as e:
+                    raise StoreLayoutError(f"{path}: row {start + j}: view {int(views[j])} has an "
+                                           f"unreadable aug record ({e}): re-run decode") from None
+                size = (int(sizes[j][0]), int(sizes[j][1]))
+                out[j] = augment.apply_view(out[j], np.zeros((1, 2)), rec, frame_size=size)[0]
+        return out
