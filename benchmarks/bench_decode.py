@@ -3,14 +3,17 @@
 Writes a few synthetic mp4 videos (426x240, 25 fps, textured moving content) and a manifest
 laid out like the synthetic benchmark's (3 s pre-action ranges, events spread over each video,
 all three splits), runs `decode_events` with params.yaml's decode-stage sections, and prints
-source frames per second for both paths and their ratio (target >= 0.8). Best of `--repeats`.
+source frames per second for both paths and their ratio (target >= 0.8), and the store's bytes
+per sample. Best of `--repeats`. `--clip F S H W` overrides clip.frames, clip.stride and
+clip.size (the paper's clip: --clip 32 8 224 224).
 
-    python benchmarks/bench_decode.py [--videos 4] [--frames 300] [--repeats 3]
+    python benchmarks/bench_decode.py [--videos 4] [--frames 300] [--repeats 3] [--clip 32 8 224 224]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import sys
@@ -92,10 +95,15 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--params", default=str(Path(__file__).resolve().parents[1] / "params.yaml"))
+    ap.add_argument("--clip", type=int, nargs=4, metavar=("FRAMES", "STRIDE", "H", "W"),
+                    help="override clip.frames, clip.stride, clip.size")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     params = load_params(args.params)
     cfg = {name: section(params, name) for name in READS}
+    if args.clip:
+        f, s, h, w = args.clip
+        cfg["clip"] = dataclasses.replace(cfg["clip"], frames=f, stride=s, size=(h, w))
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         manifest = make_data(root, args.videos, args.frames)
@@ -113,6 +121,7 @@ def main(argv=None) -> int:
             dec_cpu.append(counts["source_frames"] / (time.process_time() - c))
             rs.append(resize_only(root / "samples.h5", paths, tuple(cfg["clip"].size)))
         n_samples = sum(counts["samples"].values())
+        store_bytes = (root / "samples.h5").stat().st_size
     print(f"decode benchmark: {len(paths)} videos x {args.frames} frames (426x240, 25 fps, mp4v); "
           f"{n_samples} samples ({counts['views']} augmented), clip {cfg['clip'].frames}x{cfg['clip'].stride} "
           f"-> {tuple(cfg['clip'].size)}, best of {args.repeats}")
@@ -123,6 +132,7 @@ def main(argv=None) -> int:
     n_needed, t_resize = min(rs, key=lambda x: x[1])
     print(f"  of which the resize alone: {n_needed} needed frames x cv2.INTER_AREA = {t_resize:.3f} s "
           f"({n_needed / t_resize:.0f} frames/s)")
+    print(f"  store: {store_bytes:,} bytes, {store_bytes / n_samples:,.0f} per sample")
     ratio = max(dec) / max(plain)
     print(f"  ratio decode / plain read: {ratio:.2f} wall, {max(dec_cpu) / max(plain_cpu):.2f} CPU "
           f"(target >= 0.8; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")

@@ -39,6 +39,7 @@ import queue
 import threading
 import time
 from collections import Counter, defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +66,11 @@ READS = ("clip", "sampling", "augment", "decode", "split")
 # Index columns this stage writes beyond samples.INT_COLUMNS: `held`, how many of a sample's
 # context frames (the target frame included) are held-over stand-ins for missing frames.
 EXTRA_INT_COLUMNS = ("held",)
+
+
+# Threads that area-resize decoded frames (cv2 releases the GIL), beside the one decoding: the
+# resize of a needed frame costs about as much as decoding several (docs/benchmarks.md).
+RESIZE_THREADS = max(1, min(4, (os.cpu_count() or 2) - 1))
 
 
 class DecodeError(ValueError):
@@ -291,10 +297,17 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     store.n_frames = base + len(needed)
     writer = _FrameWriter(store.frames, base)
     expect = iter(needed)
-    with _Prefetch(src.iter_frames(needed)) as frames_in:
-        for idx, frame in frames_in:
+
+    def resized(pool):  # on the prefetch thread: decode, hand each frame to a resize thread
+        for idx, frame in src.iter_frames(needed):
+            yield idx, pool.submit(preprocess_frames, frame[None], clip_size)
+        src.end_index()  # decode on to the real end while the resizes finish (see _check_end)
+
+    with ThreadPoolExecutor(RESIZE_THREADS, thread_name_prefix="decode-resize") as pool, \
+            _Prefetch(resized(pool)) as frames_in:
+        for idx, job in frames_in:
             assert idx == next(expect), f"{src.path}: frame {idx} out of order"
-            writer.add(preprocess_frames(frame[None], clip_size)[0])
+            writer.add(job.result()[0])
     writer.flush()
     assert next(expect, None) is None, f"{src.path}: not every needed frame was decoded"
     height, width = src.size
