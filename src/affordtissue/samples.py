@@ -46,8 +46,10 @@ STR_COLUMNS = ("sample_id", "event_id", "case_id", "source", "tool", "action", "
 INT_COLUMNS = ("pair", "view", "t0", "onset", "first_frame")
 # The store layout this code reads and decode writes (the `layout` attribute).
 LAYOUT = "frames/2"
-# HDF5 filter of `frames` (h5py compression argument; None: stored raw). Measured on the
-# synthetic benchmark's frames (docs/benchmarks.md, decode row): see FRAMES_FILTER's choice there.
+# HDF5 filter of `frames` (h5py `compression`; None: stored raw). Measured on 565 synthetic
+# 112x112 frames (docs/benchmarks.md): lzf keeps 84% of the bytes and gzip-1 72%, but they write
+# 11x and 24x slower and read 12x and 19x slower than raw chunks, which would cost decode its
+# throughput target and every embed stage its reads: not worth it.
 FRAMES_FILTER = None
 
 
