@@ -494,3 +494,15 @@ def test_old_or_unknown_layout_is_refused(four_sources, tmp_path):
     for reader in (lambda: read_clips(old, 0, 1), lambda: load_index(old, TARGETS)):
         with pytest.raises(ValueError, match=r"old\.h5.*old per-sample `clips` layout.*re-run decode"):
             reader()
+
+
+def test_resize_threads_change_no_byte(four_sources, tmp_path, monkeypatch):
+    """The resize pool (machines with more than 2 cores) writes the same file as the caller's
+    thread resizing (2 cores)."""
+    import affordtissue.decode as decode_mod
+
+    manifest, _ = four_sources
+    for n in (1, 3):
+        monkeypatch.setattr(decode_mod, "RESIZE_THREADS", n)
+        decode_manifest(manifest, tmp_path / f"t{n}.h5", tiny_params())
+    assert (tmp_path / "t1.h5").read_bytes() == (tmp_path / "t3.h5").read_bytes()

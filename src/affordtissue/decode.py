@@ -68,8 +68,9 @@ READS = ("clip", "sampling", "augment", "decode", "split")
 EXTRA_INT_COLUMNS = ("held",)
 
 
-# Threads that area-resize decoded frames (cv2 releases the GIL), beside the one decoding: the
-# resize of a needed frame costs about as much as decoding several (docs/benchmarks.md).
+# Threads that area-resize decoded frames (cv2 releases the GIL) beside the one decoding: the
+# resize of a needed frame costs as much as decoding several (docs/benchmarks.md). With one
+# (2 cores), the caller's thread resizes: a pool's hand-offs cost more than they give there.
 RESIZE_THREADS = max(1, min(4, (os.cpu_count() or 2) - 1))
 
 
@@ -298,16 +299,21 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     writer = _FrameWriter(store.frames, base)
     expect = iter(needed)
 
-    def resized(pool):  # on the prefetch thread: decode, hand each frame to a resize thread
+    def decoded(pool):  # on the prefetch thread: decode; with a pool, start each frame's resize
         for idx, frame in src.iter_frames(needed):
-            yield idx, pool.submit(preprocess_frames, frame[None], clip_size)
-        src.end_index()  # decode on to the real end while the resizes finish (see _check_end)
+            yield idx, (pool.submit(preprocess_frames, frame[None], clip_size) if pool else frame)
+        src.end_index()  # decode on to the real end while the last resizes run (see _check_end)
 
-    with ThreadPoolExecutor(RESIZE_THREADS, thread_name_prefix="decode-resize") as pool, \
-            _Prefetch(resized(pool)) as frames_in:
-        for idx, job in frames_in:
-            assert idx == next(expect), f"{src.path}: frame {idx} out of order"
-            writer.add(job.result()[0])
+    pool = (ThreadPoolExecutor(RESIZE_THREADS, thread_name_prefix="decode-resize")
+            if RESIZE_THREADS > 1 else None)
+    try:
+        with _Prefetch(decoded(pool)) as frames_in:
+            for idx, job in frames_in:
+                assert idx == next(expect), f"{src.path}: frame {idx} out of order"
+                writer.add(job.result()[0] if pool else preprocess_frames(job[None], clip_size)[0])
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     writer.flush()
     assert next(expect, None) is None, f"{src.path}: not every needed frame was decoded"
     height, width = src.size
