@@ -506,3 +506,9 @@ def test_resize_threads_change_no_byte(four_sources, tmp_path, monkeypatch):
         monkeypatch.setattr(decode_mod, "RESIZE_THREADS", n)
         decode_manifest(manifest, tmp_path / f"t{n}.h5", tiny_params())
     assert (tmp_path / "t1.h5").read_bytes() == (tmp_path / "t3.h5").read_bytes()
+    # A filtered `frames` (FRAMES_FILTER measured not to pay, docs/benchmarks.md) reads the same.
+    monkeypatch.setattr(decode_mod, "FRAMES_FILTER", "lzf")
+    decode_manifest(manifest, tmp_path / "lzf.h5", tiny_params())
+    with h5py.File(tmp_path / "lzf.h5") as f:
+        assert f["frames"].compression == "lzf"
+    np.testing.assert_array_equal(read_clips(tmp_path / "lzf.h5", 0, 22), read_clips(tmp_path / "t1.h5", 0, 22))

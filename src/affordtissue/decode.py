@@ -206,23 +206,19 @@ class _Store:
 
 
 class _FrameWriter:
-    """Writes consecutive rows of `frames` in blocks (one HDF5 write per `block` frames)."""
+    """Writes consecutive rows of `frames`, one chunk each: raw chunks go to the file as they
+    are (H5Dwrite_chunk: no selection, no copy; the same file bytes as a dataset write)."""
 
-    def __init__(self, ds, start: int, block: int = 32):
-        self.ds, self.start, self.k = ds, start, 0
-        self.buf = np.empty((block, *ds.shape[1:]), np.uint8)
+    def __init__(self, ds, start: int):
+        self.ds, self.row = ds, start
+        self.raw = ds.compression is None and ds.chunks == (1, *ds.shape[1:])
 
     def add(self, frame: np.ndarray) -> None:
-        self.buf[self.k] = frame
-        self.k += 1
-        if self.k == len(self.buf):
-            self.flush()
-
-    def flush(self) -> None:
-        if self.k:
-            self.ds[self.start:self.start + self.k] = self.buf[:self.k]
-            self.start += self.k
-            self.k = 0
+        if self.raw:
+            self.ds.id.write_direct_chunk((self.row, 0, 0, 0), np.ascontiguousarray(frame, np.uint8))
+        else:
+            self.ds[self.row] = frame
+        self.row += 1
 
 
 class _Prefetch:
@@ -314,7 +310,6 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
-    writer.flush()
     assert next(expect, None) is None, f"{src.path}: not every needed frame was decoded"
     height, width = src.size
     for i, r in sorted(items, key=lambda it: (it[1].t0, it[0])):
