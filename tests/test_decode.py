@@ -491,7 +491,9 @@ def test_old_or_unknown_layout_is_refused(four_sources, tmp_path):
     old = tmp_path / "old.h5"
     with h5py.File(old, "w") as f:  # the previous layout: clips per sample, no layout attribute
         f["clips"] = np.zeros((2, 4, 60, 80, 3), np.uint8)
-    for reader in (lambda: read_clips(old, 0, 1), lambda: load_index(old, TARGETS)):
+    from affordtissue.embed import _samples_info  # the embed stage's look at the store
+
+    for reader in (lambda: read_clips(old, 0, 1), lambda: load_index(old, TARGETS), lambda: _samples_info(old)):
         with pytest.raises(ValueError, match=r"old\.h5.*old per-sample `clips` layout.*re-run decode"):
             reader()
 
