@@ -15,8 +15,8 @@ The store layout is `samples.py`'s. Per event (docs/design.md 3):
 Each video is opened once and decoded in one forward pass. Every source frame some context
 needs is resized once and appended to the store's `frames` (samples.py's layout "frames/2"), so
 overlapping contexts, start padding and held-over stand-ins share one stored frame; a sample is
-its row of `clip_frames`. Frames go to disk in blocks as they are decoded (memory holds one
-block), and augmented views store only their record (pixels rebuilt at read time).
+its row of `clip_frames`. Frames go to disk one chunk each as they are decoded (memory holds
+the prefetch queue), and augmented views store only their record (pixels rebuilt at read time).
 The pass goes on to the video's real end (its container's frame count is not trusted): an
 event whose onset or annotated frame lies past it is a bad video naming the manifest row and
 field, and the real frames per video are recorded in the `videos` attribute.
@@ -282,11 +282,7 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     polygon here; its pixels are rebuilt from the same frames when read (samples.read_clips).
     The frames are written in decoding order, so the video's rows of `frames` are one range.
     """
-    last_use: dict[int, int] = {}
-    for _, r in items:
-        for f in r.frames:
-            last_use[f] = max(last_use.get(f, -1), r.t0)
-    on_disk = {f: src.source_index(f) for f in last_use}
+    on_disk = {f: src.source_index(f) for _, r in items for f in r.frames}
     needed = sorted(set(on_disk.values()))
     base = store.n_frames
     row_of = {f: base + k for k, f in enumerate(needed)}
@@ -329,7 +325,7 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
         store.frame_size[i] = (height, width)
         store.held[i] = src.held(r.frames)
         store.written[i] = True
-    return max(last_use) + 1 - src.first_index
+    return max(on_disk) + 1 - src.first_index
 
 
 def _check_end(src: FrameSource, items: list, manifest: str, row_numbers: dict) -> int:
@@ -430,9 +426,10 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["code_version"] = _code_version()
     f.attrs["fingerprint"] = fingerprint(sample_ids, params)
     f.attrs["manifest"] = manifest
-    f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: video_io.preprocess_frames "
-                                "(cv2.INTER_AREA) to clip.size; a sample is its clip_frames rows, an augmented "
-                                "view rebuilt from them by augment.apply_view at read time; targets are geometry only (polygon, centroid, frame size): "
+    f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: "
+                                "video_io.preprocess_frames (cv2.INTER_AREA) to clip.size; a sample is its "
+                                "clip_frames rows, an augmented view rebuilt from them by augment.apply_view "
+                                "at read time; targets are geometry only (polygon, centroid, frame size): "
                                 "heatmaps are made from them at load time with the targets params")
     f.attrs["opencv"] = cv2.__version__
     f.attrs["counts"] = json.dumps(counts, sort_keys=True)

@@ -79,8 +79,7 @@ def write_frames(f: h5py.File, frames: np.ndarray, clip_frames: np.ndarray) -> N
     """Write `frames` (F, H, W, 3) uint8, `clip_frames` (N, T) and the layout attribute into an
     open store (decode streams its frames itself; this is for small stores built in memory)."""
     frames = np.asarray(frames, np.uint8)
-    ds = f.create_dataset("frames", data=frames, chunks=(1, *frames.shape[1:]), compression=FRAMES_FILTER)
-    del ds
+    f.create_dataset("frames", data=frames, chunks=(1, *frames.shape[1:]), compression=FRAMES_FILTER)
     f.create_dataset("clip_frames", data=np.asarray(clip_frames, np.int32))
     f.attrs["layout"] = LAYOUT
 
@@ -173,10 +172,14 @@ def read_clips(path: str | Path, start: int, stop: int) -> np.ndarray:
             raise StoreLayoutError(f"{path}: clip_frames rows [{start}, {stop}) point at frame "
                                    f"{int(need[0] if need[0] < 0 else need[-1])}, outside frames "
                                    f"(0..{len(frames) - 1}): damaged store, re-run decode")
-        parts = [frames[a:b] for a, b in _runs(need)]
-        buf = parts[0] if len(parts) == 1 else np.concatenate(parts)
-        first = np.concatenate([np.arange(a, b) for a, b in _runs(need)])
-        out = buf[np.searchsorted(first, rows)]                           # (n, T, H, W, 3)
+        runs = _runs(need)
+        got = np.concatenate([np.arange(a, b) for a, b in runs])          # frame row of each buf row
+        buf = np.empty((len(got), h, w, 3), np.uint8)
+        k = 0
+        for a, b in runs:                                                 # one read per range
+            frames.read_direct(buf, np.s_[a:b], np.s_[k:k + b - a])
+            k += b - a
+        out = buf[np.searchsorted(got, rows)]                             # (n, T, H, W, 3)
         views = f["index/view"][start:stop]
         if (views > 0).any():
             augs, sizes = f["index/aug"][start:stop], f["frame_size"][start:stop]
