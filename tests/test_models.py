@@ -131,6 +131,33 @@ def test_cross_attn_blocks_start_as_identity():
         assert torch.equal(block(x, ctx), x)
 
 
+@pytest.mark.parametrize("head", HEADS)
+def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
+    """The cross-attention readout (TextReadout): zero logits at init, its key layer gets a
+    gradient at the first step, and once trained the prompt changes the logits token by token
+    (a query-key score, not one per-prompt offset added to every pixel)."""
+    torch.manual_seed(0)
+    model = build_decoder("cross_attn", feat_channels=[16, 32], feat_grids=[[14, 14], [7, 7]], text_dim=8,
+                          **dict(TINY, patch=8, tokens="coarse", head=head))
+    feats, text = [torch.randn(2, 16, 14, 14), torch.randn(2, 32, 7, 7)], torch.randn(2, 8)
+    out = model(feats, text)
+    assert out.shape == (2, 56, 56) and torch.count_nonzero(out) == 0
+    heatmap_loss(out, torch.rand(2, 56, 56), 1.0, 1.0).backward()
+    assert model.readout.key.weight.grad.abs().sum() > 0
+    readout = model.readout
+    torch.nn.init.normal_(readout.key.weight)
+    x = torch.randn(1, 49, TINY["dim"])
+    a, b = torch.randn(1, 4, TINY["dim"]), torch.randn(1, 4, TINY["dim"])
+    with torch.no_grad():
+        sa, sb = readout(x, a), readout(x, b)
+        assert sa.shape == (1, 49, 64)
+        assert (sa - sb).std() > 0.1 * (sa - sb).abs().mean()  # the change differs per pixel
+        # bilinear in the query: doubling the query layer doubles every score
+        readout.query.weight.mul_(2)
+        readout.query.bias.mul_(2)
+        assert torch.allclose(readout(x, a), 2 * sa, atol=1e-5)
+
+
 def test_parameter_counts_are_comparable():
     counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]],
                                                 text_dim=384, **cfg_of("model").__dict__))

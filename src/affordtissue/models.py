@@ -3,7 +3,8 @@
 `adaln` follows DiT's adaLN-Zero block (facebookresearch/DiT models.py): the projected text
 embedding regresses per-block shift, scale and gate; modulation and output layers start at zero,
 so every block is the identity at initialisation. `cross_attn` is the paper's ablation: video
-tokens attend to a few tokens made from the text embedding. Both end in an output head (`HEADS`):
+tokens attend to a few tokens made from the text embedding, and a cross-attention readout
+(`TextReadout`) scores each output pixel's query against the text. Both end in an output head (`HEADS`):
 `skip` (the default the training records, `train.OUTPUT_HEAD`) upsamples the coarse tokens with
 the finest stored feature stage; `linear` is DiT's per-token unpatchify.
 """
@@ -215,6 +216,36 @@ class CrossAttnBlock(nn.Module):
         return x + self.mlp(self.norm3(x))
 
 
+READOUT_WIDTH = 16  # query/key width of the cross-attention readout (docs/training.md: 16 vs 96)
+
+
+class TextReadout(nn.Module):
+    """Cross-attention readout: logits from the video tokens' queries scored against the text.
+
+    Each token (N, L, D) regresses one `width`-wide query per output pixel of its patch; the text
+    tokens (N, K, D) are layer-normalised and projected to keys, averaged over the K tokens; the
+    logit of a pixel is the scaled dot product of its query with that key (the score an attention
+    layer would softmax). The prompt so enters the output multiplicatively, as adaLN's final
+    shift/scale does, instead of only as the additive cross-attention update of the blocks, which
+    the decoder learnt to ignore. The key projection starts at zero: zero logits at init.
+    """
+
+    def __init__(self, dim: int, patch: int, width: int):
+        super().__init__()
+        self.patch, self.width = patch, width
+        self.query = nn.Linear(dim, patch * patch * width)
+        self.norm_ctx = nn.LayerNorm(dim)
+        self.key = nn.Linear(dim, width)
+        nn.init.zeros_(self.key.weight)
+        nn.init.zeros_(self.key.bias)
+
+    def forward(self, x, ctx):
+        n, length, _ = x.shape
+        q = self.query(x).reshape(n, length, self.patch * self.patch, self.width)  # (N, L, p*p, E)
+        k = self.key(self.norm_ctx(ctx)).mean(1)                                  # (N, E)
+        return torch.einsum("nlpe,ne->nlp", q, k) / self.width ** 0.5             # (N, L, p*p)
+
+
 HEADS = ("linear", "skip")
 
 
@@ -285,7 +316,12 @@ class AdaLNDecoder(_Decoder):
 
 
 class CrossAttnDecoder(_Decoder):
-    """Ablation: video tokens cross-attend to `text_tokens` tokens made from the text embedding."""
+    """Ablation: video tokens cross-attend to `text_tokens` tokens made from the text embedding.
+
+    The logits are the output head's plus a cross-attention readout (`TextReadout`: per-pixel
+    queries from the tokens against a key from the text tokens). Without the readout the decoder
+    ignored the prompt under the shared recipe (test PCK@0.1 0.187 +- 0.012, the w/o-language
+    level; docs/training.md, "Localisation: what was tried")."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
                  text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", text_tokens=4):
@@ -296,6 +332,7 @@ class CrossAttnDecoder(_Decoder):
         self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, patch * patch) if head == "linear" else None
+        self.readout = TextReadout(dim, patch, READOUT_WIDTH)
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -313,10 +350,11 @@ class CrossAttnDecoder(_Decoder):
         ctx = self.text(text).reshape(text.shape[0], self.text_tokens, -1)  # (N, K, D)
         for block in self.blocks:
             x = block(x, ctx)
+        x = self.norm(x)
+        scores = self.readout(x, ctx)                                  # (N, h*w, p*p)
         if self.skip_head is not None:
-            return self.skip_output(self.norm(x), h, w, feats)       # (N, h*p, w*p)
-        x = self.head(self.norm(x))                                    # (N, h*w, p*p)
-        return self.unpatchify(x, h, w)
+            return self.skip_output(x, h, w, feats) + self.unpatchify(scores, h, w)  # (N, h*p, w*p)
+        return self.unpatchify(self.head(x) + scores, h, w)            # (N, h*p, w*p)
 
 
 DECODERS = {
