@@ -151,6 +151,10 @@ def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
     with torch.no_grad():
         sa, sb = readout(x, a), readout(x, b)
         assert sa.shape == (1, 49, 64)
+        # the associated form equals the attention score of the explicit per-pixel queries
+        q = readout.query(x).reshape(1, 49, 64, readout.width)
+        k = readout.key(readout.norm_ctx(a)).mean(1)
+        assert torch.allclose(sa, torch.einsum("nlpe,ne->nlp", q, k) / readout.width ** 0.5, atol=1e-4)
         assert (sa - sb).std() > 0.1 * (sa - sb).abs().mean()  # the change differs per pixel
         # bilinear in the query: doubling the query layer doubles every score
         readout.query.weight.mul_(2)
@@ -159,8 +163,11 @@ def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
 
 
 def test_parameter_counts_are_comparable():
-    counts = {d: count_parameters(build_decoder(d, feat_channels=[192, 384], feat_grids=[[14, 14], [7, 7]],
-                                                text_dim=384, **cfg_of("model").__dict__))
+    """At the sizes the ablation matrix compares them (the default model on the swin3d_t stages
+    and MiniLM: 630k adaLN, 852k cross-attention with its readout)."""
+    channels, grids = VISION["swin3d_t"]
+    counts = {d: count_parameters(build_decoder(d, feat_channels=channels, feat_grids=[[g, g] for g in grids],
+                                                text_dim=TEXT["minilm"], **cfg_of("model").__dict__))
               for d in DECODERS}
     ratio = counts["cross_attn"] / counts["adaln"]
     assert 0.6 < ratio < 1.4, counts

@@ -216,7 +216,7 @@ class CrossAttnBlock(nn.Module):
         return x + self.mlp(self.norm3(x))
 
 
-READOUT_WIDTH = 16  # query/key width of the cross-attention readout (docs/training.md: 16 vs 96)
+READOUT_WIDTH = 32  # query/key width of the cross-attention readout (docs/training.md: 16, 32, 96 measured)
 
 
 class TextReadout(nn.Module):
@@ -240,10 +240,14 @@ class TextReadout(nn.Module):
         nn.init.zeros_(self.key.bias)
 
     def forward(self, x, ctx):
-        n, length, _ = x.shape
-        q = self.query(x).reshape(n, length, self.patch * self.patch, self.width)  # (N, L, p*p, E)
-        k = self.key(self.norm_ctx(ctx)).mean(1)                                  # (N, E)
-        return torch.einsum("nlpe,ne->nlp", q, k) / self.width ** 0.5             # (N, L, p*p)
+        k = self.key(self.norm_ctx(ctx)).mean(1)                                   # (N, E)
+        # q . k with q = W x + b, associated as x . (W^T k) + b . k: the per-pixel queries
+        # (N, L, p*p, E) are never formed (a 30th of the multiply-adds at the default sizes).
+        pp = self.patch * self.patch
+        w = self.query.weight.reshape(pp, self.width, -1)                          # (p*p, E, D)
+        m = torch.einsum("ped,ne->npd", w, k)                                      # (N, p*p, D)
+        c = k @ self.query.bias.reshape(pp, self.width).T                          # (N, p*p)
+        return (torch.einsum("nld,npd->nlp", x, m) + c[:, None]) / self.width ** 0.5  # (N, L, p*p)
 
 
 HEADS = ("linear", "skip")
