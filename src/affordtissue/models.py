@@ -242,7 +242,7 @@ class TextReadout(nn.Module):
     def forward(self, x, ctx):
         k = self.key(self.norm_ctx(ctx)).mean(1)                                   # (N, E)
         # q . k with q = W x + b, associated as x . (W^T k) + b . k: the per-pixel queries
-        # (N, L, p*p, E) are never formed (a 30th of the multiply-adds at the default sizes).
+        # (N, L, p*p, E) are never formed (about a 20th of the multiply-adds at the default sizes).
         pp = self.patch * self.patch
         w = self.query.weight.reshape(pp, self.width, -1)                          # (p*p, E, D)
         m = torch.einsum("ped,ne->npd", w, k)                                      # (N, p*p, D)
