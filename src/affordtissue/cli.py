@@ -30,6 +30,7 @@ COMMANDS = {
     "fetch-weights": ("affordtissue.weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),
     "exp-preset": ("affordtissue.presets", "run a checked-in configuration (presets/<name>.yaml, e.g. the paper's) as one `dvc exp run`"),
     "import-cholect50": ("affordtissue.importers.cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
+    "lovo": ("affordtissue.lovo", "leave-one-video-out on CholecT50: per held-out video train on the others, score it and the priors"),
 }
 
 

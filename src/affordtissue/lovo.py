@@ -1,0 +1,396 @@
+"""`affordtissue lovo`: leave-one-video-out evaluation on CholecT50 (or any case-split manifest).
+
+With only a few real videos (the development set has three), one fixed train/val/test split says
+little: LOVO holds each video out in turn, trains on the others and scores the held-out one. The
+split unit is the video (CholecT50's case), never the clip. One command from a fresh clone:
+
+    affordtissue lovo --labels <labels> --frames-root <videos> --preset cholect50 \
+        --seeds 0 1 2 --work data/lovo --out reports/lovo
+
+What it does, with the pipeline's own functions (no re-implementation):
+
+1. import the labels once (`importers.cholect50.import_cholect50`, no split) into
+   `<work>/manifest.csv`;
+2. per fold (held-out video V, sorted by id): write `<work>/<V>/manifest.csv` with V as `test`
+   and every other video as `train` (no validation split: with three videos one more held-out
+   video would leave one to train on; `train.select_metric` must then be `last` or `loss`, the
+   latter falling back to the training loss), decode it (`decode.decode_manifest`), embed the
+   text and video stores (`embed.embed_text_stores`, `embed.embed_video_store`), and for each
+   seed train the decoder (`train.train_decoder`, `train.seed` = the seed) and score the test
+   split (`scoring.evaluate_model`); the per-pair prior and the centre prior are built from the
+   fold's training rows (`baselines.pair_prior`, `baselines.centre_prior`) and scored on the same
+   held-out frames with the same metrics (`metrics.score_frames`);
+3. pool: per seed the held-out frames of every fold scored together (each frame by the model of
+   the fold that held its video out), and the mean and sd over seeds.
+
+Outputs: `<out>/lovo.json` (per fold and pooled: the model per seed and its mean and sd, the two
+priors; the params it ran with and the folds' train/test videos), `<out>/lovo.md` (the tables),
+`<out>/timings.json` (wall-clock seconds, the one file that differs between identical runs).
+The metrics file and the report are deterministic: the same params and seeds give the same bytes.
+
+Params: `params.yaml`, then the preset (`presets/<name>.yaml`, checked like `exp-preset`), then
+`-S key=value` overrides; `data.root` is set to `--frames-root`. The decoded stores and the
+embeddings stay in `<work>` (a current video store is verified and kept on a re-run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .ablate import aggregate
+from .atomic import write_json, write_text
+from .config import ConfigError, apply_overrides, device_of, load_params, section, top
+
+log = logging.getLogger(__name__)
+
+METRICS = ("pck@0.1", "pck@0.05", "assd", "hd", "dice", "empty")
+LOWER_IS_BETTER = {"assd", "hd", "empty"}
+PRIORS = ("pair_prior", "centre_prior")
+
+
+# ----------------------------------------------------------------------------- params and folds
+
+
+def lovo_params(params_path, preset: str | None, sets, frames_root) -> dict:
+    """params.yaml, then the preset's overrides, then `-S` items, with data.root = frames_root."""
+    from .presets import load_preset
+
+    params = load_params(params_path)
+    over: dict = {}
+    if preset:
+        path, doc = load_preset(preset, Path(params_path).parent)
+        over.update(doc)
+    for item in sets or ():
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"-S {item!r}: expected key=value")
+        over[key.lstrip("+")] = yaml.safe_load(value)
+    over["data.root"] = str(frames_root)
+    over.setdefault("data.source", "manifest")
+    params = apply_overrides(params, over)
+    sel = section(params, "train").select_metric
+    if sel not in ("last", "loss"):
+        raise ConfigError(f"train.select_metric {sel!r}: LOVO folds have no validation split; use last or loss")
+    return params
+
+
+def fold_manifest(events, held_out: str, path) -> dict:
+    """Write the fold's manifest (held_out -> test, every other case -> train); its case lists."""
+    from .manifest import write_manifest
+
+    cases = sorted({e.case_id for e in events})
+    if held_out not in cases:
+        raise ValueError(f"held-out video {held_out!r} is not in the manifest (cases: {cases})")
+    fold = [dataclasses.replace(e, split="test" if e.case_id == held_out else "train") for e in events]
+    write_manifest(fold, path)
+    return {"test": [held_out], "train": [c for c in cases if c != held_out]}
+
+
+def fold_key(params: dict, seeds, manifest) -> str:
+    """What a fold's results depend on: the params, the seeds, the fold's manifest and the code."""
+    import hashlib
+
+    h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds]}, sort_keys=True,
+                                  default=str).encode())
+    h.update(Path(manifest).read_bytes())
+    for mod in ("lovo", "decode", "embed", "train", "scoring", "baselines", "metrics", "models", "targets"):
+        h.update((Path(__file__).parent / f"{mod}.py").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _read_fold(path: Path, key: str):
+    """A finished fold's saved results when they were made with `key`, else None (it reruns)."""
+    if not path.exists():
+        return None
+    try:
+        saved = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        log.warning("lovo: %s is unreadable (%s); the fold reruns", path, e)
+        return None
+    if not isinstance(saved, dict) or saved.get("key") != key or not {"doc", "records", "timings"} <= set(saved):
+        log.info("lovo: %s was made with other params, seeds, manifest or code; the fold reruns", path)
+        return None
+    return saved
+
+
+# ----------------------------------------------------------------------------- one fold
+
+
+def _priors(index, rule, size):
+    """(name -> per-frame records) of the two priors on the test rows, built from the train rows."""
+    from .baselines import centre_prior, mean_sigma_frac, pair_prior
+    from .metrics import score_frames
+
+    train = index.select("train", views=False)
+    test = index.select("test", views=False)
+    h, w = (int(v) for v in size)
+    pairs = index.columns["pair"][test]
+    preds = {
+        "pair_prior": pair_prior(index, train, (h, w))[pairs],
+        "centre_prior": np.broadcast_to(centre_prior(h, w, mean_sigma_frac(index, train)), (len(test), h, w)),
+    }
+    out = {}
+    for name, p in preds.items():
+        recs = score_frames(p, index.polygons[test], index.centroids[test], index.sigmas[test],
+                            index.frame_size[test], threshold=rule.threshold, relative=rule.relative)
+        for r, row in zip(recs, test):
+            r["sample_id"] = str(index.columns["sample_id"][row])
+            r["pair"] = int(index.columns["pair"][row])
+        out[name] = recs
+    return out
+
+
+def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dict, dict, dict]:
+    """Decode, embed, train every seed and score one fold.
+
+    Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
+    from .cache import load_for_params
+    from .decode import decode_manifest
+    from .embed import embed_text_stores, embed_video_store
+    from .metrics import summarize
+    from .scoring import evaluate_model
+    from .train import region_rule, train_decoder
+
+    timings = {}
+    samples, stores = fold_dir / "samples.h5", fold_dir / "embeddings"
+    t = time.perf_counter()
+    counts = decode_manifest(manifest, samples, params, root=section(params, "data").root)
+    timings["decode_s"] = round(time.perf_counter() - t, 2)
+
+    t = time.perf_counter()
+    embed_text_stores(params, stores / "text")
+    v, clip = section(params, "vision_encoder"), section(params, "clip")
+    embed_video_store(samples, stores / f"video_{v.name}_{v.context}.zarr", name=v.name,
+                      weights=v.weights_for(v.name), stages=v.stages_for(v.name), seed=v.seed,
+                      context=v.context, batch_size=v.batch_size, amp=v.amp, clip_cfg=clip, device=device)
+    timings["embed_s"] = round(time.perf_counter() - t, 2)
+
+    data = load_for_params(params, samples, stores)
+    index, rule = data.index, region_rule(params)
+    # The split is the video: no held-out video's row may be a training row (checked, not assumed).
+    train_cases = sorted(set(index.columns["case_id"][index.select("train")]))
+    test_cases = sorted(set(index.columns["case_id"][index.select("test")]))
+    if set(train_cases) & set(test_cases) or index.select("val").size:
+        raise RuntimeError(f"{samples}: fold split leaks (train {train_cases}, test {test_cases})")
+
+    eval_cfg = section(params, "eval")
+    records, per_seed, timings["train_s"] = {"model": {}}, {}, {}
+    for s in seeds:
+        p = apply_overrides(params, {"train.seed": int(s)})
+        t = time.perf_counter()
+        model, model_args, history = train_decoder(data, top(p, "decoder"), section(p, "model"), section(p, "loss"),
+                                                   section(p, "train"), device)
+        timings["train_s"][str(s)] = round(time.perf_counter() - t, 2)
+        summary, recs, _, _ = evaluate_model(model, data, device, rule, eval_cfg.batch_size, split="test")
+        per_seed[str(s)] = summary
+        records["model"][str(s)] = recs
+        o = summary["overall"]
+        log.info("fold %s seed %d: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f (%.1f s)",
+                 test_cases, s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
+                 timings["train_s"][str(s)])
+    prior_recs = _priors(index, rule, section(params, "targets").size)
+    records.update(prior_recs)
+    for name, r in prior_recs.items():
+        o = summarize(r, [x["pair"] for x in r])["overall"]
+        log.info("fold %s %s: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f", test_cases, name,
+                 o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"])
+    doc = {
+        "train_videos": train_cases, "test_video": test_cases,
+        "samples": {k: int(n) for k, n in counts["samples"].items()},
+        "events": {k: int(n) for k, n in counts["events"].items()},
+        "model": {"seeds": per_seed, **aggregate(per_seed)},
+        **{name: summarize(r, [x["pair"] for x in r]) for name, r in prior_recs.items()},
+    }
+    return doc, _plain(records), timings
+
+
+def _plain(obj):
+    """numpy scalars as Python numbers (the per-frame records are saved as JSON)."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj.item() if isinstance(obj, np.generic) else obj
+
+
+# ----------------------------------------------------------------------------- pooling and report
+
+
+def pooled(fold_records: list[dict], seeds) -> dict:
+    """Every fold's held-out frames scored together: the model per seed (and mean, sd), the priors."""
+    from .metrics import summarize
+
+    out = {}
+    per_seed = {}
+    for s in seeds:
+        recs = [r for fr in fold_records for r in fr["model"][str(s)]]
+        per_seed[str(s)] = summarize(recs, [r["pair"] for r in recs])
+    out["model"] = {"seeds": per_seed, **aggregate(per_seed)}
+    for name in PRIORS:
+        recs = [r for fr in fold_records for r in fr[name]]
+        out[name] = summarize(recs, [r["pair"] for r in recs])
+    return out
+
+
+def _cell(m: str, mean, sd=None) -> str:
+    if mean is None:
+        return "-"
+    f = "{:.3f}" if m not in ("assd", "hd") else "{:.1f}"
+    return f.format(mean) + (f" ± {f.format(sd)}" if sd is not None else "")
+
+
+def verdict(block: dict) -> list[str]:
+    """The two questions: model PCK@0.1 above the pair prior beyond the seed spread; ASSD below
+    the centre prior."""
+    mean, sd = block["model"]["mean"], block["model"]["std"]
+    pp, cp = block["pair_prior"]["overall"], block["centre_prior"]["overall"]
+    d = mean["pck@0.1"] - pp["pck@0.1"]
+    beyond = d > 2 * sd["pck@0.1"] if d > 0 else False
+    lines = [f"- PCK@0.1: model {mean['pck@0.1']:.3f} ± {sd['pck@0.1']:.3f} vs per-pair prior {pp['pck@0.1']:.3f} "
+             f"({d:+.3f}): " + ("above it beyond twice the seed sd" if beyond else
+                                "above it, but within twice the seed sd" if d > 0 else "not above it")]
+    da = mean["assd"] - cp["assd"]
+    lines.append(f"- ASSD: model {mean['assd']:.1f} ± {sd['assd']:.1f} px vs centre prior {cp['assd']:.1f} px "
+                 f"({da:+.1f}): " + ("below it" + (" beyond twice the seed sd" if -da > 2 * sd["assd"] else
+                                                   ", within twice the seed sd") if da < 0 else "not below it"))
+    return lines
+
+
+def report_md(doc: dict) -> str:
+    seeds = doc["seeds"]
+    head = "| | n | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS)
+    lines = ["# Leave-one-video-out results", "",
+             f"Videos: {', '.join(doc['videos'])}. Each fold trains on the other videos (no validation "
+             f"split) and scores the held-out one; the model row is the mean ± sd over seeds "
+             f"{', '.join(map(str, seeds))}; the priors are built from the fold's training frames. "
+             "PCK in [0, 1] (higher is better); ASSD and HD in original-frame pixels (lower is better); "
+             "`empty`: share of frames with an empty predicted region.", "",
+             f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
+             f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}, clip "
+             f"{doc['config']['clip']}, {doc['config']['epochs']} epochs.", ""]
+
+    def block(title: str, b: dict) -> list[str]:
+        m = b["model"]
+        n = next(iter(m["seeds"].values()))["overall"]["n"]
+        rows = [f"## {title}", "", head,
+                f"| model | {n} | " + " | ".join(_cell(k, m["mean"][k], m["std"][k]) for k in METRICS) + " |"]
+        for name in PRIORS:
+            o = b[name]["overall"]
+            rows.append(f"| {name.replace('_', ' ')} | {o['n']} | " + " | ".join(_cell(k, o[k]) for k in METRICS) + " |")
+        return rows + [""] + verdict(b) + [""]
+
+    lines += block("Pooled (every held-out frame)", doc["pooled"])
+    for v, f in doc["folds"].items():
+        lines += block(f"Held out {v} (train {', '.join(f['train_videos'])}; "
+                       f"{f['samples']['train']} train, {f['samples']['test']} test samples)", f)
+    per_pair = doc["pooled"]["model"]["seeds"]
+    lines += ["## Pooled PCK@0.1 per pair (model: mean over seeds)", "", "| pair | n | model | pair prior | centre prior |",
+              "|---|---|---|---|---|"]
+    for pair, o in doc["pooled"]["pair_prior"]["per_pair"].items():
+        if not o.get("n"):
+            continue
+        vals = [s["per_pair"][pair]["pck@0.1"] for s in per_pair.values()]
+        lines.append(f"| {pair} | {o['n']} | {np.mean(vals):.3f} | {o['pck@0.1']:.3f} | "
+                     f"{doc['pooled']['centre_prior']['per_pair'][pair]['pck@0.1']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipation_s: float = 5.0,
+             videos=None) -> dict:
+    """The whole LOVO evaluation; returns the metrics document (also written to out/lovo.json)."""
+    from .importers.cholect50 import import_cholect50
+    from .manifest import load_manifest
+
+    if not seeds:
+        raise ConfigError("lovo: give at least one seed")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"lovo: repeated seeds {list(seeds)}")
+    work, out = Path(work), Path(out)
+    t_all = time.perf_counter()
+    manifest = work / "manifest.csv"
+    missing = section(params, "decode").missing_frames
+    summary = import_cholect50(labels, frames_root, manifest, anticipation_s, missing, None)
+    log.info("lovo: %d events imported into %s", summary["events"], manifest)
+    events = load_manifest(manifest, root=frames_root)
+    cases = sorted({e.case_id for e in events})
+    folds = sorted(videos) if videos else cases
+    unknown = sorted(set(folds) - set(cases))
+    if unknown:
+        raise ValueError(f"lovo: --videos {unknown} have no imported events (videos: {cases})")
+    if len(cases) < 2:
+        raise ValueError(f"{manifest}: LOVO needs at least two videos with events, got {cases}")
+    device = device_of(params)
+    fold_docs, fold_records, timings = {}, [], {"import_s": round(time.perf_counter() - t_all, 2), "folds": {}}
+    for k, v in enumerate(folds):
+        log.info("lovo: fold %d/%d, holding out %s", k + 1, len(folds), v)
+        t = time.perf_counter()
+        fdir = work / v
+        fold_manifest(events, v, fdir / "manifest.csv")
+        key = fold_key(params, seeds, fdir / "manifest.csv")
+        done = _read_fold(fdir / "fold.json", key)
+        if done is not None:
+            log.info("lovo: fold %s is done with these params and seeds (%s); kept", v, fdir / "fold.json")
+            doc, recs, tim = done["doc"], done["records"], done["timings"]
+        else:
+            doc, recs, tim = run_fold(params, fdir / "manifest.csv", fdir, seeds, device)
+            tim["fold_s"] = round(time.perf_counter() - t, 2)
+            write_json(fdir / "fold.json", {"key": key, "doc": doc, "records": recs, "timings": tim})
+        fold_docs[v], timings["folds"][v] = doc, tim
+        fold_records.append(recs)
+    vcfg, tcfg = section(params, "vision_encoder"), section(params, "train")
+    doc = {
+        "videos": folds, "seeds": [int(s) for s in seeds], "anticipation_s": float(anticipation_s),
+        "config": {"decoder": top(params, "decoder"), "vision_encoder": vcfg.name,
+                   "vision_weights": vcfg.weights_for(vcfg.name) if vcfg.name != "pixels" else "none",
+                   "context": vcfg.context, "text_encoder": section(params, "text_encoder").name,
+                   "clip": dataclasses.asdict(section(params, "clip")),
+                   "sampling": dataclasses.asdict(section(params, "sampling")),
+                   "model": dataclasses.asdict(section(params, "model")),
+                   "epochs": tcfg.epochs, "select_metric": tcfg.select_metric},
+        "pooled": pooled(fold_records, seeds),
+        "folds": fold_docs,
+    }
+    doc = json.loads(json.dumps(doc))  # tuples -> lists: what is written is what is returned
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "lovo.json", doc)
+    write_text(out / "lovo.md", report_md(doc))
+    timings["total_s"] = round(time.perf_counter() - t_all, 2)
+    write_json(out / "timings.json", timings)
+    log.info("lovo: wrote %s and %s in %.0f s", out / "lovo.json", out / "lovo.md", timings["total_s"])
+    return doc
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--labels", nargs="+", required=True, metavar="DIR_OR_JSON",
+                   help="CholecT50 label JSON files or folders holding them")
+    p.add_argument("--frames-root", required=True, metavar="DIR",
+                   help="folder holding <VIDxx>/frames (or <VIDxx>) frame folders (becomes data.root)")
+    p.add_argument("--params", default="params.yaml")
+    p.add_argument("--preset", default="cholect50", help="presets/<name>.yaml applied over params ('' for none)")
+    p.add_argument("-S", "--set-param", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="a further override after the preset's")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="decoder seeds (default: ablations.seeds)")
+    p.add_argument("--videos", nargs="+", default=None, help="held-out videos (default: every imported video)")
+    p.add_argument("--anticipation-s", type=float, default=5.0, help="the importer's anticipation window")
+    p.add_argument("--work", default="data/lovo", help="folder of the manifests, decoded stores and embeddings")
+    p.add_argument("--out", default="reports/lovo", help="folder of lovo.json, lovo.md, timings.json")
+
+
+def run(args) -> int:
+    params = lovo_params(args.params, args.preset or None, args.sets, args.frames_root)
+    seeds = args.seeds if args.seeds else [int(s) for s in section(params, "ablations").seeds]
+    doc = evaluate_lovo(args.labels, args.frames_root, args.work, args.out, params, seeds,
+                   args.anticipation_s, args.videos)
+    print("\n".join(["pooled:"] + verdict(doc["pooled"])))
+    return 0

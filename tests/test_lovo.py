@@ -1,0 +1,105 @@
+"""`affordtissue lovo` end to end on a few frames of the three CholecT50 development videos.
+
+The fixture cuts each video's label file and frame folder to its first frames (a handful of
+events per video), so the whole leave-one-video-out command (import, three folds of decode,
+embed, two seeds of training, scoring, the priors, the report) runs in seconds on the tiny
+clip and decoder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from affordtissue.cli import main as cli_main
+from affordtissue.samples import load_index
+from conftest import REPO
+
+DEV = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-dev"  # beside the checkout
+needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID68.json").exists(),
+                               reason="CholecT50 development videos not present (../shared/realdata/cholect50-dev)")
+
+# Last label frame kept per video: 3-5 events each (grasper-grasp; VID73 also hook-dissect).
+CUT = {"VID68": 75, "VID70": 190, "VID73": 300}
+TINY = ["clip.size=[32,32]", "clip.frames=4", "targets.size=[16,16]", "model.dim=32", "model.depth=1",
+        "model.heads=2", "model.text_hidden=32", "train.epochs=2", "train.batch_size=8",
+        "vision_encoder.amp=bf16", "device=cpu"]
+
+
+def _few_frames(dst: Path) -> tuple[Path, Path]:
+    """(labels, videos) of the dev videos cut to their first frames (frames linked, not copied)."""
+    labels, videos = dst / "labels", dst / "videos"
+    labels.mkdir(parents=True)
+    for vid, last in CUT.items():
+        doc = json.loads((DEV / "labels" / f"{vid}.json").read_text())
+        doc["annotations"] = {k: v for k, v in doc["annotations"].items() if int(k) <= last}
+        (labels / f"{vid}.json").write_text(json.dumps(doc))
+        (videos / vid).mkdir(parents=True)
+        for png in sorted((DEV / "videos" / vid).glob("*.png")):
+            if int(png.stem) <= last:
+                os.symlink(png, videos / vid / png.name)
+    return labels, videos
+
+
+def _lovo(labels, videos, work, out, *extra) -> int:
+    args = ["lovo", "--labels", str(labels), "--frames-root", str(videos), "--params", str(REPO / "params.yaml"),
+            "--preset", "cholect50", "--seeds", "0", "1", "--work", str(work), "--out", str(out), *extra]
+    for s in TINY:
+        args += ["-S", s]
+    return cli_main(args)
+
+
+@needs_dev
+def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
+    labels, videos = _few_frames(tmp_path / "data")
+    assert _lovo(labels, videos, tmp_path / "work", tmp_path / "out") == 0
+
+    doc = json.loads((tmp_path / "out" / "lovo.json").read_text())
+    assert doc["videos"] == sorted(CUT) and doc["seeds"] == [0, 1]
+    assert doc["config"]["vision_encoder"] == "swin3d_t" and doc["config"]["text_encoder"] == "minilm"
+    metrics = {"pck@0.1", "pck@0.05", "assd", "hd", "dice"}
+    n_test = 0
+    for vid, fold in doc["folds"].items():
+        assert fold["test_video"] == [vid] and fold["train_videos"] == sorted(set(CUT) - {vid})
+        assert fold["samples"]["val"] == 0 and fold["samples"]["test"] > 0
+        model = fold["model"]
+        assert sorted(model["seeds"]) == ["0", "1"]
+        assert metrics <= set(model["mean"]) and metrics <= set(model["std"])
+        n = model["seeds"]["0"]["overall"]["n"]
+        assert fold["pair_prior"]["overall"]["n"] == fold["centre_prior"]["overall"]["n"] == n
+        n_test += n
+        # The held-out video never appears among the fold's training rows (views included).
+        index = load_index(tmp_path / "work" / vid / "samples.h5", _targets())
+        case, split = index.columns["case_id"], index.columns["split"]
+        assert vid not in set(case[split == "train"]) and set(case[split == "test"]) == {vid}
+        assert set(case[split == "train"]) == set(CUT) - {vid}
+    pooled = doc["pooled"]
+    assert pooled["model"]["seeds"]["1"]["overall"]["n"] == pooled["pair_prior"]["overall"]["n"] == n_test
+    assert metrics <= set(pooled["model"]["mean"])
+    md = (tmp_path / "out" / "lovo.md").read_text()
+    assert "## Pooled" in md and all(f"Held out {v}" in md for v in CUT) and "pair prior" in md
+
+    # Deterministic: one fold again, into new folders, gives the same numbers.
+    assert _lovo(labels, videos, tmp_path / "work2", tmp_path / "out2", "--videos", "VID70") == 0
+    again = json.loads((tmp_path / "out2" / "lovo.json").read_text())
+    assert again["folds"]["VID70"] == doc["folds"]["VID70"]
+
+
+def _targets():
+    from affordtissue.config import apply_overrides, load_params, section
+
+    return section(apply_overrides(load_params(REPO / "params.yaml"), {"targets.size": [16, 16]}), "targets")
+
+
+@needs_dev
+def test_lovo_refuses_a_validation_metric_and_an_unknown_video(tmp_path):
+    labels, videos = _few_frames(tmp_path / "data")
+    with pytest.raises(SystemExit):  # argparse: --seeds needs a value
+        cli_main(["lovo", "--labels", str(labels), "--frames-root", str(videos), "--seeds"])
+    rc = _lovo(labels, videos, tmp_path / "w", tmp_path / "o", "-S", "train.select_metric=pck@0.1")
+    assert rc == 2 and not (tmp_path / "o").exists()
+    rc = _lovo(labels, videos, tmp_path / "w", tmp_path / "o", "--videos", "VID99")
+    assert rc == 2 and not (tmp_path / "o").exists()
