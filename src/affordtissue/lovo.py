@@ -265,7 +265,7 @@ def verdict(block: dict) -> list[str]:
 
 
 def report_md(doc: dict) -> str:
-    seeds = doc["seeds"]
+    seeds, clip = doc["seeds"], doc["config"]["clip"]
     head = "| | n | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS)
     lines = ["# Leave-one-video-out results", "",
              f"Videos: {', '.join(doc['videos'])}. Each fold trains on the other videos (no validation "
@@ -274,8 +274,10 @@ def report_md(doc: dict) -> str:
              "PCK in [0, 1] (higher is better); ASSD and HD in original-frame pixels (lower is better); "
              "`empty`: share of frames with an empty predicted region.", "",
              f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
-             f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}, clip "
-             f"{doc['config']['clip']}, {doc['config']['epochs']} epochs.", ""]
+             f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}; clip "
+             f"{clip['frames']} frames at stride {clip['stride']}, {clip['size'][0]}x{clip['size'][1]} px; "
+             f"{doc['config']['epochs']} epochs. \"Beyond the seed spread\": the difference exceeds twice "
+             "the seed sd.", ""]
 
     def block(title: str, b: dict) -> list[str]:
         m = b["model"]
