@@ -52,6 +52,7 @@ def _lovo(labels, videos, work, out, *extra) -> int:
     return cli_main(args)
 
 
+@pytest.mark.slow
 @needs_dev
 def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
     labels, videos = _few_frames(tmp_path / "data")
