@@ -176,8 +176,8 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
     data = load_for_params(params, samples, stores)
     index, rule = data.index, region_rule(params)
     # The split is the video: no held-out video's row may be a training row (checked, not assumed).
-    train_cases = sorted(set(index.columns["case_id"][index.select("train")]))
-    test_cases = sorted(set(index.columns["case_id"][index.select("test")]))
+    train_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("train")]))
+    test_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("test")]))
     if set(train_cases) & set(test_cases) or index.select("val").size:
         raise RuntimeError(f"{samples}: fold split leaks (train {train_cases}, test {test_cases})")
 
@@ -194,13 +194,13 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
         records["model"][str(s)] = recs
         o = summary["overall"]
         log.info("fold %s seed %d: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f (%.1f s)",
-                 test_cases, s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
+                 ",".join(test_cases), s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
                  timings["train_s"][str(s)])
     prior_recs = _priors(index, rule, section(params, "targets").size)
     records.update(prior_recs)
     for name, r in prior_recs.items():
         o = summarize(r, [x["pair"] for x in r])["overall"]
-        log.info("fold %s %s: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f", test_cases, name,
+        log.info("fold %s %s: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f", ",".join(test_cases), name,
                  o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"])
     doc = {
         "train_videos": train_cases, "test_video": test_cases,
