@@ -10,7 +10,7 @@ TEST_STAMP := $(VENV)/.installed-test
 # Tests never reach a model hub: load only cached weights, and name what is missing.
 TEST_ENV := AFFORDTISSUE_OFFLINE=1 HF_HUB_OFFLINE=1
 
-.PHONY: run test install install-test bench clean-venv
+.PHONY: run test install install-test bench bench-scale clean-venv
 
 $(STAMP): requirements.txt pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -35,7 +35,12 @@ test: $(TEST_STAMP)
 
 # bench_metrics.py compares with MONAI, a test dependency.
 bench: $(TEST_STAMP)
-	for b in benchmarks/bench_*.py; do PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python $$b || exit 1; done
+	for b in benchmarks/bench_*.py; do [ $$b = benchmarks/bench_scale.py ] && continue; \
+		PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python $$b || exit 1; done
+
+# The scale benchmark runs the whole synthetic benchmark at 1x, 4x and 16x: about an hour on 2 cores.
+bench-scale: $(TEST_STAMP)
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python benchmarks/bench_scale.py
 
 clean-venv:
 	rm -rf $(VENV)
