@@ -41,8 +41,21 @@ from .stores import StoreMismatch
 log = logging.getLogger(__name__)
 
 
+class _FeatureShapes:
+    """feat_channels / feat_grids of a cache's feature stages (`stage_arrays`: tensors or zarr
+    arrays of (N, C, h, w), finest first), shared by the in-memory and the streamed cache."""
+
+    @property
+    def feat_channels(self) -> list[int]:
+        return [int(a.shape[1]) for a in self.stage_arrays]
+
+    @property
+    def feat_grids(self) -> list[list[int]]:
+        return [[int(v) for v in a.shape[-2:]] for a in self.stage_arrays]
+
+
 @dataclass
-class CachedData:
+class CachedData(_FeatureShapes):
     """Everything the decoder trains and scores on, in memory."""
 
     index: SampleIndex
@@ -56,12 +69,8 @@ class CachedData:
     streamed = False
 
     @property
-    def feat_channels(self) -> list[int]:
-        return [int(f.shape[1]) for f in self.feats]
-
-    @property
-    def feat_grids(self) -> list[list[int]]:
-        return [[int(v) for v in f.shape[-2:]] for f in self.feats]
+    def stage_arrays(self) -> list:
+        return self.feats
 
     @property
     def target_size(self) -> tuple[int, int]:
@@ -127,7 +136,7 @@ class _ShardReader(threading.Thread):
 
 
 @dataclass
-class StreamedData:
+class StreamedData(_FeatureShapes):
     """The cache of a store too large for the memory budget: the index (without heatmaps), the
     text table, and the verified store's arrays, read shard by shard (module docstring)."""
 
@@ -145,12 +154,8 @@ class StreamedData:
     streamed = True
 
     @property
-    def feat_channels(self) -> list[int]:
-        return [int(a.shape[1]) for a in self.arrays]
-
-    @property
-    def feat_grids(self) -> list[list[int]]:
-        return [[int(v) for v in a.shape[-2:]] for a in self.arrays]
+    def stage_arrays(self) -> list:
+        return self.arrays
 
     @property
     def target_size(self) -> tuple[int, int]:
