@@ -173,7 +173,7 @@ ablations:
   seeds: [0, 1, 2]
   # Seeds of a variant run in this many worker processes (spawned), each on its own CUDA device
   # when several exist (seed i -> cuda:(i % count)), on the CPU with the threads split between
-  # them; results equal the serial run (docs/training.md, Parallel seeds).
+  # them; results equal the serial run at the same thread count, else to float rounding (docs/training.md, Parallel seeds).
   workers: 1
   # The full model every variant departs from; it pins what the variants change, so changing the
   # main model's choices (`dvc exp run -S decoder=cross_attn`) reruns train/evaluate, not this.

@@ -220,12 +220,25 @@ def test_seed_devices_spread_over_cuda_and_pin_explicit_ones():
 
 
 def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
-    from affordtissue.ablate import run_seeds
+    """Bit for bit at the workers' thread count; at another thread count (the serial stage's
+    default) oneDNN may sum in another order on some CPUs, so equal to float rounding there."""
+    import torch
+
+    from affordtissue.ablate import run_seeds, worker_threads
 
     params = params_with(MEMORY, **{"train.epochs": 2, "ablations.seeds": [0, 1]})
-    serial = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
+    serial_default = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(worker_threads(2))
+    try:
+        serial = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
+    finally:
+        torch.set_num_threads(threads)
     parallel = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=2)
-    for doc in (*serial.values(), *parallel.values()):
+    for doc in (*serial.values(), *parallel.values(), *serial_default.values()):
         doc["run"].pop("train_s")  # wall time
     assert list(parallel) == ["0", "1"] and parallel == serial
     assert serial["0"]["overall"] != serial["1"]["overall"]
+    for s in ("0", "1"):
+        a, b = serial_default[s]["overall"], parallel[s]["overall"]
+        assert a.keys() == b.keys() and all(abs(a[k] - b[k]) <= 1e-4 * max(1.0, abs(a[k])) for k in a), (a, b)

@@ -31,14 +31,15 @@ log = logging.getLogger(__name__)
 
 
 def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str, device=None,
-                with_records: bool = False):
+                with_records: bool = False, data=None):
     """Train and score one variant; returns the metrics document written for it (and, with
-    `with_records`, the per-frame records as a second value)."""
+    `with_records`, the per-frame records as a second value). `data`: the variant's cache, already
+    loaded (`load_for_params`; the seed does not change what it holds), else it is loaded here."""
     p = variant_params(params, variant, seed)
     t_cfg, v_cfg, prompt = section(p, "text_encoder"), section(p, "vision_encoder"), section(p, "prompt")
     train_cfg = section(p, "train")
     device = device or device_of(p)
-    data = load_for_params(p, samples, stores)
+    data = data if data is not None else load_for_params(p, samples, stores)
     t0 = time.perf_counter()
     model, model_args, history = train_decoder(data, top(p, "decoder"), section(p, "model"),
                                                section(p, "loss"), train_cfg, device)
@@ -96,10 +97,13 @@ def run_seeds(params: dict, variant: str, seeds, samples: str, stores: str, work
     import torch
 
     if workers <= 1 or len(seeds) <= 1:
+        # One load (verification, decompression) for every seed: training reads the cache, never
+        # writes it, so each seed computes what a fresh load would give it (the workers' path).
+        data = load_for_params(variant_params(params, variant, seeds[0]), samples, stores)
         per_seed = {}
         for k, s in enumerate(seeds):
             log.info("%s: seed %d (%d of %d)", variant, s, k + 1, len(seeds))
-            per_seed[str(s)] = run_variant(params, variant, s, samples, stores)
+            per_seed[str(s)] = run_variant(params, variant, s, samples, stores, data=data)
         return per_seed
     n = min(workers, len(seeds))
     devices = seed_devices(device_of(params), len(seeds), torch.cuda.device_count())
