@@ -33,9 +33,10 @@ run: $(STAMP)
 test: $(TEST_STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(TEST_ENV) $(BIN)/python -m pytest
 
-# bench_metrics.py compares with MONAI, a test dependency.
+# bench_metrics.py compares with MONAI, a test dependency. bench_repro.py needs a second checkout
+# (--base) and takes about 40 minutes: run it by hand (docs/scale.md).
 bench: $(TEST_STAMP)
-	for b in benchmarks/bench_*.py; do [ $$b = benchmarks/bench_scale.py ] && continue; \
+	for b in benchmarks/bench_*.py; do case $$b in benchmarks/bench_scale.py|benchmarks/bench_repro.py) continue;; esac; \
 		PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python $$b || exit 1; done
 
 # The scale benchmark runs the whole synthetic benchmark at 1x, 4x and 16x: about an hour on 2 cores.
