@@ -120,6 +120,8 @@ model:
   # with the finest stored stage through a skip connection). skip with train.batch_size 32 gave
   # PCK@0.1 0.486, PCK@0.05 0.264 (linear: 0.413, 0.156) but left w/o action and w/o previous
   # frames within the seed spread, so the benchmark's default stays linear (docs/training.md).
+  # With sampling.train_frames 6 as well (presets/sharp.yaml): PCK@0.1 0.575, every prompt and
+  # context ablation beyond the spread, at ~4x the training time (docs/training.md, The sharp recipe).
   # decoder cross_attn ends in a cross-attention readout (per-pixel queries scored against the
   # text; width models.READOUT_WIDTH = 32): PCK@0.1 0.187 -> 0.409, HD 153.6 -> 84.9 (docs/training.md).
   head: linear

@@ -115,6 +115,14 @@ def test_own_manifest_from_the_cholect50_sample_runs_end_to_end(tmp_path):
     assert set(full["per_pair"]) >= {"cut-scissors"}
 
 
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "presets").glob("*.yaml")))
+def test_every_checked_in_preset_names_only_params_keys(name):
+    from affordtissue.presets import preset_command
+
+    cmd = preset_command(name, params_path=ROOT / "params.yaml", dvc_args=(), dvc="dvc")
+    assert cmd[:3] == ["dvc", "exp", "run"] and "-S" in cmd
+
+
 @pytest.mark.slow
 def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tmp_path):
     """`affordtissue exp-preset paper`, the command a user runs with the real weights, here with a
