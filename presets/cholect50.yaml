@@ -18,3 +18,6 @@ sampling.min_pre_action: 3
 sampling.on_short: skip
 # Real frames are wider than the synthetic 426x240: the Gaussian's floor stays a small share of them.
 targets.sigma_min_px: 24.0
+# Two training videos per leave-one-video-out fold overfit the default 24 epochs: 8 gave pooled
+# PCK@0.1 0.236 against 0.154 (4: 0.176, 12: 0.208), chosen on the development folds (docs/real-data.md).
+train.epochs: 8
