@@ -24,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-INSTRUMENT_ID = {"grasper": 0, "hook": 2, "scissors": 3, "clipper": 4}
+from affordtissue.importers.cholect50 import INSTRUMENTS
+
+INSTRUMENT_ID = {name: i for i, name in INSTRUMENTS.items()}  # CholecT50's ids of the tool names
 
 
 def main(argv=None) -> int:

@@ -41,9 +41,17 @@ from .stores import StoreMismatch
 log = logging.getLogger(__name__)
 
 
-class _FeatureShapes:
-    """feat_channels / feat_grids of a cache's feature stages (`stage_arrays`: tensors or zarr
-    arrays of (N, C, h, w), finest first), shared by the in-memory and the streamed cache."""
+@dataclass
+class _Cache:
+    """What the in-memory and the streamed cache share: the index, the text table and each
+    sample's prompt row, the stores' attributes, and feat_channels / feat_grids of the feature
+    stages (`stage_arrays`: tensors or zarr arrays of (N, C, h, w), finest first)."""
+
+    index: SampleIndex
+    text_table: torch.Tensor  # (P, D) float32, one row per prompt
+    text_rows: np.ndarray  # (N,) prompt row of each sample
+    video_attrs: dict
+    text_attrs: dict
 
     @property
     def feat_channels(self) -> list[int]:
@@ -55,16 +63,11 @@ class _FeatureShapes:
 
 
 @dataclass
-class CachedData(_FeatureShapes):
+class CachedData(_Cache):
     """Everything the decoder trains and scores on, in memory."""
 
-    index: SampleIndex
     feats: list            # [(N, C_k, h_k, w_k) float32 tensor], finest first
-    text_table: torch.Tensor  # (P, D) float32, one row per prompt
-    text_rows: np.ndarray  # (N,) prompt row of each sample
     heatmaps: torch.Tensor # (N, h, w) float32 targets at the decoder's output size
-    video_attrs: dict
-    text_attrs: dict
 
     streamed = False
 
@@ -136,16 +139,11 @@ class _ShardReader(threading.Thread):
 
 
 @dataclass
-class StreamedData(_FeatureShapes):
+class StreamedData(_Cache):
     """The cache of a store too large for the memory budget: the index (without heatmaps), the
     text table, and the verified store's arrays, read shard by shard (module docstring)."""
 
-    index: SampleIndex
     arrays: list           # [zarr array (N, C_k, h_k, w_k) float16], finest first
-    text_table: torch.Tensor
-    text_rows: np.ndarray
-    video_attrs: dict
-    text_attrs: dict
     store: Path
     files: list            # per array, per block: (shard file relative to the store, (size, mtime_ns) or None)
     window_shards: int
