@@ -3,17 +3,22 @@
 Writes a few synthetic mp4 videos (426x240, 25 fps, textured moving content) and a manifest
 laid out like the synthetic benchmark's (3 s pre-action ranges, events spread over each video,
 all three splits), runs `decode_events` with params.yaml's decode-stage sections, and prints
-source frames per second for both paths and their ratio (target >= 0.8), and the store's bytes
-per sample. Best of `--repeats`. `--clip F S H W` overrides clip.frames, clip.stride and
+frames per second for both paths over the same files and their ratio (target >= 0.8), and the
+store's bytes per sample. Both decode every frame of every file (the decode stage decodes each video
+on to its real end to check the manifest against it), so the ratio is one of wall times; the
+decode stage's frames up to the last one a sample uses ("source frames", its log's count) are
+printed beside it. Best of `--repeats`. `--clip F S H W` overrides clip.frames, clip.stride and
 clip.size (the paper's clip: --clip 32 8 224 224).
 
     python benchmarks/bench_decode.py [--videos 4] [--frames 300] [--repeats 3] [--clip 32 8 224 224]
+    python benchmarks/bench_decode.py --manifest data/synthetic/manifest.csv   # an existing manifest's videos
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import os
 import sys
@@ -75,18 +80,22 @@ def plain_read(paths) -> int:
     return n
 
 
-def resize_only(store: Path, paths, size) -> tuple[int, float]:
-    """Seconds to area-resize, alone, the distinct frames the store's samples use."""
+def decoded_frames(store: Path) -> int:
+    """Frames the decode stage decoded: every real frame of every video (its `videos` record)."""
     with h5py.File(store) as f:
-        cases = [c.decode() if isinstance(c, bytes) else c for c in f["index/case_id"][:]]
-        idx = f["frame_indices"][:]
-    needed = {(c, int(i)) for c, row in zip(cases, idx) for i in row}
+        return sum(v["frames"] + v["missing"] for v in json.loads(f.attrs["videos"]).values())
+
+
+def resize_only(store: Path, paths, size) -> tuple[int, float]:
+    """Seconds to area-resize, alone, as many frames as the store holds (each needed one, once)."""
+    with h5py.File(store) as f:
+        n_needed = int(f["frames"].shape[0])
     frame = np.asarray(cv2.cvtColor(cv2.VideoCapture(str(paths[0])).read()[1], cv2.COLOR_BGR2RGB))
     frames = [frame.copy() for _ in range(64)]  # distinct buffers, as fresh decoded frames are
     t = time.perf_counter()
-    for k in range(len(needed)):
+    for k in range(n_needed):
         preprocess_frames(frames[k % 64][None], size)
-    return len(needed), time.perf_counter() - t
+    return n_needed, time.perf_counter() - t
 
 
 def main(argv=None) -> int:
@@ -97,6 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--params", default=str(Path(__file__).resolve().parents[1] / "params.yaml"))
     ap.add_argument("--clip", type=int, nargs=4, metavar=("FRAMES", "STRIDE", "H", "W"),
                     help="override clip.frames, clip.stride, clip.size")
+    ap.add_argument("--manifest", help="decode this manifest's events and videos instead of generated ones")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     params = load_params(args.params)
@@ -106,7 +116,7 @@ def main(argv=None) -> int:
         cfg["clip"] = dataclasses.replace(cfg["clip"], frames=f, stride=s, size=(h, w))
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        manifest = make_data(root, args.videos, args.frames)
+        manifest = Path(args.manifest) if args.manifest else make_data(root, args.videos, args.frames)
         events = load_manifest(manifest)
         paths = sorted({e.video for e in events})
         plain, dec, plain_cpu, dec_cpu, rs = [], [], [], [], []
@@ -117,18 +127,22 @@ def main(argv=None) -> int:
             plain_cpu.append(n_plain / (time.process_time() - c))
             t, c = time.perf_counter(), time.process_time()
             counts = decode_events(events, root / "samples.h5", manifest_path=manifest, **cfg)
-            dec.append(counts["source_frames"] / (time.perf_counter() - t))
-            dec_cpu.append(counts["source_frames"] / (time.process_time() - c))
+            wall, cpu = time.perf_counter() - t, time.process_time() - c
+            n_dec = decoded_frames(root / "samples.h5")
+            dec.append(n_dec / wall)
+            dec_cpu.append(n_dec / cpu)
             rs.append(resize_only(root / "samples.h5", paths, tuple(cfg["clip"].size)))
         n_samples = sum(counts["samples"].values())
         store_bytes = (root / "samples.h5").stat().st_size
-    print(f"decode benchmark: {len(paths)} videos x {args.frames} frames (426x240, 25 fps, mp4v); "
+    what = (f"{args.manifest}: {len(paths)} videos" if args.manifest
+            else f"{len(paths)} videos x {args.frames} frames (426x240, 25 fps, mp4v)")
+    print(f"decode benchmark: {what}; "
           f"{n_samples} samples ({counts['views']} augmented), clip {cfg['clip'].frames}x{cfg['clip'].stride} "
           f"-> {tuple(cfg['clip'].size)}, best of {args.repeats}")
-    print(f"  plain cv2 sequential read: {max(plain):8.0f} source frames/s ({n_plain} frames); "
+    print(f"  plain cv2 sequential read: {max(plain):8.0f} frames/s ({n_plain} frames); "
           f"{max(plain_cpu):8.0f} per CPU-second")
-    print(f"  decode stage:              {max(dec):8.0f} source frames/s ({counts['source_frames']} frames); "
-          f"{max(dec_cpu):8.0f} per CPU-second")
+    print(f"  decode stage:              {max(dec):8.0f} frames/s ({n_dec} frames decoded, "
+          f"{counts['source_frames']} up to the last one a sample uses); {max(dec_cpu):8.0f} per CPU-second")
     n_needed, t_resize = min(rs, key=lambda x: x[1])
     print(f"  of which the resize alone: {n_needed} needed frames x cv2.INTER_AREA = {t_resize:.3f} s "
           f"({n_needed / t_resize:.0f} frames/s)")
