@@ -16,6 +16,12 @@ clip (`--paper-cases`), on this machine's device (`--device`, default auto: CUDA
 
     python benchmarks/bench_scale.py [--base-cases 40] [--factors 1 4 16] [--epochs 2]
                                      [--paper-cases 2] [--work DIR] [--keep]
+                                     [--window-shards W] [--prefetch-shards P]
+
+Streamed training holds at most 2 x window + prefetch + 1 shards of the store (cache.window_shards,
+cache.prefetch_shards: the window being finished, the next one's shards a batch straddling the two
+needs, the read-ahead queue and the shard being read); a training split spanning fewer shards holds
+less, so peak RSS is flat in N from the scale whose split reaches that bound (printed per scale).
 
 Synthesizing dominates the wall time at 16x (about 2.5 s a case here); the figures of interest
 are decode, embed and train. `--json` writes every measurement.
@@ -112,16 +118,27 @@ def scale_run(work: Path, params: dict, overrides: dict, epochs: int, env: dict,
     out["embed_video"]["bytes_per_sample"] = round(du(video) / n)
     out["embed_text"]["bytes_per_sample"] = round(du(emb / "text") / n)
     out["train"]["bytes_per_sample"] = 0
+    rows = _train_rows(samples)
+    shard_rows = _shard_rows(video)
+    bound = 2 * int(p["cache"]["window_shards"]) + int(p["cache"]["prefetch_shards"]) + 1
     return {"samples": n, "cache_float32_mib": round(cache, 1), "stages": out,
-            "train_samples": int(_train_rows(samples))}
+            "train_samples": len(rows), "train_shards": len(np.unique(rows // shard_rows)),
+            "shards_held_at_most": bound}
 
 
-def _train_rows(samples: Path) -> int:
+def _train_rows(samples: Path) -> np.ndarray:
     import h5py
 
     with h5py.File(samples, "r") as f:
         split = f["index/split"][:]
-    return int(sum((s.decode() if isinstance(s, bytes) else s) == "train" for s in split))
+    return np.flatnonzero([(s.decode() if isinstance(s, bytes) else s) == "train" for s in split])
+
+
+def _shard_rows(store: Path) -> int:
+    import zarr
+
+    a = zarr.open_group(str(store), mode="r")["stage2"]
+    return int((a.shards or a.chunks)[0])
 
 
 def exponent(ns, values) -> float:
@@ -139,6 +156,8 @@ def main() -> int:
     ap.add_argument("--paper-cases", type=int, default=2, help="cases of the paper-clip run (0: skip it)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--in-memory", action="store_true", help="train from memory instead of streaming")
+    ap.add_argument("--window-shards", type=int, default=None, help="cache.window_shards (default: params)")
+    ap.add_argument("--prefetch-shards", type=int, default=None, help="cache.prefetch_shards (default: params)")
     ap.add_argument("--work", default=None, help="work folder (default: a temporary one, removed)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
     ap.add_argument("--json", default=None, help="write every measurement here")
@@ -151,6 +170,9 @@ def main() -> int:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="affordtissue-scale-"))
     common = {"device": args.device}
+    for key, v in (("cache.window_shards", args.window_shards), ("cache.prefetch_shards", args.prefetch_shards)):
+        if v is not None:
+            common[key] = v
 
     import torch
 
@@ -172,6 +194,10 @@ def main() -> int:
                 f = r["stages"][s]
                 print(f"  {s:12s} {f['seconds']:8.1f} s  {f['bytes_per_sample']:>9,d} B/sample  "
                       f"peak RSS {f['peak_rss_mib']:7.0f} MiB")
+            if not args.in_memory:
+                print(f"  streamed training holds at most {r['shards_held_at_most']} shards (2 x window + prefetch + "
+                      f"1); the training split spans {r['train_shards']}: bound "
+                      f"{'reached' if r['train_shards'] >= r['shards_held_at_most'] else 'NOT reached (fewer shards)'}")
             if not args.keep and k != args.factors[-1]:
                 shutil.rmtree(work / f"x{k}" / "synthetic", ignore_errors=True)
         ns = [results["scales"][k]["samples"] for k in args.factors]

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from .compat import TEXT_FEATURE_KEYS, VIDEO_FEATURE_KEYS, check, video_expectation
+from .heap import release_freed
 from .samples import SampleIndex, batch_heatmaps, load_index
 from .stores import StoreMismatch
 
@@ -248,8 +249,11 @@ class StreamedData(_Cache):
                 text = self.text_table[torch.as_tensor(self.text_rows[chunk], dtype=torch.long)].to(device)
                 target = self.targets(chunk).to(device)
                 end = i + len(chunk) - 1
-                for b in [b for b in held if last[b] <= end]:
+                done = [b for b in held if last[b] <= end]
+                for b in done:
                     del held[b]
+                if done:
+                    release_freed()  # the dropped shards' buffers, back to the OS (heap.py)
                 yield feats, text, target
         finally:
             reader.close()

@@ -439,6 +439,7 @@ def _embed_video(ranks: Ranks, samples_path, out: Path, *, name, weights, stages
     from tqdm import tqdm
 
     from .encoders.video import load_video_encoder
+    from .heap import release_freed
     from .samples import read_clips
 
     clips_shape, samples_attrs = _samples_info(samples_path)
@@ -473,6 +474,7 @@ def _embed_video(ranks: Ranks, samples_path, out: Path, *, name, weights, stages
                   smoothing=0.1, disable=not ranks.leader) as bar:
             for b in mine:
                 start, stop = span[b]
+                release_freed()  # the previous block's buffers, back to the OS (heap.py)
                 clips = read_clips(samples_path, start, stop)                     # (b, T, H, W, 3) uint8
                 block = {k: np.empty((stop - start, *sh), np.float16) for k, sh in arrays.items()}
                 for i in range(0, stop - start, batch_size):

@@ -44,6 +44,7 @@ import numpy as np
 
 STR_COLUMNS = ("sample_id", "event_id", "case_id", "source", "tool", "action", "split", "aug")
 INT_COLUMNS = ("pair", "view", "t0", "onset", "first_frame")
+OBJECT_COLUMNS = ("aug",)  # str columns held as object arrays (load_index)
 # The store layout this code reads and decode writes (the `layout` attribute).
 LAYOUT = "frames/2"
 # HDF5 filter of `frames` (h5py `compression`; None: stored raw). Measured on 565 synthetic
@@ -89,7 +90,7 @@ class SampleIndex:
     """The per-sample table and targets of a decoded store (everything but the clips)."""
 
     path: str
-    columns: dict          # name -> (N,) array (str columns as numpy str arrays)
+    columns: dict          # name -> (N,) array (str columns as numpy str arrays; aug as an object array of str)
     heatmaps: np.ndarray | None  # (N, h, w) float32 from the polygons with the targets params (None: made per batch)
     polygons: np.ndarray   # (N, 4, 2) float32
     centroids: np.ndarray  # (N, 2) float32
@@ -132,7 +133,10 @@ def load_index(path: str | Path, targets, heatmaps: bool = True) -> SampleIndex:
         check_layout(f, path)
         cols = {}
         for c in STR_COLUMNS:
-            cols[c] = np.array([s.decode() if isinstance(s, bytes) else s for s in f["index"][c][:]], dtype=str)
+            vals = [s.decode() if isinstance(s, bytes) else s for s in f["index"][c][:]]
+            # The aug records (JSON, ~550 characters, "" for view 0) stay Python strings: a numpy
+            # str array pads every row to the longest (UTF-32), 2.2 kB a sample.
+            cols[c] = np.array(vals, dtype=object if c in OBJECT_COLUMNS else str)
         for c in INT_COLUMNS:
             cols[c] = f["index"][c][:].astype(np.int64)
         attrs = {k: (json.loads(v) if k == "params" else v) for k, v in f.attrs.items()}

@@ -1,0 +1,30 @@
+"""Hand freed heap memory back to the operating system between large blocks (glibc malloc_trim).
+
+A long embedding or streamed-training run allocates and frees the same large buffers (a block of
+clips, encoder activations, a shard of features) many times. glibc keeps freed chunks in its
+arenas, so the resident size creeps up with the number of blocks while the live heap stays flat:
+the embed stage's live heap at its peak was 487 MB for 1,248 and for 4,992 samples (memray), its
+peak RSS 1,175 against 1,243 MiB; with `release_freed()` once per block, 1,161 against 1,178 MiB
+(docs/scale.md). A no-op where the C library has no malloc_trim (macOS, musl).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+
+
+@functools.cache
+def _malloc_trim():
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+def release_freed() -> None:
+    """Return the heap's free memory to the OS (malloc_trim(0)); a few milliseconds."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
