@@ -71,6 +71,7 @@ stages:
     - src/affordtissue/constants.py
     - src/affordtissue/embed.py
     - src/affordtissue/encoders
+    - src/affordtissue/heap.py
     - src/affordtissue/samples.py
     - src/affordtissue/stores.py
     - src/affordtissue/targets.py
@@ -99,6 +100,7 @@ stages:
       - src/affordtissue/constants.py
       - src/affordtissue/embed.py
       - src/affordtissue/encoders
+      - src/affordtissue/heap.py
       - src/affordtissue/samples.py
       - src/affordtissue/stores.py
       - src/affordtissue/targets.py
@@ -131,6 +133,7 @@ stages:
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
     - src/affordtissue/encoders
+    - src/affordtissue/heap.py
     - src/affordtissue/models.py
     - src/affordtissue/regions.py
     - src/affordtissue/samples.py
@@ -185,6 +188,7 @@ stages:
     - src/affordtissue/encoders
     - src/affordtissue/evaluate.py
     - src/affordtissue/figures.py
+    - src/affordtissue/heap.py
     - src/affordtissue/manifest.py
     - src/affordtissue/metrics.py
     - src/affordtissue/models.py
@@ -264,6 +268,7 @@ stages:
       - src/affordtissue/config.py
       - src/affordtissue/constants.py
       - src/affordtissue/encoders
+      - src/affordtissue/heap.py
       - src/affordtissue/metrics.py
       - src/affordtissue/models.py
       - src/affordtissue/regions.py
