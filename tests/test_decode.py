@@ -282,6 +282,8 @@ def test_targets_land_on_the_bright_quad(tmp_path, variant):
     write_manifest([event(folder, "q", 35, 10, "train")], tmp_path / "m.csv")
     decode_manifest(tmp_path / "m.csv", tmp_path / "s.h5", tiny_params(**GEOMETRIC[variant]))
     ix = load_index(tmp_path / "s.h5", TARGETS)
+    # The aug records stay Python strings: a numpy str array would pad every row to the longest.
+    assert ix.columns["aug"].dtype == object and ix.columns["aug"].nbytes == 8 * len(ix)
     clips = read_clips(ix.path, 0, len(ix))
     sx, sy = 80 / W, 60 / H
     for r in range(len(ix)):

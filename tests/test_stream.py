@@ -242,3 +242,30 @@ def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
     for s in ("0", "1"):
         a, b = serial_default[s]["overall"], parallel[s]["overall"]
         assert a.keys() == b.keys() and all(abs(a[k] - b[k]) <= 1e-4 * max(1.0, abs(a[k])) for k in a), (a, b)
+
+
+def test_release_freed_returns_heap_to_the_os_on_glibc():
+    """heap.release_freed (called per embedded block and per dropped shard) finds malloc_trim on
+    glibc and gives back the pages of a freed allocation glibc would otherwise keep."""
+    import platform
+
+    from affordtissue import heap
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("malloc_trim is glibc's")
+    assert heap._malloc_trim() is not None
+
+    def rss_kib() -> int:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+
+    # Many small buffers (below the mmap threshold, so they live in the arena), touched, then
+    # freed but one in 64: the arena stays fragmented and glibc keeps the freed pages.
+    keep, bufs = [], [bytearray(b"x" * 60_000) for _ in range(4_000)]
+    keep = bufs[::64]
+    del bufs
+    before = rss_kib()
+    heap.release_freed()
+    after = rss_kib()
+    assert before - after > 50_000, (before, after)  # KiB: most of the ~240 MB freed went back
+    del keep
