@@ -126,9 +126,13 @@ model:
   # text; width models.READOUT_WIDTH = 32): PCK@0.1 0.187 -> 0.409, HD 153.6 -> 84.9 (docs/training.md).
   head: linear
 
-loss:
+loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the paper's) + spatial_ce x CE
   bce: 1.0
   soft_iou: 1.0
+  # Cross-entropy of the target map (normalised to sum 1) against the softmax of the logits over
+  # the pixels (models.spatial_ce_loss). Full model, 3 seeds, same training time: PCK@0.1 0.413 ->
+  # 0.502 (0.1: 0.476, 1.0: 0.531 with twice the seed spread), ASSD 49.3 -> 38.1 (docs/training.md).
+  spatial_ce: 0.3
 
 train:
   # The paper trains 100 epochs at lr 1e-4 on ~15k clips. At this scale (576 cached samples,

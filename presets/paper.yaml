@@ -16,6 +16,8 @@ clip.size: [224, 224]
 # token keep the 56x56 heatmap of targets.size.
 model.patch: 4
 train.lr: 1.0e-4
+# The paper's loss: BCE + soft IoU, without the spatial cross-entropy this benchmark adds.
+loss.spatial_ce: 0.0
 train.epochs: 100
 train.amp: auto
 # The video stores the matrix reads (each its own embed_video stage).

@@ -1,6 +1,7 @@
 """Decoder shapes, adaLN-Zero identity, gradients, overfitting, determinism, checkpoints."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ import torch
 
 from affordtissue.cache import CachedData, predict_logits
 from affordtissue.checkpoint import load_checkpoint, save_checkpoint
-from affordtissue.models import DECODERS, HEADS, build_decoder, count_parameters, heatmap_loss
+from affordtissue.models import DECODERS, HEADS, build_decoder, count_parameters, heatmap_loss, spatial_ce_loss
 from affordtissue.samples import SampleIndex
 from affordtissue.targets import gaussian_heatmap
 from affordtissue.train import train_decoder
@@ -74,7 +75,7 @@ def test_every_trainable_parameter_gets_a_gradient(decoder):
     model = build_decoder(decoder, feat_channels=[16, 32], text_dim=8, **TINY)
     feats = [torch.randn(2, 16, 8, 8), torch.randn(2, 32, 4, 4)]
     target = torch.rand(2, 32, 32)
-    heatmap_loss(model(feats, torch.randn(2, 8)), target, 1.0, 1.0).backward()
+    heatmap_loss(model(feats, torch.randn(2, 8)), target, 1.0, 1.0, 0.0).backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert not missing
 
@@ -91,7 +92,7 @@ def test_skip_head_gradients_reach_every_parameter(decoder):
     opt = torch.optim.SGD(model.parameters(), lr=0.1)
     for _ in range(3):
         opt.zero_grad()
-        heatmap_loss(model(feats, text), target, 1.0, 1.0).backward()
+        heatmap_loss(model(feats, text), target, 1.0, 1.0, 0.0).backward()
         opt.step()
     zero = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
     assert not zero
@@ -142,7 +143,7 @@ def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
     feats, text = [torch.randn(2, 16, 14, 14), torch.randn(2, 32, 7, 7)], torch.randn(2, 8)
     out = model(feats, text)
     assert out.shape == (2, 56, 56) and torch.count_nonzero(out) == 0
-    heatmap_loss(out, torch.rand(2, 56, 56), 1.0, 1.0).backward()
+    heatmap_loss(out, torch.rand(2, 56, 56), 1.0, 1.0, 0.0).backward()
     assert model.readout.key.weight.grad.abs().sum() > 0
     readout = model.readout
     torch.nn.init.normal_(readout.key.weight)
@@ -203,7 +204,8 @@ FAST = cfg_of("train", epochs=40, batch_size=8, lr=3e-3, warmup_epochs=1, weight
 @pytest.mark.parametrize("head", HEADS)
 def test_tiny_batch_overfits(head):
     data = tiny_data()
-    model, args, hist = train_decoder(data, "adaln", cfg_of("model", **TINY, head=head), cfg_of("loss"), FAST, "cpu")
+    model, args, hist = train_decoder(data, "adaln", cfg_of("model", **TINY, head=head), cfg_of("loss", spatial_ce=0.0),
+                                      FAST, "cpu")
     assert args["head"] == head
     first, last = hist[0]["train_loss"], min(h["train_loss"] for h in hist)
     # Soft IoU against a Gaussian target cannot reach 0 (at p == g it is 2/3), so the bound is
@@ -244,7 +246,8 @@ def test_checkpoint_selection():
         # the returned weights are the kept epoch's: they reproduce its validation loss
         rows = data.index.select("val", views=False)
         logits = predict_logits(model, data, rows, "cpu")
-        loss = heatmap_loss(logits, data.heatmaps[torch.as_tensor(rows)], 1.0, 1.0)
+        lc = cfg_of("loss")
+        loss = heatmap_loss(logits, data.heatmaps[torch.as_tensor(rows)], lc.bce, lc.soft_iou, lc.spatial_ce)
         assert float(loss) == pytest.approx(kept["val_loss"], rel=1e-5)
     assert selection_score({"epoch": 3, "train_loss": 1.0}, "pck@0.1") == -1.0  # no validation split
     with pytest.raises(ConfigError, match="select_metric"):
@@ -317,3 +320,14 @@ def test_truncated_checkpoint_is_named(tmp_path):
 def test_missing_checkpoint_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.safetensors"):
         load_checkpoint(tmp_path / "nope.safetensors")
+
+
+def test_spatial_ce_hand_computed():
+    """spatial_ce_loss: -sum_p g_p / sum(g) * log softmax(logits)_p, per sample, averaged."""
+    logits = torch.tensor([[[0.0, 1.0], [2.0, 3.0]], [[0.0, 0.0], [0.0, 0.0]]])
+    target = torch.tensor([[[0.0, 0.0], [0.0, 2.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    z = math.log(1 + math.e + math.e ** 2 + math.e ** 3)
+    want = ((z - 3.0) + math.log(4.0)) / 2  # the one-hot pixel of sample 0; uniform vs uniform
+    assert abs(float(spatial_ce_loss(logits, target)) - want) < 1e-6
+    both = heatmap_loss(logits, target, 0.0, 0.0, 0.5)
+    assert abs(float(both) - 0.5 * want) < 1e-6

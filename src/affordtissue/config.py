@@ -183,6 +183,7 @@ class ModelConfig:
 class LossConfig:
     bce: float = _f(min=0)
     soft_iou: float = _f(min=0)
+    spatial_ce: float = _f(min=0)
 
 
 @dataclass(frozen=True)

@@ -386,7 +386,18 @@ def soft_iou_loss(logits, target, eps: float = 1e-6):
     return (1 - (inter + eps) / (union + eps)).mean()
 
 
-def heatmap_loss(logits, target, bce: float, soft_iou: float):
-    """The paper's BCE + soft-IoU loss (weights from params `loss`)."""
-    return bce * F.binary_cross_entropy_with_logits(logits, target) + soft_iou * soft_iou_loss(logits, target)
+def spatial_ce_loss(logits, target):
+    """Cross-entropy of the target heatmap, normalised to sum 1, against the softmax of the
+    logits over the pixels, per sample, averaged: a term that rewards putting the mass where the
+    target is rather than scoring each pixel on its own (as CenterNet-style and saliency models
+    train their maps). Its minimum is the target's entropy, not 0."""
+    g = target.flatten(1)
+    g = g / g.sum(1, keepdim=True).clamp_min(1e-12)
+    return -(g * F.log_softmax(logits.flatten(1), dim=1)).sum(1).mean()
+
+
+def heatmap_loss(logits, target, bce: float, soft_iou: float, spatial_ce: float):
+    """The paper's BCE + soft-IoU loss, plus the spatial cross-entropy (weights from params `loss`)."""
+    loss = bce * F.binary_cross_entropy_with_logits(logits, target) + soft_iou * soft_iou_loss(logits, target)
+    return loss + spatial_ce * spatial_ce_loss(logits, target) if spatial_ce else loss
 

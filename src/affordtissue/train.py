@@ -108,7 +108,7 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         for feats, text, target in data.batches(perm, train_cfg.batch_size, device):
             with autocast(amp, device):
                 logits = model(feats, text)
-            loss = heatmap_loss(logits.float(), target, loss_cfg.bce, loss_cfg.soft_iou)
+            loss = heatmap_loss(logits.float(), target, loss_cfg.bce, loss_cfg.soft_iou, loss_cfg.spatial_ce)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
@@ -120,7 +120,7 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         if len(rows_va):
             logits = predict_logits(model, data, rows_va, device)
             target = data.targets(rows_va)
-            rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg.bce, loss_cfg.soft_iou))
+            rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg.bce, loss_cfg.soft_iou, loss_cfg.spatial_ce))
             rec.update({f"val_{k}": v for k, v in quick_metrics(logits, data, rows_va, target).items()})
         score = selection_score(rec, train_cfg.select_metric)
         # Ties (PCK is coarse on small val sets) go to the later epoch: lower loss, same hits.
