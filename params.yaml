@@ -130,9 +130,10 @@ loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the pape
   bce: 1.0
   soft_iou: 1.0
   # Cross-entropy of the target map (normalised to sum 1) against the softmax of the logits over
-  # the pixels (models.spatial_ce_loss). Full model, 3 seeds, same training time: PCK@0.1 0.413 ->
-  # 0.502 (0.1: 0.476, 1.0: 0.531 with twice the seed spread), ASSD 49.3 -> 38.1 (docs/training.md).
-  spatial_ce: 0.3
+  # the pixels (models.spatial_ce_loss). At 0.3 (3 seeds, same training time): full model PCK@0.1
+  # 0.413 -> 0.502, ASSD 49.3 -> 38.1, but w/o previous frames fell within the seed spread (0.459 +-
+  # 0.030), so the default stays the paper's loss (docs/training.md, reports/spatial_ce/).
+  spatial_ce: 0.0
 
 train:
   # The paper trains 100 epochs at lr 1e-4 on ~15k clips. At this scale (576 cached samples,

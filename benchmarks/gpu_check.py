@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     def step(rows):
         fb = [f[rows].float() for f in feats]
         with autocast(amp, device):
-            loss = heatmap_loss(model(fb, text_table[text_rows[rows]]).float(), targets[rows], 1.0, 1.0, 0.3)
+            loss = heatmap_loss(model(fb, text_table[text_rows[rows]]).float(), targets[rows], 1.0, 1.0, 0.0)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(opt)
