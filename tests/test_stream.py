@@ -261,7 +261,7 @@ def test_release_freed_returns_heap_to_the_os_on_glibc():
 
     # Many small buffers (below the mmap threshold, so they live in the arena), touched, then
     # freed but one in 64: the arena stays fragmented and glibc keeps the freed pages.
-    keep, bufs = [], [bytearray(b"x" * 60_000) for _ in range(4_000)]
+    bufs = [bytearray(b"x" * 60_000) for _ in range(4_000)]
     keep = bufs[::64]
     del bufs
     before = rss_kib()
