@@ -13,8 +13,9 @@
    the device's fp32 features (TF32 off; tolerance --tol-fp32, relative L2) and its `--amp`
    features (tolerance --tol-amp: bf16/fp16 rounding).
 4. Trains the paper's adaLN decoder (affordtissue.models.build_decoder, heatmap_loss; model args
-   as train.train_decoder builds them, params.yaml's model section) for `--steps` steps on the
-   device features under encoders.autocast, timed: steps/s, peak memory, first and last loss.
+   as train.train_decoder builds them from the `model` section of `--params`, the loss weights
+   from its `loss` section) for `--steps` steps on the device features under encoders.autocast,
+   timed: steps/s, peak memory, first and last loss.
 
 Without a CUDA device (and no --device) it prints one line and exits 0. Exit 1 when a parity
 check fails or the decoder loss does not fall.
@@ -97,6 +98,7 @@ def rel_err(a, b) -> float:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--params", default="params.yaml", help="the model and loss sections come from here")
     ap.add_argument("--device", help="default: cuda when present (else exit 0); cpu runs everything on the CPU")
     ap.add_argument("--clips", type=int, default=384)
     ap.add_argument("--frames", type=int, default=32, help="paper: 32")
@@ -124,7 +126,13 @@ def main(argv=None) -> int:
 
     from affordtissue.encoders import autocast, resolve_amp
     from affordtissue.encoders.video import load_video_encoder, torchvision_weights_path
+    from dataclasses import asdict
+
+    from affordtissue.config import load_params, section
     from affordtissue.models import build_decoder, count_parameters, heatmap_loss
+
+    params = load_params(args.params)
+    model_cfg, loss_cfg = section(params, "model"), section(params, "loss")
 
     weights = args.weights
     if weights == "auto":
@@ -177,10 +185,10 @@ def main(argv=None) -> int:
     del cpu_enc, ref, enc
 
     # ---- 4. decoder training on the device features ----
-    grid = shapes[-1][1:]                                               # tokens "coarse": the coarsest grid
+    grid = shapes[-1 if model_cfg.tokens == "coarse" else 0][1:]
     model_args = dict(decoder="adaln", feat_channels=[s[0] for s in shapes], feat_grids=[list(s[1:]) for s in shapes],
-                      text_dim=384, dim=96, depth=2, heads=4, mlp_ratio=2.0, text_hidden=256, patch=8, tokens="coarse")
-    out_size = (grid[0] * model_args["patch"], grid[1] * model_args["patch"])
+                      text_dim=384, **asdict(model_cfg))
+    out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
     targets = gaussian_targets(centres, out_size)                      # (N, h, w)
     g = torch.Generator().manual_seed(0)
     text_table = torch.randn(6, 384, generator=g).to(device)           # six prompts, MiniLM width
@@ -194,7 +202,8 @@ def main(argv=None) -> int:
     def step(rows):
         fb = [f[rows].float() for f in feats]
         with autocast(amp, device):
-            loss = heatmap_loss(model(fb, text_table[text_rows[rows]]).float(), targets[rows], 1.0, 1.0, 0.0)
+            loss = heatmap_loss(model(fb, text_table[text_rows[rows]]).float(), targets[rows], loss_cfg.bce,
+                                loss_cfg.soft_iou, loss_cfg.spatial_ce)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(opt)
@@ -218,8 +227,9 @@ def main(argv=None) -> int:
     first, last = sum(losses[:k]) / k, sum(losses[-k:]) / k
     falls = math.isfinite(last) and last < first
     ok &= falls or args.steps < 20                                      # too few steps to judge
-    print(f"decoder adaln ({count_parameters(model):,} params, {amp}, batch {bs}, tokens {tuple(grid)} -> "
-          f"{out_size} logits): {args.steps / dt:.1f} steps/s ({args.steps} steps in {dt:.1f}s); "
+    print(f"decoder adaln ({count_parameters(model):,} params, head {model_cfg.head}, {amp}, batch {bs}, "
+          f"tokens {tuple(grid)} -> {out_size} logits; loss {loss_cfg.bce:g} BCE + {loss_cfg.soft_iou:g} soft IoU + "
+          f"{loss_cfg.spatial_ce:g} spatial CE from {args.params}): {args.steps / dt:.1f} steps/s ({args.steps} steps in {dt:.1f}s); "
           f"loss {first:.4f} -> {last:.4f} (first/last {k} steps) {'falls' if falls else 'does NOT fall'}; "
           f"peak memory {peak_gib(device)}")
     print("gpu_check: " + ("ok" if ok else "FAILED"))

@@ -61,6 +61,7 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
     doc = json.loads((tmp_path / "out" / "lovo.json").read_text())
     assert doc["videos"] == sorted(CUT) and doc["seeds"] == [0, 1]
     assert doc["config"]["vision_encoder"] == "swin3d_t" and doc["config"]["text_encoder"] == "minilm"
+    assert set(doc["config"]["loss"]) == {"bce", "soft_iou", "spatial_ce"}
     metrics = {"pck@0.1", "pck@0.05", "assd", "hd", "dice"}
     n_test = 0
     for vid, fold in doc["folds"].items():

@@ -451,8 +451,14 @@ def test_gpu_check_without_a_gpu_says_so_and_exits_0(monkeypatch, capsys):
 
 def test_gpu_check_cpu_parts_run_tiny(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))  # weights auto -> none (nothing cached here)
-    rc = _gpu_check().main(["--device", "cpu", "--clips", "4", "--frames", "8", "--size", "64",
-                            "--cpu-clips", "2", "--batch", "2", "--steps", "30", "--amp", "none"])
+    params = yaml.safe_load((Path(__file__).parents[1] / "params.yaml").read_text())
+    params["loss"]["spatial_ce"] = 0.25                # the decoder and its loss come from --params
+    params["model"]["head"] = "skip"
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    rc = _gpu_check().main(["--params", str(tmp_path / "params.yaml"), "--device", "cpu", "--clips", "4",
+                            "--frames", "8", "--size", "64", "--cpu-clips", "2", "--batch", "2", "--steps", "30",
+                            "--amp", "none"])
     out = capsys.readouterr().out
     assert rc == 0 and "gpu_check: ok" in out and "clips/s" in out and "steps/s" in out
     assert "weights none" in out and out.count("parity stage") == 2
+    assert "head skip" in out and "0.25 spatial CE" in out

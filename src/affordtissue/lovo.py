@@ -264,6 +264,13 @@ def verdict(block: dict) -> list[str]:
     return lines
 
 
+def _loss_text(config: dict) -> str:
+    loss = config.get("loss")
+    if loss is None:
+        return "not recorded"
+    return f"{loss['bce']:g} BCE + {loss['soft_iou']:g} soft IoU + {loss['spatial_ce']:g} spatial CE"
+
+
 def report_md(doc: dict) -> str:
     seeds, clip = doc["seeds"], doc["config"]["clip"]
     head = "| | n | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS)
@@ -276,8 +283,8 @@ def report_md(doc: dict) -> str:
              f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
              f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}; clip "
              f"{clip['frames']} frames at stride {clip['stride']}, {clip['size'][0]}x{clip['size'][1]} px; "
-             f"{doc['config']['epochs']} epochs. \"Beyond the seed spread\": the difference exceeds twice "
-             "the seed sd.", ""]
+             f"{doc['config']['epochs']} epochs; loss {_loss_text(doc['config'])}. \"Beyond the seed spread\": "
+             "the difference exceeds twice the seed sd.", ""]
 
     def block(title: str, b: dict) -> list[str]:
         m = b["model"]
@@ -359,6 +366,7 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
                    "clip": dataclasses.asdict(section(params, "clip")),
                    "sampling": dataclasses.asdict(section(params, "sampling")),
                    "model": dataclasses.asdict(section(params, "model")),
+                   "loss": dataclasses.asdict(section(params, "loss")),
                    "epochs": tcfg.epochs, "select_metric": tcfg.select_metric},
         "pooled": pooled(fold_records, seeds),
         "folds": fold_docs,
