@@ -27,6 +27,7 @@ import argparse
 import math
 import sys
 import time
+from dataclasses import asdict
 
 import torch
 
@@ -124,11 +125,9 @@ def main(argv=None) -> int:
     if device.type == "cuda" and device.index is None:
         device = torch.device("cuda", torch.cuda.current_device())
 
+    from affordtissue.config import load_params, section
     from affordtissue.encoders import autocast, resolve_amp
     from affordtissue.encoders.video import load_video_encoder, torchvision_weights_path
-    from dataclasses import asdict
-
-    from affordtissue.config import load_params, section
     from affordtissue.models import build_decoder, count_parameters, heatmap_loss
 
     params = load_params(args.params)
