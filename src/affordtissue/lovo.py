@@ -264,15 +264,8 @@ def verdict(block: dict) -> list[str]:
     return lines
 
 
-def _loss_text(config: dict) -> str:
-    loss = config.get("loss")
-    if loss is None:
-        return "not recorded"
-    return f"{loss['bce']:g} BCE + {loss['soft_iou']:g} soft IoU + {loss['spatial_ce']:g} spatial CE"
-
-
 def report_md(doc: dict) -> str:
-    seeds, clip = doc["seeds"], doc["config"]["clip"]
+    seeds, clip, loss = doc["seeds"], doc["config"]["clip"], doc["config"]["loss"]
     head = "| | n | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS)
     lines = ["# Leave-one-video-out results", "",
              f"Videos: {', '.join(doc['videos'])}. Each fold trains on the other videos (no validation "
@@ -283,7 +276,8 @@ def report_md(doc: dict) -> str:
              f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
              f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}; clip "
              f"{clip['frames']} frames at stride {clip['stride']}, {clip['size'][0]}x{clip['size'][1]} px; "
-             f"{doc['config']['epochs']} epochs; loss {_loss_text(doc['config'])}. \"Beyond the seed spread\": "
+             f"{doc['config']['epochs']} epochs; loss {loss['bce']:g} BCE + {loss['soft_iou']:g} soft IoU + "
+             f"{loss['spatial_ce']:g} spatial CE. \"Beyond the seed spread\": "
              "the difference exceeds twice the seed sd.", ""]
 
     def block(title: str, b: dict) -> list[str]:
