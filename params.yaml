@@ -119,11 +119,11 @@ model:
   # Output head: linear (unpatchify each token to patch x patch pixels) | skip (tokens upsampled
   # with the finest stored stage through a skip connection). skip with train.batch_size 32 gave
   # PCK@0.1 0.486, PCK@0.05 0.264 (linear: 0.413, 0.156) but left w/o action and w/o previous
-  # frames within the seed spread, so the benchmark's default stays linear (docs/training.md).
+  # frames within the seed spread, so the benchmark's default stays linear (docs/localisation.md).
   # With sampling.train_frames 6 and loss.spatial_ce 1.0 as well (presets/sharp.yaml): PCK@0.1 0.635,
-  # every prompt and context ablation beyond the spread, at ~4x the training time (docs/training.md).
+  # every prompt and context ablation beyond the spread, at ~4x the training time (docs/localisation.md).
   # decoder cross_attn ends in a cross-attention readout (per-pixel queries scored against the
-  # text; width models.READOUT_WIDTH = 32): PCK@0.1 0.187 -> 0.409, HD 153.6 -> 84.9 (docs/training.md).
+  # text; width models.READOUT_WIDTH = 32): PCK@0.1 0.187 -> 0.409, HD 153.6 -> 84.9 (docs/localisation.md).
   head: linear
 
 loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the paper's) + spatial_ce x CE
@@ -133,7 +133,7 @@ loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the pape
   # the pixels (models.spatial_ce_loss). At 0.3 (3 seeds, same training time): full model PCK@0.1
   # 0.413 -> 0.502, ASSD 49.3 -> 38.1, but w/o previous frames fell within the seed spread (0.459 +-
   # 0.030; at 0.1: 0.468 +- 0.012 against 0.476), so the default stays the paper's loss
-  # (docs/training.md, reports/spatial_ce/). The sharp preset uses 1.0.
+  # (docs/localisation.md, reports/spatial_ce/). The sharp preset uses 1.0.
   spatial_ce: 0.0
 
 train:

@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     from affordtissue.config import load_params, section
     from affordtissue.encoders import autocast, resolve_amp
     from affordtissue.encoders.video import load_video_encoder, torchvision_weights_path
-    from affordtissue.models import build_decoder, count_parameters, heatmap_loss
+    from affordtissue.models import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
 
     params = load_params(args.params)
     model_cfg, loss_cfg = section(params, "model"), section(params, "loss")
@@ -184,10 +184,10 @@ def main(argv=None) -> int:
     del cpu_enc, ref, enc
 
     # ---- 4. decoder training on the device features ----
-    grid = shapes[-1 if model_cfg.tokens == "coarse" else 0][1:]
-    model_args = dict(decoder="adaln", feat_channels=[s[0] for s in shapes], feat_grids=[list(s[1:]) for s in shapes],
+    feat_grids = [list(s[1:]) for s in shapes]
+    grid, out_size = token_grid(feat_grids, model_cfg.tokens), output_size(feat_grids, model_cfg.tokens, model_cfg.patch)
+    model_args = dict(decoder="adaln", feat_channels=[s[0] for s in shapes], feat_grids=feat_grids,
                       text_dim=384, **asdict(model_cfg))
-    out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
     targets = gaussian_targets(centres, out_size)                      # (N, h, w)
     g = torch.Generator().manual_seed(0)
     text_table = torch.randn(6, 384, generator=g).to(device)           # six prompts, MiniLM width
@@ -201,8 +201,7 @@ def main(argv=None) -> int:
     def step(rows):
         fb = [f[rows].float() for f in feats]
         with autocast(amp, device):
-            loss = heatmap_loss(model(fb, text_table[text_rows[rows]]).float(), targets[rows], loss_cfg.bce,
-                                loss_cfg.soft_iou, loss_cfg.spatial_ce)
+            loss = heatmap_loss(model(fb, text_table[text_rows[rows]]).float(), targets[rows], loss_cfg)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(opt)
@@ -227,8 +226,7 @@ def main(argv=None) -> int:
     falls = math.isfinite(last) and last < first
     ok &= falls or args.steps < 20                                      # too few steps to judge
     print(f"decoder adaln ({count_parameters(model):,} params, head {model_cfg.head}, {amp}, batch {bs}, "
-          f"tokens {tuple(grid)} -> {out_size} logits; loss {loss_cfg.bce:g} BCE + {loss_cfg.soft_iou:g} soft IoU + "
-          f"{loss_cfg.spatial_ce:g} spatial CE from {args.params}): {args.steps / dt:.1f} steps/s ({args.steps} steps in {dt:.1f}s); "
+          f"tokens {grid} -> {out_size} logits; loss {loss_cfg.describe()} from {args.params}): {args.steps / dt:.1f} steps/s ({args.steps} steps in {dt:.1f}s); "
           f"loss {first:.4f} -> {last:.4f} (first/last {k} steps) {'falls' if falls else 'does NOT fall'}; "
           f"peak memory {peak_gib(device)}")
     print("gpu_check: " + ("ok" if ok else "FAILED"))

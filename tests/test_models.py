@@ -9,11 +9,15 @@ import torch
 
 from affordtissue.cache import CachedData, predict_logits
 from affordtissue.checkpoint import load_checkpoint, save_checkpoint
-from affordtissue.models import DECODERS, HEADS, build_decoder, count_parameters, heatmap_loss, spatial_ce_loss
+from affordtissue.config import LossConfig
+from affordtissue.models import (DECODERS, HEADS, build_decoder, count_parameters, heatmap_loss, output_size,
+                                 spatial_ce_loss, token_grid)
 from affordtissue.samples import SampleIndex
 from affordtissue.targets import gaussian_heatmap
 from affordtissue.train import train_decoder
 from conftest import cfg_of, repo_params
+
+PAPER_LOSS = LossConfig(bce=1.0, soft_iou=1.0, spatial_ce=0.0)
 
 torch.set_num_threads(1)
 TINY = dict(dim=32, depth=2, heads=2, mlp_ratio=2.0, text_hidden=32, patch=4)
@@ -75,7 +79,7 @@ def test_every_trainable_parameter_gets_a_gradient(decoder):
     model = build_decoder(decoder, feat_channels=[16, 32], text_dim=8, **TINY)
     feats = [torch.randn(2, 16, 8, 8), torch.randn(2, 32, 4, 4)]
     target = torch.rand(2, 32, 32)
-    heatmap_loss(model(feats, torch.randn(2, 8)), target, 1.0, 1.0, 0.0).backward()
+    heatmap_loss(model(feats, torch.randn(2, 8)), target, PAPER_LOSS).backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert not missing
 
@@ -92,7 +96,7 @@ def test_skip_head_gradients_reach_every_parameter(decoder):
     opt = torch.optim.SGD(model.parameters(), lr=0.1)
     for _ in range(3):
         opt.zero_grad()
-        heatmap_loss(model(feats, text), target, 1.0, 1.0, 0.0).backward()
+        heatmap_loss(model(feats, text), target, PAPER_LOSS).backward()
         opt.step()
     zero = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
     assert not zero
@@ -125,7 +129,7 @@ def test_skip_head_starts_at_zero_logits_and_reads_the_fine_stage(decoder):
 
 def test_cross_attn_blocks_start_as_identity():
     """The cross-attention ablation's residual branches start at zero (as adaLN-Zero's gates):
-    without it the ungated blocks diverged at the shared lr (docs/training.md)."""
+    without it the ungated blocks diverged at the shared lr (docs/localisation.md)."""
     model = build_decoder("cross_attn", feat_channels=[16], text_dim=8, **TINY)
     x, ctx = torch.randn(3, 49, TINY["dim"]), torch.randn(3, 4, TINY["dim"])
     for block in model.blocks:
@@ -143,7 +147,7 @@ def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
     feats, text = [torch.randn(2, 16, 14, 14), torch.randn(2, 32, 7, 7)], torch.randn(2, 8)
     out = model(feats, text)
     assert out.shape == (2, 56, 56) and torch.count_nonzero(out) == 0
-    heatmap_loss(out, torch.rand(2, 56, 56), 1.0, 1.0, 0.0).backward()
+    heatmap_loss(out, torch.rand(2, 56, 56), PAPER_LOSS).backward()
     assert model.readout.key.weight.grad.abs().sum() > 0
     readout = model.readout
     torch.nn.init.normal_(readout.key.weight)
@@ -247,7 +251,7 @@ def test_checkpoint_selection():
         rows = data.index.select("val", views=False)
         logits = predict_logits(model, data, rows, "cpu")
         lc = cfg_of("loss")
-        loss = heatmap_loss(logits, data.heatmaps[torch.as_tensor(rows)], lc.bce, lc.soft_iou, lc.spatial_ce)
+        loss = heatmap_loss(logits, data.heatmaps[torch.as_tensor(rows)], lc)
         assert float(loss) == pytest.approx(kept["val_loss"], rel=1e-5)
     assert selection_score({"epoch": 3, "train_loss": 1.0}, "pck@0.1") == -1.0  # no validation split
     with pytest.raises(ConfigError, match="select_metric"):
@@ -329,5 +333,17 @@ def test_spatial_ce_hand_computed():
     z = math.log(1 + math.e + math.e ** 2 + math.e ** 3)
     want = ((z - 3.0) + math.log(4.0)) / 2  # the one-hot pixel of sample 0; uniform vs uniform
     assert abs(float(spatial_ce_loss(logits, target)) - want) < 1e-6
-    both = heatmap_loss(logits, target, 0.0, 0.0, 0.5)
+    both = heatmap_loss(logits, target, LossConfig(0.0, 0.0, 0.5))
     assert abs(float(both) - 0.5 * want) < 1e-6
+
+
+def test_output_size_and_loss_description():
+    """The decoder's map size from the stored grids (finest first), and the loss in words."""
+    grids = [[14, 14], [7, 7]]
+    assert token_grid(grids, "coarse") == (7, 7) and token_grid(grids, "fine") == (14, 14)
+    assert output_size(grids, "coarse", 8) == (56, 56) and output_size([[8, 12], [4, 6]], "fine", 4) == (32, 48)
+    model = build_decoder("adaln", feat_channels=[4, 8], feat_grids=grids, text_dim=3, dim=16, depth=1, heads=2,
+                          tokens="coarse", patch=8, head="skip")
+    out = model([torch.randn(1, 4, 14, 14), torch.randn(1, 8, 7, 7)], torch.randn(1, 3))
+    assert tuple(out.shape[-2:]) == output_size(grids, "coarse", 8)
+    assert LossConfig(1.0, 0.5, 0.25).describe() == "1 BCE + 0.5 soft IoU + 0.25 spatial CE"

@@ -185,6 +185,10 @@ class LossConfig:
     soft_iou: float = _f(min=0)
     spatial_ce: float = _f(min=0)
 
+    def describe(self) -> str:
+        """The weighted sum in words, as reports print it: '1 BCE + 1 soft IoU + 0 spatial CE'."""
+        return f"{self.bce:g} BCE + {self.soft_iou:g} soft IoU + {self.spatial_ce:g} spatial CE"
+
 
 @dataclass(frozen=True)
 class TrainConfig:

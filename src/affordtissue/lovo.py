@@ -47,7 +47,7 @@ import yaml
 
 from .ablate import aggregate
 from .atomic import write_json, write_text
-from .config import ConfigError, apply_overrides, device_of, load_params, section, top
+from .config import ConfigError, LossConfig, apply_overrides, device_of, load_params, section, top
 
 log = logging.getLogger(__name__)
 
@@ -276,8 +276,7 @@ def report_md(doc: dict) -> str:
              f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
              f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}; clip "
              f"{clip['frames']} frames at stride {clip['stride']}, {clip['size'][0]}x{clip['size'][1]} px; "
-             f"{doc['config']['epochs']} epochs; loss {loss['bce']:g} BCE + {loss['soft_iou']:g} soft IoU + "
-             f"{loss['spatial_ce']:g} spatial CE. \"Beyond the seed spread\": "
+             f"{doc['config']['epochs']} epochs; loss {LossConfig(**loss).describe()}. \"Beyond the seed spread\": "
              "the difference exceeds twice the seed sd.", ""]
 
     def block(title: str, b: dict) -> list[str]:

@@ -196,7 +196,7 @@ class CrossAttnBlock(nn.Module):
     The text tokens are layer-normalised too (keys and values), and the decoder zero-initialises
     every residual branch's output projection, so each block starts as the identity, as
     adaLN-Zero's do. Without these the ablation ignored the prompt under the shared recipe
-    (test PCK@0.1 0.19, a w/o-language level; docs/training.md, "Localisation: what was tried")."""
+    (test PCK@0.1 0.19, a w/o-language level; docs/localisation.md)."""
 
     def __init__(self, dim: int, heads: int, mlp_ratio: float):
         super().__init__()
@@ -216,7 +216,7 @@ class CrossAttnBlock(nn.Module):
         return x + self.mlp(self.norm3(x))
 
 
-READOUT_WIDTH = 32  # query/key width of the cross-attention readout (docs/training.md: 16, 32, 96 measured)
+READOUT_WIDTH = 32  # query/key width of the cross-attention readout (docs/localisation.md: 16, 32, 96 measured)
 
 
 class TextReadout(nn.Module):
@@ -325,7 +325,7 @@ class CrossAttnDecoder(_Decoder):
     The logits are the output head's plus a cross-attention readout (`TextReadout`: per-pixel
     queries from the tokens against a key from the text tokens). Without the readout the decoder
     ignored the prompt under the shared recipe (test PCK@0.1 0.187 +- 0.012, the w/o-language
-    level; docs/training.md, "Localisation: what was tried")."""
+    level; docs/localisation.md)."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
                  text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", text_tokens=4):
@@ -373,6 +373,17 @@ def build_decoder(decoder: str, **kwargs) -> nn.Module:
     return DECODERS[decoder](**kwargs)
 
 
+def token_grid(feat_grids, tokens: str) -> tuple[int, int]:
+    """The decoder's token grid: the coarsest stored stage's (tokens coarse) or the finest's (fine)."""
+    return tuple(int(v) for v in feat_grids[-1 if tokens == "coarse" else 0])
+
+
+def output_size(feat_grids, tokens: str, patch: int) -> tuple[int, int]:
+    """The decoder's logit map (height, width): its token grid times `patch` output pixels per token."""
+    gh, gw = token_grid(feat_grids, tokens)
+    return gh * patch, gw * patch
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
@@ -396,8 +407,10 @@ def spatial_ce_loss(logits, target):
     return -(g * F.log_softmax(logits.flatten(1), dim=1)).sum(1).mean()
 
 
-def heatmap_loss(logits, target, bce: float, soft_iou: float, spatial_ce: float):
-    """The paper's BCE + soft-IoU loss, plus the spatial cross-entropy (weights from params `loss`)."""
-    loss = bce * F.binary_cross_entropy_with_logits(logits, target) + soft_iou * soft_iou_loss(logits, target)
-    return loss + spatial_ce * spatial_ce_loss(logits, target) if spatial_ce else loss
+def heatmap_loss(logits, target, weights):
+    """The paper's BCE + soft-IoU loss, plus the spatial cross-entropy, weighted by `weights`
+    (a `config.LossConfig`: params `loss`)."""
+    loss = (weights.bce * F.binary_cross_entropy_with_logits(logits, target)
+            + weights.soft_iou * soft_iou_loss(logits, target))
+    return loss + weights.spatial_ce * spatial_ce_loss(logits, target) if weights.spatial_ce else loss
 

@@ -21,7 +21,7 @@ from .cache import CachedData, StreamedData, load_for_params, predict_logits
 from .checkpoint import checkpoint_meta, save_checkpoint
 from .config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
 from .encoders import autocast, resolve_amp
-from .models import build_decoder, count_parameters, heatmap_loss
+from .models import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
 from .regions import RegionRule
 from .samples import SampleIndex
 
@@ -80,12 +80,11 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         raise ValueError(f"{data.index.path}: no training samples")
     model_args = dict(decoder=decoder, feat_channels=data.feat_channels, feat_grids=data.feat_grids,
                       text_dim=int(data.text_table.shape[1]), **asdict(model_cfg))
-    grid = tuple(data.feat_grids[-1 if model_cfg.tokens == "coarse" else 0])
-    out_size = (grid[0] * model_cfg.patch, grid[1] * model_cfg.patch)
+    out_size = output_size(data.feat_grids, model_cfg.tokens, model_cfg.patch)
     if data.target_size != out_size:
         raise ValueError(
             f"{data.index.path}: targets.size {data.target_size} does not match the decoder output "
-            f"{out_size} (feature grid {grid} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
+            f"{out_size} (feature grid {token_grid(data.feat_grids, model_cfg.tokens)} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
     model.text.set_prompt_stats(data.text_table[np.unique(data.text_rows[rows_tr])])
     log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val; autocast %s",
@@ -108,7 +107,7 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         for feats, text, target in data.batches(perm, train_cfg.batch_size, device):
             with autocast(amp, device):
                 logits = model(feats, text)
-            loss = heatmap_loss(logits.float(), target, loss_cfg.bce, loss_cfg.soft_iou, loss_cfg.spatial_ce)
+            loss = heatmap_loss(logits.float(), target, loss_cfg)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
@@ -120,7 +119,7 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         if len(rows_va):
             logits = predict_logits(model, data, rows_va, device)
             target = data.targets(rows_va)
-            rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg.bce, loss_cfg.soft_iou, loss_cfg.spatial_ce))
+            rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg))
             rec.update({f"val_{k}": v for k, v in quick_metrics(logits, data, rows_va, target).items()})
         score = selection_score(rec, train_cfg.select_metric)
         # Ties (PCK is coarse on small val sets) go to the later epoch: lower loss, same hits.
