@@ -73,7 +73,7 @@ class FeatureEmbed(nn.Module):
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
-        h, w = feats[-1].shape[-2:] if self.fold else feats[0].shape[-2:]
+        h, w = self.grid(feats)
         x = 0
         for proj, f in zip(self.proj, feats):
             y = proj(f)  # (N, D, h_k / r, w_k / r)
@@ -84,7 +84,7 @@ class FeatureEmbed(nn.Module):
         return self.norm(x) + sincos_2d(h, w, x.shape[-1], x.device)
 
     def grid(self, feats) -> tuple[int, int]:
-        return tuple(feats[-1].shape[-2:] if self.fold else feats[0].shape[-2:])
+        return token_grid([f.shape[-2:] for f in feats], self.tokens)
 
 
 class TextProjection(nn.Module):
