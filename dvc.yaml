@@ -7,15 +7,13 @@ stages:
     cmd: python stages/synthesize.py --params params.yaml --out data/synthetic --figures reports/figures
     deps:
     - stages/synthesize.py
-    - src/affordtissue/synth
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/manifest.py
-    - src/affordtissue/targets.py
-    - src/affordtissue/video_io.py
+    - src/affordtissue/data
+    - src/affordtissue/io
+    - src/affordtissue/synth
     params:
     - synth
     - data
@@ -33,17 +31,12 @@ stages:
     - ${data.manifest}
     - stages/decode.py
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
-    - src/affordtissue/augment.py
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/decode.py
-    - src/affordtissue/manifest.py
-    - src/affordtissue/samples.py
-    - src/affordtissue/sampling.py
-    - src/affordtissue/targets.py
-    - src/affordtissue/video_io.py
+    - src/affordtissue/data
+    - src/affordtissue/io
+    - src/affordtissue/pipeline/decode.py
     params:
     - data.manifest
     - data.root
@@ -63,18 +56,13 @@ stages:
     deps:
     - stages/embed_text.py
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
-    - src/affordtissue/augment.py
     - src/affordtissue/cli.py
-    - src/affordtissue/compat.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/embed.py
+    - src/affordtissue/data
     - src/affordtissue/encoders
-    - src/affordtissue/heap.py
-    - src/affordtissue/samples.py
-    - src/affordtissue/stores.py
-    - src/affordtissue/targets.py
+    - src/affordtissue/io
+    - src/affordtissue/pipeline/embed.py
     params:
     - text_encoder
     - ablations
@@ -92,18 +80,13 @@ stages:
       - data/decoded/samples.h5
       - stages/embed_video.py
       - src/affordtissue/__init__.py
-      - src/affordtissue/atomic.py
-      - src/affordtissue/augment.py
       - src/affordtissue/cli.py
-      - src/affordtissue/compat.py
       - src/affordtissue/config.py
       - src/affordtissue/constants.py
-      - src/affordtissue/embed.py
+      - src/affordtissue/data
       - src/affordtissue/encoders
-      - src/affordtissue/heap.py
-      - src/affordtissue/samples.py
-      - src/affordtissue/stores.py
-      - src/affordtissue/targets.py
+      - src/affordtissue/io
+      - src/affordtissue/pipeline/embed.py
       params:
       - clip
       - vision_encoder.weights
@@ -124,22 +107,15 @@ stages:
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
     - stages/train.py
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
-    - src/affordtissue/augment.py
-    - src/affordtissue/cache.py
-    - src/affordtissue/checkpoint.py
     - src/affordtissue/cli.py
-    - src/affordtissue/compat.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
+    - src/affordtissue/data
     - src/affordtissue/encoders
-    - src/affordtissue/heap.py
-    - src/affordtissue/models.py
-    - src/affordtissue/regions.py
-    - src/affordtissue/samples.py
-    - src/affordtissue/stores.py
-    - src/affordtissue/targets.py
-    - src/affordtissue/train.py
+    - src/affordtissue/evaluation
+    - src/affordtissue/io
+    - src/affordtissue/model
+    - src/affordtissue/pipeline/train.py
     params:
     - decoder
     - clip
@@ -177,27 +153,15 @@ stages:
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
     - stages/evaluate.py
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
-    - src/affordtissue/augment.py
-    - src/affordtissue/cache.py
-    - src/affordtissue/checkpoint.py
     - src/affordtissue/cli.py
-    - src/affordtissue/compat.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
+    - src/affordtissue/data
     - src/affordtissue/encoders
-    - src/affordtissue/evaluate.py
-    - src/affordtissue/figures.py
-    - src/affordtissue/heap.py
-    - src/affordtissue/manifest.py
-    - src/affordtissue/metrics.py
-    - src/affordtissue/models.py
-    - src/affordtissue/regions.py
-    - src/affordtissue/samples.py
-    - src/affordtissue/scoring.py
-    - src/affordtissue/stores.py
-    - src/affordtissue/targets.py
-    - src/affordtissue/video_io.py
+    - src/affordtissue/evaluation
+    - src/affordtissue/io
+    - src/affordtissue/model
+    - src/affordtissue/pipeline/evaluate.py
     params:
     - data.root
     - decode.missing_frames
@@ -230,16 +194,12 @@ stages:
     - data/decoded/samples.h5
     - stages/baselines.py
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
-    - src/affordtissue/augment.py
-    - src/affordtissue/baselines.py
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/metrics.py
-    - src/affordtissue/regions.py
-    - src/affordtissue/samples.py
-    - src/affordtissue/targets.py
+    - src/affordtissue/data
+    - src/affordtissue/evaluation
+    - src/affordtissue/io
     params:
     - targets
     - eval
@@ -258,25 +218,17 @@ stages:
       - data/embeddings
       - stages/ablate.py
       - src/affordtissue/__init__.py
-      - src/affordtissue/ablate.py
-      - src/affordtissue/atomic.py
-      - src/affordtissue/augment.py
-      - src/affordtissue/cache.py
-      - src/affordtissue/checkpoint.py
       - src/affordtissue/cli.py
-      - src/affordtissue/compat.py
       - src/affordtissue/config.py
       - src/affordtissue/constants.py
+      - src/affordtissue/data
       - src/affordtissue/encoders
-      - src/affordtissue/heap.py
-      - src/affordtissue/metrics.py
-      - src/affordtissue/models.py
-      - src/affordtissue/regions.py
-      - src/affordtissue/samples.py
-      - src/affordtissue/scoring.py
-      - src/affordtissue/stores.py
-      - src/affordtissue/targets.py
-      - src/affordtissue/train.py
+      - src/affordtissue/evaluation
+      - src/affordtissue/io
+      - src/affordtissue/model
+      - src/affordtissue/pipeline/__init__.py
+      - src/affordtissue/pipeline/ablate.py
+      - src/affordtissue/pipeline/train.py
       params:
       - ablations.base
       - ablations.seeds
@@ -316,11 +268,11 @@ stages:
     - metrics/external
     - stages/report.py
     - src/affordtissue/__init__.py
-    - src/affordtissue/atomic.py
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/report.py
+    - src/affordtissue/evaluation
+    - src/affordtissue/io
     params:
     - ablations
     outs:

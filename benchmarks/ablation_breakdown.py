@@ -25,8 +25,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from affordtissue.ablate import run_variant  # noqa: E402
 from affordtissue.config import load_params  # noqa: E402
+from affordtissue.pipeline.ablate import run_variant
 
 
 def main() -> None:

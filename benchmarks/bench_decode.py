@@ -31,9 +31,9 @@ import h5py
 import numpy as np
 
 from affordtissue.config import load_params, section
-from affordtissue.decode import READS, decode_events
-from affordtissue.manifest import Event, load_manifest, write_manifest
-from affordtissue.video_io import preprocess_frames
+from affordtissue.data.manifest import Event, load_manifest, write_manifest
+from affordtissue.io.video import preprocess_frames
+from affordtissue.pipeline.decode import READS, decode_events
 
 
 def write_video(path: Path, n: int, width: int, height: int, fps: float, seed: int) -> None:

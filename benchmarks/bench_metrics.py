@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from monai.metrics import compute_average_surface_distance, compute_hausdorff_distance
 
-from affordtissue.metrics import boundary_distances, score_frame
-from affordtissue.targets import gaussian_heatmap, resize_heatmap
+from affordtissue.data.targets import gaussian_heatmap, resize_heatmap
+from affordtissue.evaluation.metrics import boundary_distances, score_frame
 
 SIZES = ((240, 426), (1080, 1920))
 

@@ -25,9 +25,9 @@ import torch
 from affordtissue.config import load_params, resolve_device, section
 from affordtissue.encoders.text import load_text_encoder
 from affordtissue.encoders.video import load_video_encoder
-from affordtissue.models import build_decoder, count_parameters
-from affordtissue.predictor import AffordancePredictor
-from affordtissue.safety import MonitorConfig, SafetyMonitor
+from affordtissue.inference.predictor import AffordancePredictor
+from affordtissue.inference.safety import MonitorConfig, SafetyMonitor
+from affordtissue.model.decoders import build_decoder, count_parameters
 
 PAPER_CLIP = {"frames": 32, "stride": 8, "size": [224, 224]}
 

@@ -49,7 +49,7 @@ def write_index(path: Path, n: int, seed: int = 0) -> str:
     import h5py
 
     from affordtissue.constants import PAIR_NAMES
-    from affordtissue.samples import INT_COLUMNS, STR_COLUMNS, fingerprint
+    from affordtissue.data.samples import INT_COLUMNS, STR_COLUMNS, fingerprint
 
     rng = np.random.default_rng(seed)
     u = np.arange(n) / n
@@ -83,7 +83,7 @@ def write_index(path: Path, n: int, seed: int = 0) -> str:
 
 def write_video_store(path: Path, n: int, attrs: dict, seed: int = 0) -> None:
     """A complete, verified video store of random float16 features at SHAPES."""
-    from affordtissue.stores import create_video_store, record_blocks
+    from affordtissue.data.stores import create_video_store, record_blocks
 
     g = create_video_store(path, n, SHAPES, attrs)
     rows = int(g.attrs["shard_rows"])
@@ -99,11 +99,11 @@ def write_video_store(path: Path, n: int, attrs: dict, seed: int = 0) -> None:
 
 def build(work: Path, n: int) -> tuple[Path, Path]:
     """(samples, stores folder) of n rows under work/n<n>, built once."""
-    from affordtissue.compat import video_expectation
     from dataclasses import asdict
 
     from affordtissue.config import section
-    from affordtissue.embed import embed_text_store
+    from affordtissue.data.compat import video_expectation
+    from affordtissue.pipeline.embed import embed_text_store
 
     d = work / f"n{n}"
     samples, stores = d / "samples.h5", d / "embeddings"
@@ -125,9 +125,9 @@ def build(work: Path, n: int) -> tuple[Path, Path]:
 def train_once(samples, stores, budget_mb: float, epochs: int) -> dict:
     import torch
 
-    from affordtissue.cache import load_for_params
     from affordtissue.config import section
-    from affordtissue.train import train_decoder
+    from affordtissue.data.cache import load_for_params
+    from affordtissue.pipeline.train import train_decoder
 
     params = params_for(budget_mb, epochs)
     t0 = time.perf_counter()

@@ -45,7 +45,7 @@ def run_cli(src: Path, args: list[str]) -> float:
 def subset_manifest(manifest: Path, n: int, out: Path) -> int:
     """Every k-th event of the manifest (all splits kept), paths made absolute."""
     sys.path.insert(0, str(SRC))
-    from affordtissue.manifest import load_manifest, write_manifest
+    from affordtissue.data.manifest import load_manifest, write_manifest
 
     events = load_manifest(manifest)
     keep = events[:: max(1, len(events) // n)][:n]
@@ -54,7 +54,7 @@ def subset_manifest(manifest: Path, n: int, out: Path) -> int:
 
 
 def compare_stores(old: Path, new: Path) -> int:
-    from affordtissue.samples import LAYOUT, read_clips
+    from affordtissue.data.samples import LAYOUT, read_clips
 
     with h5py.File(old, "r") as fo, h5py.File(new, "r") as fn:
         assert "clips" in fo and "layout" not in fo.attrs, f"{old}: not an old-layout store"

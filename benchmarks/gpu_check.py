@@ -12,7 +12,7 @@
 3. Parity: the first `--cpu-clips` clips again on the CPU in fp32, compared stage by stage with
    the device's fp32 features (TF32 off; tolerance --tol-fp32, relative L2) and its `--amp`
    features (tolerance --tol-amp: bf16/fp16 rounding).
-4. Trains the paper's adaLN decoder (affordtissue.models.build_decoder, heatmap_loss; model args
+4. Trains the paper's adaLN decoder (affordtissue.model.decoders.build_decoder, heatmap_loss; model args
    as train.train_decoder builds them from the `model` section of `--params`, the loss weights
    from its `loss` section) for `--steps` steps on the device features under encoders.autocast,
    timed: steps/s, peak memory, first and last loss.
@@ -128,7 +128,13 @@ def main(argv=None) -> int:
     from affordtissue.config import load_params, section
     from affordtissue.encoders import autocast, resolve_amp
     from affordtissue.encoders.video import load_video_encoder, torchvision_weights_path
-    from affordtissue.models import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
+    from affordtissue.model.decoders import (
+        build_decoder,
+        count_parameters,
+        heatmap_loss,
+        output_size,
+        token_grid,
+    )
 
     params = load_params(args.params)
     model_cfg, loss_cfg = section(params, "model"), section(params, "loss")

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from affordtissue.importers.cholect50 import INSTRUMENTS
+from affordtissue.data.importers.cholect50 import INSTRUMENTS
 
 INSTRUMENT_ID = {name: i for i, name in INSTRUMENTS.items()}  # CholecT50's ids of the tool names
 

@@ -97,13 +97,13 @@ class TinyRun:
 
 def build_tiny_run(root: Path) -> TinyRun:
     """Build the tiny run under `root` (see the module docstring)."""
-    from affordtissue import train as tr
-    from affordtissue.cache import load_for_params
-    from affordtissue.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
     from affordtissue.config import section
-    from affordtissue.decode import decode_events
-    from affordtissue.embed import embed_text_store, embed_video_store
-    from affordtissue.manifest import load_manifest
+    from affordtissue.data.cache import load_for_params
+    from affordtissue.data.manifest import load_manifest
+    from affordtissue.model.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
+    from affordtissue.pipeline import train as tr
+    from affordtissue.pipeline.decode import decode_events
+    from affordtissue.pipeline.embed import embed_text_store, embed_video_store
     from affordtissue.synth.dataset import synthesize
 
     secs, t = {}, time.perf_counter()

@@ -1,5 +1,5 @@
-"""affordtissue.baselines (priors), affordtissue.external (the external adapter), both commands,
-and affordtissue.figures."""
+"""affordtissue.evaluation.baselines (priors), affordtissue.evaluation.external (the external adapter), both commands,
+and affordtissue.evaluation.figures."""
 
 import json
 
@@ -7,18 +7,23 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-
-from affordtissue import cli
 import yaml
 
-from affordtissue.baselines import centre_prior, pair_prior
+from affordtissue import cli
 from affordtissue.config import TargetConfig, apply_overrides
-from affordtissue.external import ExternalError, external_heatmap, external_predictions, score_external
-from affordtissue.regions import RegionRule
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.figures import figure_grid, overlay
-from affordtissue.samples import STR_COLUMNS, SampleIndex, load_index, write_frames
-from affordtissue.targets import gaussian_heatmap, polygon_heatmap, resize_heatmap
+from affordtissue.data.samples import STR_COLUMNS, SampleIndex, load_index, write_frames
+from affordtissue.data.targets import gaussian_heatmap, polygon_heatmap, resize_heatmap
+from affordtissue.evaluation.baselines import centre_prior, pair_prior
+from affordtissue.evaluation.external import (
+    ExternalError,
+    external_heatmap,
+    external_predictions,
+    score_external,
+)
+from affordtissue.evaluation.figures import figure_grid, overlay
+from affordtissue.evaluation.regions import RegionRule
+
 from conftest import repo_params
 
 RULE = RegionRule(0.5, "relative")

@@ -11,10 +11,11 @@ import pytest
 
 from affordtissue.cli import main as cli_main
 from affordtissue.config import apply_overrides, section
-from affordtissue.decode import decode_manifest
-from affordtissue.importers.cholect50 import import_cholect50, instance_runs
-from affordtissue.manifest import load_manifest
-from affordtissue.samples import load_index, read_clips
+from affordtissue.data.importers.cholect50 import import_cholect50, instance_runs
+from affordtissue.data.manifest import load_manifest
+from affordtissue.data.samples import load_index, read_clips
+from affordtissue.pipeline.decode import decode_manifest
+
 from conftest import repo_params
 
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-sample"  # beside the checkout

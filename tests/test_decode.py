@@ -12,17 +12,22 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import repo_params
-
-from affordtissue import augment as aug
 from affordtissue.cli import main as cli_main
-from affordtissue.decode import (DecodeError, context_indices, decode_manifest, eval_target_frames,
-                                 train_target_frames)
-from affordtissue.manifest import Event, load_manifest, write_manifest
 from affordtissue.config import TargetConfig
-from affordtissue.samples import LAYOUT, clip_shape, fingerprint, load_index, read_clips
-from affordtissue.targets import polygon_centroid, polygon_mask
-from affordtissue.video_io import FrameSource, VideoReadError, preprocess_frames
+from affordtissue.data import augment as aug
+from affordtissue.data.manifest import Event, load_manifest, write_manifest
+from affordtissue.data.samples import LAYOUT, clip_shape, fingerprint, load_index, read_clips
+from affordtissue.data.targets import polygon_centroid, polygon_mask
+from affordtissue.io.video import FrameSource, VideoReadError, preprocess_frames
+from affordtissue.pipeline.decode import (
+    DecodeError,
+    context_indices,
+    decode_manifest,
+    eval_target_frames,
+    train_target_frames,
+)
+
+from conftest import repo_params
 
 W, H, FPS = 160, 120, 25.0
 KP = ((50.0, 30.0), (100.0, 40.0), (95.0, 85.0), (45.0, 75.0))
@@ -493,7 +498,7 @@ def test_old_or_unknown_layout_is_refused(four_sources, tmp_path):
     old = tmp_path / "old.h5"
     with h5py.File(old, "w") as f:  # the previous layout: clips per sample, no layout attribute
         f["clips"] = np.zeros((2, 4, 60, 80, 3), np.uint8)
-    from affordtissue.embed import _samples_info  # the embed stage's look at the store
+    from affordtissue.pipeline.embed import _samples_info
 
     for reader in (lambda: read_clips(old, 0, 1), lambda: load_index(old, TARGETS), lambda: _samples_info(old)):
         with pytest.raises(ValueError, match=r"old\.h5.*old per-sample `clips` layout.*re-run decode"):
@@ -503,7 +508,7 @@ def test_old_or_unknown_layout_is_refused(four_sources, tmp_path):
 def test_resize_threads_change_no_byte(four_sources, tmp_path, monkeypatch):
     """The resize pool (machines with more than 2 cores) writes the same file as the caller's
     thread resizing (2 cores)."""
-    import affordtissue.decode as decode_mod
+    import affordtissue.pipeline.decode as decode_mod
 
     manifest, _ = four_sources
     for n in (1, 3):

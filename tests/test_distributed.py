@@ -22,17 +22,23 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from test_embed import _files, write_decoded
 
 import affordtissue
-from affordtissue import embed
 from affordtissue.config import ClipConfig, ConfigError, apply_overrides, section, validate
-from affordtissue.encoders.video import VideoEncoder
-from affordtissue.stores import (
-    StoreIncomplete, StoreWriteFailed, open_video_store, partial_path, read_attrs, read_block_records,
+from affordtissue.data.stores import (
+    StoreIncomplete,
+    StoreWriteFailed,
+    open_video_store,
+    partial_path,
+    read_attrs,
+    read_block_records,
     records_path,
 )
+from affordtissue.encoders.video import VideoEncoder
+from affordtissue.pipeline import embed
+
 from conftest import repo_params
-from test_embed import _files, write_decoded
 
 torch.set_num_threads(1)
 CLIP = ClipConfig(frames=4, stride=2, size=(32, 32))
@@ -174,7 +180,7 @@ def test_a_killed_two_rank_run_resumes_with_one_rank(samples, clean, driver, tmp
     assert kept and all(rec["world"] == 2 for rec in kept.values())
     with pytest.raises(StoreIncomplete):
         open_video_store(work)
-    with caplog.at_level(logging.INFO, logger="affordtissue.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
         embed.embed_video_store(samples, out, **SWIN)
     assert "written by a run of 2 rank(s); this run has 1" in caplog.text
     assert _files(out) == _files(clean)
@@ -316,7 +322,7 @@ def test_dvc_yaml_starts_embed_video_with_the_launcher():
 
 
 def test_an_unreadable_block_record_rebuilds_its_block(samples, clean, tmp_path, monkeypatch, caplog):
-    from affordtissue.stores import block_record_path
+    from affordtissue.data.stores import block_record_path
 
     out = tmp_path / "video.zarr"
     real, calls = VideoEncoder.embed, []

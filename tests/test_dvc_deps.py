@@ -99,8 +99,8 @@ def test_every_stage_lists_the_package_code_it_runs():
 
 def test_the_import_walk_sees_function_level_imports():
     # train imports dvclive inside run(); evaluate imports figures inside run().
-    mods = {p.name for p in closure({module_file("affordtissue.evaluate")})}
-    assert {"figures.py", "targets.py", "samples.py", "regions.py", "checkpoint.py", "models.py"} <= mods
+    mods = {p.name for p in closure({module_file("affordtissue.pipeline.evaluate")})}
+    assert {"figures.py", "targets.py", "samples.py", "regions.py", "checkpoint.py", "decoders.py"} <= mods
 
 
 def test_stage_scripts_only_call_the_cli():

@@ -12,17 +12,21 @@ import pytest
 import torch
 import yaml
 
-from conftest import repo_params, text_args
-from affordtissue.config import apply_overrides
-from affordtissue import embed
-from affordtissue.config import ClipConfig
+from affordtissue.config import ClipConfig, apply_overrides
 from affordtissue.constants import PAIRS
+from affordtissue.data.samples import INT_COLUMNS, STR_COLUMNS, fingerprint, read_clips, write_frames
+from affordtissue.data.stores import (
+    StoreIncomplete,
+    StoreMismatch,
+    open_text_store,
+    open_video_store,
+    partial_path,
+)
 from affordtissue.encoders.text import PROMPT_VARIANTS, prompt_row
 from affordtissue.encoders.video import VideoEncoder, load_video_encoder
-from affordtissue.samples import INT_COLUMNS, STR_COLUMNS, fingerprint, read_clips, write_frames
-from affordtissue.stores import (
-    StoreIncomplete, StoreMismatch, open_text_store, open_video_store, partial_path,
-)
+from affordtissue.pipeline import embed
+
+from conftest import repo_params, text_args
 
 torch.set_num_threads(1)
 CLIP = ClipConfig(frames=4, stride=2, size=(32, 32))
@@ -241,7 +245,7 @@ def test_the_text_stores_are_derived_from_params(tmp_path, caplog):
     assert sorted(p.name for p in out.iterdir()) == ["minilm.zarr", "none.zarr"]
     before = _files(out / "minilm.zarr")
     (out / "none.zarr" / "zarr.json").unlink()
-    with caplog.at_level(logging.INFO, logger="affordtissue.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
         assert main(["embed-text", "--params", str(path), "--out-dir", str(out)]) == 0
     assert "text store " + str(out / "minilm.zarr") + " is complete, current and verified; kept" in caplog.text
     assert _files(out / "minilm.zarr") == before

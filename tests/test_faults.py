@@ -10,15 +10,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_embed import SWIN, _files, write_decoded
 
-from conftest import text_args
-from affordtissue import embed
-from affordtissue.encoders.video import VideoEncoder
-from affordtissue.stores import (
-    StoreDamaged, StoreIncomplete, StoreMismatch, open_text_store, open_video_store, partial_path,
+from affordtissue.data.stores import (
+    StoreDamaged,
+    StoreIncomplete,
+    StoreMismatch,
+    open_text_store,
+    open_video_store,
+    partial_path,
     write_text_store,
 )
-from test_embed import SWIN, _files, write_decoded
+from affordtissue.encoders.video import VideoEncoder
+from affordtissue.pipeline import embed
+
+from conftest import text_args
 
 torch.set_num_threads(1)
 
@@ -206,7 +212,7 @@ def test_embed_repairs_a_damaged_store_to_the_clean_bytes(fault_clean, fault_sam
         _damage(store / rel, how)
     with pytest.raises(StoreMismatch):
         open_video_store(store)
-    with caplog.at_level(logging.INFO, logger="affordtissue.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
         embed.embed_video_store(fault_samples, store, **SWIN)
     assert encoder_calls == calls
     logged = [r.getMessage() for r in caplog.records if "rebuilding the damaged block" in r.getMessage()]
@@ -220,7 +226,7 @@ def test_embed_repairs_a_damaged_store_to_the_clean_bytes(fault_clean, fault_sam
 def test_a_verified_store_is_left_alone(fault_clean, fault_samples, copy_of, encoder_calls, caplog):
     store = copy_of(fault_clean)
     before = {p: p.stat().st_mtime_ns for p in store.rglob("*")}
-    with caplog.at_level(logging.INFO, logger="affordtissue.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
         embed.embed_video_store(fault_samples, store, **SWIN)
     assert encoder_calls == [1] and "verified; nothing to do" in caplog.text
     assert {p: p.stat().st_mtime_ns for p in store.rglob("*")} == before
@@ -270,6 +276,7 @@ def _project(tiny_run, tmp_path, **overrides):
     import yaml
 
     from affordtissue.config import apply_overrides
+
     from conftest import tiny_params
 
     stores = tmp_path / "embeddings"
@@ -446,7 +453,7 @@ def test_verbose_shows_the_traceback(tmp_path, capsys):
 
 
 def test_a_non_utf8_manifest_is_named(tmp_path, capsys):
-    from affordtissue.manifest import ManifestError, load_manifest
+    from affordtissue.data.manifest import ManifestError, load_manifest
 
     m = tmp_path / "m.csv"
     m.write_bytes(b"event_id,case_id\n\xff\xfe,x\n")

@@ -18,15 +18,15 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from test_decode import TARGETS, event, textured, tiny_params, write_folder, write_mp4
 
 from affordtissue.cli import main as cli_main
-from affordtissue.atomic import stale_temps
-from affordtissue.decode import decode_manifest
-from affordtissue.manifest import ManifestError, load_manifest, write_manifest
-from affordtissue.samples import load_index, read_clips
-from affordtissue.sampling import context_indices
-from affordtissue.video_io import FrameSource, VideoReadError, scan_frame_folder
-from test_decode import TARGETS, event, textured, tiny_params, write_folder, write_mp4
+from affordtissue.data.manifest import ManifestError, load_manifest, write_manifest
+from affordtissue.data.samples import load_index, read_clips
+from affordtissue.data.sampling import context_indices
+from affordtissue.io.atomic import stale_temps
+from affordtissue.io.video import FrameSource, VideoReadError, scan_frame_folder
+from affordtissue.pipeline.decode import decode_manifest
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-dev"  # beside the checkout
 
@@ -184,7 +184,7 @@ def test_kill_9_leftover_is_removed_by_the_next_run(tmp_path, caplog):
     # A real kill -9 of a process writing the decode stage's output (the one atomic writer).
     code = textwrap.dedent(f"""
         import os, signal
-        from affordtissue.atomic import replacing
+        from affordtissue.io.atomic import replacing
         with replacing({str(out)!r}) as tmp:
             tmp.write_bytes(b"half a store")
             print(tmp, flush=True)
@@ -197,7 +197,7 @@ def test_kill_9_leftover_is_removed_by_the_next_run(tmp_path, caplog):
     assert left.exists() and left.name.startswith(".samples.h5.tmp-")
     other = out.parent / ".other.h5.tmp-abc.h5"             # another output's: not ours to remove
     other.write_bytes(b"x")
-    with caplog.at_level(logging.INFO, logger="affordtissue.atomic"):
+    with caplog.at_level(logging.INFO, logger="affordtissue.io.atomic"):
         decode_manifest(tmp_path / "m.csv", out, tiny_params())
     assert not left.exists() and other.exists()
     assert f"removing {left}, left by an interrupted write of {out}" in caplog.text
@@ -256,7 +256,7 @@ def test_decode_gappy_folder_errors_or_holds(tmp_path):
     assert counts["held_frames"] == 3 and counts["held_samples"] == 3
     assert videos == {"gappy": {"first_frame": 10, "last_frame": 39, "frames": 25, "missing": 5}}
     clips = read_clips(ix.path, 0, len(ix))
-    from affordtissue.video_io import preprocess_frames
+    from affordtissue.io.video import preprocess_frames
     stand_in = {13: 12, 14: 12, 18: 16}
     for r in range(len(ix)):
         ref = np.stack([rgb(stand_in.get(i, i)) for i in ix.frame_indices[r]])

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from affordtissue.cli import main as cli_main
-from affordtissue.samples import load_index
+from affordtissue.data.samples import load_index
+
 from conftest import REPO
 
 DEV = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-dev"  # beside the checkout

@@ -1,4 +1,4 @@
-"""affordtissue.metrics against MONAI and hand-computed cases."""
+"""affordtissue.evaluation.metrics against MONAI and hand-computed cases."""
 
 import json
 import math
@@ -9,8 +9,17 @@ import pytest
 from scipy import ndimage
 
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.metrics import METRIC_KEYS, boundary_distances, kld, nss, score_frame, score_frames, sim, summarize
-from affordtissue.targets import gaussian_heatmap, resize_heatmap
+from affordtissue.data.targets import gaussian_heatmap, resize_heatmap
+from affordtissue.evaluation.metrics import (
+    METRIC_KEYS,
+    boundary_distances,
+    kld,
+    nss,
+    score_frame,
+    score_frames,
+    sim,
+    summarize,
+)
 
 TOL = 1e-4  # px; MONAI computes its distances in float32
 
@@ -183,7 +192,7 @@ def test_non_finite_prediction_is_an_error():
 
 def test_relative_threshold_normalises_the_prediction():
     """relative=True: the region is pred >= threshold * max(pred), so a faint map has a region."""
-    from affordtissue.targets import gaussian_heatmap
+    from affordtissue.data.targets import gaussian_heatmap
 
     g = gaussian_heatmap((50.0, 40.0), 8.0, 100, 120)
     faint = 0.3 * g  # never reaches 0.5: empty in absolute mode
@@ -307,7 +316,7 @@ def test_summaries_average_the_saliency_metrics():
 
 
 def test_results_table_has_saliency_columns_with_dashes_for_the_paper():
-    from affordtissue.report import ablations_md, results_md
+    from affordtissue.evaluation.report import ablations_md, results_md
 
     def block(dice, sim_v):
         return {**dict.fromkeys(METRIC_KEYS, 0.5), "dice": dice, "sim": sim_v, "nss": 1.25, "kld": 2.5, "n": 4}

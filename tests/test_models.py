@@ -7,14 +7,23 @@ import numpy as np
 import pytest
 import torch
 
-from affordtissue.cache import CachedData, predict_logits
-from affordtissue.checkpoint import load_checkpoint, save_checkpoint
 from affordtissue.config import LossConfig
-from affordtissue.models import (DECODERS, HEADS, build_decoder, count_parameters, heatmap_loss, output_size,
-                                 spatial_ce_loss, token_grid)
-from affordtissue.samples import SampleIndex
-from affordtissue.targets import gaussian_heatmap
-from affordtissue.train import train_decoder
+from affordtissue.data.cache import CachedData, predict_logits
+from affordtissue.data.samples import SampleIndex
+from affordtissue.data.targets import gaussian_heatmap
+from affordtissue.model.checkpoint import load_checkpoint, save_checkpoint
+from affordtissue.model.decoders import (
+    DECODERS,
+    HEADS,
+    build_decoder,
+    count_parameters,
+    heatmap_loss,
+    output_size,
+    spatial_ce_loss,
+    token_grid,
+)
+from affordtissue.pipeline.train import train_decoder
+
 from conftest import cfg_of, repo_params
 
 PAPER_LOSS = LossConfig(bce=1.0, soft_iou=1.0, spatial_ce=0.0)
@@ -233,7 +242,7 @@ def test_same_seed_gives_same_weights():
 
 def test_checkpoint_selection():
     from affordtissue.config import ConfigError, section
-    from affordtissue.train import selection_score
+    from affordtissue.pipeline.train import selection_score
 
     data = tiny_data()
     cfg = dataclasses.replace(FAST, epochs=6)
@@ -276,7 +285,7 @@ def test_checkpoint_rebuilds_and_predicts_identically(tmp_path):
 
 
 def test_prompts_are_standardised_with_the_training_prompts():
-    from affordtissue.models import TextProjection
+    from affordtissue.model.decoders import TextProjection
 
     proj = TextProjection(4, 8, 8)
     prompts = torch.tensor([[1.0, 2.0, 3.0, 4.0], [1.2, 2.0, 2.6, 4.4], [0.8, 2.3, 3.1, 3.9]])
@@ -309,7 +318,7 @@ def test_identical_trainings_write_identical_checkpoints(tmp_path):
 
 
 def test_truncated_checkpoint_is_named(tmp_path):
-    from affordtissue.checkpoint import CheckpointError
+    from affordtissue.model.checkpoint import CheckpointError
 
     data = tiny_data()
     model, args, _ = train_decoder(data, "adaln", cfg_of("model", **TINY), cfg_of("loss"),

@@ -8,17 +8,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 import yaml
 
 from affordtissue import cli
-from affordtissue.checkpoint import CheckpointMismatch, save_checkpoint, trained_settings
-from affordtissue.predictor import AffordancePredictor, PredictError
-from affordtissue.regions import RegionRule, region_polygon
-from affordtissue.scoring import evaluate_model
-from affordtissue.samples import read_clips
-from affordtissue.targets import resize_heatmap
-from affordtissue.video_io import FrameSource, VideoReadError
+from affordtissue.data.samples import read_clips
+from affordtissue.data.targets import resize_heatmap
+from affordtissue.evaluation.regions import RegionRule, region_polygon
+from affordtissue.evaluation.scoring import evaluate_model
+from affordtissue.inference.predictor import AffordancePredictor, PredictError
+from affordtissue.io.video import FrameSource, VideoReadError
+from affordtissue.model.checkpoint import CheckpointMismatch, save_checkpoint, trained_settings
 
 # float16 feature cache vs live float32 features rounded the same way: equal up to float noise.
 ATOL = 1e-4
@@ -69,8 +68,8 @@ def test_prompt_and_settings_come_from_the_checkpoint(tiny_run, predictor):
     assert predictor.target_size == (16, 16)
     assert trained_settings(tiny_run.meta)["vision_encoder.name"] == "swin3d_t"
     # the live text embedding is the stored row
-    from affordtissue.encoders.text import prompt_row
     from affordtissue.constants import PAIRS
+    from affordtissue.encoders.text import prompt_row
 
     row = prompt_row(PAIRS.index(("dissect", "hook")))
     np.testing.assert_allclose(predictor.text_embedding("hook", "dissect")[0].numpy(),
@@ -300,7 +299,7 @@ def test_a_1_fps_checkpoint_on_a_25_fps_video_takes_frames_1_s_apart(tiny_run, t
 
 
 def test_the_monitor_takes_the_trained_time_span_too(tiny_run, tmp_path):
-    from affordtissue.safety import SafetyMonitor
+    from affordtissue.inference.safety import SafetyMonitor
 
     path = tampered(tiny_run, tmp_path, lambda m: (m.update(fps=5.0), m["samples"]["clip"].update(stride=1),
                                                    m["video_store"].update(clip_stride=1)))
@@ -336,8 +335,8 @@ def test_predict_holds_gaps_of_a_sparse_frame_folder_as_the_checkpoint_was_decod
 def test_predicts_region_is_the_region_evaluate_scored(tiny_run, tmp_path):
     """One region rule: the checkpoint records eval's, and predict's regions.json draws it."""
     from affordtissue.config import section
-    from affordtissue.metrics import score_frame
-    from affordtissue.targets import gaussian_heatmap
+    from affordtissue.data.targets import gaussian_heatmap
+    from affordtissue.evaluation.metrics import score_frame
 
     e = section(tiny_run.params, "eval")
     scored = RegionRule(e.threshold, e.threshold_mode)

@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from affordtissue import cli
-from affordtissue.predictor import ClipSpec, PredictError
-from affordtissue.regions import RegionRule
-from affordtissue.safety import MonitorConfig, SafetyMonitor
-from affordtissue.video_io import FrameSource, preprocess_frames
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.inference.predictor import ClipSpec, PredictError
+from affordtissue.inference.safety import MonitorConfig, SafetyMonitor
+from affordtissue.io.video import FrameSource, preprocess_frames
 
 H, W = 96, 160
 CENTRE, RADIUS = (110.0, 48.0), 10.0
@@ -193,7 +193,7 @@ def test_the_monitor_acts_on_the_predictors_region_rule():
 
 
 def test_monitor_predicts_what_the_predictor_does(tiny_run):
-    from affordtissue.predictor import AffordancePredictor
+    from affordtissue.inference.predictor import AffordancePredictor
 
     predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
     ev = tiny_run.events[0]

@@ -6,9 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from affordtissue import decode, sampling
-from affordtissue.sampling import (context_indices, context_indices_at, eval_target_frames, event_rng,
-                                   train_target_frames)
+from affordtissue.data import sampling
+from affordtissue.data.sampling import (
+    context_indices,
+    context_indices_at,
+    eval_target_frames,
+    event_rng,
+    train_target_frames,
+)
+from affordtissue.pipeline import decode
 
 
 def test_decode_uses_the_sampling_module():

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from affordtissue.cache import CachedData, StreamedData, cache_bytes, load_for_params, predict_logits
-from affordtissue.stores import StoreDamaged
+from affordtissue.data.cache import CachedData, StreamedData, cache_bytes, load_for_params, predict_logits
+from affordtissue.data.stores import StoreDamaged
 
 SHARD_ROWS = 8
 STORE = "video_swin3d_t_clip.zarr"
@@ -25,7 +25,7 @@ STORE = "video_swin3d_t_clip.zarr"
 @pytest.fixture(scope="module")
 def sharded(tiny_run, tmp_path_factory):
     """A stores folder: the tiny run's samples embedded in shards of SHARD_ROWS rows + its text store."""
-    from affordtissue import embed
+    from affordtissue.pipeline import embed
 
     root = tmp_path_factory.mktemp("sharded")
     shutil.copytree(tiny_run.text_store, root / "text" / tiny_run.text_store.name)
@@ -37,6 +37,7 @@ def sharded(tiny_run, tmp_path_factory):
 
 def params_with(budget_mb: float, window: int = 2, prefetch: int = 1, **over) -> dict:
     from affordtissue.config import apply_overrides
+
     from conftest import tiny_params
 
     return apply_overrides(tiny_params(), {"cache.memory_budget_mb": budget_mb, "cache.window_shards": window,
@@ -69,6 +70,7 @@ def test_the_budget_picks_memory_or_streaming_at_the_cache_size(tiny_run, sharde
     np.testing.assert_array_equal(st.index.sigmas, mem.index.sigmas)
     # the repository's default budget holds the default benchmark's cache in memory
     from affordtissue.config import section
+
     from conftest import repo_params
 
     default = cache_bytes(1248, [(384, 14, 14), (768, 7, 7)], (56, 56))
@@ -87,8 +89,8 @@ def test_streamed_batches_and_targets_are_the_in_memory_ones(tiny_run, sharded):
 
 
 def test_streamed_evaluation_gives_the_in_memory_metrics(tiny_run, sharded):
-    from affordtissue.scoring import evaluate_model
-    from affordtissue.train import region_rule
+    from affordtissue.evaluation.scoring import evaluate_model
+    from affordtissue.pipeline.train import region_rule
 
     rule = region_rule(tiny_run.params)
     mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)
@@ -124,7 +126,7 @@ def test_streamed_training_order_is_shard_windows_and_seeded(tiny_run, sharded):
 
 
 def test_streamed_training_is_deterministic_and_learns(tiny_run, sharded):
-    from affordtissue.train import train_decoder
+    from affordtissue.pipeline.train import train_decoder
 
     cfg = tiny_run.configs
     train_cfg = dataclasses.replace(cfg["train"], epochs=6)
@@ -144,8 +146,8 @@ def test_streamed_training_is_deterministic_and_learns(tiny_run, sharded):
 def test_a_streamed_train_stage_writes_the_same_checkpoint_twice(tiny_run, sharded, tmp_path):
     import yaml
 
-    from affordtissue.checkpoint import read_metadata
     from affordtissue.cli import main
+    from affordtissue.model.checkpoint import read_metadata
 
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump(params_with(STREAM, **{"train.epochs": 2})))
@@ -210,7 +212,7 @@ def test_predict_logits_is_the_same_streamed(tiny_run, sharded):
 # ---- parallel ablation seeds ----
 
 def test_seed_devices_spread_over_cuda_and_pin_explicit_ones():
-    from affordtissue.ablate import seed_devices, worker_threads
+    from affordtissue.pipeline.ablate import seed_devices, worker_threads
 
     assert seed_devices("cuda", 5, 2) == ["cuda:0", "cuda:1", "cuda:0", "cuda:1", "cuda:0"]
     assert seed_devices("cuda:1", 3, 2) == ["cuda:1"] * 3
@@ -224,7 +226,7 @@ def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
     default) oneDNN may sum in another order on some CPUs, so equal to float rounding there."""
     import torch
 
-    from affordtissue.ablate import run_seeds, worker_threads
+    from affordtissue.pipeline.ablate import run_seeds, worker_threads
 
     params = params_with(MEMORY, **{"train.epochs": 2, "ablations.seeds": [0, 1]})
     serial_default = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
@@ -249,7 +251,7 @@ def test_release_freed_returns_heap_to_the_os_on_glibc():
     glibc and gives back the pages of a freed allocation glibc would otherwise keep."""
     import platform
 
-    from affordtissue import heap
+    from affordtissue.io import heap
 
     if platform.libc_ver()[0] != "glibc":
         pytest.skip("malloc_trim is glibc's")

@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import cfg_of, repo_params
 from affordtissue.constants import PAIRS
-from affordtissue.manifest import load_manifest
+from affordtissue.data.manifest import load_manifest
 from affordtissue.synth import anatomy, cli, dataset
 from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, timing
+
+from conftest import cfg_of, repo_params
 
 # Six events (one per pair at floor 1/6), 18 frames each at 96x64: a dataset in about a second.
 TINY = dict(seed=0, cases=2, events_per_case=3, width=96, height=64, fps=10, pre_action_s=1.0,

@@ -22,13 +22,12 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from test_encoders import SURGERY, TEMPLATE, _tiny_siglip2_folder
 
 from affordtissue import encoders
 from affordtissue.encoders import EncoderWeightsMissing, autocast, file_sha256, resolve_amp
 from affordtissue.encoders.text import all_prompts, load_text_encoder
 from affordtissue.encoders.video import load_video_encoder
-
-from test_encoders import SURGERY, TEMPLATE, _tiny_siglip2_folder
 
 torch.set_num_threads(1)
 REPO = "test-org/tiny-siglip2"
@@ -313,9 +312,9 @@ def test_minilm_loads_from_its_package_without_network(monkeypatch, no_network):
 # ---- the fetch-weights command ----
 
 def test_wanted_reads_plain_params():
-    from affordtissue.weights import wanted
-
     from affordtissue.config import apply_overrides
+    from affordtissue.encoders.weights import wanted
+
     from conftest import repo_params
 
     kin = {"swin3d_t": "KINETICS400_V1", "r3d_18": "KINETICS400_V1"}
@@ -348,6 +347,7 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     params = tmp_path / "params.yaml"
     from affordtissue.config import apply_overrides
+
     from conftest import repo_params
 
     params.write_text(yaml.safe_dump(apply_overrides(repo_params(), {

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import yaml
 
-from .config import ConfigError, apply_overrides, load_params
+from affordtissue.config import ConfigError, apply_overrides, load_params
 
 log = logging.getLogger(__name__)
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..constants import PAIRS
-from . import FETCH_COMMAND, EncoderWeightsMissing, file_sha256, offline, offline_reason
+from affordtissue.constants import PAIRS
+from affordtissue.encoders import FETCH_COMMAND, EncoderWeightsMissing, file_sha256, offline, offline_reason
 
 log = logging.getLogger(__name__)
 
@@ -192,7 +192,7 @@ def load_siglip2(model: str, device, batch_size: int = 16, revision: str | None 
     """
     import json
 
-    from transformers import AutoTokenizer, SiglipTextModel, Siglip2TextModel
+    from transformers import AutoTokenizer, Siglip2TextModel, SiglipTextModel
 
     if Path(model).is_dir():
         folder, commit = Path(model), "local folder"

@@ -21,7 +21,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from . import FETCH_COMMAND, EncoderWeightsMissing, autocast, file_sha256, offline, offline_reason, resolve_amp
+from affordtissue.encoders import (
+    FETCH_COMMAND,
+    EncoderWeightsMissing,
+    autocast,
+    file_sha256,
+    offline,
+    offline_reason,
+    resolve_amp,
+)
 
 log = logging.getLogger(__name__)
 

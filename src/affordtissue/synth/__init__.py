@@ -5,6 +5,6 @@ drawing), `scene` (one event's camera, instrument and occlusion plan), `render` 
 mp4), `dataset` (the whole benchmark, atomically), `contact` (contact sheet), `cli`.
 """
 
-from .dataset import assign_pairs, pair_counts, synthesize, timing
+from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, timing
 
 __all__ = ["synthesize", "assign_pairs", "pair_counts", "timing"]

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from ..config import load_params, section
+from affordtissue.config import load_params, section
 
 log = logging.getLogger(__name__)
 
@@ -18,9 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..manifest import load_manifest
-    from .contact import contact_sheet, load_meta
-    from .dataset import synthesize
+    from affordtissue.data.manifest import load_manifest
+    from affordtissue.synth.contact import contact_sheet, load_meta
+    from affordtissue.synth.dataset import synthesize
 
     params = load_params(args.params)
     data = section(params, "data")

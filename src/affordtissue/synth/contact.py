@@ -8,8 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..atomic import replacing
-from ..constants import PAIRS
+from affordtissue.constants import PAIRS
+from affordtissue.io.atomic import replacing
 
 BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped to first_frame)
 
@@ -17,7 +17,7 @@ BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped 
 def read_frames(video: str, indices, missing_frames: str = "error") -> dict[int, np.ndarray]:
     """RGB frames of a video file or frames folder at the given indices (one sequential pass);
     `missing_frames` as decode.missing_frames for gaps in a frame folder."""
-    from ..video_io import FrameSource
+    from affordtissue.io.video import FrameSource
 
     with FrameSource.open(video, missing_frames=missing_frames) as src:
         return src.read(sorted(set(int(i) for i in indices)))

@@ -5,7 +5,7 @@ failed run leaves neither a half-written dataset nor a missing previous one):
 
 | path | content |
 |---|---|
-| manifest.csv | one row per event, `affordtissue.manifest` schema, paths relative to the folder |
+| manifest.csv | one row per event, `affordtissue.data.manifest` schema, paths relative to the folder |
 | videos/<event_id>.mp4 | the event's video, mp4v, RGB frames written as BGR |
 | tracks/<event_id>.npy | float32 (n_frames, 4, 2): the target keypoints in every frame's pixels |
 | tools.npz | per event id: float32 (n_tools, n_frames, 2) instrument working points (view px) |
@@ -26,15 +26,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..atomic import replacing
-from ..config import SynthConfig
-from ..constants import PAIR_NAMES, PAIRS, PAPER_PAIR_COUNTS
-from ..manifest import Event, assign_splits, write_manifest
-from ..targets import polygon_mask
-from .anatomy import draw_clips, make_anatomy, render_world
-from .render import noise_bank, render_event, world_rgba, world_scale
-from .scene import MARGIN_PX, OCCLUDERS, inside_view, plan_event
-from .tools import tool_mask
+from affordtissue.config import SynthConfig
+from affordtissue.constants import PAIR_NAMES, PAIRS, PAPER_PAIR_COUNTS
+from affordtissue.data.manifest import Event, assign_splits, write_manifest
+from affordtissue.data.targets import polygon_mask
+from affordtissue.io.atomic import replacing
+from affordtissue.synth.anatomy import draw_clips, make_anatomy, render_world
+from affordtissue.synth.render import noise_bank, render_event, world_rgba, world_scale
+from affordtissue.synth.scene import MARGIN_PX, OCCLUDERS, inside_view, plan_event
+from affordtissue.synth.tools import tool_mask
 
 log = logging.getLogger(__name__)
 

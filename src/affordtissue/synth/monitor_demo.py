@@ -16,17 +16,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..atomic import replacing
-from ..constants import PAIR_NAMES
-from ..predictor import AffordancePredictor, ClipSpec, PredictError, iter_source
-from ..regions import RegionRule
-from ..safety import ENGAGE_FRAC, STATUSES, MonitorConfig, MonitorState, Region, SafetyMonitor
-from ..targets import polygon_heatmap
-from ..video_io import FrameSource
-from .anatomy import draw_clips, make_anatomy, render_world, site_point
-from .dataset import case_rng, event_rng, noise_for, timing
-from .render import render_event, world_rgba, world_scale
-from .scene import apply, inside_view, plan_event, smoothstep
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.targets import polygon_heatmap
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.inference.predictor import AffordancePredictor, ClipSpec, PredictError, iter_source
+from affordtissue.inference.safety import (
+    ENGAGE_FRAC,
+    STATUSES,
+    MonitorConfig,
+    MonitorState,
+    Region,
+    SafetyMonitor,
+)
+from affordtissue.io.atomic import replacing
+from affordtissue.io.video import FrameSource
+from affordtissue.synth.anatomy import draw_clips, make_anatomy, render_world, site_point
+from affordtissue.synth.dataset import case_rng, event_rng, noise_for, timing
+from affordtissue.synth.render import render_event, world_rgba, world_scale
+from affordtissue.synth.scene import apply, inside_view, plan_event, smoothstep
 
 log = logging.getLogger(__name__)
 # The engage zone is found on the true target region, as evaluation thresholds targets.
@@ -165,7 +172,7 @@ class TruthRegion:
 def draw_monitor(frame: np.ndarray, heatmap: np.ndarray | None, state: MonitorState, tip, rule: RegionRule,
                  wrong=None) -> np.ndarray:
     """The frame with the predicted heatmap and region, the tip, the wrong site and the verdict."""
-    from ..figures import overlay
+    from affordtissue.evaluation.figures import overlay
 
     img = overlay(frame, heatmap if heatmap is not None else np.zeros(frame.shape[:2], np.float32),
                   rule, alpha=0.45)
@@ -300,7 +307,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..config import load_params, resolve_device, section
+    from affordtissue.config import load_params, resolve_device, section
 
     synth_cfg = section(load_params(args.params), "synth")
     over = {k: v for k, v in {"threshold": args.threshold, "threshold_mode": args.threshold_mode,

@@ -12,9 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .anatomy import WORLD_W, fbm
-from .scene import EventPlan, rot
-from .tools import draw_tool
+from affordtissue.synth.anatomy import WORLD_W, fbm
+from affordtissue.synth.scene import EventPlan, rot
+from affordtissue.synth.tools import draw_tool
 
 SMOKE = np.array([226, 223, 218], np.float32)
 TEXTURE_SCALE = 0.75    # world texture px per world unit at the default frame width (zoom 0.62-0.92)

@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..constants import PAIRS
-from .anatomy import Anatomy, Target, site_point
-from .tools import TIP_LENGTH
+from affordtissue.constants import PAIRS
+from affordtissue.synth.anatomy import Anatomy, Target, site_point
+from affordtissue.synth.tools import TIP_LENGTH
 
 REF_WIDTH = 426.0               # view sizes below are in px of a frame this wide
 ZOOM = (0.62, 0.92)             # view px per world unit at REF_WIDTH
@@ -353,7 +353,7 @@ def plan_event(anat: Anatomy, pair: int, occluder: str, rng: np.random.Generator
     """Draw everything an event shows; the target lies in view from `first` to `onset`.
 
     `smokeout`: smoke fills the view for a while (`plan_smokeout`), on top of any `occluder`."""
-    from .anatomy import sample_target
+    from affordtissue.synth.anatomy import sample_target
 
     action, tool = PAIRS[pair]
     if occluder not in ("",) + OCCLUDERS or (occluder == "flap" and tool == "grasper"):

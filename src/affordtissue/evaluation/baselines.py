@@ -15,13 +15,13 @@ import logging
 
 import numpy as np
 
-from .atomic import write_json
-from .config import load_params, section
-from .constants import PAIR_NAMES
-from .metrics import score_frames, summarize
-from .regions import RegionRule
-from .samples import SampleIndex, load_index
-from .targets import resize_heatmap
+from affordtissue.config import load_params, section
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.samples import SampleIndex, load_index
+from affordtissue.data.targets import resize_heatmap
+from affordtissue.evaluation.metrics import score_frames, summarize
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.io.atomic import write_json
 
 log = logging.getLogger(__name__)
 

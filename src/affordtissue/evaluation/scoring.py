@@ -6,14 +6,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .cache import CachedData, StreamedData, predict_logits
-from .constants import PAIR_NAMES
-from .regions import RegionRule
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.cache import CachedData, StreamedData, predict_logits
+from affordtissue.evaluation.regions import RegionRule
 
 
 def score_rows(probs: np.ndarray, data: CachedData | StreamedData, rows, rule: RegionRule, fps: dict | None = None):
     """Per-frame metric records and their summary for predicted probabilities (n, h, w)."""
-    from .metrics import score_frames, summarize
+    from affordtissue.evaluation.metrics import score_frames, summarize
 
     idx = data.index
     records = score_frames(probs, idx.polygons[rows], idx.centroids[rows], idx.sigmas[rows],

@@ -36,9 +36,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..constants import PAIR_NAMES, PAIRS, SPLITS
-from ..manifest import Event, load_manifest, write_manifest
-from ..video_io import FrameSource, VideoReadError, scan_frame_folder
+from affordtissue.constants import PAIR_NAMES, PAIRS, SPLITS
+from affordtissue.data.manifest import Event, load_manifest, write_manifest
+from affordtissue.io.video import FrameSource, VideoReadError, scan_frame_folder
 
 log = logging.getLogger(__name__)
 

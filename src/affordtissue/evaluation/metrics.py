@@ -58,9 +58,9 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import ndimage
 
-from .constants import PAIR_NAMES
-from .regions import RegionRule
-from .targets import gaussian_heatmap, polygon_centroid, resize_heatmap
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.targets import gaussian_heatmap, polygon_centroid, resize_heatmap
+from affordtissue.evaluation.regions import RegionRule
 
 log = logging.getLogger(__name__)
 

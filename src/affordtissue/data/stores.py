@@ -71,7 +71,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
-from .compat import jsonable
+from affordtissue.data.compat import jsonable
 
 log = logging.getLogger(__name__)
 

@@ -16,12 +16,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import write_json
-from .config import TargetConfig, load_params, section
-from .metrics import score_frames, summarize
-from .regions import RegionRule
-from .samples import SampleIndex, load_index
-from .targets import gaussian_heatmap, polygon_centroid, polygon_sigma
+from affordtissue.config import TargetConfig, load_params, section
+from affordtissue.data.samples import SampleIndex, load_index
+from affordtissue.data.targets import gaussian_heatmap, polygon_centroid, polygon_sigma
+from affordtissue.evaluation.metrics import score_frames, summarize
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.io.atomic import write_json
 
 log = logging.getLogger(__name__)
 

@@ -14,10 +14,10 @@ from typing import Iterable
 import cv2
 import numpy as np
 
-from .atomic import replacing
-from .predictor import FramePrediction, PredictError
-from .regions import RegionRule, region_record
-from .targets import resize_heatmap
+from affordtissue.data.targets import resize_heatmap
+from affordtissue.evaluation.regions import RegionRule, region_record
+from affordtissue.inference.predictor import FramePrediction, PredictError
+from affordtissue.io.atomic import replacing
 
 
 def _frames_json(doc: dict) -> str:
@@ -44,7 +44,8 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
     Everything is built in a temporary folder beside `out` and renamed into place at the end,
     so an error (a bad video, an interrupt) leaves no partial output.
     """
-    from .figures import overlay as draw_overlay, write_png
+    from affordtissue.evaluation.figures import overlay as draw_overlay
+    from affordtissue.evaluation.figures import write_png
 
     if heatmap_format not in ("npy", "h5"):
         raise ValueError(f"heatmap format {heatmap_format!r}; choose npy or h5")

@@ -10,13 +10,13 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .checkpoint import expectations_from_params, read_metadata
-from .config import load_params, resolve_device
-from .constants import ACTIONS, TOOLS
-from .predictor import AffordancePredictor, PredictError, check_pair
-from .regions import MODES, RegionRule
-from .video_io import FrameSource, VideoReadError
-from .writers import check_output, write_prediction
+from affordtissue.config import load_params, resolve_device
+from affordtissue.constants import ACTIONS, TOOLS
+from affordtissue.evaluation.regions import MODES, RegionRule
+from affordtissue.inference.predictor import AffordancePredictor, PredictError, check_pair
+from affordtissue.inference.writers import check_output, write_prediction
+from affordtissue.io.video import FrameSource, VideoReadError
+from affordtissue.model.checkpoint import expectations_from_params, read_metadata
 
 log = logging.getLogger(__name__)
 

@@ -51,9 +51,9 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from .predictor import PredictError, check_pair
-from .regions import RegionRule, region_contours
-from .targets import resize_heatmap
+from affordtissue.data.targets import resize_heatmap
+from affordtissue.evaluation.regions import RegionRule, region_contours
+from affordtissue.inference.predictor import PredictError, check_pair
 
 log = logging.getLogger(__name__)
 

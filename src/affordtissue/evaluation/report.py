@@ -7,9 +7,9 @@ import json
 import os
 from pathlib import Path
 
-from .atomic import write_text
-from .config import load_params, section
-from .constants import PAIR_NAMES
+from affordtissue.config import load_params, section
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.io.atomic import write_text
 
 METRICS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd")
 HEADER = "| Dice | PCK@0.05 | PCK@0.1 | HD px | ASSD px |"

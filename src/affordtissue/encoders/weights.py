@@ -19,7 +19,6 @@ import argparse
 import logging
 from pathlib import Path
 
-
 log = logging.getLogger(__name__)
 
 TORCHVISION_ENCODERS = ("swin3d_t", "r3d_18")
@@ -30,8 +29,8 @@ def wanted(params: dict) -> list[dict]:
     "model", "revision"}], in that order, without duplicates. Video: the Kinetics weights of every
     encoder the main model or a video store uses; text: SigLIP 2 when the main model or an
     ablation variant uses it (config.text_encoders_needed)."""
-    from .config import section, text_encoders_needed
-    from .encoders.video import _torchvision
+    from affordtissue.config import section, text_encoders_needed
+    from affordtissue.encoders.video import _torchvision
 
     ve = section(params, "vision_encoder")
     used = {ve.name} | {s["encoder"] for s in section(params, "stores").video.values()}
@@ -48,14 +47,14 @@ def wanted(params: dict) -> list[dict]:
 
 def fetch(item: dict, progress: bool = True) -> dict:
     """Download (or, offline, find) one item of `wanted`; returns it with "path" and details."""
-    from .encoders import file_sha256
+    from affordtissue.encoders import file_sha256
 
     if item["kind"] == "torchvision":
-        from .encoders.video import fetch_torchvision_weights
+        from affordtissue.encoders.video import fetch_torchvision_weights
 
         path = fetch_torchvision_weights(item["encoder"], item["weights"], progress=progress)
         return {**item, "path": str(path), "sha256": file_sha256(path), "cache": str(path.parent)}
-    from .encoders.text import hf_cache_dir, load_siglip2
+    from affordtissue.encoders.text import hf_cache_dir, load_siglip2
 
     if Path(item["model"]).is_dir():
         return {**item, "path": str(Path(item["model"])), "note": "local folder: nothing to fetch"}
@@ -81,9 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .encoders import offline, offline_reason
-
-    from .config import load_params
+    from affordtissue.config import load_params
+    from affordtissue.encoders import offline, offline_reason
 
     items = wanted(load_params(args.params))
     if not items:

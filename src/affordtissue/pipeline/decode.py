@@ -46,18 +46,26 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from . import __version__
-from . import augment as aug
-from .atomic import replacing
-from .config import (AugmentConfig, ClipConfig, DecodeConfig, SamplingConfig, SplitConfig,
-                     load_params, section)
-from .constants import SPLITS
-from .manifest import Event, _read_rows, load_manifest
-from .samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
+from affordtissue import __version__
+from affordtissue.config import (
+    AugmentConfig,
+    ClipConfig,
+    DecodeConfig,
+    SamplingConfig,
+    SplitConfig,
+    load_params,
+    section,
+)
+from affordtissue.constants import SPLITS
+from affordtissue.data import augment as aug
+from affordtissue.data.manifest import Event, _read_rows, load_manifest
+from affordtissue.data.samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
+
 # The sampling rules live in sampling.py; these names stay importable from decode.
-from .sampling import context_indices, eval_target_frames, event_rng, train_target_frames
-from .targets import polygon_centroid
-from .video_io import FrameSource, VideoReadError, first_index, preprocess_frames
+from affordtissue.data.sampling import context_indices, eval_target_frames, event_rng, train_target_frames
+from affordtissue.data.targets import polygon_centroid
+from affordtissue.io.atomic import replacing
+from affordtissue.io.video import FrameSource, VideoReadError, first_index, preprocess_frames
 
 log = logging.getLogger(__name__)
 
@@ -346,7 +354,8 @@ def _check_end(src: FrameSource, items: list, manifest: str, row_numbers: dict) 
 
 def _code_version() -> str:
     """Package version plus a hash of the code that shapes the store's pixels and targets."""
-    from . import samples, sampling, targets, video_io
+    from affordtissue.data import samples, sampling, targets
+    from affordtissue.io import video as video_io
 
     h = hashlib.sha256()
     for mod in (video_io, aug, targets, samples, sampling):

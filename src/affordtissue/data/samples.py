@@ -124,7 +124,7 @@ def load_index(path: str | Path, targets, heatmaps: bool = True) -> SampleIndex:
     """Read the index table, target geometry and attributes (not the clips) of a decoded store,
     and make the heatmaps and sigmas with `targets` (a config.TargetConfig). With `heatmaps`
     False only the sigmas are made (`heatmaps` is None): `batch_heatmaps` makes a batch's."""
-    from .targets import polygon_sigma, sample_targets
+    from affordtissue.data.targets import polygon_sigma, sample_targets
 
     path = Path(path)
     if not path.exists():
@@ -159,7 +159,7 @@ def batch_heatmaps(index: SampleIndex, rows) -> np.ndarray:
     """(n, h, w) float32 target heatmaps of `rows`, made from their polygons with the targets
     params the index was loaded with: bit for bit the rows of load_index's precomputed maps
     (sample_targets makes each row on its own)."""
-    from .targets import sample_targets
+    from affordtissue.data.targets import sample_targets
 
     t = index.attrs["targets"]
     rows = np.asarray(rows, np.int64)
@@ -180,7 +180,7 @@ def read_clips(path: str | Path, start: int, stop: int) -> np.ndarray:
     The frames the rows use are read as contiguous row ranges of `frames` (one read each), then
     gathered in memory; a view is rebuilt from its frames with `augment.apply_view`.
     """
-    from . import augment
+    from affordtissue.data import augment
 
     with h5py.File(path, "r") as f:
         n_all, t, h, w, _ = clip_shape(f, path)

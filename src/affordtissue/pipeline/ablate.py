@@ -20,12 +20,12 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
-from .atomic import write_json
-from .cache import load_for_params
-from .config import device_of, load_params, section, top, variant_params
-from .models import count_parameters
-from .scoring import evaluate_model
-from .train import region_rule, train_decoder
+from affordtissue.config import device_of, load_params, section, top, variant_params
+from affordtissue.data.cache import load_for_params
+from affordtissue.evaluation.scoring import evaluate_model
+from affordtissue.io.atomic import write_json
+from affordtissue.model.decoders import count_parameters
+from affordtissue.pipeline.train import region_rule, train_decoder
 
 log = logging.getLogger(__name__)
 

@@ -34,10 +34,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compat import TEXT_FEATURE_KEYS, VIDEO_FEATURE_KEYS, check, video_expectation
-from .heap import release_freed
-from .samples import SampleIndex, batch_heatmaps, load_index
-from .stores import StoreMismatch
+from affordtissue.data.compat import TEXT_FEATURE_KEYS, VIDEO_FEATURE_KEYS, check, video_expectation
+from affordtissue.data.samples import SampleIndex, batch_heatmaps, load_index
+from affordtissue.data.stores import StoreMismatch
+from affordtissue.io.heap import release_freed
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ class StreamedData(_Cache):
 
     def _check_file(self, k: int, block: int) -> None:
         """StoreDamaged when shard `block` of array `k` changed since the store was verified."""
-        from .stores import CHECKSUMS, Damage, _damaged, file_digest, file_problem
+        from affordtissue.data.stores import CHECKSUMS, Damage, _damaged, file_digest, file_problem
 
         rel, seen = self.files[k][block]
         try:
@@ -190,7 +190,7 @@ class StreamedData(_Cache):
     def read_shard(self, block: int) -> list[np.ndarray]:
         """Rows of shard `block` of every array, float16: one whole-shard read per array, then a
         check that its file is still the one verified (a changed one is re-hashed)."""
-        from .stores import Damage, _damaged
+        from affordtissue.data.stores import Damage, _damaged
 
         start = block * self.shard_rows
         out = []
@@ -288,8 +288,8 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
     table; refuse stores whose attributes differ from `expect_video` / `expect_text` (the
     decoded store's fingerprint is always expected of the video store). In memory when the
     float32 cache fits `cache_cfg.memory_budget_mb` (a config.CacheConfig), else streamed."""
-    from .encoders.text import prompt_row
-    from .stores import open_text_store, open_video_arrays, read_video_arrays
+    from affordtissue.data.stores import open_text_store, open_video_arrays, read_video_arrays
+    from affordtissue.encoders.text import prompt_row
 
     fix = "re-run the embed stages with the current params"
     video_store = Path(video_store)
@@ -321,7 +321,7 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
             text_table=text_table, text_rows=rows,
             heatmaps=torch.from_numpy(index.heatmaps), video_attrs=vattrs, text_attrs=tattrs,
         )
-    from .stores import block_files
+    from affordtissue.data.stores import block_files
 
     files = [[(rel, seen.get(rel)) for rel in block_files(a, a.basename)[1:]] for a in arrays]
     return StreamedData(index=index, arrays=arrays, text_table=text_table, text_rows=rows, video_attrs=vattrs,
@@ -334,7 +334,7 @@ def load_for_params(params: dict, samples, stores, expect_video: dict | None = N
     """The cache a params mapping names (text_encoder.name, vision_encoder.name/context, prompt,
     targets), checked against what params say the stores hold, and against `expect_*` (for
     example a checkpoint's record of the stores it was trained on)."""
-    from .config import section
+    from affordtissue.config import section
 
     t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
     want_video = {**video_expectation(params, v_cfg.name, v_cfg.context), **(expect_video or {})}

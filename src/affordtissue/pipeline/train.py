@@ -17,13 +17,13 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from .cache import CachedData, StreamedData, load_for_params, predict_logits
-from .checkpoint import checkpoint_meta, save_checkpoint
-from .config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
-from .encoders import autocast, resolve_amp
-from .models import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
-from .regions import RegionRule
-from .samples import SampleIndex
+from affordtissue.config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
+from affordtissue.data.cache import CachedData, StreamedData, load_for_params, predict_logits
+from affordtissue.data.samples import SampleIndex
+from affordtissue.encoders import autocast, resolve_amp
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.model.checkpoint import checkpoint_meta, save_checkpoint
+from affordtissue.model.decoders import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
 
 log = logging.getLogger(__name__)
 

@@ -16,17 +16,17 @@ import math
 import cv2
 import numpy as np
 
-from .atomic import replacing, write_json, write_text
-from .cache import CachedData, StreamedData, load_for_params, recorded_stores
-from .checkpoint import check_expectations, load_checkpoint
-from .config import device_of, load_params, section
-from .constants import PAIR_NAMES
-from .manifest import load_manifest
-from .regions import RegionRule
-from .samples import read_clips
-from .scoring import evaluate_model
-from .targets import gaussian_heatmap, resize_heatmap
-from .video_io import FrameSource
+from affordtissue.config import device_of, load_params, section
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.cache import CachedData, StreamedData, load_for_params, recorded_stores
+from affordtissue.data.manifest import load_manifest
+from affordtissue.data.samples import read_clips
+from affordtissue.data.targets import gaussian_heatmap, resize_heatmap
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.evaluation.scoring import evaluate_model
+from affordtissue.io.atomic import replacing, write_json, write_text
+from affordtissue.io.video import FrameSource
+from affordtissue.model.checkpoint import check_expectations, load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .figures import figure_grid
+    from affordtissue.evaluation.figures import figure_grid
 
     params = load_params(args.params)
     t_cfg, v_cfg, prompt = section(params, "text_encoder"), section(params, "vision_encoder"), section(params, "prompt")

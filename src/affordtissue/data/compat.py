@@ -54,7 +54,7 @@ def check(what: str, stored: dict, expected: dict, keys=None, fix: str = "", err
 
 def video_expectation(params: dict, encoder: str, context: str) -> dict:
     """What params say a video store for `encoder`/`context` must record."""
-    from .config import section
+    from affordtissue.config import section
 
     v, clip = section(params, "vision_encoder"), section(params, "clip")
     out = {"encoder": encoder, "context": context, "clip_frames": clip.frames, "clip_stride": clip.stride,

@@ -12,9 +12,9 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from . import __version__
-from .atomic import write_bytes
-from .compat import differences
+from affordtissue import __version__
+from affordtissue.data.compat import differences
+from affordtissue.io.atomic import write_bytes
 
 
 class CheckpointError(ValueError):
@@ -68,7 +68,7 @@ def load_checkpoint(path, device="cpu"):
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    from .models import build_decoder
+    from affordtissue.model.decoders import build_decoder
 
     model_args, meta = read_metadata(path)
     model = build_decoder(**model_args)
@@ -121,7 +121,7 @@ def clip_of_meta(meta: dict) -> dict:
 
 def expectations_from_params(params: dict) -> dict:
     """The settings of a params.yaml a checkpoint must have been trained with, as dotted keys."""
-    from .config import section
+    from affordtissue.config import section
 
     clip, v, t = section(params, "clip"), section(params, "vision_encoder"), section(params, "text_encoder")
     return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.size": list(clip.size),

@@ -9,9 +9,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .atomic import write_bytes
-from .regions import RegionRule
-from .targets import resize_heatmap
+from affordtissue.data.targets import resize_heatmap
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.io.atomic import write_bytes
 
 GT_COLOR = (40, 220, 40)        # ground truth: polygon outline and target-region contour
 PRED_COLOR = (255, 40, 255)     # prediction-region contour (magenta stands apart from the colormap)

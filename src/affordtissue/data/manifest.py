@@ -33,7 +33,7 @@ import tempfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from .constants import ACTIONS, PAIRS, SPLITS, TOOLS
+from affordtissue.constants import ACTIONS, PAIRS, SPLITS, TOOLS
 
 FIELDS = (
     "event_id", "case_id", "source", "video", "fps", "width", "height", "tool", "action",

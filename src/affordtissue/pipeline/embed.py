@@ -42,16 +42,38 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .config import choices, device_of, load_params, section
-from .constants import PAIRS
-from .encoders import code_version
-from .encoders.video import MIN_FRAMES
-from .stores import (
-    ATTRS_DIGEST, CHECKSUMS, DEFAULT_SHARD_ROWS, META, PROGRESS_ATTRS, Damage, StoreDamaged, StoreWriteFailed,
-    attrs_digest, block_entries, block_files, block_record_path, create_video_store, file_digest, file_problem,
-    mismatches, move_into_place, partial_path, read_attrs, read_block_records, record_block, records_path,
-    store_damage, with_records, write_block_record, write_text_store,
+from affordtissue.config import choices, device_of, load_params, section
+from affordtissue.constants import PAIRS
+from affordtissue.data.stores import (
+    ATTRS_DIGEST,
+    CHECKSUMS,
+    DEFAULT_SHARD_ROWS,
+    META,
+    PROGRESS_ATTRS,
+    Damage,
+    StoreDamaged,
+    StoreWriteFailed,
+    attrs_digest,
+    block_entries,
+    block_files,
+    block_record_path,
+    create_video_store,
+    file_digest,
+    file_problem,
+    mismatches,
+    move_into_place,
+    partial_path,
+    read_attrs,
+    read_block_records,
+    record_block,
+    records_path,
+    store_damage,
+    with_records,
+    write_block_record,
+    write_text_store,
 )
+from affordtissue.encoders import code_version
+from affordtissue.encoders.video import MIN_FRAMES
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +89,7 @@ def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: 
 
     Keyword names are TextEncoderConfig's fields: `embed_text_store(out, **asdict(cfg), device=d)`.
     """
-    from .encoders.text import PROMPT_VARIANTS, all_prompts, load_text_encoder
+    from affordtissue.encoders.text import PROMPT_VARIANTS, all_prompts, load_text_encoder
 
     prompts, keys = all_prompts(template, surgery)
     enc = load_text_encoder(name, siglip2_model, device, batch_size, revision=siglip2_revision)
@@ -92,7 +114,7 @@ def _samples_info(samples_path) -> tuple[tuple, dict]:
     path = Path(samples_path)
     if not path.exists():
         raise FileNotFoundError(f"decoded store not found: {path} (run the decode stage)")
-    from .samples import clip_shape
+    from affordtissue.data.samples import clip_shape
 
     with h5py.File(path, "r") as f:
         return clip_shape(f, path), dict(f.attrs)
@@ -438,9 +460,9 @@ def _embed_video(ranks: Ranks, samples_path, out: Path, *, name, weights, stages
     import zarr
     from tqdm import tqdm
 
-    from .encoders.video import load_video_encoder
-    from .heap import release_freed
-    from .samples import read_clips
+    from affordtissue.data.samples import read_clips
+    from affordtissue.encoders.video import load_video_encoder
+    from affordtissue.io.heap import release_freed
 
     clips_shape, samples_attrs = _samples_info(samples_path)
     _check_clips(clips_shape, samples_attrs, _clip_fields(clip_cfg), samples_path)
@@ -572,7 +594,7 @@ def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
 def text_store_current(path: Path, cfg) -> bool:
     """Whether `path` holds a verified, complete text store of `cfg` (its name, prompt template,
     surgery and, for siglip2, model and requested revision): nothing to rebuild."""
-    from .stores import open_text_store
+    from affordtissue.data.stores import open_text_store
 
     attrs = read_attrs(path)
     if attrs is None:
@@ -593,7 +615,7 @@ def text_store_current(path: Path, cfg) -> bool:
 def embed_text_stores(params: dict, out_dir) -> list[Path]:
     """Every text store the params need (config.text_encoders_needed) in `out_dir`, building
     only those missing, stale or damaged, and removing stores no longer needed."""
-    from .config import text_encoders_needed
+    from affordtissue.config import text_encoders_needed
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

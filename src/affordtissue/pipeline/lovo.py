@@ -45,9 +45,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .ablate import aggregate
-from .atomic import write_json, write_text
-from .config import ConfigError, LossConfig, apply_overrides, device_of, load_params, section, top
+from affordtissue import PACKAGE_ROOT, package_sources
+from affordtissue.config import ConfigError, LossConfig, apply_overrides, device_of, load_params, section, top
+from affordtissue.io.atomic import write_json, write_text
+from affordtissue.pipeline.ablate import aggregate
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +62,7 @@ PRIORS = ("pair_prior", "centre_prior")
 
 def lovo_params(params_path, preset: str | None, sets, frames_root) -> dict:
     """params.yaml, then the preset's overrides, then `-S` items, with data.root = frames_root."""
-    from .presets import load_preset
+    from affordtissue.presets import load_preset
 
     params = load_params(params_path)
     over: dict = {}
@@ -84,7 +85,7 @@ def lovo_params(params_path, preset: str | None, sets, frames_root) -> dict:
 
 def fold_manifest(events, held_out: str, path) -> dict:
     """Write the fold's manifest (held_out -> test, every other case -> train); its case lists."""
-    from .manifest import write_manifest
+    from affordtissue.data.manifest import write_manifest
 
     cases = sorted({e.case_id for e in events})
     if held_out not in cases:
@@ -101,8 +102,8 @@ def fold_key(params: dict, seeds, manifest) -> str:
     h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds]}, sort_keys=True,
                                   default=str).encode())
     h.update(Path(manifest).read_bytes())
-    for mod in ("lovo", "decode", "embed", "train", "scoring", "baselines", "metrics", "models", "targets"):
-        h.update((Path(__file__).parent / f"{mod}.py").read_bytes())
+    for src in package_sources():
+        h.update(src.relative_to(PACKAGE_ROOT).as_posix().encode() + b"\0" + src.read_bytes() + b"\0")
     return h.hexdigest()[:16]
 
 
@@ -126,8 +127,8 @@ def _read_fold(path: Path, key: str):
 
 def _priors(index, rule, size):
     """(name -> per-frame records) of the two priors on the test rows, built from the train rows."""
-    from .baselines import centre_prior, mean_sigma_frac, pair_prior
-    from .metrics import score_frames
+    from affordtissue.evaluation.baselines import centre_prior, mean_sigma_frac, pair_prior
+    from affordtissue.evaluation.metrics import score_frames
 
     train = index.select("train", views=False)
     test = index.select("test", views=False)
@@ -152,12 +153,12 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
     """Decode, embed, train every seed and score one fold.
 
     Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
-    from .cache import load_for_params
-    from .decode import decode_manifest
-    from .embed import embed_text_stores, embed_video_store
-    from .metrics import summarize
-    from .scoring import evaluate_model
-    from .train import region_rule, train_decoder
+    from affordtissue.data.cache import load_for_params
+    from affordtissue.evaluation.metrics import summarize
+    from affordtissue.evaluation.scoring import evaluate_model
+    from affordtissue.pipeline.decode import decode_manifest
+    from affordtissue.pipeline.embed import embed_text_stores, embed_video_store
+    from affordtissue.pipeline.train import region_rule, train_decoder
 
     timings = {}
     samples, stores = fold_dir / "samples.h5", fold_dir / "embeddings"
@@ -226,7 +227,7 @@ def _plain(obj):
 
 def pooled(fold_records: list[dict], seeds) -> dict:
     """Every fold's held-out frames scored together: the model per seed (and mean, sd), the priors."""
-    from .metrics import summarize
+    from affordtissue.evaluation.metrics import summarize
 
     out = {}
     per_seed = {}
@@ -311,8 +312,8 @@ def report_md(doc: dict) -> str:
 def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipation_s: float = 5.0,
              videos=None) -> dict:
     """The whole LOVO evaluation; returns the metrics document (also written to out/lovo.json)."""
-    from .importers.cholect50 import import_cholect50
-    from .manifest import load_manifest
+    from affordtissue.data.importers.cholect50 import import_cholect50
+    from affordtissue.data.manifest import load_manifest
 
     if not seeds:
         raise ConfigError("lovo: give at least one seed")

@@ -13,8 +13,8 @@ resized to the frame with `targets.resize_heatmap`, as `metrics.score_frames` do
 
 Python API::
 
-    from affordtissue.predictor import AffordancePredictor
-    from affordtissue.regions import region_polygon
+    from affordtissue.inference.predictor import AffordancePredictor
+    from affordtissue.evaluation.regions import region_polygon
     predictor = AffordancePredictor.from_checkpoint("models/full/model.safetensors")
     heatmap = predictor.predict(frames, "hook", "dissect")  # frames (N, H, W, 3) uint8 RGB up to t0
     polygon = region_polygon(heatmap, predictor.region)      # (K, 2) x, y px, or None
@@ -32,13 +32,13 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 
-from .checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
-from .compat import differences
-from .constants import ACTIONS, PAIRS, TOOLS
-from .regions import RegionRule
-from .sampling import context_indices, context_indices_at
-from .targets import resize_heatmap
-from .video_io import FrameSource, VideoReadError, preprocess_frames
+from affordtissue.constants import ACTIONS, PAIRS, TOOLS
+from affordtissue.data.compat import differences
+from affordtissue.data.sampling import context_indices, context_indices_at
+from affordtissue.data.targets import resize_heatmap
+from affordtissue.evaluation.regions import RegionRule
+from affordtissue.io.video import FrameSource, VideoReadError, preprocess_frames
+from affordtissue.model.checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
 
 log = logging.getLogger(__name__)
 
@@ -164,9 +164,9 @@ class AffordancePredictor:
         `expectations_from_params`), e.g. {"clip.frames": 8}. Raises FileNotFoundError for a
         missing checkpoint, CheckpointMismatch when the checkpoint and the live encoders differ.
         """
-        from .checkpoint import load_checkpoint
-        from .encoders.text import load_text_encoder
-        from .encoders.video import load_video_encoder
+        from affordtissue.encoders.text import load_text_encoder
+        from affordtissue.encoders.video import load_video_encoder
+        from affordtissue.model.checkpoint import load_checkpoint
 
         path = Path(path)
         device = torch.device(device)
@@ -217,7 +217,7 @@ class AffordancePredictor:
 
     def prompt(self, tool: str, action: str) -> str:
         """The prompt the text store holds for this pair (encoders.text.build_prompt)."""
-        from .encoders.text import build_prompt, prompt_row
+        from affordtissue.encoders.text import build_prompt, prompt_row
 
         pair = check_pair(tool, action)
         ts = self.meta["text_store"]

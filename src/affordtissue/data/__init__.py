@@ -1,0 +1,1 @@
+"""Data contracts: manifests and importers, targets, sampling, decoded samples, stores and caches."""

@@ -1,0 +1,1 @@
+"""Scoring: regions, metrics, priors, external models, figures and the report."""

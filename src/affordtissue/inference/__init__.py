@@ -1,0 +1,1 @@
+"""After training: the predictor, prediction outputs and the safety monitor."""

@@ -1,0 +1,1 @@
+"""Files and video: atomic writes, OpenCV decoding, heap release."""

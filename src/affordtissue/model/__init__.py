@@ -1,0 +1,1 @@
+"""The trained decoder: model families and safetensors checkpoints."""

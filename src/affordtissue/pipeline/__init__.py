@@ -1,0 +1,1 @@
+"""The stages' logic: decode, embed, train, evaluate, ablate, leave-one-video-out."""
