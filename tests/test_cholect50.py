@@ -1,4 +1,5 @@
-"""The CholecT50 importer on the shared real sample (VID70, frames 612-634 at 1 fps, 612x344)."""
+"""The CholecT50 importer: on the shared real sample (VID70, frames 612-634 at 1 fps, 612x344), on
+the three development videos (VID68, VID70, VID73) and on label files made here."""
 
 from __future__ import annotations
 
@@ -11,96 +12,116 @@ import pytest
 
 from affordtissue.cli import main as cli_main
 from affordtissue.config import apply_overrides, section
-from affordtissue.data.importers.cholect50 import import_cholect50, instance_runs
+from affordtissue.data.importers.cholect50 import action_onsets, import_cholect50, read_label_file
 from affordtissue.data.manifest import load_manifest
 from affordtissue.data.samples import load_index, read_clips
 from affordtissue.pipeline.decode import decode_manifest
 
 from conftest import repo_params
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-sample"  # beside the checkout
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "realdata"  # beside the checkout
+SAMPLE, DEV = SHARED / "cholect50-sample", SHARED / "cholect50-dev"
 needs_sample = pytest.mark.skipif(not (SAMPLE / "VID70" / "VID70.json").exists(),
-                                  reason="CholecT50 sample not present")
+                                  reason="CholecT50 sample not present (../shared/realdata/cholect50-sample)")
+needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID70.json").exists(),
+                               reason="CholecT50 development videos not present (../shared/realdata/cholect50-dev)")
 
-# Worked out by hand from VID70.json (rows: [triplet, instrument, conf, bx, by, bw, bh, verb,
-# target, ...]; instrument 3 = scissors, verb 5 = cut; boxes x 612 / y 344 px):
-#  612-620: [69, 3, 1.0, ..., 5, 2, ...] scissors,cut,cystic_duct: onset 612 = first frame on
-#           disk, so no pre-action frame -> skipped (no_pre_action_on_disk)
-#  621-629: [68, 3, 1.0, 0.565359477124183, 0.3226744186046512, 0.2826797385620915,
-#           0.4011627906976744, 5, 3, ...] scissors,cut,cystic_artery at onset 621:
-#           box x 0.5654*612 = 346, y 0.3227*344 = 111, w 173, h 138; first = max(612, 621-5)
-#  630-634: [67, 3, 1.0, 0.5571895424836601, 0.39825581395348836, 0.27450980392156865,
-#           0.3808139534883721, 5, 5, ...] scissors,cut,blood_vessel at onset 630:
-#           box x 341, y 137, w 168, h 131; first = max(612, 630-5)
-#  612-620, 622: [17, 0, ..., 1, 0, ...] grasper,retract,gallbladder -> unmapped:grasper-retract
-EXPECTED = [
-    # event_id, onset, first_frame, keypoints
-    ("VID70-000621-cut-scissors-t68", 621, 616, [[346, 111], [519, 111], [519, 249], [346, 249]]),
-    ("VID70-000630-cut-scissors-t67", 630, 625, [[341, 137], [509, 137], [509, 268], [341, 268]]),
-]
+# The sample's labels (rows: [triplet, instrument, conf, bx, by, bw, bh, verb, target, ...];
+# instrument 3 = scissors, verb 5 = cut): scissors cut the cystic duct (triplet 69) from 612, the
+# cystic artery (68) from 621 and a blood vessel (67) from 630 with no gap: one cut that started
+# at 612, the first frame on disk, so it has no pre-action frame. A change of target is no onset.
 
 
 @needs_sample
-def test_sample_events_by_hand(tmp_path):
-    summary = import_cholect50(SAMPLE / "VID70" / "VID70.json", SAMPLE, tmp_path / "manifest.csv", anticipation_s=5)
-    events = load_manifest(tmp_path / "manifest.csv", root=SAMPLE)  # passes the validator
-    got = [(e.event_id, e.onset_frame, e.first_frame, [list(p) for p in e.keypoints]) for e in events]
-    assert got == [(i, o, f, [[float(x), float(y)] for x, y in kp]) for i, o, f, kp in EXPECTED]
+def test_the_sample_holds_no_onset_with_frames_before_it(tmp_path):
+    lf = read_label_file(SAMPLE / "VID70" / "VID70.json")
+    cuts = [o.frame for o in action_onsets(lf.frames, 15) if (o.instrument, o.verb) == (3, 5)]
+    assert 612 in cuts and not {621, 630} & set(cuts)
+    with pytest.raises(ValueError, match="no events found") as e:
+        import_cholect50(SAMPLE / "VID70" / "VID70.json", SAMPLE, tmp_path / "manifest.csv", anticipation_s=5)
+    assert '"no_pre_action_on_disk": ' in str(e.value) and not (tmp_path / "manifest.csv").exists()
+
+
+# Worked out by hand from the development set's VID70.json (612x344): grasper (0) grasp (0) of the
+# gallbladder, triplet 10, first labelled at 177 (nothing of grasper-grasp in the 15 s before),
+# then at 178, 179, 182, 183, 186, 188-190: gaps under the quiet time, one action, one event.
+# Box at 177: x 0.17974*612 = 110, y 0.31977*344 = 110, w 0.30392*612 = 186, h 0.42151*344 = 145.
+@needs_dev
+def test_dev_event_by_hand(tmp_path):
+    summary = import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "m.csv", anticipation_s=5)
+    events = load_manifest(tmp_path / "m.csv", root=DEV / "videos")   # passes the validator
+    grasps = [e for e in events if (e.tool, e.action) == ("grasper", "grasp") and 170 <= e.onset_frame <= 200]
+    assert [(e.event_id, e.onset_frame, e.first_frame) for e in grasps] == [("VID70-000177-grasp-grasper-t10", 177, 172)]
+    np.testing.assert_allclose(grasps[0].keypoints, [[110, 110], [296, 110], [296, 255], [110, 255]], atol=0.5)
+    e = grasps[0]
+    assert (e.case_id, e.source, e.fps, e.width, e.height, e.annot_frame) == ("VID70", "cholect50", 1.0, 612, 344, 177)
+    assert summary["quiet_s"] == 15.0 and summary["events"] == len(events)
+
+
+@needs_dev
+def test_no_event_can_see_a_label_of_its_own_action(tmp_path):
+    """On the whole development set (sparse folders: a missing frame shows the last earlier one):
+    no frame shown in an event's quiet time before its onset carries a label of its instrument and
+    verb, so neither its pre-action range nor its context frames (up to 10 s before the range) do."""
+    import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "m.csv", anticipation_s=5, quiet_s=15)
+    events = load_manifest(tmp_path / "m.csv", root=DEV / "videos")
+    labels = {v: read_label_file(DEV / "labels" / f"{v}.json") for v in ("VID68", "VID70", "VID73")}
+    ids = {"grasper": 0, "hook": 2, "scissors": 3, "clipper": 4, "grasp": 0, "dissect": 2, "clip": 4, "cut": 5}
+    seen = []
     for e in events:
-        assert (e.case_id, e.source, e.fps, e.width, e.height) == ("VID70", "cholect50", 1.0, 612, 344)
-        assert (e.tool, e.action, e.annot_frame, e.track) == ("scissors", "cut", e.onset_frame, "")
-        assert Path(e.video) == (SAMPLE / "VID70" / "frames").resolve()
-        assert all(0 <= x <= e.width and 0 <= y <= e.height for x, y in e.keypoints)
-    assert summary["events"] == 2 and summary["events_per_pair"]["cut-scissors"] == 2
-    assert sum(summary["events_per_pair"].values()) == 2
-    assert summary["skipped"]["unmapped:grasper-retract"] >= 1
-    assert summary["skipped"]["no_pre_action_on_disk"] >= 1   # the 612 cut, and runs off disk
-    assert summary["label_frames"] == 164 and summary["label_frames_not_on_disk"] == 164 - 23
+        lf = labels[e.case_id]
+        on_disk = sorted(int(p.stem) for p in (DEV / "videos" / e.case_id).glob("*.png"))
+        shown = {max([d for d in on_disk if d <= f], default=f) for f in range(e.onset_frame - 15, e.onset_frame)}
+        for f in sorted(shown):
+            if any((int(r[1]), int(r[7])) == (ids[e.tool], ids[e.action]) for r in lf.frames.get(f, [])):
+                seen.append((e.event_id, f))
+    assert len(events) >= 25 and not seen
+    assert {e.case_id for e in events} == {"VID68", "VID70", "VID73"}
 
 
-@needs_sample
-def test_anticipation_window_and_folder_argument(tmp_path):
-    # Two seconds of anticipation; labels given as a folder, frames root as the video folder.
-    summary = import_cholect50([SAMPLE], SAMPLE, tmp_path / "m.csv", anticipation_s=2)
-    assert [(e.onset_frame, e.first_frame) for e in load_manifest(tmp_path / "m.csv", root=SAMPLE)] == [(621, 619), (630, 628)]
-    assert summary["anticipation_s"] == 2
+@needs_dev
+def test_quiet_time_shorter_than_the_anticipation_window_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="quiet_s 3 is shorter than anticipation_s 5"):
+        import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "m.csv", anticipation_s=5, quiet_s=3)
+    assert not (tmp_path / "m.csv").exists()
 
 
-@needs_sample
+@needs_dev
 def test_decode_runs_on_the_import(tmp_path):
-    import_cholect50(SAMPLE, SAMPLE, tmp_path / "manifest.csv", anticipation_s=5)
+    import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "manifest.csv", anticipation_s=5)
     params = apply_overrides(repo_params(), {
         "clip.frames": 4, "clip.stride": 2, "clip.size": [48, 84], "targets.size": [24, 42],
         "sampling.train_frames": 3, "sampling.val_frames": 2, "sampling.eval_frames": 4,
-        "sampling.min_pre_action": 5, "augment.views": 1})
-    counts = decode_manifest(tmp_path / "manifest.csv", tmp_path / "samples.h5", params, root=SAMPLE)
+        "sampling.min_pre_action": 5, "augment.views": 1, "decode.missing_frames": "hold"})
+    n = len(load_manifest(tmp_path / "manifest.csv", root=DEV / "videos"))
+    counts = decode_manifest(tmp_path / "manifest.csv", tmp_path / "samples.h5", params, root=DEV / "videos")
     ix = load_index(tmp_path / "samples.h5", section(params, "targets"))
-    assert counts["events"]["train"] == 2 and len(ix) == 2 * 3 * 2   # one case: all train
+    assert counts["events"]["train"] == n and len(ix) == n * 3 * 2   # one case: all train
     assert set(ix.columns["source"]) == {"cholect50"} and (ix.frame_size == [344, 612]).all()
     clips = read_clips(ix.path, 0, len(ix))
-    for r in np.flatnonzero(ix.columns["view"] == 0):
+    on_disk = sorted(int(p.stem) for p in (DEV / "videos" / "VID70").glob("*.png"))
+    for r in np.flatnonzero(ix.columns["view"] == 0)[:12]:
         t0 = int(ix.columns["t0"][r])
-        idx = [max(t0 - k, 612) for k in (6, 4, 2, 0)]                  # padded at the folder start
-        assert ix.frame_indices[r].tolist() == idx
-        frame = cv2.cvtColor(cv2.imread(str(SAMPLE / "VID70" / "frames" / f"{t0:06d}.png")), cv2.COLOR_BGR2RGB)
+        shown = max(f for f in on_disk if f <= t0)                        # sparse folder: held frame
+        frame = cv2.cvtColor(cv2.imread(str(DEV / "videos" / "VID70" / f"{shown:06d}.png")), cv2.COLOR_BGR2RGB)
         np.testing.assert_array_equal(clips[r, -1], cv2.resize(frame, (84, 48), interpolation=cv2.INTER_AREA))
 
 
-@needs_sample
+@needs_dev
 def test_cli(tmp_path, capsys):
-    rc = cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(SAMPLE),
-                   "--out", str(tmp_path / "m.csv"), "--anticipation-s", "5"])
+    rc = cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root",
+                   str(DEV / "videos"), "--out", str(tmp_path / "m.csv"), "--anticipation-s", "5", "--quiet-s", "15"])
     out = capsys.readouterr().out
-    assert rc == 0 and "2 events" in out and "cut-scissors" in out and "unmapped:grasper-retract" in out
-    rc = cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(tmp_path),
+    assert rc == 0 and "grasp-grasper" in out and "unmapped:grasper-retract" in out and "action onsets" in out
+    rc = cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root", str(tmp_path),
                    "--out", str(tmp_path / "none.csv")])
     assert rc == 2 and not (tmp_path / "none.csv").exists()
     assert "import-cholect50: error: no events found" in capsys.readouterr().err
-    rc = cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(SAMPLE),
-                   "--out", str(tmp_path / "s.csv"), "--split", "VID70=test"])
-    assert rc == 0 and {e.split for e in load_manifest(tmp_path / "s.csv", root=SAMPLE)} == {"test"}
-    assert cli_main(["import-cholect50", "--labels", str(SAMPLE / "VID70"), "--frames-root", str(SAMPLE),
-                     "--out", str(tmp_path / "x.csv"), "--split", "VID70=holdout"]) == 2
+    rc = cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root",
+                   str(DEV / "videos"), "--out", str(tmp_path / "s.csv"), "--split", "VID70=test"])
+    assert rc == 0 and {e.split for e in load_manifest(tmp_path / "s.csv", root=DEV / "videos")} == {"test"}
+    assert cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root",
+                     str(DEV / "videos"), "--out", str(tmp_path / "x.csv"), "--split", "VID70=holdout"]) == 2
     assert "unknown splits {'VID70': 'holdout'}" in capsys.readouterr().err
 
 
@@ -108,18 +129,18 @@ def _row(triplet, instrument, verb, target, box=(0.1, 0.1, 0.2, 0.2)):
     return [triplet, instrument, 1.0, *box, verb, target, 1.0, -1, -1, -1, -1, 2]
 
 
-def test_instance_runs_link_by_box_and_break_on_gaps():
-    left, right = (0.1, 0.1, 0.1, 0.1), (0.7, 0.1, 0.1, 0.1)
+def test_onsets_continue_across_short_gaps_and_ignore_target_changes():
+    a, b = (0.1, 0.1, 0.1, 0.1), (0.7, 0.1, 0.1, 0.1)
     frames = {
-        10: [_row(7, 0, 0, 0, left), _row(7, 0, 0, 0, right)],       # two graspers grasp gallbladder
-        11: [_row(7, 0, 0, 0, (0.72, 0.1, 0.1, 0.1)), _row(7, 0, 0, 0, (0.12, 0.1, 0.1, 0.1))],  # rows swapped
-        12: [_row(7, 0, 0, 0, left)],
-        14: [_row(7, 0, 0, 0, left)],                                   # frame 13 unlabelled: new run
-        15: [_row(-1, -1, -1, -1, (-1, -1, -1, -1))],                    # null row ignored
+        10: [_row(7, 0, 0, 0, a), _row(7, 0, 0, 0, b)],    # two graspers start grasping: two onsets
+        13: [_row(8, 0, 0, 1, a)],                          # 3 s gap, another target: the same grasp
+        15: [_row(-1, -1, -1, -1, (-1, -1, -1, -1))],       # null row ignored
+        20: [_row(7, 0, 0, 0, a), _row(60, 2, 2, 0, b)],    # 7 s quiet: grasp again; hook starts
+        21: [_row(60, 2, 2, 0, b)],
     }
-    runs = instance_runs(frames)
-    spans = sorted((r.frames[0], r.frames[-1], round(r.boxes[0][0], 2)) for r in runs)
-    assert spans == [(10, 11, 0.7), (10, 12, 0.1), (14, 14, 0.1)]
+    got = [(o.frame, o.instrument, o.verb, o.row[3]) for o in action_onsets(frames, quiet=5)]
+    assert got == [(10, 0, 0, 0.1), (10, 0, 0, 0.7), (20, 0, 0, 0.1), (20, 2, 2, 0.7)]
+    assert [o.frame for o in action_onsets(frames, quiet=7)] == [10, 10, 20]   # gap 7 is not > 7
 
 
 def test_synthetic_labels_skips_and_clipping(tmp_path):

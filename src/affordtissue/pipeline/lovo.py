@@ -310,7 +310,7 @@ def report_md(doc: dict) -> str:
 
 
 def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipation_s: float = 5.0,
-             videos=None) -> dict:
+                  videos=None, quiet_s: float = 15.0) -> dict:
     """The whole LOVO evaluation; returns the metrics document (also written to out/lovo.json)."""
     from affordtissue.data.importers.cholect50 import import_cholect50
     from affordtissue.data.manifest import load_manifest
@@ -323,7 +323,7 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
     t_all = time.perf_counter()
     manifest = work / "manifest.csv"
     missing = section(params, "decode").missing_frames
-    summary = import_cholect50(labels, frames_root, manifest, anticipation_s, missing, None)
+    summary = import_cholect50(labels, frames_root, manifest, anticipation_s, missing, None, quiet_s)
     log.info("lovo: %d events imported into %s", summary["events"], manifest)
     events = load_manifest(manifest, root=frames_root)
     cases = sorted({e.case_id for e in events})
@@ -354,6 +354,7 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
     vcfg, tcfg = section(params, "vision_encoder"), section(params, "train")
     doc = {
         "videos": folds, "seeds": [int(s) for s in seeds], "anticipation_s": float(anticipation_s),
+        "quiet_s": float(quiet_s),
         "config": {"decoder": top(params, "decoder"), "vision_encoder": vcfg.name,
                    "vision_weights": vcfg.weights_for(vcfg.name) if vcfg.name != "pixels" else "none",
                    "context": vcfg.context, "text_encoder": section(params, "text_encoder").name,
@@ -387,6 +388,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="decoder seeds (default: ablations.seeds)")
     p.add_argument("--videos", nargs="+", default=None, help="held-out videos (default: every imported video)")
     p.add_argument("--anticipation-s", type=float, default=5.0, help="the importer's anticipation window")
+    p.add_argument("--quiet-s", type=float, default=15.0, help="the importer's quiet time before an onset")
     p.add_argument("--work", default="data/lovo", help="folder of the manifests, decoded stores and embeddings")
     p.add_argument("--out", default="reports/lovo", help="folder of lovo.json, lovo.md, timings.json")
 
@@ -395,6 +397,6 @@ def run(args) -> int:
     params = lovo_params(args.params, args.preset or None, args.sets, args.frames_root)
     seeds = args.seeds if args.seeds else [int(s) for s in section(params, "ablations").seeds]
     doc = evaluate_lovo(args.labels, args.frames_root, args.work, args.out, params, seeds,
-                   args.anticipation_s, args.videos)
+                        args.anticipation_s, args.videos, args.quiet_s)
     print("\n".join(["pooled:"] + verdict(doc["pooled"])))
     return 0

@@ -9,20 +9,22 @@ How rows become events:
 - pair: instrument + verb must name one of the six pairs of `constants.PAIRS` (grasper, hook,
   scissors, clipper x dissect, grasp, clip, cut); any other triplet (retract, coagulate, bipolar,
   irrigator, hook-cut, ...) is skipped and counted as `unmapped:<instrument>-<verb>`.
-- instance: a run of label rows with the same triplet id (so the same instrument, verb and
-  target) in consecutive labelled frames f, f+1, ...; a frame with no such row (or absent from
-  the label file) ends the run. When one frame has several rows of the same triplet (two
-  graspers on the gallbladder), each continues the run whose tip box centre was nearest in the
-  previous frame. A change of target is a new event: the tissue, hence the location, changed.
-- onset: the run's first frame. Target polygon: the four corners of the tip box at the onset
-  (normalised -> pixels of the frame size read from the images, clipped to the frame).
+- onset: a labelled frame where an instrument starts a verb, i.e. with no label of the same
+  instrument and verb in the `quiet_s` seconds before it (in a sparse folder, from the frame shown
+  `quiet_s` before it: a gap shows the last earlier frame). Labels of one action separated by
+  shorter gaps (the 1 fps labels are sparse) are one action, whatever its target; so the
+  pre-action range (`anticipation_s` <= `quiet_s`) never holds a labelled frame of the action the
+  model is asked to anticipate. Each row of that instrument and verb at the onset frame is one
+  event (two graspers starting together are two events).
+- target polygon: the four corners of the row's tip box at the onset (normalised -> pixels of the
+  frame size read from the images, clipped to the frame).
 - pre-action range: `first_frame = max(first frame on disk, onset - round(anticipation_s * fps))`,
   and it must hold at least one frame on disk (else `no_pre_action_on_disk`). Frames are not
   required at the onset itself: the model never sees frames from onset on.
 
-Runs are built from every label in the file, frames on disk or not (a run that started before
-the frames on disk has its true onset there, not a fake one at the first frame on disk); labelled
-frames without an image are counted (`label_frames_not_on_disk`), never an error.
+Onsets are found from every label in the file, frames on disk or not (an action that started
+before the frames on disk has its true onset there, not a fake one at the first frame on disk);
+labelled frames without an image are counted (`label_frames_not_on_disk`), never an error.
 Manifest fields: case_id = video id (VIDxx), video = the frames folder, fps from the label file
 (1), width/height from the images, source = "cholect50", annot_frame = onset, no track.
 """
@@ -33,7 +35,7 @@ import json
 import logging
 import re
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from affordtissue.constants import PAIR_NAMES, PAIRS, SPLITS
@@ -64,20 +66,24 @@ class LabelFile:
     targets: dict
 
 
-@dataclass
-class Run:
-    """Consecutive labelled frames of one instrument instance with one triplet."""
+@dataclass(frozen=True)
+class Onset:
+    """A labelled frame where an instrument starts a verb, and the label row it starts with."""
 
-    triplet: int
-    instrument: int
-    verb: int
-    target: int
-    frames: list = field(default_factory=list)
-    boxes: list = field(default_factory=list)   # (bx, by, bw, bh) normalised, or None
+    frame: int
+    row: tuple
 
     @property
-    def onset(self) -> int:
-        return self.frames[0]
+    def triplet(self) -> int:
+        return int(self.row[0])
+
+    @property
+    def instrument(self) -> int:
+        return int(self.row[1])
+
+    @property
+    def verb(self) -> int:
+        return int(self.row[7])
 
 
 def _names(cats: dict, key: str, default: dict) -> dict:
@@ -113,41 +119,34 @@ def _box(row) -> tuple | None:
     return None if min(bx, by, bw, bh) < 0 or bw <= 0 or bh <= 0 else (bx, by, bw, bh)
 
 
-def instance_runs(frames: dict) -> list[Run]:
-    """Runs of one instrument instance and triplet over consecutive labelled frames."""
-    runs: list[Run] = []
-    open_runs: dict[int, list[Run]] = {}   # triplet -> runs that reached the previous frame
+def action_onsets(frames: dict, quiet: int, on_disk=None) -> list[Onset]:
+    """Onsets of (instrument, verb) actions: each labelled frame f with no label of the same
+    instrument and verb from `f - quiet` on, with every such row of that frame.
+
+    `on_disk`: the sorted frame numbers of a sparse folder. There a missing frame shows the last
+    earlier one, so the quiet time starts at the frame shown at `f - quiet`, not at `f - quiet`:
+    the frames a model sees before the onset never show a label of the action.
+    """
+    import bisect
+
+    def shown(t: int) -> int:
+        if on_disk is None:
+            return t
+        i = bisect.bisect_right(on_disk, t)
+        return on_disk[i - 1] if i else t
+
+    last_seen: dict[tuple[int, int], int] = {}
+    out = []
     for f in sorted(frames):
         rows = [r for r in frames[f] if int(r[0]) >= 0 and int(r[1]) >= 0 and int(r[7]) >= 0]
-        by_triplet: dict[int, list] = {}
+        by_action: dict[tuple[int, int], list] = {}
         for r in rows:
-            by_triplet.setdefault(int(r[0]), []).append(r)
-        still_open: dict[int, list[Run]] = {}
-        for trip, rs in by_triplet.items():
-            prev = [run for run in open_runs.get(trip, []) if run.frames[-1] == f - 1]
-            pairs = sorted(((_centre_dist(r, run), i, j) for i, r in enumerate(rs) for j, run in enumerate(prev)))
-            used_r, used_p, cont = set(), set(), {}
-            for _, i, j in pairs:
-                if i not in used_r and j not in used_p:
-                    used_r.add(i), used_p.add(j)
-                    cont[i] = prev[j]
-            for i, r in enumerate(rs):
-                run = cont.get(i)
-                if run is None:
-                    run = Run(trip, int(r[1]), int(r[7]), int(r[8]))
-                    runs.append(run)
-                run.frames.append(f)
-                run.boxes.append(_box(r))
-                still_open.setdefault(trip, []).append(run)
-        open_runs = still_open
-    return runs
-
-
-def _centre_dist(row, run: Run) -> float:
-    a, b = _box(row), run.boxes[-1]
-    if a is None or b is None:
-        return 0.0
-    return ((a[0] + a[2] / 2 - b[0] - b[2] / 2) ** 2 + (a[1] + a[3] / 2 - b[1] - b[3] / 2) ** 2) ** 0.5
+            by_action.setdefault((int(r[1]), int(r[7])), []).append(r)
+        for key, rs in by_action.items():
+            if key not in last_seen or last_seen[key] < shown(f - quiet):
+                out += [Onset(f, tuple(r)) for r in rs]
+            last_seen[key] = f
+    return out
 
 
 def find_frames_folder(frames_root: str | Path, video_id: str) -> Path | None:
@@ -177,7 +176,7 @@ def _label_paths(labels) -> list[tuple[Path, bool]]:
 
 def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
                      anticipation_s: float = 5.0, missing_frames: str = "hold",
-                     splits: dict | None = None) -> dict:
+                     splits: dict | None = None, quiet_s: float = 15.0) -> dict:
     """Write a manifest of CholecT50 action events; returns the summary (counts, skips).
 
     `labels`: label JSON files and/or folders holding them (searched recursively; JSON files
@@ -186,10 +185,14 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
     frame folders of the public snapshot (only labelled frames are on disk; decode must use the
     same policy), `error` refuses a folder with a gap. `splits`: {video id: train|val|test}, the
     case split written into the manifest (every imported video must have one); None leaves the
-    split to the pipeline's `split` params.
+    split to the pipeline's `split` params. `quiet_s`: seconds without a label of an
+    instrument's verb before its onset (at least `anticipation_s`).
     """
     if anticipation_s <= 0:
         raise ValueError(f"anticipation_s must be positive, got {anticipation_s}")
+    if quiet_s < anticipation_s:
+        raise ValueError(f"quiet_s {quiet_s} is shorter than anticipation_s {anticipation_s}: the "
+                         f"pre-action range could hold labels of the action it anticipates")
     bad = {v: s for v, s in (splits or {}).items() if s not in SPLITS}
     if bad:
         raise ValueError(f"--split: unknown splits {bad}; choose from {list(SPLITS)}")
@@ -212,7 +215,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
     events: list[Event] = []
     skipped, per_pair = Counter(), Counter()
     summary = {"videos": len(files), "videos_skipped": {}, "label_frames": 0, "label_frames_not_on_disk": 0,
-               "runs": 0}
+               "onsets": 0}
     for lf in sorted(files, key=lambda x: x.video_id):
         summary["label_frames"] += len(lf.frames)
         folder = find_frames_folder(frames_root, lf.video_id)
@@ -233,22 +236,22 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
         first, last, on_disk = indices[0], indices[-1], set(indices)
         summary["label_frames_not_on_disk"] += sum(1 for f in lf.frames if f not in on_disk)
         window = max(1, int(round(anticipation_s * lf.fps)))
-        runs = instance_runs(lf.frames)
-        summary["runs"] += len(runs)
+        onsets = action_onsets(lf.frames, int(round(quiet_s * lf.fps)), indices)
+        summary["onsets"] += len(onsets)
         ids = Counter()
-        for run in runs:
-            inst = lf.instruments.get(run.instrument, str(run.instrument))
-            verb = lf.verbs.get(run.verb, str(run.verb))
+        for on in onsets:
+            inst = lf.instruments.get(on.instrument, str(on.instrument))
+            verb = lf.verbs.get(on.verb, str(on.verb))
             tool, action = TOOL_OF.get(inst), ACTION_OF.get(verb)
             if (action, tool) not in PAIRS:
                 skipped[f"unmapped:{inst}-{verb}"] += 1
                 continue
-            onset = run.onset
+            onset = on.frame
             first_frame = max(first, onset - window)
             if not (first_frame < onset <= last):
                 skipped["no_pre_action_on_disk"] += 1
                 continue
-            box = run.boxes[0]
+            box = _box(on.row)
             if box is None:
                 skipped["no_tip_box"] += 1
                 continue
@@ -258,7 +261,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
             if x2 - x1 < 1 or y2 - y1 < 1:
                 skipped["box_outside_frame"] += 1
                 continue
-            base = f"{lf.video_id}-{onset:06d}-{action}-{tool}-t{run.triplet}"
+            base = f"{lf.video_id}-{onset:06d}-{action}-{tool}-t{on.triplet}"
             ids[base] += 1
             eid = base if ids[base] == 1 else f"{base}-{ids[base]}"
             events.append(Event(
@@ -273,6 +276,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
     summary["events_per_pair"] = {p: per_pair.get(p, 0) for p in PAIR_NAMES}
     summary["skipped"] = dict(sorted(skipped.items()))
     summary["anticipation_s"] = anticipation_s
+    summary["quiet_s"] = quiet_s
     summary["missing_frames"] = missing_frames
     if not events:
         raise ValueError(f"no events found; nothing written to {out_manifest}. Summary: {json.dumps(summary)}")
@@ -284,11 +288,11 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
 
 def format_summary(s: dict) -> str:
     lines = [f"CholecT50 import: {s['events']} events from {s['videos']} videos "
-             f"({s['runs']} instance runs, {s['label_frames']} labelled frames, "
+             f"({s['onsets']} action onsets, {s['label_frames']} labelled frames, "
              f"{s['label_frames_not_on_disk']} of them not on disk) -> {s.get('manifest')}",
              "events per pair:"]
     lines += [f"  {p:18s} {n}" for p, n in s["events_per_pair"].items()]
-    lines.append("skipped runs by reason:")
+    lines.append("skipped onsets by reason:")
     lines += [f"  {r:30s} {n}" for r, n in s["skipped"].items()] or ["  (none)"]
     lines += [f"video skipped: {v}: {why}" for v, why in s["videos_skipped"].items()]
     return "\n".join(lines)
@@ -302,6 +306,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="data/cholect50/manifest.csv", help="output manifest (CSV)")
     parser.add_argument("--anticipation-s", type=float, default=5.0,
                         help="seconds before onset that are target frames (default 5)")
+    parser.add_argument("--quiet-s", type=float, default=15.0,
+                        help="seconds with no label of an instrument's verb before its onset; shorter "
+                             "label gaps continue the action (default 15; at least --anticipation-s)")
     parser.add_argument("--missing-frames", choices=("hold", "error"), default="hold",
                         help="sparse frame folders (the public snapshot keeps labelled frames only): hold "
                              "(the last earlier frame stands in; set decode.missing_frames: hold too) or error")
@@ -325,6 +332,6 @@ def parse_splits(items) -> dict | None:
 
 def run(args) -> int:
     summary = import_cholect50(args.labels, args.frames_root, args.out, args.anticipation_s,
-                               args.missing_frames, parse_splits(args.split))
+                               args.missing_frames, parse_splits(args.split), args.quiet_s)
     print(format_summary(summary))
     return 0
