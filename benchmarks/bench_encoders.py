@@ -1,24 +1,25 @@
-"""Embedding throughput of the frozen video encoders against this machine's matmul peak.
+"""Embedding throughput of the frozen vision encoders against this machine's matmul peak.
 
-For swin3d_t and r3d_18 (seeded random init: the speed does not depend on the weights), at the
-embedded default clip (8 x 112 x 112) and the paper's (32 x 224 x 224), in fp32 and bf16
+For swin3d_t, r3d_18 and efficientnet_lite0 (`--encoders`; seeded random init: the speed does not
+depend on the weights), at the embedded default clip (8 x 112 x 112), 8 x 224 x 224 and the
+paper's (32 x 224 x 224), in fp32 and bf16
 autocast: clips/s through VideoEncoder.embed (preprocess + forward, as the embed stage runs it),
 FLOPs per clip (torch.utils.flop_counter on meta tensors), and the fraction of a large
 torch.matmul's GFLOP/s in the same dtype that the encoder reaches. Also the feature shape of
 every stage, to choose which to store.
 
-    python benchmarks/bench_encoders.py [--threads N] [--quick] [--json results.json]
+    python benchmarks/bench_encoders.py [--threads N] [--quick] [--encoders ...] [--json results.json]
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 import copy
 import json
 import os
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from affordtissue.config import load_params, section
 from affordtissue.encoders.video import STAGES, load_video_encoder
 
-CLIPS = {"default 8x112x112": (8, 112, 112), "paper 32x224x224": (32, 224, 224)}
+CLIPS = {"default 8x112x112": (8, 112, 112), "8x224x224": (8, 224, 224), "paper 32x224x224": (32, 224, 224)}
 
 
 def matmul_gflops(dtype, n: int, seconds: float = 2.0) -> float:
@@ -69,6 +70,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--quick", action="store_true", help="default clip only")
+    p.add_argument("--encoders", nargs="+", default=["swin3d_t", "r3d_18", "efficientnet_lite0"], choices=sorted(STAGES))
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -83,7 +85,7 @@ def main() -> None:
     print("| encoder | clip | " + " | ".join(f"stage {s}" for s in (1, 2, 3, 4)) + " | GFLOPs/clip all stages |")
     print("|---|---|---|---|---|---|---|")
     shapes = {}
-    for name in ("swin3d_t", "r3d_18"):
+    for name in args.encoders:
         enc = load_video_encoder(name, "none", STAGES[name], seed=0)
         for label, (t, h, w) in CLIPS.items():
             fl, sh = flops_and_shapes(enc, t, h, w)
@@ -94,11 +96,11 @@ def main() -> None:
     print("| encoder | stages | clip | amp | batch | GFLOPs/clip | clips/s best (median) | GFLOP/s | % of matmul peak |")
     print("|---|---|---|---|---|---|---|---|---|")
     rows = []
-    for name in ("swin3d_t", "r3d_18"):
+    for name in args.encoders:
         for label, (t, h, w) in CLIPS.items():
-            if args.quick and label.startswith("paper"):
+            if args.quick and not label.startswith("default"):
                 continue
-            paper = label.startswith("paper")
+            paper = not label.startswith("default")
             for amp in ("none", "bf16"):
                 enc = load_video_encoder(name, "none", stored[name], seed=0, amp=amp)
                 fl, _ = flops_and_shapes(enc, t, h, w)

@@ -23,6 +23,8 @@ from typing import Any
 
 import yaml
 
+from affordtissue.constants import VISION_ENCODERS
+
 
 class ConfigError(ValueError):
     """A params key is missing or unknown, or has a value of the wrong type or range."""
@@ -140,9 +142,9 @@ class TextEncoderConfig:
 
 @dataclass(frozen=True)
 class VisionEncoderConfig:
-    name: str = _f(choices=("swin3d_t", "r3d_18", "pixels"))
+    name: str = _f(choices=VISION_ENCODERS)
     context: str = _f(choices=("clip", "frame"))
-    weights: dict = _f()     # {encoder: KINETICS400_V1 | path to a state-dict file | none}
+    weights: dict = _f()     # {encoder: KINETICS400_V1 | imagenet | path to a state-dict file | none}
     seed: int = _f(min=0)
     stages: dict = _f()      # {encoder: [stage, ...]}
     batch_size: int = _f(min=1)
@@ -360,12 +362,13 @@ def build(cls: type, raw: Any, name: str):
 def _check_cross(params: dict) -> None:
     """Rules that span keys: the names one section uses must exist in another."""
     v = params["vision_encoder"]
-    for enc in ("swin3d_t", "r3d_18", "pixels"):
+    for enc in VISION_ENCODERS:
         if enc not in v["stages"]:
             raise ConfigError(f"vision_encoder.stages has no entry for {enc!r} (has {sorted(v['stages'])})")
+    weighted = sorted(set(VISION_ENCODERS) - {"pixels"})
     for enc in v["weights"]:
-        if enc not in ("swin3d_t", "r3d_18"):
-            raise ConfigError(f"vision_encoder.weights.{enc}: unknown encoder; known: ['r3d_18', 'swin3d_t']")
+        if enc not in weighted:
+            raise ConfigError(f"vision_encoder.weights.{enc}: unknown encoder; known: {weighted}")
     for key, store in params["stores"]["video"].items():
         where = f"stores.video.{key}"
         if not isinstance(store, dict) or sorted(store) != ["context", "encoder"]:

@@ -16,6 +16,10 @@ PAPER_PAIR_COUNTS = (10425, 932, 671, 2771, 496, 342)
 PAIR_NAMES = tuple(f"{a}-{t}" for a, t in PAIRS)
 SPLITS = ("train", "val", "test")
 
+# Vision encoders (encoders/video.py implements each): video networks, per-frame image networks,
+# and the pixels control.
+VISION_ENCODERS = ("swin3d_t", "r3d_18", "pixels", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
+
 
 def pair_index(tool: str, action: str) -> int:
     """Index of (action, tool) in PAIRS; ValueError listing the valid pairs otherwise."""

@@ -1,4 +1,5 @@
-"""Frozen video encoders returning multi-scale feature maps: swin3d_t (paper), r3d_18, pixels.
+"""Frozen vision encoders returning multi-scale feature maps: swin3d_t (paper), r3d_18,
+efficientnet_lite0/1/2 (per frame, ImageNet weights: encoders/frame.py), pixels.
 
 The paper (section 3) runs a frozen Video Swin Transformer over the target frame and its past
 frames and hands (B, C, H, W) features to the decoder; the ablation swaps in a 3D ResNet-18.
@@ -21,11 +22,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from affordtissue.constants import VISION_ENCODERS
 from affordtissue.encoders import (
     FETCH_COMMAND,
     EncoderWeightsMissing,
     autocast,
     file_sha256,
+    frame,
     offline,
     offline_reason,
     resolve_amp,
@@ -40,8 +43,11 @@ MIN_FRAMES = 2  # the encoders' smallest temporal input (swin3d_t's patch is 2 f
 CONTEXTS = ("clip", "frame")
 
 # Stage numbers each encoder can return, finest first, and their spatial stride.
-STAGES = {"swin3d_t": (1, 2, 3, 4), "r3d_18": (1, 2, 3, 4), "pixels": (0, 1)}
-STRIDES = {"swin3d_t": {1: 4, 2: 8, 3: 16, 4: 32}, "r3d_18": {1: 2, 2: 4, 3: 8, 4: 16}, "pixels": {0: 8, 1: 16}}
+STAGES = {"swin3d_t": (1, 2, 3, 4), "r3d_18": (1, 2, 3, 4), "pixels": (0, 1),
+          **{name: frame.STAGES for name in frame.LITE}}
+STRIDES = {"swin3d_t": {1: 4, 2: 8, 3: 16, 4: 32}, "r3d_18": {1: 2, 2: 4, 3: 8, 4: 16}, "pixels": {0: 8, 1: 16},
+           **{name: frame.STRIDES for name in frame.LITE}}
+assert tuple(STAGES) == VISION_ENCODERS
 
 
 def preprocess(clips, mean=KINETICS_MEAN, std=KINETICS_STD, device=None) -> torch.Tensor:
@@ -58,8 +64,8 @@ def preprocess(clips, mean=KINETICS_MEAN, std=KINETICS_STD, device=None) -> torc
     return ((x - m) / s).contiguous()
 
 
-# Frames per temporal patch: swin3d_t embeds frames in pairs; r3d_18 and pixels take frames one by one.
-TEMPORAL_PATCH = {"swin3d_t": 2, "r3d_18": 1, "pixels": 1}
+# Frames per temporal patch: swin3d_t embeds frames in pairs; the others take frames one by one.
+TEMPORAL_PATCH = {"swin3d_t": 2}
 
 
 def _repeat_last(clips, k: int):
@@ -216,7 +222,8 @@ def _torchvision(name):
     return {"swin3d_t": (swin3d_t, Swin3D_T_Weights), "r3d_18": (r3d_18, R3D_18_Weights)}[name]
 
 
-def _read_state_dict(path: Path) -> dict:
+def read_state_dict(path: Path) -> dict:
+    """A state dict from a .safetensors or torch file, unwrapped from common checkpoint wrappers."""
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
 
@@ -320,7 +327,7 @@ def build_torchvision(name: str, weights: str, seed: int):
                 f"vision_encoder.weights = {weights!r} is neither a torchvision weights name "
                 f"({', '.join(enum.__members__)}) nor an existing state-dict file, nor none"
             )
-    sd = _read_state_dict(path)
+    sd = read_state_dict(path)
     missing, unexpected = net.load_state_dict(sd, strict=False)
     head = ("head.", "fc.")  # the classifier is pruned: a backbone-only checkpoint is fine
     bad_missing = [k for k in missing if not k.startswith(head)]
@@ -382,9 +389,10 @@ class VideoEncoder(nn.Module):
 def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int = 0, device="cpu",
                        amp: str = "none") -> VideoEncoder:
     """swin3d_t | r3d_18 (torchvision; weights KINETICS400_V1, fetched into the torch hub cache
-    unless offline, a state-dict file, or none = seeded random init) | pixels; returning `stages`
-    (default: all). amp: auto | bf16 | fp16 | none (encoders.resolve_amp); info["amp"] is the
-    dtype used, info["amp_requested"] what was asked."""
+    unless offline, a state-dict file, or none = seeded random init) | efficientnet_lite0/1/2
+    (timm; weights imagenet from the PyPI wheel, a state-dict file, or none) | pixels; returning
+    `stages` (default: all). amp: auto | bf16 | fp16 | none (encoders.resolve_amp); info["amp"]
+    is the dtype used, info["amp_requested"] what was asked."""
     import torchvision
 
     if name not in STAGES:
@@ -397,6 +405,11 @@ def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int 
         backbone, total = PixelStages(stages), 0
         info = {"weights": "none (no parameters)", "weights_sha256": "none", "state_sha256": "none"}
         mean, std = KINETICS_MEAN, KINETICS_STD
+    elif name in frame.LITE:
+        net, info, (mean, std) = frame.build_lite(name, weights, seed)
+        info["state_sha256"] = state_sha256(net)
+        total = sum(p.numel() for p in net.parameters())
+        backbone = frame.LiteStages(net, stages)
     else:
         net, info, (mean, std) = build_torchvision(name, weights, seed)
         info["state_sha256"] = state_sha256(net)
