@@ -250,3 +250,20 @@ def test_the_text_stores_are_derived_from_params(tmp_path, caplog):
     assert "text store " + str(out / "minilm.zarr") + " is complete, current and verified; kept" in caplog.text
     assert _files(out / "minilm.zarr") == before
     assert open_text_store(out / "none.zarr")[1]["encoder"] == "none"  # rebuilt
+
+
+def test_efficientnet_store_is_byte_identical_when_rebuilt(samples, tmp_path):
+    lite = {**SWIN, "name": "efficientnet_lite0", "weights": "imagenet", "stages": [1, 2]}
+    a, b, c = tmp_path / "a.zarr", tmp_path / "b.zarr", tmp_path / "c.zarr"
+    embed.embed_video_store(samples, a, **lite)
+    embed.embed_video_store(samples, b, **lite)
+    assert _files(a) == _files(b)
+    embed.embed_video_store(samples, c, **{**lite, "batch_size": 3})   # other batches, same features
+    assert {k: v for k, v in _files(a).items() if k != "zarr.json"} == {k: v for k, v in _files(c).items() if k != "zarr.json"}
+    feats, attrs = open_video_store(a, {"encoder": "efficientnet_lite0", "context": "clip"})
+    assert [f.shape for f in feats] == [(N, 2 * 24, 8, 8), (N, 2 * 40, 4, 4)]
+    assert attrs["weights"] == "imagenet" and attrs["mean"] == [0.5] * 3 and len(attrs["weights_sha256"]) == 64
+    # the frame context: the target frame alone, so the time mean equals the last step
+    embed.embed_video_store(samples, tmp_path / "f.zarr", **{**lite, "context": "frame"})
+    (f1, _), _ = open_video_store(tmp_path / "f.zarr", {"context": "frame"})
+    np.testing.assert_array_equal(f1[:, :24], f1[:, 24:])

@@ -106,3 +106,32 @@ def test_lovo_refuses_a_validation_metric_and_an_unknown_video(tmp_path):
     assert rc == 2 and not (tmp_path / "o").exists()
     rc = _lovo(labels, videos, tmp_path / "w", tmp_path / "o", "--videos", "VID99")
     assert rc == 2 and not (tmp_path / "o").exists()
+
+
+def test_a_fold_reruns_after_an_edit_to_any_module_it_runs_or_new_frames(tmp_path, monkeypatch):
+    """The fold cache's key covers the fold's whole import closure (as tests/test_dvc_deps.py walks
+    it) and its frames: a kept fold.json can never hold results of other code or other frames
+    (once, a fold made under an inverted region mask outlived the fix)."""
+    from affordtissue.pipeline import lovo
+
+    from test_dvc_deps import PKG, closure, module_file
+
+    manifest = tmp_path / "manifest.csv"
+    manifest.write_text("x\n")
+    frames = tmp_path / "VID01"
+    frames.mkdir()
+    (frames / "000001.png").write_bytes(b"a")
+    params, seeds = {"a": 1}, [0]
+    key = lovo.fold_key(params, seeds, manifest, [frames])
+    assert lovo.fold_key(params, seeds, manifest, [frames]) == key
+    ran = closure({module_file("affordtissue.pipeline.lovo")})
+    assert {PKG / "evaluation" / "regions.py", PKG / "data" / "sampling.py", PKG / "data" / "cache.py",
+            PKG / "data" / "stores.py", PKG / "config.py", PKG / "encoders" / "video.py"} <= ran
+    real = type(manifest).read_bytes
+    for edited in sorted(ran):
+        monkeypatch.setattr(type(manifest), "read_bytes",
+                            lambda p, e=edited: real(p) + (b"# edited" if p == e else b""))
+        assert lovo.fold_key(params, seeds, manifest, [frames]) != key, edited.relative_to(PKG)
+    monkeypatch.setattr(type(manifest), "read_bytes", real)
+    (frames / "000002.png").write_bytes(b"b")
+    assert lovo.fold_key(params, seeds, manifest, [frames]) != key

@@ -95,8 +95,10 @@ def fold_manifest(events, held_out: str, path) -> dict:
     return {"test": [held_out], "train": [c for c in cases if c != held_out]}
 
 
-def fold_key(params: dict, seeds, manifest) -> str:
-    """What a fold's results depend on: the params, the seeds, the fold's manifest and the code."""
+def fold_key(params: dict, seeds, manifest, videos=()) -> str:
+    """What a fold's results depend on: the params, the seeds, the fold's manifest, every source
+    file of the package (an over-approximation of the modules a fold runs, so an edit anywhere
+    reruns it) and the files of its videos (name, size, mtime: new or changed frames rerun it)."""
     import hashlib
 
     h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds]}, sort_keys=True,
@@ -104,6 +106,12 @@ def fold_key(params: dict, seeds, manifest) -> str:
     h.update(Path(manifest).read_bytes())
     for src in package_sources():
         h.update(src.relative_to(PACKAGE_ROOT).as_posix().encode() + b"\0" + src.read_bytes() + b"\0")
+    for video in sorted({str(v) for v in videos}):
+        path = Path(video)
+        files = sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]
+        for f in files:
+            st = f.stat()
+            h.update(f"{f}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
     return h.hexdigest()[:16]
 
 
@@ -117,7 +125,7 @@ def _read_fold(path: Path, key: str):
         log.warning("lovo: %s is unreadable (%s); the fold reruns", path, e)
         return None
     if not isinstance(saved, dict) or saved.get("key") != key or not {"doc", "records", "timings"} <= set(saved):
-        log.info("lovo: %s was made with other params, seeds, manifest or code; the fold reruns", path)
+        log.info("lovo: %s was made with other params, seeds, manifest, code or frames; the fold reruns", path)
         return None
     return saved
 
@@ -340,7 +348,7 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
         t = time.perf_counter()
         fdir = work / v
         fold_manifest(events, v, fdir / "manifest.csv")
-        key = fold_key(params, seeds, fdir / "manifest.csv")
+        key = fold_key(params, seeds, fdir / "manifest.csv", {e.video for e in events})
         done = _read_fold(fdir / "fold.json", key)
         if done is not None:
             log.info("lovo: fold %s is done with these params and seeds (%s); kept", v, fdir / "fold.json")
