@@ -1,8 +1,7 @@
 """The cached tensors the decoder trains and is scored on: in memory, or streamed from the store.
 
 When the float32 cache of the whole video store and its heatmap targets fits the memory budget
-(params `cache.memory_budget_mb`), it is loaded once as float32 (`CachedData`; the default's
-swin3d_t store is 1,248 x 112,896 values, 0.56 GB), so the training loop neither touches the disk
+(params `cache.memory_budget_mb`), it is loaded once as float32 (`CachedData`), so the training loop neither touches the disk
 nor converts the stored float16 every step. Otherwise `StreamedData` streams it: a background
 reader thread reads whole shards (zarr decompresses outside the GIL) at most
 `cache.prefetch_shards` ahead of the consumer, which gathers float16 batches from the shards it

@@ -93,7 +93,7 @@ def cpu_has_native_bf16() -> bool:
     torch.backends.cpu.get_cpu_capability() says only "AVX512" on AMX machines, so it cannot tell;
     torch's own probes (torch.cpu._is_amx_tile_supported / _is_avx512_bf16_supported, what oneDNN
     dispatches on) are asked first, then /proc/cpuinfo's flags. Without native bf16, autocast
-    emulates it: swin3d_t ran at 0.49x its fp32 rate on such an AVX-512 CPU.
+    emulates it, slower than fp32 (docs/benchmarks.md).
     """
     import torch
 

@@ -82,7 +82,6 @@ def context_clip(clips, context: str, t0_patch: int = 1):
     ablation). `clip`: the context frames; with `t0_patch` k > 1 (the encoder's temporal patch
     depth) the oldest k-1 frames make way for k-1 more copies of the target frame, so the target
     frame fills the last temporal patch alone instead of sharing it with the frame before it.
-    Measured with swin3d_t (random init, 40-case benchmark, 2 seeds): test PCK@0.1 0.289 -> 0.314.
     """
     if context == "frame":
         return _repeat_last(clips, MIN_FRAMES)
@@ -147,8 +146,7 @@ def pool_time(x: torch.Tensor) -> torch.Tensor:
 
     A mean alone smears the target frame's layout over the camera's motion across the context;
     the last step keeps it aligned with t0 while the mean carries the past (occluded targets,
-    tool motion). Measured on the default benchmark (2 seeds, swin3d_t random init): test
-    PCK@0.1 0.28 with the mean alone, 0.36 with both.
+    tool motion); docs/training.md measures both against the mean alone.
     """
     return torch.cat([x.mean(2), x[:, :, -1]], dim=1)
 

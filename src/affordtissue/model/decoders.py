@@ -4,9 +4,9 @@
 embedding regresses per-block shift, scale and gate; modulation and output layers start at zero,
 so every block is the identity at initialisation. `cross_attn` is the paper's ablation: video
 tokens attend to a few tokens made from the text embedding, and a cross-attention readout
-(`TextReadout`) scores each output pixel's query against the text. Both end in an output head (`HEADS`):
-`skip` (the default the training records, `train.OUTPUT_HEAD`) upsamples the coarse tokens with
-the finest stored feature stage; `linear` is DiT's per-token unpatchify.
+(`TextReadout`) scores each output pixel's query against the text. Both end in an output head
+(`HEADS`, chosen by `model.head`): `linear` is DiT's per-token unpatchify; `skip` upsamples the
+coarse tokens with the finest stored feature stage.
 """
 
 from __future__ import annotations
@@ -93,8 +93,8 @@ class TextProjection(nn.Module):
     The prompt embedding is first standardised with fixed statistics of the training prompts
     (`set_prompt_stats`, saved with the weights): the six prompts share one template, so their
     raw sentence embeddings are near-parallel (MiniLM: cosine 0.64-1.0) and what tells the pairs
-    apart is a small residual. Measured (seeds 0 and 1, default benchmark): test PCK@0.1 0.311 and
-    0.293 raw, 0.431 and 0.438 standardised.
+    apart is a small residual, which standardising brings to the scale of the rest
+    (docs/training.md measures both).
     """
 
     def __init__(self, text_dim: int, hidden: int, dim: int):
@@ -195,8 +195,7 @@ class CrossAttnBlock(nn.Module):
 
     The text tokens are layer-normalised too (keys and values), and the decoder zero-initialises
     every residual branch's output projection, so each block starts as the identity, as
-    adaLN-Zero's do. Without these the ablation ignored the prompt under the shared recipe
-    (test PCK@0.1 0.19, a w/o-language level; docs/localisation.md)."""
+    adaLN-Zero's do; without them the ablation ignored the prompt (docs/localisation.md)."""
 
     def __init__(self, dim: int, heads: int, mlp_ratio: float):
         super().__init__()
@@ -216,7 +215,7 @@ class CrossAttnBlock(nn.Module):
         return x + self.mlp(self.norm3(x))
 
 
-READOUT_WIDTH = 32  # query/key width of the cross-attention readout (docs/localisation.md: 16, 32, 96 measured)
+READOUT_WIDTH = 32  # query/key width of the cross-attention readout (docs/localisation.md compares widths)
 
 
 class TextReadout(nn.Module):
@@ -323,9 +322,9 @@ class CrossAttnDecoder(_Decoder):
     """Ablation: video tokens cross-attend to `text_tokens` tokens made from the text embedding.
 
     The logits are the output head's plus a cross-attention readout (`TextReadout`: per-pixel
-    queries from the tokens against a key from the text tokens). Without the readout the decoder
-    ignored the prompt under the shared recipe (test PCK@0.1 0.187 +- 0.012, the w/o-language
-    level; docs/localisation.md)."""
+    queries from the tokens against a key from the text tokens), which gives the prompt a
+    multiplicative path to every pixel; without it the decoder ignored the prompt
+    (docs/localisation.md)."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
                  text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", text_tokens=4):
