@@ -90,29 +90,32 @@ def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evalu
     assert ran_stages(second) == {"train", "evaluate", "report"}, second[-2000:]
 
 
-SAMPLE = ROOT.parent / "shared" / "realdata" / "cholect50-sample"
+DEV = ROOT.parent / "shared" / "realdata" / "cholect50-dev"
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not SAMPLE.exists(), reason="the shared CholecT50 sample is not beside the checkout")
-def test_own_manifest_from_the_cholect50_sample_runs_end_to_end(tmp_path):
+@pytest.mark.skipif(not (DEV / "labels" / "VID70.json").exists(),
+                    reason="the CholecT50 development videos are not beside the checkout")
+def test_own_manifest_from_a_cholect50_video_runs_end_to_end(tmp_path):
     """Bring-your-own-data: `data.source: manifest` runs every stage on an imported manifest."""
     params = tiny_params()
-    params["data"] = {"source": "manifest", "manifest": "data/cholect50/manifest.csv", "root": str(SAMPLE)}
+    params["data"] = {"source": "manifest", "manifest": "data/cholect50/manifest.csv", "root": str(DEV / "videos")}
+    params["decode"]["missing_frames"] = "hold"   # the development folders keep labelled frames only
     params["clip"].update(frames=4, stride=1)
     params["sampling"].update(train_frames=2, val_frames=2, eval_frames=2, min_pre_action=4)
-    params["eval"]["split"] = "train"  # the sample is one video, hence one case and one split
+    params["eval"]["split"] = "train"  # one video, hence one case and one split
     params["ablations"]["variants"] = {"full": {}}
     proj = make_project(tmp_path, params)
     run([str(Path(sys.executable).with_name("affordtissue")), "import-cholect50",
-         "--labels", str(SAMPLE / "VID70" / "VID70.json"), "--frames-root", str(SAMPLE),
+         "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root", str(DEV / "videos"),
          "--out", "data/cholect50/manifest.csv", "--anticipation-s", "5"], proj)
+    events = (proj / "data/cholect50/manifest.csv").read_text().count("cholect50,")
     log = run([dvc(), "repro"], proj)
     assert {"decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
     assert not (proj / "data/synthetic/videos").exists()  # nothing synthetic was rendered
     full = json.loads((proj / "metrics/full.json").read_text())
-    assert full["overall"]["n"] == 4  # 2 events x 2 frames
-    assert set(full["per_pair"]) >= {"cut-scissors"}
+    assert events >= 5 and full["overall"]["n"] == 2 * events  # 2 frames per event
+    assert set(full["per_pair"]) >= {"grasp-grasper", "dissect-hook"}
 
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "presets").glob("*.yaml")))

@@ -362,9 +362,10 @@ def build(cls: type, raw: Any, name: str):
 def _check_cross(params: dict) -> None:
     """Rules that span keys: the names one section uses must exist in another."""
     v = params["vision_encoder"]
-    for enc in VISION_ENCODERS:
-        if enc not in v["stages"]:
-            raise ConfigError(f"vision_encoder.stages has no entry for {enc!r} (has {sorted(v['stages'])})")
+    for enc in sorted({s.get("encoder") for s in params["stores"]["video"].values() if isinstance(s, dict)}):
+        if enc in VISION_ENCODERS and enc not in v["stages"]:
+            raise ConfigError(f"vision_encoder.stages has no entry for {enc!r}, which stores.video embeds "
+                              f"(has {sorted(v['stages'])})")
     weighted = sorted(set(VISION_ENCODERS) - {"pixels"})
     for enc in v["weights"]:
         if enc not in weighted:
