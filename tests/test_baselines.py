@@ -21,7 +21,7 @@ from affordtissue.evaluation.external import (
     external_predictions,
     score_external,
 )
-from affordtissue.evaluation.figures import figure_grid, overlay
+from affordtissue.evaluation.figures import caption, figure_grid, overlay, peak_caption
 from affordtissue.evaluation.regions import RegionRule
 
 from conftest import repo_params
@@ -214,3 +214,30 @@ def test_overlay_and_figure_grid(tmp_path):
     back = cv2.imread(str(out))
     assert back.shape == grid.shape and grid.shape[1] == 2 * 120 + 3 * 4
     assert figure_grid([], tmp_path / "empty.png", RULE).ndim == 3
+
+
+@pytest.mark.parametrize("peak", [0.05, 1.0])
+def test_overlay_tints_a_low_peak_map_as_visibly_as_a_high_one(peak):
+    """The tint follows the heatmap over its own peak: a map peaking at 0.05 (a real video's
+    low-confidence prediction) changes the pixels around its peak as much as one peaking at 1,
+    not only along the region's contour."""
+    h, w = 94, 154
+    frame = np.full((h, w, 3), 120, np.uint8)
+    hm = gauss(70, 40, 10, h, w) * peak
+    img = overlay(frame, hm, RULE)
+    change = np.abs(img.astype(int) - frame).sum(axis=2)
+    core = hm >= 0.8 * peak  # inside the region, away from its contour
+    assert change[core].mean() > 100, change[core].mean()  # of 3 x 255
+    far = hm < 1e-3 * peak
+    assert change[far].max() <= 3
+    ref = overlay(frame, gauss(70, 40, 10, h, w), RULE)
+    np.testing.assert_array_equal(img, ref)  # the same picture whatever the peak
+    blank = overlay(frame, np.zeros((h, w), np.float32), RULE)
+    np.testing.assert_array_equal(blank, frame)  # a zero map tints nothing
+
+
+def test_overlay_caption_names_the_peak():
+    hm = gauss(70, 40, 10, 94, 154) * 0.05
+    assert peak_caption(hm) == "tint = heatmap / peak 0.050"
+    img = caption(np.full((94, 154, 3), 200, np.uint8), peak_caption(hm))
+    assert (img[-6:, :40] != 200).any() and (img[:60] == 200).all()

@@ -17,7 +17,11 @@ GT_COLOR = (40, 220, 40)        # ground truth: polygon outline and target-regio
 PRED_COLOR = (255, 40, 255)     # prediction-region contour (magenta stands apart from the colormap)
 TEXT_COLOR = (255, 255, 255)
 BG_COLOR = (24, 24, 24)
-LEGEND = "colour: predicted heatmap   magenta: predicted region ({rule})   green: annotated polygon, target >= {t:g}"
+LEGEND = ("colour: predicted heatmap / its peak   magenta: predicted region ({rule})   "
+          "green: annotated polygon, target >= {t:g}")
+# Tint: colour and opacity follow the heatmap divided by its own peak, so a map whose peak
+# probability is low still shows where it points; a peak at or below PEAK_FLOOR tints nothing.
+PEAK_FLOOR = 1e-6
 TARGET_RULE = "absolute"  # targets are Gaussians with peak 1: both rules give the same region
 
 
@@ -62,10 +66,18 @@ def draw_polygon(img: np.ndarray, polygon, color=GT_COLOR, thickness: int | None
     return img
 
 
+def tint_of(heatmap: np.ndarray) -> np.ndarray:
+    """The heatmap divided by its own peak (values in [0, 1]; zeros when the peak is <= PEAK_FLOOR)."""
+    hm = np.asarray(heatmap, np.float32)
+    peak = float(hm.max()) if hm.size else 0.0
+    return hm / peak if peak > PEAK_FLOOR else np.zeros_like(hm)
+
+
 def overlay(frame: np.ndarray, heatmap: np.ndarray, rule: RegionRule, polygon=None,
             alpha: float = 0.6, polygon_color=GT_COLOR) -> np.ndarray:
-    """(H, W, 3) uint8 RGB: frame with the heatmap blended in the JET colormap (opacity alpha * value),
-    the contour of its region under `rule`, and the polygon's outline when given.
+    """(H, W, 3) uint8 RGB: frame with the heatmap blended in the JET colormap, colour and opacity
+    (alpha at the peak) following the heatmap divided by its own peak (`tint_of`), the contour of
+    its region under `rule` (on the probabilities, not the tint), and the polygon's outline when given.
 
     frame: (H, W, 3) uint8 RGB; heatmap: values in [0, 1], resized to the frame when it differs;
     polygon: (K, 2) (x, y) in the frame's pixels.
@@ -73,8 +85,9 @@ def overlay(frame: np.ndarray, heatmap: np.ndarray, rule: RegionRule, polygon=No
     img = _as_rgb(frame)
     height, width = img.shape[:2]
     hm = _fit(heatmap, height, width)
-    colour = cv2.cvtColor(cv2.applyColorMap((hm * 255).astype(np.uint8), cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
-    weight = (alpha * hm)[:, :, None]
+    tint = tint_of(hm)
+    colour = cv2.cvtColor(cv2.applyColorMap((tint * 255).round().astype(np.uint8), cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+    weight = (alpha * tint)[:, :, None]
     out = np.ascontiguousarray((img * (1.0 - weight) + colour * weight).round().astype(np.uint8))
     draw_contour(out, hm, rule, PRED_COLOR)
     if polygon is not None:
@@ -90,6 +103,22 @@ def _put_text(img: np.ndarray, text: str, x: int, y_mid: int, max_width: int, he
         scale *= max_width / tw
         (tw, th), _ = cv2.getTextSize(text, font, scale, 1)
     cv2.putText(img, text, (x, y_mid + th // 2), font, scale, TEXT_COLOR, 1, cv2.LINE_AA)
+
+
+def caption(img: np.ndarray, text: str) -> np.ndarray:
+    """Write, in place, one line of text on a dark band at the image's bottom-left corner."""
+    height, width = img.shape[:2]
+    band = max(10, round(height / 16))
+    (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, band / 30.0, 1)
+    x1 = min(width, tw + 8)
+    img[height - band:, :x1] = (img[height - band:, :x1] * 0.35).astype(np.uint8)
+    _put_text(img, text, 4, height - band // 2, width - 8, band)
+    return img
+
+
+def peak_caption(heatmap: np.ndarray) -> str:
+    """The caption of an overlay: the tint is relative to this peak probability."""
+    return f"tint = heatmap / peak {float(np.max(heatmap)):.3f}"
 
 
 def _cell(frame, target, pred, polygon, title, cell_h: int, cell_w: int, title_h: int, rule: RegionRule) -> np.ndarray:

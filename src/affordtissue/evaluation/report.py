@@ -138,7 +138,7 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
             lines.append(f"| {pair} | {p['n']} " + row_cells(p) + f" {p.get('hd_norm', 0):.4f} | {p.get('assd_norm', 0):.4f} |")
     lines += ["", "## Figures", "",
               f"- Data: ![contact sheet]({figures}/contact_sheet.png)",
-              f"- Predictions (ground truth: green polygon; prediction: heat overlay): ![predictions]({figures}/predictions.png)", ""]
+              f"- Predictions (ground truth: green polygon; prediction: heat overlay, colour and opacity relative to each map's peak): ![predictions]({figures}/predictions.png)", ""]
     return "\n".join(lines)
 
 

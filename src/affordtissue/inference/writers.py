@@ -2,7 +2,9 @@
 and renamed there only when complete (so a failure leaves nothing behind): `heatmaps.npy`
 (T, H, W) float16 probabilities (or `heatmaps.h5` with a `frames` dataset), `regions.json` (per
 frame: the region polygon under the checkpoint's region rule, its area, the peak and its
-probability) and `overlay.mp4` (or `overlay/<frame>.png`).
+probability) and `overlay.mp4` (or `overlay/<frame>.png`). An overlay frame tints the heatmap
+divided by that frame's own peak (`figures.overlay`) and says so in a caption with the peak
+probability, so a low-peak map stays visible and its level stays readable.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
     Everything is built in a temporary folder beside `out` and renamed into place at the end,
     so an error (a bad video, an interrupt) leaves no partial output.
     """
+    from affordtissue.evaluation.figures import caption, peak_caption
     from affordtissue.evaluation.figures import overlay as draw_overlay
     from affordtissue.evaluation.figures import write_png
 
@@ -67,7 +70,7 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
                 lowres.append(p.probs.astype(np.float32))
                 frames_idx.append(int(p.t0))
                 if overlay != "none":
-                    img = draw_overlay(p.frame, hm, rule)
+                    img = caption(draw_overlay(p.frame, hm, rule), peak_caption(hm))
                     if overlay == "png":
                         write_png(work / "overlay" / f"{p.t0:06d}.png", img)
                     else:
