@@ -257,28 +257,47 @@ stages:
           cache: false
 
   report:
+    # --html: the self-contained page, with strips of test events that run the checkpoint's
+    # predictor and the safety monitor live on the manifest's videos.
     cmd: >-
       python stages/report.py --params params.yaml --metrics metrics --figures reports/figures
       --results reports/results.md --ablations reports/ablations.md --chart reports/ablations.csv
+      --html reports/index.html --checkpoint models/full/model.safetensors --manifest ${data.manifest}
+      --frames metrics/full_frames.csv --strip-events 4 --strip-frames 6
     deps:
     - metrics/full.json
+    - metrics/full_frames.csv
     - metrics/baselines.json
     - metrics/ablations
     - metrics/ablation_runs
     - metrics/external
+    - models/full/model.safetensors
+    - ${data.manifest}
+    - ${data.root}
+    - reports/figures/contact_sheet.png
+    - reports/figures/predictions.png
     - stages/report.py
     - src/affordtissue/__init__.py
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
+    - src/affordtissue/data
+    - src/affordtissue/encoders
     - src/affordtissue/evaluation
+    - src/affordtissue/inference
     - src/affordtissue/io
+    - src/affordtissue/model
+    - src/affordtissue/pipeline/report.py
     params:
     - ablations
+    - data.manifest
+    - data.root
     outs:
     - reports/results.md:
         cache: false
     - reports/ablations.md:
+        cache: false
+    - reports/index.html:
         cache: false
     plots:
     - reports/ablations.csv:

@@ -83,6 +83,10 @@ def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evalu
     assert set(json.loads((proj / "metrics/baselines.json").read_text())) == {"pair_prior", "centre_prior"}
     for report in ("reports/results.md", "reports/ablations.md"):
         assert "this run" in (proj / report).read_text()
+    page = (proj / "reports/index.html").read_text()
+    assert page.count('<div class="strip">') >= 2 and "data:image/png;base64," in page
+    plots = run([dvc(), "plots", "show", "--json"], proj)
+    assert "pck_by_time.csv" in plots and "ablations.csv" in plots and "index.html" not in plots
     run(["git", "add", "-A"], proj)
     run(["git", "commit", "-qm", "baseline run"], proj)
 

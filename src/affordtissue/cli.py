@@ -24,7 +24,7 @@ COMMANDS = {
     "baselines": ("affordtissue.evaluation.baselines", "score the per-pair prior and the centre prior with the same metrics"),
     "score-external": ("affordtissue.evaluation.external", "score an external model's polygons, masks or points (paper protocol for Molmo/Qwen/SAM3)"),
     "ablate": ("affordtissue.pipeline.ablate", "train and score one ablation variant and seed on the shared caches"),
-    "report": ("affordtissue.evaluation.report", "write reports/results.md and reports/ablations.md next to the paper's tables"),
+    "report": ("affordtissue.pipeline.report", "write reports/results.md and reports/ablations.md next to the paper's tables, and the self-contained page reports/index.html"),
     "predict": ("affordtissue.inference.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
     "monitor-demo": ("affordtissue.synth.monitor_demo", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
     "fetch-weights": ("affordtissue.encoders.weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),

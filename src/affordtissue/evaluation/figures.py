@@ -172,9 +172,14 @@ def figure_grid(rows, out_png, rule: RegionRule, cell_width: int = 320, pad: int
     return grid
 
 
-def write_png(path, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image as PNG atomically."""
+def encode_png(rgb: np.ndarray, what: str = "image") -> bytes:
+    """The PNG bytes of an RGB uint8 image."""
     ok, buf = cv2.imencode(".png", cv2.cvtColor(_as_rgb(rgb), cv2.COLOR_RGB2BGR))
     if not ok:
-        raise RuntimeError(f"PNG encoding failed for {path}")
-    write_bytes(path, buf.tobytes())
+        raise RuntimeError(f"PNG encoding failed for {what}")
+    return buf.tobytes()
+
+
+def write_png(path, rgb: np.ndarray) -> None:
+    """Write an RGB uint8 image as PNG atomically."""
+    write_bytes(path, encode_png(rgb, str(path)))

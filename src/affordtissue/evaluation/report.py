@@ -202,6 +202,12 @@ def ablation_chart(ablations: dict) -> str:
 
 
 def run(args) -> int:
+    write_reports(args)
+    return 0
+
+
+def write_reports(args) -> dict:
+    """Write the Markdown reports and the ablation chart; returns {"results": md, "ablations": md}."""
     params = load_params(args.params)
     m = Path(args.metrics)
     full = _read(m / "full.json")
@@ -213,7 +219,9 @@ def run(args) -> int:
     externals = {p.stem: _read(p) for p in sorted((m / "external").glob("*.json"))}
     externals = {k: next(iter(v.values())) if len(v) == 1 and "overall" not in v else v for k, v in externals.items()}
     figures = os.path.relpath(args.figures, Path(args.results).parent)
-    write_text(args.results, results_md(full, _read(m / "baselines.json"), ablations, externals, figures))
-    write_text(args.ablations, ablations_md(ablations))
+    docs = {"results": results_md(full, _read(m / "baselines.json"), ablations, externals, figures),
+            "ablations": ablations_md(ablations)}
+    write_text(args.results, docs["results"])
+    write_text(args.ablations, docs["ablations"])
     write_text(args.chart, ablation_chart(ablations))
-    return 0
+    return docs

@@ -1,0 +1,152 @@
+"""The `report` stage: reports/results.md and reports/ablations.md (`evaluation.report`), and
+with `--html` one self-contained page, reports/index.html (`evaluation.html`).
+
+The page holds the two reports' tables and figures, and for `--strip-events` test events (the
+events evaluate scored, from its per-frame CSV, one per tool-action pair first) a strip of
+`--strip-frames` frames before the onset with the predicted heatmap, its region, the annotated
+region and the safety monitor's verdict (`inference.strips`: the checkpoint's predictor run
+live, through the monitor). The monitor needs the acting tool's tip per frame: the synthetic
+benchmark records it (`tools.npz` and `synth_meta.json` in `data.root`); for other data there is
+none and every verdict is `unknown` (no tip).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import html
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from affordtissue.config import device_of, load_params, section
+from affordtissue.constants import PAIR_NAMES
+from affordtissue.evaluation import html as page_html
+from affordtissue.evaluation import report as md_report
+from affordtissue.evaluation.figures import encode_png
+from affordtissue.io.atomic import write_text
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    md_report.add_arguments(p)
+    p.add_argument("--html", default=None, help="also write the self-contained page here (reports/index.html)")
+    p.add_argument("--checkpoint", default="models/full/model.safetensors", help="the model the strips run")
+    p.add_argument("--manifest", default=None, help="the events' videos (default: params data.manifest)")
+    p.add_argument("--frames", default="metrics/full_frames.csv", help="evaluate's per-frame results: the test events")
+    p.add_argument("--strip-events", type=int, default=4, help="events shown as strips (0: none)")
+    p.add_argument("--strip-frames", type=int, default=6, help="frames per strip")
+
+
+def pick_events(frames_csv, n: int) -> list[str]:
+    """Up to n event ids of evaluate's per-frame CSV: one per pair (in PAIR_NAMES order) first,
+    then further events of each pair in turn."""
+    by_pair: dict[str, list[str]] = {}
+    with open(frames_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            ids = by_pair.setdefault(row["pair"], [])
+            if row["event_id"] not in ids:
+                ids.append(row["event_id"])
+    order = [p for p in PAIR_NAMES if p in by_pair] + sorted(p for p in by_pair if p not in PAIR_NAMES)
+    out, k = [], 0
+    while len(out) < n and any(k < len(by_pair[p]) for p in order):
+        out += [by_pair[p][k] for p in order if k < len(by_pair[p])][:n - len(out)]
+        k += 1
+    return out
+
+
+def synthetic_tips(root) -> dict[str, np.ndarray]:
+    """Per event id, the acting tool's tip (n_frames, 2) px, when `root` holds the synthetic
+    benchmark's tools.npz and synth_meta.json (synth.dataset's layout); else {}."""
+    root = Path(root)
+    if not ((root / "tools.npz").exists() and (root / "synth_meta.json").exists()):
+        return {}
+    meta = json.loads((root / "synth_meta.json").read_text()).get("events", {})
+    out = {}
+    with np.load(root / "tools.npz") as tools:
+        for eid, m in meta.items():
+            roles = [t.get("role") for t in m.get("tools", [])]
+            if eid in tools.files and "acting" in roles:
+                out[eid] = np.asarray(tools[eid][roles.index("acting")], np.float32)
+    return out
+
+
+def build_strips(params, args) -> tuple[list, str]:
+    """The event strips (evaluation.html.Strip) and a note on how they were made."""
+    from affordtissue.data.manifest import load_manifest
+    from affordtissue.inference.predictor import AffordancePredictor
+    from affordtissue.inference.strips import event_strip
+
+    if args.strip_events < 1:
+        return [], "No strips asked for (--strip-events 0)."
+    if not Path(args.frames).exists():
+        return [], f"No strips: {args.frames} (evaluate's per-frame results) not found."
+    data = section(params, "data")
+    manifest = args.manifest or data.manifest
+    events = {e.event_id: e for e in load_manifest(manifest, root=data.root)}
+    chosen = [e for e in pick_events(args.frames, args.strip_events) if e in events]
+    tips = synthetic_tips(data.root)
+    predictor = AffordancePredictor.from_checkpoint(args.checkpoint, device_of(params))
+    strips = []
+    for eid in chosen:
+        ev = events[eid]
+        frames = event_strip(predictor, ev, args.strip_frames, tips.get(eid))
+        s = page_html.Strip(f"{eid}: {ev.tool} / {ev.action} (split {ev.split or '?'}, onset frame "
+                            f"{ev.onset_frame}, {ev.fps:g} fps)",
+                            note="" if eid in tips else "No tool tip is known for this event: the monitor says unknown.")
+        for f in frames:
+            st = f.state
+            s.cells.append(page_html.StripCell(encode_png(f.image, f"{eid} frame {f.frame}"), f.frame,
+                                               f.s_before_onset, st.status, st.distance_px, st.stop, st.reason, f.peak))
+        strips.append(s)
+        log.info("strip %s: %d frames", eid, len(frames))
+    rule = predictor.region
+    note = (f"Frames before the onset of {len(strips)} test events, each on a frame where the safety monitor "
+            f"made a new prediction (streamed from the video's first frame). Colour: the predicted heatmap, colour "
+            f"and opacity relative to the map's own peak (the peak probability is under each frame); magenta: the "
+            f"predicted region ({'>= %g x peak' % rule.threshold if rule.relative else '>= %g' % rule.threshold}); "
+            f"green: the annotated region; dot: the acting tool's tip, coloured by the monitor's verdict "
+            f"(green inside, amber outside, grey unknown); a red frame: the monitor's stop.")
+    return strips, note
+
+
+def image_resolver(base: Path):
+    """image(src) for evaluation.html.markdown_html: the data URI of a PNG relative to `base`."""
+    def image(src: str) -> str | None:
+        p = base / src
+        if p.suffix.lower() != ".png" or not p.is_file():
+            return None
+        return page_html.data_uri(p.read_bytes())
+    return image
+
+
+def _body(md: str) -> str:
+    """The Markdown without its first '# ' heading (the page's section heading replaces it)."""
+    lines = md.splitlines()
+    if lines and lines[0].startswith("# "):
+        lines = lines[1:]
+    return "\n".join(lines)
+
+
+def html_page(docs: dict, strips: list, note: str, base: Path, title: str = "AffordTissue report") -> str:
+    image = image_resolver(base)
+    strip_body = f'<p class="note">{html.escape(note)}</p>' + "".join(page_html.strip_html(s) for s in strips)
+    sections = [("results", "Results", page_html.markdown_html(_body(docs["results"]), image)),
+                ("strips", "Test events before onset", strip_body),
+                ("ablations", "Ablations", page_html.markdown_html(_body(docs["ablations"]), image))]
+    return page_html.page(title, "reports/results.md and reports/ablations.md of this run, with the model's "
+                                 "predictions and the safety monitor on test events", sections)
+
+
+def run(args) -> int:
+    docs = md_report.write_reports(args)
+    if args.html:
+        params = load_params(args.params)
+        strips, note = build_strips(params, args)
+        # Image references in the Markdown are relative to results.md's folder.
+        write_text(args.html, html_page(docs, strips, note, Path(args.results).parent))
+        log.info("wrote %s (%d strips)", args.html, len(strips))
+    return 0

@@ -1,0 +1,101 @@
+"""reports/index.html: the report stage's self-contained page, from the tiny run (evaluate, then
+report with --html), checked as HTML and in a real headless Chromium."""
+
+from __future__ import annotations
+
+import re
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+import chromium
+from conftest import repo_params, tiny_params
+
+N_EVENTS, N_FRAMES = 4, 5
+
+
+@pytest.fixture(scope="module")
+def report(tiny_run, tmp_path_factory):
+    """evaluate and report (with --html) of the tiny run into a temporary project folder."""
+    from affordtissue.cli import main
+    from affordtissue.config import apply_overrides
+
+    d = tmp_path_factory.mktemp("report")
+    params = apply_overrides(tiny_params(), {"data.manifest": str(tiny_run.manifest),
+                                             "data.root": str(tiny_run.synth_dir)})
+    # conftest.tiny_params' stages name only swin3d_t, r3d_18 and pixels; params need every encoder's
+    params["vision_encoder"]["stages"] = {**repo_params()["vision_encoder"]["stages"],
+                                          **params["vision_encoder"]["stages"]}
+    (d / "params.yaml").write_text(yaml.safe_dump(params))
+    m, figs = d / "metrics", d / "reports" / "figures"
+    assert main(["evaluate", "--params", str(d / "params.yaml"), "--samples", str(tiny_run.samples),
+                 "--stores", str(tiny_run.root), "--manifest", str(tiny_run.manifest),
+                 "--checkpoint", str(tiny_run.checkpoint), "--out", str(m / "full.json"),
+                 "--frames-out", str(m / "full_frames.csv"), "--curve-out", str(m / "pck_by_time.csv"),
+                 "--predictions", str(d / "pred.npz"), "--figure", str(figs / "predictions.png")]) == 0
+    assert main(["report", "--params", str(d / "params.yaml"), "--metrics", str(m), "--figures", str(figs),
+                 "--results", str(d / "reports" / "results.md"), "--ablations", str(d / "reports" / "ablations.md"),
+                 "--chart", str(d / "reports" / "ablations.csv"), "--html", str(d / "reports" / "index.html"),
+                 "--checkpoint", str(tiny_run.checkpoint), "--frames", str(m / "full_frames.csv"),
+                 "--strip-events", str(N_EVENTS), "--strip-frames", str(N_FRAMES)]) == 0
+    return d / "reports" / "index.html"
+
+
+def test_the_page_is_self_contained_and_holds_tables_figures_and_strips(report):
+    text = report.read_text()
+    assert text.startswith("<!DOCTYPE html>")
+    assert not re.search(r"<script|<link|@import|url\(", text, re.I)  # no script, no external style
+    srcs = re.findall(r'<img src="([^"]*)"', text)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert not re.search(r'(src|href)="(?!data:|#)', text)  # nothing to fetch, only in-page links
+    import base64
+
+    for s in srcs:  # every image is a PNG that decodes
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.size
+    # The tables of results.md and ablations.md, the predictions figure, and the strips.
+    assert "<table>" in text and "full model (seed of <code>train.seed</code>)" in text
+    assert "Per tool-action pair (full model)" in text and "No <code>full</code> variant was run." in text
+    assert 'alt="predictions"' in text and "predictions.png not found" not in text
+    assert "contact_sheet.png not found" in text  # the tiny run draws no contact sheet: said, not a broken <img>
+    from affordtissue.pipeline.report import pick_events
+
+    events = pick_events(report.parents[1] / "metrics" / "full_frames.csv", N_EVENTS)
+    assert len(re.findall(r"<h3>", text)) == len(events) >= 2
+    cells = re.findall(r'monitor: <span class="(inside|outside|unknown)">', text)
+    assert len(cells) == len(events) * N_FRAMES, len(cells)
+    assert "unknown" not in cells[N_FRAMES - 1::N_FRAMES]  # the synthetic tips are known
+    assert "s before onset" in text and "peak 0." in text
+
+
+def test_strip_frames_are_prediction_frames_before_the_onset(tiny_run):
+    from affordtissue.inference.predictor import AffordancePredictor
+    from affordtissue.inference.safety import MonitorConfig
+    from affordtissue.inference.strips import event_strip
+    from affordtissue.pipeline.report import synthetic_tips
+
+    predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
+    ev = next(e for e in tiny_run.events if e.split == "test")
+    tips = synthetic_tips(tiny_run.synth_dir)
+    assert tips[ev.event_id].ndim == 2 and tips[ev.event_id].shape[1] == 2
+    frames = event_strip(predictor, ev, 4, tips[ev.event_id], MonitorConfig(refresh_every=2))
+    assert len(frames) >= 2
+    for f in frames:
+        assert f.frame < ev.onset_frame and f.state.refreshed and f.state.prediction_age == 0
+        assert f.state.status in ("inside", "outside") and f.image.shape == (ev.height, ev.width, 3)
+        assert f.s_before_onset == pytest.approx((ev.onset_frame - f.frame) / ev.fps)
+
+
+@pytest.mark.skipif(chromium.chromium() is None, reason="no chromium on PATH (Debian: apt-get install chromium)")
+def test_the_page_renders_in_headless_chromium(report, tmp_path):
+    with chromium.Browser() as b:
+        got = b.load(report.as_uri(), width=1280, height=900,
+                     expression="[document.querySelectorAll('table').length, document.querySelectorAll('.strip').length]")
+    assert got.errors == [], got.errors
+    assert got.images and all(complete and w > 0 and h > 0 for _, complete, w, h in got.images), got.images
+    assert got.value[0] >= 2 and got.value[1] >= 2
+    shot = cv2.imdecode(np.frombuffer(got.screenshot, np.uint8), cv2.IMREAD_COLOR)
+    assert shot.shape[:2] == (900, 1280)
+    assert len(np.unique(shot.reshape(-1, 3), axis=0)) > 50  # not blank: text, tables, images
