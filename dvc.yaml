@@ -2,6 +2,19 @@
 # exactly the params it reads, and every file of the package it runs (tests/test_dvc_deps.py
 # checks the list against the imports). `device` is read by every stage but is not a dependency:
 # CPU and CUDA give the same results up to float tolerance.
+# `dvc artifacts get <repo> decoder` fetches the trained decoder from the repository's DVC
+# remote, at a version an annotated git tag names (`git tag -a decoder@v1.0.0 -m ...`).
+artifacts:
+  decoder:
+    path: models/full/model.safetensors
+    type: model
+    desc: the trained AffordTissue decoder (${decoder}) over frozen ${text_encoder.name} text and ${vision_encoder.name}
+      video encoders; their stores and settings are in the checkpoint's metadata
+    labels:
+    - text-${text_encoder.name}
+    - vision-${vision_encoder.name}
+    - decoder-${decoder}
+
 stages:
   synthesize:
     cmd: python stages/synthesize.py --params params.yaml --out data/synthetic --figures reports/figures

@@ -106,3 +106,16 @@ def test_the_import_walk_sees_function_level_imports():
 def test_stage_scripts_only_call_the_cli():
     for script in sorted((ROOT / "stages").glob("*.py")):
         assert re.search(r'main\(\["[\w-]+"', script.read_text()), script
+
+
+def test_the_trained_decoder_is_a_dvc_artifact_labelled_with_its_encoders():
+    from dvc.repo import Repo
+
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    with Repo(str(ROOT)) as repo:
+        art = repo.artifacts.read()["dvc.yaml"]["decoder"]
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    assert art.type == "model" and art.path in stages["train"]["outs"]
+    assert art.labels == [f"text-{params['text_encoder']['name']}", f"vision-{params['vision_encoder']['name']}",
+                          f"decoder-{params['decoder']}"]
+    assert params["decoder"] in art.desc
