@@ -32,12 +32,12 @@ split:                         # used when a manifest has no split column
 clip:
   frames: 8                    # context frames ending at t0 (paper: 32)
   stride: 6                    # frames between context frames (paper: 8)
-  size: [112, 112]             # encoder input (height, width)
+  px: [112, 112]               # encoder input (height, width)
 
 targets:
   sigma_scale: 0.5             # Gaussian sigma = sigma_scale * polygon radius (RMS distance of corners to centroid)
   sigma_min_px: 16.0           # floor on sigma, in original-frame pixels (the synthetic quads are small)
-  size: [56, 56]               # heatmap size the decoder is trained at (height, width)
+  px: [56, 56]                 # heatmap size the decoder is trained at (height, width)
 
 sampling:
   train_frames: 2              # K target frames per training clip, drawn in the pre-action range
@@ -123,7 +123,7 @@ model:
   # Tokens on the coarsest stored grid (7x7 at 112 px); the finer 14x14 stage is folded into
   # the channels (space-to-depth). Measured: as accurate as 14x14 tokens at a third of the time.
   tokens: coarse               # coarse | fine
-  patch: 8                     # output pixels per token: 7x7 tokens -> 56x56 heatmap (targets.size)
+  patch: 8                     # output pixels per token: 7x7 tokens -> 56x56 heatmap (targets.px)
   # Output head: linear (unpatchify each token to patch x patch pixels) | skip (tokens upsampled
   # with the finest stored stage through a skip connection). skip with train.batch_size 32 gave
   # PCK@0.1 0.486, PCK@0.05 0.264 (linear: 0.413, 0.156) but left w/o action and w/o previous

@@ -8,7 +8,7 @@ store's bytes per sample. Both decode every frame of every file (the decode stag
 on to its real end to check the manifest against it), so the ratio is one of wall times; the
 decode stage's frames up to the last one a sample uses ("source frames", its log's count) are
 printed beside it. Best of `--repeats`. `--clip F S H W` overrides clip.frames, clip.stride and
-clip.size (the paper's clip: --clip 32 8 224 224).
+clip.px (the paper's clip: --clip 32 8 224 224).
 
     python benchmarks/bench_decode.py [--videos 4] [--frames 300] [--repeats 3] [--clip 32 8 224 224]
     python benchmarks/bench_decode.py --manifest data/synthetic/manifest.csv   # an existing manifest's videos
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--params", default=str(Path(__file__).resolve().parents[1] / "params.yaml"))
     ap.add_argument("--clip", type=int, nargs=4, metavar=("FRAMES", "STRIDE", "H", "W"),
-                    help="override clip.frames, clip.stride, clip.size")
+                    help="override clip.frames, clip.stride, clip.px")
     ap.add_argument("--manifest", help="decode this manifest's events and videos instead of generated ones")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     cfg = {name: section(params, name) for name in READS}
     if args.clip:
         f, s, h, w = args.clip
-        cfg["clip"] = dataclasses.replace(cfg["clip"], frames=f, stride=s, size=(h, w))
+        cfg["clip"] = dataclasses.replace(cfg["clip"], frames=f, stride=s, px=(h, w))
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         manifest = Path(args.manifest) if args.manifest else make_data(root, args.videos, args.frames)
@@ -131,14 +131,14 @@ def main(argv=None) -> int:
             n_dec = decoded_frames(root / "samples.h5")
             dec.append(n_dec / wall)
             dec_cpu.append(n_dec / cpu)
-            rs.append(resize_only(root / "samples.h5", paths, tuple(cfg["clip"].size)))
+            rs.append(resize_only(root / "samples.h5", paths, tuple(cfg["clip"].px)))
         n_samples = sum(counts["samples"].values())
         store_bytes = (root / "samples.h5").stat().st_size
     what = (f"{args.manifest}: {len(paths)} videos" if args.manifest
             else f"{len(paths)} videos x {args.frames} frames (426x240, 25 fps, mp4v)")
     print(f"decode benchmark: {what}; "
           f"{n_samples} samples ({counts['views']} augmented), clip {cfg['clip'].frames}x{cfg['clip'].stride} "
-          f"-> {tuple(cfg['clip'].size)}, best of {args.repeats}")
+          f"-> {tuple(cfg['clip'].px)}, best of {args.repeats}")
     print(f"  plain cv2 sequential read: {max(plain):8.0f} frames/s ({n_plain} frames); "
           f"{max(plain_cpu):8.0f} per CPU-second")
     print(f"  decode stage:              {max(dec):8.0f} frames/s ({n_dec} frames decoded, "

@@ -40,14 +40,14 @@ samples, out, name, frames, size, stride, shard_rows, batch = sys.argv[1:9]
 stages = {"swin3d_t": [2, 3], "r3d_18": [3, 4], "pixels": [0, 1]}[name]
 embed.embed_video_store(samples, out, name=name, weights="none", stages=stages, seed=0, context="clip",
                         batch_size=int(batch), amp="none", device="cpu", shard_rows=int(shard_rows),
-                        clip_cfg=ClipConfig(frames=int(frames), stride=int(stride), size=(int(size), int(size))))
+                        clip_cfg=ClipConfig(frames=int(frames), stride=int(stride), px=(int(size), int(size))))
 """
 
 
 def write_samples(path: Path, n: int, frames: int, size: int, stride: int) -> None:
     """The parts of a decoded store embed-video reads: clips and the attributes."""
     rng = np.random.default_rng(0)
-    params = {"clip": {"frames": frames, "stride": stride, "size": [size, size]}}
+    params = {"clip": {"frames": frames, "stride": stride, "px": [size, size]}}
     with h5py.File(path, "w") as f:
         f.create_dataset("clips", data=rng.integers(0, 256, (n, frames, size, size, 3), dtype=np.uint8),
                          chunks=(1, frames, size, size, 3))

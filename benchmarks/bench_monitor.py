@@ -29,14 +29,14 @@ from affordtissue.inference.predictor import AffordancePredictor
 from affordtissue.inference.safety import MonitorConfig, SafetyMonitor
 from affordtissue.model.decoders import build_decoder, count_parameters
 
-PAPER_CLIP = {"frames": 32, "stride": 8, "size": [224, 224]}
+PAPER_CLIP = {"frames": 32, "stride": 8, "px": [224, 224]}
 
 
 def build_predictor(clip: dict, params: dict, device) -> AffordancePredictor:
     """A predictor with a random-init decoder sized by params `model` for this clip's features."""
     v, m = section(params, "vision_encoder"), section(params, "model")
     venc = load_video_encoder(v.name, v.weights_for(v.name), v.stages_for(v.name), v.seed, device, v.amp)
-    shapes = venc.feature_shapes(clip["frames"], clip["size"], v.context)
+    shapes = venc.feature_shapes(clip["frames"], clip["px"], v.context)
     tenc = load_text_encoder(section(params, "text_encoder").name, "", device)
     model_args = {"decoder": params["decoder"], "feat_channels": [s[0] for s in shapes],
                   "feat_grids": [list(s[1:]) for s in shapes],
@@ -47,7 +47,7 @@ def build_predictor(clip: dict, params: dict, device) -> AffordancePredictor:
     meta = {"video_store": {**venc.info, "context": v.context, "dtype": "float16"},
             "text_store": {**tenc.info, "template": section(params, "text_encoder").template,
                            "surgery": section(params, "text_encoder").surgery},
-            "samples": {"clip": clip, "targets": {"size": [grid[0] * m.patch, grid[1] * m.patch]}},
+            "samples": {"clip": clip, "targets": {"px": [grid[0] * m.patch, grid[1] * m.patch]}},
             "prompt_drop": [], "region": {"threshold": section(params, "eval").threshold,
                                           "threshold_mode": section(params, "eval").threshold_mode}}
     p = AffordancePredictor(model, model_args, meta, venc, tenc, device)
@@ -67,7 +67,7 @@ def frames_and_tips(n: int, height: int = 240, width: int = 426, seed: int = 0):
 
 
 def bench(name: str, clip: dict, params: dict, n: int, refresh_every: int, device) -> dict:
-    print(f"{name}: clip {clip['frames']} frames x stride {clip['stride']} at {clip['size'][0]}x{clip['size'][1]}")
+    print(f"{name}: clip {clip['frames']} frames x stride {clip['stride']} at {clip['px'][0]}x{clip['px'][1]}")
     predictor = build_predictor(clip, params, device)
     monitor = SafetyMonitor(predictor, "hook", "dissect", MonitorConfig(refresh_every=refresh_every))
     frames, tips = frames_and_tips(n + 1)
@@ -105,7 +105,7 @@ def main() -> None:
     clip = section(params, "clip")
     print(f"device {device}; torch {torch.__version__}, {torch.get_num_threads()} CPU threads; "
           f"{platform.processor() or platform.machine()}")
-    results = [bench("default", {"frames": clip.frames, "stride": clip.stride, "size": list(clip.size)}, params,
+    results = [bench("default", {"frames": clip.frames, "stride": clip.stride, "px": list(clip.px)}, params,
                      args.frames, args.refresh_every, device)]
     if args.paper_frames > 0:
         results.append(bench("paper", PAPER_CLIP, params, args.paper_frames, args.refresh_every, device))

@@ -218,8 +218,8 @@ def main() -> int:
         if args.paper_cases:
             # The paper preset's clip and output (presets/paper.yaml: model.patch 4 on 14x14 tokens
             # gives a 56x56 heatmap); encoders stay seeded random init (no download here).
-            paper = {"clip.frames": 32, "clip.stride": 8, "clip.size": [224, 224], "model.patch": 4,
-                     "targets.size": [56, 56], "synth.cases": args.paper_cases}
+            paper = {"clip.frames": 32, "clip.stride": 8, "clip.px": [224, 224], "model.patch": 4,
+                     "targets.px": [56, 56], "synth.cases": args.paper_cases}
             r = scale_run(work / "paper", params, {**common, **paper}, 1, env, streamed=not args.in_memory)
             results["paper_clip"] = r
             n = r["samples"]

@@ -11,7 +11,7 @@ Decodes the same small manifest with the OLD code (a checkout of the per-sample 
 It prints the store sizes (bytes per sample) and the decode wall time of each side.
 
     python benchmarks/check_compact_store.py --manifest ../main/data/synthetic/manifest.csv \\
-        --events 24 --base ../wt-base/src [--frames 32 --stride 8 --size 224 224] [--no-embed]
+        --events 24 --base ../wt-base/src [--frames 32 --stride 8 --px 224 224] [--no-embed]
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     ap.add_argument("--base", required=True, help="src folder of the old-layout checkout")
     ap.add_argument("--params", default=str(HERE / "params.yaml"))
     ap.add_argument("--frames", type=int), ap.add_argument("--stride", type=int)
-    ap.add_argument("--size", type=int, nargs=2)
+    ap.add_argument("--px", type=int, nargs=2)
     ap.add_argument("--encoder", default="swin3d_t")
     ap.add_argument("--no-embed", action="store_true")
     ap.add_argument("--work", help="keep the stores here (default: a temporary folder)")
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         params = yaml.safe_load(Path(args.params).read_text())
         params["data"]["root"] = str(manifest.parent)
         params["device"] = "cpu"
-        for k in ("frames", "stride", "size"):
+        for k in ("frames", "stride", "px"):
             if getattr(args, k) is not None:
                 params["clip"][k] = getattr(args, k)
         (work / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         n = compare_stores(work / "old.h5", work / "new.h5")
         c = params["clip"]
         print(f"check_compact_store: {n_ev} events of {manifest}, {n} samples, clip {c['frames']}x{c['stride']} "
-              f"-> {tuple(c['size'])}")
+              f"-> {tuple(c['px'])}")
         for side in sides:
             size = (work / f"{side}.h5").stat().st_size
             print(f"  {side}: {size:,} bytes ({size / n:,.0f} per sample), decode {secs[side]:.1f} s (process wall)")

@@ -11,9 +11,9 @@ vision_encoder.weights: {swin3d_t: KINETICS400_V1, r3d_18: KINETICS400_V1}
 vision_encoder.amp: auto
 clip.frames: 32
 clip.stride: 8
-clip.size: [224, 224]
+clip.px: [224, 224]
 # At 224 px the coarse token grid is 14x14 (swin3d_t stage 3, r3d_18 layer 4): 4 output pixels per
-# token keep the 56x56 heatmap of targets.size.
+# token keep the 56x56 heatmap of targets.px.
 model.patch: 4
 train.lr: 1.0e-4
 # The paper's loss: BCE + soft IoU, without the spatial cross-entropy this benchmark adds.

@@ -29,8 +29,8 @@ import pytest
 
 TINY_SYNTH = dict(seed=0, cases=6, events_per_case=2, width=160, height=96, fps=10,
                   pre_action_s=2.0, lead_in_s=1.0, post_action_s=0.2)
-TINY_CLIP = dict(frames=4, stride=2, size=(32, 32))
-TINY_TARGETS = dict(size=(16, 16))
+TINY_CLIP = dict(frames=4, stride=2, px=(32, 32))
+TINY_TARGETS = dict(px=(16, 16))
 TINY_SAMPLING = dict(train_frames=2, val_frames=2, eval_frames=2, min_pre_action=4)
 TINY_MODEL = dict(dim=32, depth=1, heads=2, text_hidden=32)
 TINY_TRAIN = dict(epochs=8, batch_size=8, lr=1e-3, seed=0)

@@ -28,7 +28,7 @@ from conftest import repo_params
 
 RULE = RegionRule(0.5, "relative")
 
-CFG = TargetConfig(sigma_scale=1.0, sigma_min_px=1.0, size=(8, 8))
+CFG = TargetConfig(sigma_scale=1.0, sigma_min_px=1.0, px=(8, 8))
 
 
 def gauss(cx, cy, sigma, h, w):
@@ -87,7 +87,7 @@ def test_external_heatmap_polygon_mask_point(tmp_path):
     np.testing.assert_allclose(external_heatmap({"mask": "m.png"}, (h, w), CFG, base_dir=tmp_path), want, rtol=1e-5)
     np.testing.assert_allclose(external_heatmap({"mask": mask}, (h, w), CFG), want, rtol=1e-5)
     # sigma_min_px floors the mask sigma; an empty mask is an empty prediction.
-    floored = TargetConfig(sigma_scale=0.1, sigma_min_px=2.0, size=(8, 8))
+    floored = TargetConfig(sigma_scale=0.1, sigma_min_px=2.0, px=(8, 8))
     np.testing.assert_allclose(external_heatmap({"mask": mask}, (h, w), floored), gauss(6.0, 3.0, 2.0, h, w), rtol=1e-5)
     assert not external_heatmap({"mask": np.zeros((h, w))}, (h, w), CFG).any()
     # Point: sigma_min_px (or point_sigma).
@@ -100,7 +100,7 @@ def test_external_heatmap_polygon_mask_point(tmp_path):
         external_heatmap({"mask": np.zeros((5, 5))}, (h, w), CFG)
 
 
-def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
+def write_store(path, n_train=4, n_test=3, frame=(24, 32), px=(8, 8)):
     """A decoded store in samples.py's layout: targets from square polygons, no real clips."""
     rng = np.random.default_rng(0)
     n = n_train + n_test
@@ -125,12 +125,12 @@ def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
         for c, v in {"pair": pairs, "view": np.zeros(n), "t0": np.zeros(n), "onset": np.ones(n), "first_frame": np.zeros(n)}.items():
             g[c] = np.asarray(v, np.int64)
         f.attrs["params"] = json.dumps({})
-    return load_index(path, TargetConfig(sigma_scale=0.5, sigma_min_px=4.0, size=size))
+    return load_index(path, TargetConfig(sigma_scale=0.5, sigma_min_px=4.0, px=size))
 
 
 def write_params(path, threshold=0.5):
     params = apply_overrides(repo_params(), {"targets.sigma_scale": 0.5, "targets.sigma_min_px": 4.0,
-                                             "targets.size": [8, 8], "eval.threshold": threshold})
+                                             "targets.px": [8, 8], "eval.threshold": threshold})
     path.write_text(yaml.safe_dump(params))
 
 
@@ -162,7 +162,7 @@ def test_score_external_command_and_errors(tmp_path):
             {"sample_id": "s0", "point": [1, 1]}]  # a train sample: ignored
     pred = tmp_path / "molmo.jsonl"
     pred.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    targets = TargetConfig(sigma_scale=0.5, sigma_min_px=4.0, size=(8, 8))
+    targets = TargetConfig(sigma_scale=0.5, sigma_min_px=4.0, px=(8, 8))
     maps = external_predictions(pred, idx, test, targets)
     np.testing.assert_allclose(maps[0], gaussian_heatmap(idx.centroids[4], float(idx.sigmas[4]), H, W), atol=1e-5)
     assert maps[2].argmax() == np.ravel_multi_index((int(idx.centroids[6][1]), int(idx.centroids[6][0])), (H, W))

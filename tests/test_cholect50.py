@@ -90,7 +90,7 @@ def test_quiet_time_shorter_than_the_anticipation_window_is_refused(tmp_path):
 def test_decode_runs_on_the_import(tmp_path):
     import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "manifest.csv", anticipation_s=5)
     params = apply_overrides(repo_params(), {
-        "clip.frames": 4, "clip.stride": 2, "clip.size": [48, 84], "targets.size": [24, 42],
+        "clip.frames": 4, "clip.stride": 2, "clip.px": [48, 84], "targets.px": [24, 42],
         "sampling.train_frames": 3, "sampling.val_frames": 2, "sampling.eval_frames": 4,
         "sampling.min_pre_action": 5, "augment.views": 1, "decode.missing_frames": "hold"})
     n = len(load_manifest(tmp_path / "manifest.csv", root=DEV / "videos"))

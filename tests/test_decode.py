@@ -31,15 +31,15 @@ from conftest import repo_params
 
 W, H, FPS = 160, 120, 25.0
 KP = ((50.0, 30.0), (100.0, 40.0), (95.0, 85.0), (45.0, 75.0))
-TARGETS = TargetConfig(sigma_scale=0.5, sigma_min_px=2.0, size=(30, 40))
+TARGETS = TargetConfig(sigma_scale=0.5, sigma_min_px=2.0, px=(30, 40))
 
 
 def tiny_params(**overrides) -> dict:
     """The repository's params (the only defaults) with the tiny decode settings below."""
     p = repo_params()
     for sec, vals in {
-        "clip": {"frames": 4, "stride": 2, "size": [60, 80]},
-        "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "size": [30, 40]},
+        "clip": {"frames": 4, "stride": 2, "px": [60, 80]},
+        "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "px": [30, 40]},
         "sampling": {"train_frames": 3, "val_frames": 2, "eval_frames": 4, "eval_bias": 2.0,
                      "min_pre_action": 6, "on_short": "error"},
         "augment": {"enabled": True, "views": 1, "seed": 0, "hflip": 0.5, "scale": [0.9, 1.15],
@@ -238,7 +238,7 @@ def test_store_frames_and_indices(four_sources, tmp_path):
         assert len(f["frames"]) == len({(c, int(i)) for c, row in zip(cols["case_id"], ix.frame_indices)
                                         for i in row})
     assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"])
-    assert ix.attrs["params"]["clip"] == {"frames": 4, "stride": 2, "size": [60, 80]}
+    assert ix.attrs["params"]["clip"] == {"frames": 4, "stride": 2, "px": [60, 80]}
     assert set(ix.attrs["params"]) == {"clip", "sampling", "augment", "decode", "split"}
     assert ix.attrs["code_version"]
     assert ix.heatmaps.shape == (22, 30, 40) and (ix.frame_size == [H, W]).all()

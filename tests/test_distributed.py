@@ -41,7 +41,7 @@ from affordtissue.pipeline import embed
 from conftest import repo_params
 
 torch.set_num_threads(1)
-CLIP = ClipConfig(frames=4, stride=2, size=(32, 32))
+CLIP = ClipConfig(frames=4, stride=2, px=(32, 32))
 N = 8
 SWIN = dict(name="swin3d_t", weights="none", stages=[1, 2], seed=0, context="clip", batch_size=2,
             amp="none", clip_cfg=CLIP, device="cpu", shard_rows=3)
@@ -75,7 +75,7 @@ def embed_batch(self, clips, context="clip"):
 VideoEncoder.embed = embed_batch
 embed.embed_video_store(args.samples, args.out, name="swin3d_t", weights="none", stages=[1, 2], seed=0,
                         context="clip", batch_size=2, amp="none", clip_cfg=ClipConfig(frames=4, stride=2,
-                        size=(32, 32)), device="cpu", shard_rows=3)
+                        px=(32, 32)), device="cpu", shard_rows=3)
 print(f"rank {rank}: embedded batches of {calls[1:]}")
 '''
 
@@ -258,7 +258,7 @@ def test_the_cli_under_torchrun_equals_one_process(tmp_path, capsys):
 
     samples = write_decoded(tmp_path / "samples.h5", n=130)
     params = apply_overrides(repo_params(), {
-        "device": "auto", "clip.frames": 4, "clip.stride": 2, "clip.size": [32, 32], "vision_encoder.amp": "none",
+        "device": "auto", "clip.frames": 4, "clip.stride": 2, "clip.px": [32, 32], "vision_encoder.amp": "none",
         "embed.launcher": "torchrun --standalone --nproc-per-node 2"})
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     args = ["--params", tmp_path / "params.yaml", "--samples", samples, "--encoder", "pixels", "--context", "clip"]

@@ -29,16 +29,16 @@ from affordtissue.pipeline import embed
 from conftest import repo_params, text_args
 
 torch.set_num_threads(1)
-CLIP = ClipConfig(frames=4, stride=2, size=(32, 32))
+CLIP = ClipConfig(frames=4, stride=2, px=(32, 32))
 N = 6
 
 
 def write_decoded(path: Path, n: int = N, clip: ClipConfig = CLIP, seed: int = 0) -> Path:
     """A tiny decoded store in the layout of samples.py's docstring."""
     rng = np.random.default_rng(seed)
-    t, (h, w) = clip.frames, clip.size
+    t, (h, w) = clip.frames, clip.px
     ids = [f"s{i:03d}" for i in range(n)]
-    params = {"clip": {"frames": clip.frames, "stride": clip.stride, "size": list(clip.size)}}
+    params = {"clip": {"frames": clip.frames, "stride": clip.stride, "px": list(clip.px)}}
     with h5py.File(path, "w") as f:
         # smooth-ish frames (a moving gradient + noise), not pure noise
         yy, xx = np.mgrid[0:h, 0:w]
@@ -172,9 +172,9 @@ def test_stale_store_is_refused_with_its_reasons(clean):
 
 def test_clip_params_must_match_the_decoded_store(samples, tmp_path):
     with pytest.raises(ValueError, match="re-run decode"):
-        embed.embed_video_store(samples, tmp_path / "v.zarr", **{**SWIN, "clip_cfg": ClipConfig(frames=8, stride=2, size=(32, 32))})
+        embed.embed_video_store(samples, tmp_path / "v.zarr", **{**SWIN, "clip_cfg": ClipConfig(frames=8, stride=2, px=(32, 32))})
     with pytest.raises(ValueError, match="stride"):
-        embed.embed_video_store(samples, tmp_path / "v.zarr", **{**SWIN, "clip_cfg": ClipConfig(frames=4, stride=3, size=(32, 32))})
+        embed.embed_video_store(samples, tmp_path / "v.zarr", **{**SWIN, "clip_cfg": ClipConfig(frames=4, stride=3, px=(32, 32))})
 
 
 def test_frame_context_and_pixels(samples, tmp_path):
@@ -212,7 +212,7 @@ def test_cli_embeds_both_stores(samples, tmp_path):
     from affordtissue.cli import main
 
     params = apply_overrides(repo_params(), {
-        "device": "cpu", "clip.frames": 4, "clip.stride": 2, "clip.size": [32, 32], "text_encoder.name": "none",
+        "device": "cpu", "clip.frames": 4, "clip.stride": 2, "clip.px": [32, 32], "text_encoder.name": "none",
         "vision_encoder.name": "r3d_18", "vision_encoder.weights": {"r3d_18": "none", "swin3d_t": "none"},
         "vision_encoder.amp": "bf16", "vision_encoder.batch_size": 4,
         "vision_encoder.stages": {"r3d_18": [3], "swin3d_t": [2], "pixels": [0]}})

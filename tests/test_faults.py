@@ -345,7 +345,7 @@ def test_evaluate_refuses_a_store_other_than_the_one_the_checkpoint_trained_on(t
 
 
 @pytest.mark.parametrize("override,named", [
-    ({"clip.size": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
+    ({"clip.px": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
     ({"vision_encoder.seed": 1}, "seed: stored 0, expected 1"),
     ({"vision_encoder.stages": {"swin3d_t": [3], "r3d_18": [3, 4], "pixels": [0, 1]}}, "stages: stored [2, 3], expected [3]"),
     ({"vision_encoder.amp": "none"}, "amp_requested: stored 'bf16', expected 'none'"),
@@ -409,7 +409,7 @@ def _params_with(tmp_path, edit):
 
 
 @pytest.mark.parametrize("edit,message", [
-    (lambda p: p["clip"].update(size=[112]), "clip.size = [112]: expected a list of 2 values"),
+    (lambda p: p["clip"].update(px=[112]), "clip.px = [112]: expected a list of 2 values"),
     (lambda p: p["clip"].update(frames=0), "clip.frames = 0: must be >= 1"),
     (lambda p: p.update(trian=p.pop("train")), "unknown sections ['trian']"),
     (lambda p: p["train"].pop("lr"), "params section 'train': missing keys ['lr']"),

@@ -25,7 +25,7 @@ needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID68.json").exists(),
 
 # Last label frame kept per video: 3-5 events each (grasper-grasp; VID73 also hook-dissect).
 CUT = {"VID68": 75, "VID70": 190, "VID73": 300}
-TINY = ["clip.size=[32,32]", "clip.frames=4", "targets.size=[16,16]", "model.dim=32", "model.depth=1",
+TINY = ["clip.px=[32,32]", "clip.frames=4", "targets.px=[16,16]", "model.dim=32", "model.depth=1",
         "model.heads=2", "model.text_hidden=32", "train.epochs=2", "train.batch_size=8",
         "vision_encoder.amp=bf16", "device=cpu"]
 
@@ -94,7 +94,7 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
 def _targets():
     from affordtissue.config import apply_overrides, load_params, section
 
-    return section(apply_overrides(load_params(REPO / "params.yaml"), {"targets.size": [16, 16]}), "targets")
+    return section(apply_overrides(load_params(REPO / "params.yaml"), {"targets.px": [16, 16]}), "targets")
 
 
 @needs_dev

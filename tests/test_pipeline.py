@@ -20,8 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = {
     "synth": {"cases": 6, "events_per_case": 2, "width": 160, "height": 96, "fps": 10,
               "pre_action_s": 2.0, "lead_in_s": 1.0, "post_action_s": 0.2},
-    "clip": {"frames": 4, "stride": 2, "size": [32, 32]},
-    "targets": {"size": [16, 16]},
+    "clip": {"frames": 4, "stride": 2, "px": [32, 32]},
+    "targets": {"px": [16, 16]},
     "sampling": {"train_frames": 2, "val_frames": 2, "eval_frames": 2, "min_pre_action": 4},
     "model": {"dim": 32, "depth": 1, "heads": 2, "text_hidden": 32},
     "train": {"epochs": 2, "batch_size": 8},
@@ -144,7 +144,7 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tmp_path):
     _tiny_siglip2_folder(tmp_path / "siglip2", all_prompts(p["text_encoder"]["template"], p["text_encoder"]["surgery"])[0])
     stand_in = [f"text_encoder.siglip2_model={tmp_path / 'siglip2'}",
                 f"vision_encoder.weights={{swin3d_t:{weights / 'swin3d_t.pth'},r3d_18:{weights / 'r3d_18.pth'}}}",
-                "clip.frames=4", "clip.stride=2", "clip.size=[32,32]", "model.patch=8", "train.epochs=2",
+                "clip.frames=4", "clip.stride=2", "clip.px=[32,32]", "model.patch=8", "train.epochs=2",
                 "ablations.seeds=[0]"]
     cmd = [str(Path(sys.executable).with_name("affordtissue")), "exp-preset", "paper"]
     for s in stand_in:
@@ -181,7 +181,7 @@ def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
                "--frames-root", str(DEV / "videos"), "--out", "data/cholect50/manifest.csv",
                "--split", "VID68=train", "VID70=val", "VID73=test"], proj)
     assert "events from 3 videos" in out
-    tiny = ["clip.size=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
+    tiny = ["clip.px=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
             "ablations.seeds=[0]", "ablations.variants={full:{}}"]
     cmd = [str(bin_ / "affordtissue"), "exp-preset", "cholect50"]
     for s in tiny:

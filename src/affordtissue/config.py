@@ -72,14 +72,14 @@ class SplitConfig:
 class ClipConfig:
     frames: int = _f(min=1)
     stride: int = _f(min=1)
-    size: tuple = _f(length=2, min=8)
+    px: tuple = _f(length=2, min=8)
 
 
 @dataclass(frozen=True)
 class TargetConfig:
     sigma_scale: float = _f(gt=0)
     sigma_min_px: float = _f(min=0)
-    size: tuple = _f(length=2, min=1)
+    px: tuple = _f(length=2, min=1)
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,7 @@ def sample_view(rng: np.random.Generator, height: int, width: int, centroid, *, 
         "hflip": flip, "scale": s, "rotate_deg": r, "translate_px": [tx, ty],
         "brightness": b, "contrast": c, "tries": tries,
         "matrix": m.tolist(), "coords": "continuous pixels of the original frame, centres at +0.5",
-        "border": "reflect101", "interp": "linear", "warped_at": "clip.size (S M S^-1)",
+        "border": "reflect101", "interp": "linear", "warped_at": "clip.px (S M S^-1)",
     }
 
 

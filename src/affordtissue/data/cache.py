@@ -158,7 +158,7 @@ class StreamedData(_Cache):
 
     @property
     def target_size(self) -> tuple[int, int]:
-        return tuple(int(v) for v in self.index.attrs["targets"]["size"])
+        return tuple(int(v) for v in self.index.attrs["targets"]["px"])
 
     @property
     def shard_rows(self) -> int:
@@ -300,7 +300,7 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
     seen = _file_stats(video_store)
     arrays, vattrs = open_video_arrays(video_store)  # verified (every file's checksum), not read
     n = int(arrays[0].shape[0])
-    need = cache_bytes(n, [a.shape[1:] for a in arrays], targets.size)
+    need = cache_bytes(n, [a.shape[1:] for a in arrays], targets.px)
     streamed = need > int(cache_cfg.memory_budget_mb * 2**20)
     index = load_index(samples_path, targets, heatmaps=not streamed)
     check(f"video store {video_store}", vattrs, {**expect_video, "fingerprint": index.attrs["fingerprint"]},

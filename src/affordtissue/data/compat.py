@@ -58,7 +58,7 @@ def video_expectation(params: dict, encoder: str, context: str) -> dict:
 
     v, clip = section(params, "vision_encoder"), section(params, "clip")
     out = {"encoder": encoder, "context": context, "clip_frames": clip.frames, "clip_stride": clip.stride,
-           "clip_size": list(clip.size), "stages": v.stages_for(encoder), "amp_requested": v.amp}
+           "clip_size": list(clip.px), "stages": v.stages_for(encoder), "amp_requested": v.amp}
     if encoder != "pixels":
         out.update(weights=v.weights_for(encoder), seed=v.seed)
     return out

@@ -1,6 +1,6 @@
 """The decoded-sample store: one HDF5 file that every stage after `decode` reads.
 
-Layout "frames/2" (N samples; F stored frames; T = clip.frames; (H, W) = clip.size):
+Layout "frames/2" (N samples; F stored frames; T = clip.frames; (H, W) = clip.px):
 
 | dataset | shape, dtype | meaning |
 |---|---|---|
@@ -28,7 +28,7 @@ call to re-run decode), `params` (JSON of the sections decode read), `code_versi
 detected).
 
 The store holds target *geometry* only. `load_index(path, targets)` makes the heatmaps (at
-`targets.size`) and sigmas from the polygons with the `targets` params, so the Gaussian's size is
+`targets.px`) and sigmas from the polygons with the `targets` params, so the Gaussian's size is
 a training choice: changing it retrains the decoder and re-embeds nothing.
 """
 
@@ -144,7 +144,7 @@ def load_index(path: str | Path, targets, heatmaps: bool = True) -> SampleIndex:
         centroids, frame_indices = f["centroids"][:], f["frame_indices"][:]
     attrs["targets"] = {k: list(v) if isinstance(v, tuple) else v for k, v in vars(targets).items()}
     if heatmaps:
-        maps, sigmas, _ = sample_targets(polygons, frame_size, tuple(targets.size),
+        maps, sigmas, _ = sample_targets(polygons, frame_size, tuple(targets.px),
                                          targets.sigma_scale, targets.sigma_min_px)
     else:  # the sigmas of sample_targets, without the (N, h, w) maps
         maps = None
@@ -163,7 +163,7 @@ def batch_heatmaps(index: SampleIndex, rows) -> np.ndarray:
 
     t = index.attrs["targets"]
     rows = np.asarray(rows, np.int64)
-    maps, _, _ = sample_targets(index.polygons[rows], index.frame_size[rows], tuple(t["size"]),
+    maps, _, _ = sample_targets(index.polygons[rows], index.frame_size[rows], tuple(t["px"]),
                                 t["sigma_scale"], t["sigma_min_px"])
     return maps
 

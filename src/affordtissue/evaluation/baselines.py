@@ -128,7 +128,7 @@ def run(args) -> int:
     eval_cfg = section(params, "eval")
     index = load_index(args.samples, targets)
     rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
-    result = score_priors(index, targets.size, rule, eval_cfg.split)
+    result = score_priors(index, targets.px, rule, eval_cfg.split)
     write_json(args.out, result)
     for name, s in result.items():
         o = s["overall"]

@@ -112,7 +112,7 @@ class FramePrediction:
 
     t0: int
     frame: np.ndarray          # (H, W, 3) uint8 RGB, the target frame
-    probs: np.ndarray          # (h, w) float32 sigmoid probabilities at targets.size
+    probs: np.ndarray          # (h, w) float32 sigmoid probabilities at targets.px
 
     @property
     def heatmap(self) -> np.ndarray:
@@ -139,12 +139,12 @@ class AffordancePredictor:
         c = clip_of_meta(meta)
         vs = meta.get("video_store") or {}
         fps = meta.get("fps")
-        self.clip = ClipSpec(c["frames"], c["stride"], tuple(c["size"]), vs.get("context", "clip"),
+        self.clip = ClipSpec(c["frames"], c["stride"], tuple(c["px"]), vs.get("context", "clip"),
                              float(fps) if isinstance(fps, (int, float)) else None)
         decode = (meta.get("samples") or {}).get("decode") or {}
         self.missing_frames = decode.get("missing_frames", "error")  # gaps in frame folders, as decode
         targets = (meta.get("samples") or {}).get("targets") or {}
-        self.target_size = tuple(int(v) for v in targets["size"]) if "size" in targets else None
+        self.target_size = tuple(int(v) for v in targets["px"]) if "px" in targets else None
         self.prompt_drop = tuple(meta.get("prompt_drop", ()))
         self.feature_dtype = torch.float16 if str(vs.get("dtype", "float16")) == "float16" else None
         self.region = RegionRule.from_meta(meta)  # the rule the checkpoint's metrics were scored with
@@ -178,7 +178,9 @@ class AffordancePredictor:
         check_expectations(meta, expect)
         vs, ts = meta["video_store"], meta["text_store"]
         clip = clip_of_meta(meta)
-        problems = ["clip " + d for d in differences({k: vs[f"clip_{k}"] for k in clip if f"clip_{k}" in vs}, clip,
+        # The video store records the clip as attributes clip_frames, clip_stride, clip_size.
+        stored = {k: vs[a] for k, a in (("frames", "clip_frames"), ("stride", "clip_stride"), ("px", "clip_size")) if a in vs}
+        problems = ["clip " + d for d in differences(stored, clip,
                                                      labels=("video store", "decoded samples"))]
         venc = load_video_encoder(vs["encoder"], vision_weights or vs.get("weights", "none"),
                                   vs.get("stages"), int(vs.get("seed", 0)), device, vs.get("amp", "none"))
@@ -209,7 +211,7 @@ class AffordancePredictor:
         grid = shapes[-1 if self.model_args.get("tokens", "fine") == "coarse" else 0][1:]  # the token grid
         out = (grid[0] * int(self.model_args.get("patch", 1)), grid[1] * int(self.model_args.get("patch", 1)))
         if self.target_size is not None and tuple(out) != tuple(self.target_size):
-            raise CheckpointMismatch(f"{path}: decoder output {out} differs from the trained targets.size "
+            raise CheckpointMismatch(f"{path}: decoder output {out} differs from the trained targets.px "
                                      f"{self.target_size}")
         self.target_size = tuple(out)
 
@@ -242,7 +244,7 @@ class AffordancePredictor:
         return self._text[pair]
 
     def resize(self, frames) -> np.ndarray:
-        """(T, H, W, 3) uint8 source frames -> (T, h, w, 3) at clip.size (the decode stage's resize)."""
+        """(T, H, W, 3) uint8 source frames -> (T, h, w, 3) at clip.px (the decode stage's resize)."""
         return preprocess_frames(np.asarray(frames), self.clip.size)
 
     @torch.inference_mode()

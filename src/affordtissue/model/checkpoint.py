@@ -116,7 +116,7 @@ def clip_of_meta(meta: dict) -> dict:
     if not clip:
         raise CheckpointMismatch("checkpoint metadata has no samples.clip (the decode settings it was "
                                  "trained on); it was saved without checkpoint.checkpoint_meta")
-    return {"frames": int(clip["frames"]), "stride": int(clip["stride"]), "size": [int(v) for v in clip["size"]]}
+    return {"frames": int(clip["frames"]), "stride": int(clip["stride"]), "px": [int(v) for v in clip["px"]]}
 
 
 def expectations_from_params(params: dict) -> dict:
@@ -124,7 +124,7 @@ def expectations_from_params(params: dict) -> dict:
     from affordtissue.config import section
 
     clip, v, t = section(params, "clip"), section(params, "vision_encoder"), section(params, "text_encoder")
-    return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.size": list(clip.size),
+    return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.px": list(clip.px),
             "vision_encoder.name": v.name, "vision_encoder.context": v.context,
             "vision_encoder.weights": v.weights_for(v.name), "text_encoder.name": t.name,
             "prompt.drop": list(section(params, "prompt").drop)}
@@ -135,7 +135,7 @@ def trained_settings(meta: dict) -> dict:
     clip, vs, ts = clip_of_meta(meta), meta.get("video_store") or {}, meta.get("text_store") or {}
     # The pixels control has no weights to name (its store says so in words).
     weights = "none" if vs.get("encoder") == "pixels" else vs.get("weights")
-    return {"clip.frames": clip["frames"], "clip.stride": clip["stride"], "clip.size": clip["size"],
+    return {"clip.frames": clip["frames"], "clip.stride": clip["stride"], "clip.px": clip["px"],
             "vision_encoder.name": vs.get("encoder"), "vision_encoder.context": vs.get("context", "clip"),
             "vision_encoder.weights": weights, "text_encoder.name": ts.get("encoder"),
             "prompt.drop": list(meta.get("prompt_drop", []))}

@@ -436,7 +436,7 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["fingerprint"] = fingerprint(sample_ids, params)
     f.attrs["manifest"] = manifest
     f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: "
-                                "video_io.preprocess_frames (cv2.INTER_AREA) to clip.size; a sample is its "
+                                "video_io.preprocess_frames (cv2.INTER_AREA) to clip.px; a sample is its "
                                 "clip_frames rows, an augmented view rebuilt from them by augment.apply_view "
                                 "at read time; targets are geometry only (polygon, centroid, frame size): "
                                 "heatmaps are made from them at load time with the targets params")
@@ -493,7 +493,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
     scratch = final.with_name(final.name + ".scratch")
     store = dst = None
     try:
-        store = _Store(scratch, len(rows), clip.frames, tuple(clip.size))
+        store = _Store(scratch, len(rows), clip.frames, tuple(clip.px))
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
@@ -509,7 +509,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
             try:
                 with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width),
                                       missing_frames=decode.missing_frames) as src:
-                    source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.size),
+                    source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.px),
                                                    augment=augment)
                     last = _check_end(src, items, manifest, row_numbers)
                     name = os.path.relpath(video, base) if base is not None else str(video)

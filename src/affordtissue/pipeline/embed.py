@@ -80,7 +80,7 @@ log = logging.getLogger(__name__)
 
 def _clip_fields(clip_cfg) -> dict:
     c = clip_cfg if isinstance(clip_cfg, dict) else asdict(clip_cfg)
-    return {"clip_frames": int(c["frames"]), "clip_stride": int(c["stride"]), "clip_size": [int(v) for v in c["size"]]}
+    return {"clip_frames": int(c["frames"]), "clip_stride": int(c["stride"]), "clip_size": [int(v) for v in c["px"]]}
 
 
 def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: str, surgery: str,

@@ -205,7 +205,7 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
         log.info("fold %s seed %d: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f (%.1f s)",
                  ",".join(test_cases), s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
                  timings["train_s"][str(s)])
-    prior_recs = _priors(index, rule, section(params, "targets").size)
+    prior_recs = _priors(index, rule, section(params, "targets").px)
     records.update(prior_recs)
     for name, r in prior_recs.items():
         o = summarize(r, [x["pair"] for x in r])["overall"]
@@ -284,7 +284,7 @@ def report_md(doc: dict) -> str:
              "`empty`: share of frames with an empty predicted region.", "",
              f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
              f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}; clip "
-             f"{clip['frames']} frames at stride {clip['stride']}, {clip['size'][0]}x{clip['size'][1]} px; "
+             f"{clip['frames']} frames at stride {clip['stride']}, {clip['px'][0]}x{clip['px'][1]} px; "
              f"{doc['config']['epochs']} epochs; loss {LossConfig(**loss).describe()}. \"Beyond the seed spread\": "
              "the difference exceeds twice the seed sd.", ""]
 

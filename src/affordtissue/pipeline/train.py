@@ -83,8 +83,8 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
     out_size = output_size(data.feat_grids, model_cfg.tokens, model_cfg.patch)
     if data.target_size != out_size:
         raise ValueError(
-            f"{data.index.path}: targets.size {data.target_size} does not match the decoder output "
-            f"{out_size} (feature grid {token_grid(data.feat_grids, model_cfg.tokens)} x model.patch {model_cfg.patch}); set targets.size to {list(out_size)}")
+            f"{data.index.path}: targets.px {data.target_size} does not match the decoder output "
+            f"{out_size} (feature grid {token_grid(data.feat_grids, model_cfg.tokens)} x model.patch {model_cfg.patch}); set targets.px to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
     model.text.set_prompt_stats(data.text_table[np.unique(data.text_rows[rows_tr])])
     log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val; autocast %s",

@@ -1,0 +1,68 @@
+"""DVC's run cache leaves out of its key every value named `size` or `nfiles`, at any depth, params
+included (dvc/stage/cache.py, `_get_cache_hash`): a params key of that name would let `dvc repro`
+restore the outputs of a run made with another value. No params key may have those names."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import json
+import pytest
+import yaml
+
+from test_pipeline import ROOT, make_project, tiny_params
+
+RUN_CACHE_IGNORED = {"size", "nfiles"}
+
+
+def _keys(node, where=""):
+    """Every mapping key of a YAML document, dotted keys split, with its dotted path."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            path = f"{where}.{k}" if where else str(k)
+            for part in str(k).split("."):
+                yield part, path
+            yield from _keys(v, path)
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _keys(v, f"{where}[{i}]")
+
+
+@pytest.mark.parametrize("file", ["params.yaml", *sorted(f"presets/{p.name}" for p in (ROOT / "presets").glob("*.yaml"))])
+def test_no_params_key_is_one_the_dvc_run_cache_ignores(file):
+    doc = yaml.safe_load((ROOT / file).read_text())
+    bad = sorted({path for part, path in _keys(doc) if part in RUN_CACHE_IGNORED})
+    assert not bad, f"{file}: keys {bad} are left out of DVC's run-cache key; name them otherwise"
+
+
+def test_the_key_scan_finds_a_nested_size():
+    assert {"a.size", "b.c.nfiles"} <= {p for part, p in _keys({"a": {"size": 1}, "b.c.nfiles": 2}) if part in RUN_CACHE_IGNORED}
+
+
+def _dvc(args, cwd, timeout=900) -> str:
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="2")
+    out = subprocess.run([str(Path(sys.executable).with_name("dvc")), *args], cwd=cwd, env=env,
+                         capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, f"dvc {args} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out.stdout + out.stderr
+
+
+@pytest.mark.slow
+def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
+    params = tiny_params()
+    proj = make_project(tmp_path, params)
+    _dvc(["repro", "evaluate"], proj)
+    # clip.px [32, 32] -> [24, 24]: the same 2x2 swin3d_t stage-3 grid, so the 16x16 targets still fit.
+    params["clip"]["px"] = [24, 24]
+    (proj / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    log = _dvc(["repro", "evaluate"], proj)
+    ran = set(re.findall(r"Running stage '([^']+)'", log))
+    restored = set(re.findall(r"Stage '([^']+)' is cached - skipping run", log))
+    assert {"decode", "embed_video@swin3d_t_clip", "train", "evaluate"} <= ran, log[-3000:]
+    assert not restored & {"decode", "embed_video@swin3d_t_clip", "train", "evaluate"}, log[-3000:]
+    with h5py.File(proj / "data/decoded/samples.h5", "r") as f:
+        assert json.loads(f.attrs["params"])["clip"]["px"] == [24, 24]
+        assert f["frames"].shape[1:3] == (24, 24)
