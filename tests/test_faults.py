@@ -422,6 +422,12 @@ def _params_with(tmp_path, edit):
     (lambda p: p["vision_encoder"]["weights"].update(resnet="none"), "vision_encoder.weights.resnet: unknown encoder"),
     (lambda p: p["stores"]["video"].pop("r3d_18_clip"), "ablations.variants.vision_r3d_18 reads the r3d_18/clip video store"),
     (lambda p: p["vision_encoder"].update(context="frame", name="pixels"), "vision_encoder pixels/frame: no video store"),
+    (lambda p: p["ablations"].update(seeds=[0, 0]), "ablations.seeds = [0, 0]: seeds [0] repeat"),
+    (lambda p: p["ablations"].update(seeds=[]), "ablations.seeds = []: expected at least one seed"),
+    (lambda p: p["stores"]["video"].update(foo=p["stores"]["video"].pop("r3d_18_clip")),
+     "stores.video.foo: the key must be r3d_18_clip"),
+    (lambda p: p["stores"].update(video={}), "stores.video is empty"),
+    (lambda p: p["model"].update(heads=5), "model.heads = 5: must divide model.dim = 96"),
 ])
 def test_bad_params_are_one_line_naming_the_key(tmp_path, capsys, edit, message):
     from affordtissue.cli import main

@@ -322,7 +322,7 @@ def test_wanted_reads_plain_params():
     assert wanted(params) == [{"kind": "torchvision", "encoder": "swin3d_t", "weights": "KINETICS400_V1"},
                               {"kind": "torchvision", "encoder": "r3d_18", "weights": "KINETICS400_V1"}]
     # a store that no params use needs no weights
-    only = apply_overrides(params, {"stores.video": {"a": {"encoder": "swin3d_t", "context": "clip"}},
+    only = apply_overrides(params, {"stores.video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}},
                                     "ablations.variants": {"full": {}}})
     assert [w["encoder"] for w in wanted(only)] == ["swin3d_t"]
     params = apply_overrides(params, {"vision_encoder.weights": {"swin3d_t": "none", "r3d_18": "/some/file.pth"},
@@ -334,7 +334,7 @@ def test_wanted_reads_plain_params():
     assert wanted(repo_params()) == []  # the default pipeline runs offline
     # EfficientNet-Lite's ImageNet weights come installed: named, never fetched
     lite = apply_overrides(repo_params(), {"vision_encoder.name": "efficientnet_lite0",
-                                           "stores.video": {"e": {"encoder": "efficientnet_lite0", "context": "clip"}}})
+                                           "stores.video": {"efficientnet_lite0_clip": {"encoder": "efficientnet_lite0", "context": "clip"}}})
     assert wanted(lite) == [{"kind": "wheel", "encoder": "efficientnet_lite0", "weights": "imagenet"}]
 
 

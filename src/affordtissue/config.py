@@ -180,6 +180,11 @@ class ModelConfig:
     patch: int = _f(min=1)
     head: str = _f(choices=("linear", "skip"))
 
+    def __post_init__(self):
+        if self.dim % self.heads:
+            raise ConfigError(f"model.heads = {self.heads}: must divide model.dim = {self.dim} (each head "
+                              f"attends over dim / heads channels)")
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -369,20 +374,32 @@ def _check_cross(params: dict) -> None:
     for enc in v["weights"]:
         if enc not in weighted:
             raise ConfigError(f"vision_encoder.weights.{enc}: unknown encoder; known: {weighted}")
+    if not params["stores"]["video"]:
+        raise ConfigError("stores.video is empty: name at least the store the main model reads, "
+                          "<encoder>_<context>: {encoder: ..., context: ...}")
     for key, store in params["stores"]["video"].items():
         where = f"stores.video.{key}"
         if not isinstance(store, dict) or sorted(store) != ["context", "encoder"]:
             raise ConfigError(f"{where} = {store!r}: expected {{encoder: ..., context: ...}}")
         _value(store["encoder"], str, f"{where}.encoder", {"choices": choices("vision_encoder", "name")})
         _value(store["context"], str, f"{where}.context", {"choices": choices("vision_encoder", "context")})
+        # dvc.yaml writes video_<key>.zarr; train, evaluate and ablate read video_<encoder>_<context>.zarr.
+        if key != f"{store['encoder']}_{store['context']}":
+            raise ConfigError(f"{where}: the key must be {store['encoder']}_{store['context']} (<encoder>_<context>: "
+                              f"the stores are read by that name)")
     have = {(s["encoder"], s["context"]) for s in params["stores"]["video"].values()}
     want = (params["vision_encoder"]["name"], params["vision_encoder"]["context"])
     if want not in have:
         raise ConfigError(f"vision_encoder {want[0]}/{want[1]}: no video store builds it; add "
                           f"{{encoder: {want[0]}, context: {want[1]}}} to stores.video")
     ab = params["ablations"]
-    for s in ab["seeds"]:
-        _number(s, "ablations.seeds", int)
+    seeds = [_number(s, "ablations.seeds", int) for s in ab["seeds"]]
+    if not seeds:
+        raise ConfigError("ablations.seeds = []: expected at least one seed")
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise ConfigError(f"ablations.seeds = {list(ab['seeds'])!r}: seeds {repeated} repeat (a repeated seed is the "
+                          f"same run counted twice)")
     for name, overrides in {"base": ab["base"], **{f"variants.{k}": v or {} for k, v in ab["variants"].items()}}.items():
         if not isinstance(overrides, dict):
             raise ConfigError(f"ablations.{name} = {overrides!r}: expected a mapping of dotted keys")
