@@ -69,7 +69,7 @@ def tiny_params() -> dict:
             for k, v in vals.items()}
     over.update({"vision_encoder.weights": {"swin3d_t": "none", "r3d_18": "none"},
                  "vision_encoder.amp": TINY_VISION["amp"], "vision_encoder.seed": TINY_VISION["seed"],
-                 "vision_encoder.stages": {"swin3d_t": TINY_VISION["stages"], "r3d_18": [3, 4], "pixels": [0, 1]},
+                 "vision_encoder.stages": {**repo_params()["vision_encoder"]["stages"], "swin3d_t": TINY_VISION["stages"]},
                  "device": "cpu"})
     return apply_overrides(repo_params(), over)
 
