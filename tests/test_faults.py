@@ -347,7 +347,7 @@ def test_evaluate_refuses_a_store_other_than_the_one_the_checkpoint_trained_on(t
 @pytest.mark.parametrize("override,named", [
     ({"clip.px": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
     ({"vision_encoder.seed": 1}, "seed: stored 0, expected 1"),
-    ({"vision_encoder.stages": {"swin3d_t": [3], "r3d_18": [3, 4], "pixels": [0, 1]}}, "stages: stored [2, 3], expected [3]"),
+    ({"vision_encoder.stages.swin3d_t": [3]}, "stages: stored [2, 3], expected [3]"),
     ({"vision_encoder.amp": "none"}, "amp_requested: stored 'bf16', expected 'none'"),
 ])
 def test_train_refuses_caches_made_with_other_settings_naming_the_attribute(tiny_run, tmp_path, capsys,
@@ -488,3 +488,53 @@ def test_a_truncated_checkpoint_in_predict_is_one_line(tiny_run, tmp_path, capsy
                  "--action", ev.action, "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "bad.safetensors" in err and len(err.strip().splitlines()) == 1
+
+
+# ---- finite or stop: training ----
+
+
+def _poisoned(tiny_run, split):
+    """A copy of the tiny run's cached data whose first `split` sample has NaN features."""
+    import dataclasses
+
+    data = dataclasses.replace(tiny_run.data, feats=[f.clone() for f in tiny_run.data.feats])
+    row = int(data.index.select(split, views=False)[0])
+    data.feats[0][row] = float("nan")
+    return data, str(data.index.columns["sample_id"][row])
+
+
+def test_a_non_finite_loss_stops_train_in_one_line_and_keeps_the_checkpoint(tiny_run, tmp_path, capsys):
+    params, stores = _project(tiny_run, tmp_path, **{"train.lr": 1e30})
+    out = tmp_path / "model.safetensors"
+    shutil.copy(tiny_run.checkpoint, out)
+    before = out.read_bytes()
+    assert _train(params, stores, tiny_run, out) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue train: error: ") and len(err.strip().splitlines()) == 1, err
+    assert "training stopped at epoch 1, step " in err and "loss nan; lr " in err and "batch case" in err, err
+    assert "features and targets finite" in err and "no checkpoint written" in err, err
+    assert out.read_bytes() == before
+
+
+def test_nan_features_stop_training_naming_the_step_and_the_sample(tiny_run):
+    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
+
+    from conftest import cfg_of, TINY_MODEL
+
+    data, sid = _poisoned(tiny_run, "train")
+    with pytest.raises(TrainingDiverged, match=r"epoch 1, step \d+/\d+: loss nan; lr .*non-finite features") as e:
+        train_decoder(data, "adaln", cfg_of("model", **TINY_MODEL), cfg_of("loss"), tiny_run.configs["train"], "cpu")
+    assert sid in str(e.value) or "samples)" in str(e.value)
+
+
+def test_a_nan_validation_loss_is_one_error_not_a_type_error(tiny_run):
+    import dataclasses
+
+    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
+
+    from conftest import cfg_of, TINY_MODEL
+
+    data, _ = _poisoned(tiny_run, "val")
+    cfg = dataclasses.replace(tiny_run.configs["train"], select_metric="loss", epochs=1)
+    with pytest.raises(TrainingDiverged, match="epoch 1: validation loss nan .*non-finite logits"):
+        train_decoder(data, "adaln", cfg_of("model", **TINY_MODEL), cfg_of("loss"), cfg, "cpu")

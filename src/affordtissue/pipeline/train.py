@@ -52,6 +52,22 @@ def quick_metrics(logits: torch.Tensor, data: CachedData | StreamedData, rows, t
     return {"dice": float(dice), "pck@0.05": float((dist <= 0.05).mean()), "pck@0.1": float((dist <= 0.1).mean())}
 
 
+class TrainingDiverged(ValueError):
+    """A training step or a validation pass gave a non-finite value; nothing is saved."""
+
+
+def _diverged(data, what: str, epoch: int, step: int, steps: int, lr: float, rows, feats, target) -> TrainingDiverged:
+    """The one line naming the step, the lr and the batch that gave a non-finite `what`."""
+    ids = [str(i) for i in data.index.columns["sample_id"][np.asarray(rows, np.int64)]]
+    shown = ", ".join(ids[:8]) + (f", ... ({len(ids)} samples)" if len(ids) > 8 else "")
+    bad_feats = not all(bool(torch.isfinite(f).all()) for f in feats)
+    bad_target = not bool(torch.isfinite(target).all())
+    inputs = ("non-finite " + " and ".join(n for n, b in (("features", bad_feats), ("targets", bad_target)) if b)
+              if bad_feats or bad_target else "features and targets finite")
+    return TrainingDiverged(f"{data.index.path}: training stopped at epoch {epoch + 1}, step {step + 1}/{steps}: "
+                            f"{what}; lr {lr:.4g}; batch {shown}; {inputs}; no checkpoint written")
+
+
 def train_rows(index: SampleIndex, use_views: bool) -> np.ndarray:
     return index.select("train", views=use_views)
 
@@ -104,22 +120,39 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         t0 = time.perf_counter()
         perm = data.epoch_order(rows_tr, gen)
         losses = []
-        for feats, text, target in data.batches(perm, train_cfg.batch_size, device):
+        bs = train_cfg.batch_size
+        for step, (feats, text, target) in enumerate(data.batches(perm, bs, device)):
             with autocast(amp, device):
                 logits = model(feats, text)
             loss = heatmap_loss(logits.float(), target, loss_cfg)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
+            # One host sync a step reads the loss and the gradient norm together. Under fp16 loss
+            # scaling, non-finite gradients are the scaler's to skip; only the loss is checked then.
+            if scaler.is_enabled():
+                value, norm = loss.detach().item(), 0.0
+            else:
+                grad_norm = torch.nn.utils.get_total_norm([q.grad for q in model.parameters() if q.grad is not None])
+                value, norm = torch.stack([loss.detach(), grad_norm.to(loss.device)]).tolist()
+            if not (math.isfinite(value) and math.isfinite(norm)):
+                what = f"loss {value}" if not math.isfinite(value) else f"loss {value:.4g}, gradient norm {norm}"
+                raise _diverged(data, what, epoch, step, steps_per_epoch, opt.param_groups[0]["lr"],
+                                perm[step * bs:(step + 1) * bs], feats, target)
             scaler.step(opt)
             scaler.update()
             sched.step()
-            losses.append(loss.item())
+            losses.append(value)
         rec = {"epoch": epoch, "train_loss": float(np.mean(losses)), "lr": opt.param_groups[0]["lr"],
                "epoch_s": time.perf_counter() - t0}
         if len(rows_va):
             logits = predict_logits(model, data, rows_va, device)
             target = data.targets(rows_va)
             rec["val_loss"] = float(heatmap_loss(logits, target, loss_cfg))
+            if not math.isfinite(rec["val_loss"]):
+                bad = [name for name, t in (("logits", logits), ("targets", target)) if not bool(torch.isfinite(t).all())]
+                raise TrainingDiverged(f"{data.index.path}: training stopped at epoch {epoch + 1}: validation loss "
+                                       f"{rec['val_loss']} over {len(rows_va)} val samples (non-finite "
+                                       f"{' and '.join(bad) or 'loss only'}); no checkpoint written")
             rec.update({f"val_{k}": v for k, v in quick_metrics(logits, data, rows_va, target).items()})
         score = selection_score(rec, train_cfg.select_metric)
         # Ties (PCK is coarse on small val sets) go to the later epoch: lower loss, same hits.
@@ -136,6 +169,9 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
             live.next_step()
         log.info("epoch %d/%d: %s", epoch + 1, train_cfg.epochs, ", ".join(
             f"{k} {v:.4g}" for k, v in rec.items() if k not in ("epoch", "best") and isinstance(v, float)))
+    if best_state is None:  # every epoch's selection score was NaN
+        raise TrainingDiverged(f"{data.index.path}: no epoch has a finite train.select_metric "
+                               f"{train_cfg.select_metric!r} score; no checkpoint written")
     model.load_state_dict(best_state)
     model.eval()
     return model, model_args, history
