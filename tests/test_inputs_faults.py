@@ -318,3 +318,62 @@ def test_real_sparse_cholect50_folder_holds(tmp_path):
         frames = f["frame_indices"][:]
     expect = [sum(1 for i in row if indices[0] < i and i not in on_disk) for row in frames]
     assert held.tolist() == expect and counts["held_frames"] == sum(expect) > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite numbers: NaN passes every comparison check, so each field is checked for it
+
+
+def _csv_with(tmp_path: Path, **fields) -> Path:
+    """A one-row manifest at tmp_path/root/manifest.csv with `fields` written as given."""
+    m = _csv_with_video(tmp_path, "v.mp4")
+    with open(m, newline="") as f:
+        rows = list(csv.DictReader(f))
+    rows[0].update(fields)
+    with open(m, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return m
+
+
+@pytest.mark.parametrize("fieldname,value,said", [
+    ("fps", "nan", "not a finite number: 'nan'"),
+    ("fps", "inf", "not a finite number: 'inf'"),
+    ("onset_frame", "inf", "not a finite number: 'inf'"),
+    ("width", "nan", "not a finite number: 'nan'"),
+    ("keypoints", "[[NaN, 10], [20, 10], [20, 20], [10, 20]]", "point (nan, 10.0) is not finite"),
+    ("keypoints", "[[Infinity, 10], [20, 10], [20, 20], [10, 20]]", "point (inf, 10.0) is not finite"),
+])
+def test_non_finite_manifest_numbers_are_named(tmp_path, fieldname, value, said):
+    m = _csv_with(tmp_path, **{fieldname: value})
+    with pytest.raises(ManifestError) as info:
+        load_manifest(m)
+    assert str(info.value) == f"{m}: row 2: field '{fieldname}': {said}"
+
+
+def test_a_non_finite_track_is_named_with_its_row_and_frame(tmp_path, capsys):
+    root = tmp_path / "root"
+    track = np.zeros((40, 4, 2), np.float32) + 10
+    track[17, 2, 1] = np.nan
+    root.mkdir()
+    np.save(root / "t.npy", track)
+    m = _csv_with(tmp_path, track="t.npy")
+    with pytest.raises(ValueError, match=r"manifest\.csv: row 2 \(event 'e1'\): track .*t\.npy: non-finite "
+                                         r"keypoints at frame 17 \(1 frames\)"):
+        decode_manifest(m, tmp_path / "s.h5", tiny_params())
+    assert not (tmp_path / "s.h5").exists()
+
+
+def test_a_npz_track_is_one_line_not_a_traceback(tmp_path, capsys):
+    root = tmp_path / "root"
+    root.mkdir()
+    np.savez(root / "t.npz", track=np.zeros((40, 4, 2), np.float32))
+    m = _csv_with(tmp_path, track="t.npz")
+    params = tiny_params()
+    params["data"]["root"] = str(root)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    assert cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(m),
+                     "--out", str(tmp_path / "s.h5")]) == 2
+    err = capsys.readouterr().err
+    assert "t.npz: a .npz archive; expected a .npy array" in err and len(err.strip().splitlines()) == 1, err

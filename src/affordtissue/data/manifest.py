@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import math
 import os
 import tempfile
 from dataclasses import asdict, dataclass, replace
@@ -133,9 +134,12 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
 
     def num(name, kind):
         try:
-            v = kind(float(raw[name])) if kind is int else kind(raw[name])
+            v = float(raw[name])
         except (TypeError, ValueError):
             raise _err(path, i, name, f"not a number: {raw[name]!r}") from None
+        if not math.isfinite(v):  # NaN passes every comparison check below
+            raise _err(path, i, name, f"not a finite number: {raw[name]!r}")
+        v = int(v) if kind is int else kind(v)
         if kind is int and float(raw[name]) != int(float(raw[name])):
             raise _err(path, i, name, f"not an integer: {raw[name]!r}")
         return v
@@ -176,6 +180,8 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
     if not ok:
         raise _err(path, i, "keypoints", f"expected 4 points [[x, y], ...], got {raw['keypoints']!r}")
     for x, y in pts:
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise _err(path, i, "keypoints", f"point ({x}, {y}) is not finite")
         if not (0 <= x <= width and 0 <= y <= height):
             raise _err(path, i, "keypoints",
                        f"point ({x}, {y}) lies outside the {width}x{height} frame")

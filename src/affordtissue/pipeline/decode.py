@@ -168,11 +168,20 @@ def _load_track(ev: Event, where: str) -> np.ndarray | None:
         track = np.load(ev.track)
     except Exception as e:
         raise DecodeError(f"{where}: track {ev.track}: unreadable ({e})") from None
+    if not isinstance(track, np.ndarray):  # np.load gives an NpzFile for a .npz archive
+        track.close()
+        raise DecodeError(f"{where}: track {ev.track}: a .npz archive; expected a .npy array (n_frames, 4, 2)")
     if track.ndim != 3 or track.shape[1:] != (4, 2):
         raise DecodeError(f"{where}: track {ev.track}: shape {track.shape}, expected (n_frames, 4, 2)")
     if track.shape[0] < ev.onset_frame:
         raise DecodeError(f"{where}: track {ev.track}: {track.shape[0]} frames, but target frames "
                           f"reach {ev.onset_frame - 1}")
+    if not np.issubdtype(track.dtype, np.number):
+        raise DecodeError(f"{where}: track {ev.track}: dtype {track.dtype}, expected numbers")
+    bad = np.flatnonzero(~np.isfinite(track.astype(np.float64)).all(axis=(1, 2)))
+    if bad.size:
+        raise DecodeError(f"{where}: track {ev.track}: non-finite keypoints at frame {int(bad[0])} "
+                          f"({bad.size} frames)")
     return track.astype(np.float64)
 
 
