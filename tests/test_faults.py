@@ -375,8 +375,7 @@ def test_a_matching_pixels_checkpoint_is_accepted_with_params(tiny_run, tmp_path
     from affordtissue.cli import main
 
     params, stores = _project(tiny_run, tmp_path, **{"vision_encoder.name": "pixels",
-                                                     "vision_encoder.stages": {"swin3d_t": [2, 3], "r3d_18": [3, 4],
-                                                                               "pixels": [1]}})
+                                                     "vision_encoder.stages.pixels": [1]})
     embed.embed_video_store(tiny_run.samples, stores / "video_pixels_clip.zarr",
                             **{**SWIN_TINY, "name": "pixels", "stages": [1]})
     ckpt = tmp_path / "pixels.safetensors"
@@ -538,3 +537,77 @@ def test_a_nan_validation_loss_is_one_error_not_a_type_error(tiny_run):
     cfg = dataclasses.replace(tiny_run.configs["train"], select_metric="loss", epochs=1)
     with pytest.raises(TrainingDiverged, match="epoch 1: validation loss nan .*non-finite logits"):
         train_decoder(data, "adaln", cfg_of("model", **TINY_MODEL), cfg_of("loss"), cfg, "cpu")
+
+
+# ---- everything compared: samples, params and checkpoint ----
+
+
+@pytest.mark.parametrize("stage", ["train", "evaluate", "ablate"])
+def test_samples_decoded_with_other_params_are_refused_naming_each_key(tiny_run, tmp_path, capsys, stage):
+    from affordtissue.cli import main
+
+    params, stores = _project(tiny_run, tmp_path, **{"sampling.eval_bias": 3.0, "augment.hflip": 0.25})
+    out = tmp_path / "m" / "out.json"
+    if stage == "train":
+        rc = _train(params, stores, tiny_run, tmp_path / "model.safetensors")
+    elif stage == "evaluate":
+        rc = _evaluate(params, stores, tiny_run, tiny_run.checkpoint, out)
+    else:
+        rc = main(["ablate", "--params", str(params), "--variant", "full", "--samples", str(tiny_run.samples),
+                   "--stores", str(stores), "--out", str(out), "--runs-out", str(tmp_path / "runs.json")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"decoded samples {tiny_run.samples} does not match" in err and "re-run the decode stage" in err, err
+    assert "sampling.eval_bias: stored 2.0, expected 3.0" in err and "augment.hflip: stored 0.5, expected 0.25" in err
+    assert not out.exists() and not (tmp_path / "model.safetensors").exists()
+
+
+def test_evaluate_refuses_params_the_checkpoint_was_not_trained_with(tiny_run, tmp_path, capsys):
+    params, stores = _project(tiny_run, tmp_path, **{"clip.px": [48, 48], "vision_encoder.seed": 3})
+    metrics = tmp_path / "m" / "full.json"
+    assert _evaluate(params, stores, tiny_run, tiny_run.checkpoint, metrics) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint was trained with other settings" in err, err
+    assert "clip.px: checkpoint [32, 32], expected [48, 48]" in err and "vision_encoder.seed: checkpoint 0, expected 3" in err
+    assert not metrics.exists()
+
+
+def test_evaluate_reads_every_input_before_it_writes(tiny_run, tmp_path, capsys):
+    import csv as csv_
+
+    params, stores = _project(tiny_run, tmp_path)
+    synth = tmp_path / "synth"
+    shutil.copytree(tiny_run.synth_dir, synth)
+    p = __import__("yaml").safe_load(params.read_text())
+    p["data"]["root"] = str(synth)
+    params.write_text(__import__("yaml").safe_dump(p))
+    d = tmp_path / "m"
+    d.mkdir()
+    outs = {d / n: b"old " + n.encode() for n in ("full.json", "frames.csv", "curve.csv", "pred.npz", "fig.png")}
+    for path, data in outs.items():
+        path.write_bytes(data)
+    # the video of a test event is unreadable: only the figure reads it
+    with open(synth / "manifest.csv", newline="") as f:
+        test_video = next(r["video"] for r in csv_.DictReader(f) if r["split"] == "test")
+    (synth / test_video).write_bytes(b"not a video")
+    from affordtissue.cli import main
+
+    assert main(["evaluate", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(stores),
+                 "--manifest", str(synth / "manifest.csv"), "--checkpoint", str(tiny_run.checkpoint),
+                 "--out", str(d / "full.json"), "--frames-out", str(d / "frames.csv"), "--curve-out",
+                 str(d / "curve.csv"), "--predictions", str(d / "pred.npz"), "--figure", str(d / "fig.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue evaluate: error: ") and "cannot open video" in err, err
+    assert {path: path.read_bytes() for path in outs} == outs  # nothing was rewritten
+
+
+def test_predict_params_with_another_encoder_seed_are_refused(tiny_run, tmp_path, capsys):
+    from affordtissue.cli import main
+
+    params, _ = _project(tiny_run, tmp_path, **{"vision_encoder.seed": 1})
+    ev = tiny_run.events[0]
+    assert main(["predict", "--checkpoint", str(tiny_run.checkpoint), "--video", ev.video, "--tool", ev.tool,
+                 "--action", ev.action, "--frames", "5", "--overlay", "none", "--params", str(params),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "vision_encoder.seed: checkpoint 0, expected 1" in capsys.readouterr().err
+

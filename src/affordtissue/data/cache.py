@@ -339,9 +339,28 @@ def load_for_params(params: dict, samples, stores, expect_video: dict | None = N
     t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
     want_video = {**video_expectation(params, v_cfg.name, v_cfg.context), **(expect_video or {})}
     want_text = {"encoder": t_cfg.name, **(expect_text or {})}
-    return load_cached(samples, store_path(stores, "text", t_cfg.name),
+    data = load_cached(samples, store_path(stores, "text", t_cfg.name),
                        store_path(stores, "video", v_cfg.name, v_cfg.context), section(params, "prompt").drop,
                        section(params, "targets"), want_video, want_text, section(params, "cache"))
+    check_samples_params(data.index, params)
+    return data
+
+
+def check_samples_params(index: SampleIndex, params: dict) -> None:
+    """StoreMismatch naming every dotted params key the decoded samples were made with
+    otherwise (the sections the decode stage records in the store's `params` attribute)."""
+    from dataclasses import asdict
+
+    from affordtissue.config import section
+
+    recorded = index.attrs.get("params") or {}
+    stored, expected = {}, {}
+    for name in sorted(recorded):
+        for key, value in asdict(section(params, name)).items():
+            expected[f"{name}.{key}"] = value
+        for key, value in recorded[name].items():
+            stored[f"{name}.{key}"] = value
+    check(f"decoded samples {index.path}", stored, expected, fix="re-run the decode stage", error=StoreMismatch)
 
 
 def recorded_stores(meta: dict) -> tuple[dict, dict]:

@@ -126,7 +126,8 @@ def expectations_from_params(params: dict) -> dict:
     clip, v, t = section(params, "clip"), section(params, "vision_encoder"), section(params, "text_encoder")
     return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.px": list(clip.px),
             "vision_encoder.name": v.name, "vision_encoder.context": v.context,
-            "vision_encoder.weights": v.weights_for(v.name), "text_encoder.name": t.name,
+            "vision_encoder.weights": v.weights_for(v.name),
+            "vision_encoder.seed": None if v.name == "pixels" else v.seed, "text_encoder.name": t.name,
             "prompt.drop": list(section(params, "prompt").drop)}
 
 
@@ -137,7 +138,10 @@ def trained_settings(meta: dict) -> dict:
     weights = "none" if vs.get("encoder") == "pixels" else vs.get("weights")
     return {"clip.frames": clip["frames"], "clip.stride": clip["stride"], "clip.px": clip["px"],
             "vision_encoder.name": vs.get("encoder"), "vision_encoder.context": vs.get("context", "clip"),
-            "vision_encoder.weights": weights, "text_encoder.name": ts.get("encoder"),
+            "vision_encoder.weights": weights,
+            # the encoder seed its store records (the pixels control records none)
+            "vision_encoder.seed": None if vs.get("encoder") == "pixels" else vs.get("seed"),
+            "text_encoder.name": ts.get("encoder"),
             "prompt.drop": list(meta.get("prompt_drop", []))}
 
 

@@ -26,7 +26,7 @@ from affordtissue.evaluation.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import replacing, write_json, write_text
 from affordtissue.io.video import FrameSource
-from affordtissue.model.checkpoint import check_expectations, load_checkpoint
+from affordtissue.model.checkpoint import check_expectations, expectations_from_params, load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -106,14 +106,12 @@ def run(args) -> int:
     from affordtissue.evaluation.figures import figure_grid
 
     params = load_params(args.params)
-    t_cfg, v_cfg, prompt = section(params, "text_encoder"), section(params, "vision_encoder"), section(params, "prompt")
     eval_cfg = section(params, "eval")
     device = device_of(params)
     model, model_args, meta = load_checkpoint(args.checkpoint, device)
-    # Refuse a checkpoint trained on other caches: the params' choices, then every feature
-    # attribute of the stores it recorded against the stores on disk.
-    check_expectations(meta, {"vision_encoder.name": v_cfg.name, "vision_encoder.context": v_cfg.context,
-                              "text_encoder.name": t_cfg.name, "prompt.drop": list(prompt.drop)})
+    # Refuse a checkpoint trained with other settings than params name (each differing key), then
+    # one whose recorded stores differ from the stores on disk in any feature attribute.
+    check_expectations(meta, expectations_from_params(params))
     video, text = recorded_stores(meta)
     data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
     rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
@@ -127,13 +125,16 @@ def run(args) -> int:
                         "text_weights": meta["text_store"].get("weights"),
                         "vision_encoder": meta["video_store"].get("encoder"),
                         "vision_weights": meta["video_store"].get("weights")}
-    write_json(args.out, summary)
-    write_csv(args.frames_out, records, list(FRAME_COLUMNS) + [k for k in records[0] if k not in FRAME_COLUMNS])
-    write_csv(args.curve_out, pck_by_time(records))
+    # Every input is read (the figure's video frames included) before any output is written; the
+    # metrics files go last, so a failed run leaves the previous ones.
+    curve = pck_by_time(records)
+    grid = figure_rows(records, probs, data, rows, events, missing_frames=section(params, "decode").missing_frames)
+    figure_grid(grid, args.figure, rule)
     with replacing(args.predictions) as tmp:
         np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))
-    figure_grid(figure_rows(records, probs, data, rows, events,
-                            missing_frames=section(params, "decode").missing_frames), args.figure, rule)
+    write_csv(args.curve_out, curve)
+    write_csv(args.frames_out, records, list(FRAME_COLUMNS) + [k for k in records[0] if k not in FRAME_COLUMNS])
+    write_json(args.out, summary)
     o = summary["overall"]
     log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f", eval_cfg.split, o["n"], o["dice"],
              o["pck@0.05"], o["pck@0.1"], o["hd"], o["assd"])
