@@ -611,3 +611,23 @@ def test_predict_params_with_another_encoder_seed_are_refused(tiny_run, tmp_path
                  "--out", str(tmp_path / "out")]) == 2
     assert "vision_encoder.seed: checkpoint 0, expected 1" in capsys.readouterr().err
 
+
+@pytest.mark.parametrize("content", ["pickle", "mixed"])
+def test_a_pickled_object_as_weights_is_one_line(tiny_run, tmp_path, capsys, content):
+    import collections
+    import pickle
+
+    from affordtissue.cli import main
+
+    weights = tmp_path / "w.pth"
+    if content == "pickle":
+        weights.write_bytes(pickle.dumps(collections.Counter(a=1)))
+    else:
+        torch.save({"w": torch.zeros(2), "epoch": 3}, weights)
+    params, stores = _project(tiny_run, tmp_path, **{"vision_encoder.weights.swin3d_t": str(weights)})
+    assert main(["embed-video", "--params", str(params), "--samples", str(tiny_run.samples), "--encoder", "swin3d_t",
+                 "--context", "clip", "--out", str(tmp_path / "v.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue embed-video: error: ") and len(err.strip().splitlines()) == 1, err
+    assert f"{weights}: " in err and ("a pickled object" in err if content == "pickle" else "holds a dict" in err)
+    assert not (tmp_path / "v.zarr").exists()

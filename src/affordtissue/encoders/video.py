@@ -224,15 +224,27 @@ def _torchvision(name):
 
 def read_state_dict(path: Path) -> dict:
     """A state dict from a .safetensors or torch file, unwrapped from common checkpoint wrappers."""
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    import pickle
 
-        sd = load_file(str(path))
-    else:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            sd = load_file(str(path))
+        else:
+            # weights_only refuses pickled objects other than tensors and plain containers
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: a pickled object, not a state dict of tensors (save one with "
+                         f"torch.save(model.state_dict(), path))") from None
+    except (RuntimeError, ValueError, EOFError, OSError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"{path}: not a state dict of tensors ({first})") from None
     for key in ("state_dict", "model"):  # common checkpoint wrappers
         if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
             sd = sd[key]
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise ValueError(f"{path}: holds a {type(sd).__name__}, not a state dict of tensors")
     return {k.removeprefix("module."): v for k, v in sd.items()}
 
 
