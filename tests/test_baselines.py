@@ -100,7 +100,7 @@ def test_external_heatmap_polygon_mask_point(tmp_path):
         external_heatmap({"mask": np.zeros((5, 5))}, (h, w), CFG)
 
 
-def write_store(path, n_train=4, n_test=3, frame=(24, 32), px=(8, 8)):
+def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
     """A decoded store in samples.py's layout: targets from square polygons, no real clips."""
     rng = np.random.default_rng(0)
     n = n_train + n_test
