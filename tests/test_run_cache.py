@@ -2,6 +2,7 @@
 included (dvc/stage/cache.py, `_get_cache_hash`): a params key of that name would let `dvc repro`
 restore the outputs of a run made with another value. No params key may have those names."""
 
+import json
 import os
 import re
 import subprocess
@@ -9,10 +10,8 @@ import sys
 from pathlib import Path
 
 import h5py
-import json
 import pytest
 import yaml
-
 from test_pipeline import ROOT, make_project, tiny_params
 
 RUN_CACHE_IGNORED = {"size", "nfiles"}
@@ -45,16 +44,35 @@ def test_the_key_scan_finds_a_nested_size():
 def _dvc(args, cwd, timeout=900) -> str:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="2")
     out = subprocess.run([str(Path(sys.executable).with_name("dvc")), *args], cwd=cwd, env=env,
-                         capture_output=True, text=True, timeout=timeout)
+                         capture_output=True, text=True, timeout=timeout, check=False)
     assert out.returncode == 0, f"dvc {args} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
     return out.stdout + out.stderr
 
 
 @pytest.mark.slow
 def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
+    """Also the README's way back after a failed `dvc repro` (a diverging train stage)."""
     params = tiny_params()
     proj = make_project(tmp_path, params)
     _dvc(["repro", "evaluate"], proj)
+    subprocess.run(["git", "add", "-A"], cwd=proj, check=True)
+    subprocess.run(["git", "commit", "-qm", "first run"], cwd=proj, check=True)
+    kept = {f: (proj / f).read_bytes() for f in ("models/full/model.safetensors", "dvclive/train/metrics.json")}
+
+    # A failed repro: DVC removes train's outputs first; the README's commands bring them back.
+    diverging = {**params, "train": {**params["train"], "lr": 1e30}}
+    (proj / "params.yaml").write_text(yaml.safe_dump(diverging, sort_keys=False))
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="2")
+    failed = subprocess.run([str(Path(sys.executable).with_name("dvc")), "repro", "evaluate"], cwd=proj, env=env,
+                            capture_output=True, text=True, timeout=900, check=False)
+    assert failed.returncode != 0 and "training stopped at epoch 1" in failed.stdout + failed.stderr
+    assert not any((proj / f).exists() for f in kept)
+    subprocess.run(["git", "checkout", "--", "params.yaml"], cwd=proj, check=True)
+    _dvc(["checkout", "train"], proj)
+    subprocess.run(["git", "checkout", "--", "metrics/", "dvclive/"], cwd=proj, check=True)
+    assert {f: (proj / f).read_bytes() for f in kept} == kept
+    assert "Data and pipelines are up to date" in _dvc(["status", "evaluate"], proj)
+
     # clip.px [32, 32] -> [48, 48]: a 3x3 swin3d_t stage-3 grid, 24x24 heatmaps at model.patch 8
     # (decode and embed_video read clip, not targets).
     params["clip"]["px"], params["targets"]["px"] = [48, 48], [24, 24]
@@ -67,3 +85,19 @@ def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
     with h5py.File(proj / "data/decoded/samples.h5", "r") as f:
         assert json.loads(f.attrs["params"])["clip"]["px"] == [48, 48]
         assert f["frames"].shape[1:3] == (48, 48)
+
+
+def test_samples_and_checkpoints_recorded_with_clip_size_are_refused():
+    from types import SimpleNamespace
+
+    from affordtissue.config import load_params
+    from affordtissue.data.cache import check_samples_params
+    from affordtissue.data.stores import StoreMismatch
+    from affordtissue.model.checkpoint import CheckpointMismatch, clip_of_meta
+
+    old_clip = {"frames": 8, "stride": 6, "size": [112, 112]}
+    with pytest.raises(CheckpointMismatch, match="without px .*re-run the train stage"):
+        clip_of_meta({"samples": {"clip": old_clip}})
+    index = SimpleNamespace(path="samples.h5", attrs={"params": {"clip": old_clip}})
+    with pytest.raises(StoreMismatch, match=r"re-run the decode stage.*\n  clip\.px: not stored, expected \[112, 112\]"):
+        check_samples_params(index, load_params(ROOT / "params.yaml"))
