@@ -116,6 +116,9 @@ def clip_of_meta(meta: dict) -> dict:
     if not clip:
         raise CheckpointMismatch("checkpoint metadata has no samples.clip (the decode settings it was "
                                  "trained on); it was saved without checkpoint.checkpoint_meta")
+    if "px" not in clip:  # saved before clip.size became clip.px
+        raise CheckpointMismatch(f"checkpoint metadata records samples.clip {sorted(clip)} without px (saved "
+                                 f"before clip.size was renamed clip.px); re-run the train stage")
     return {"frames": int(clip["frames"]), "stride": int(clip["stride"]), "px": [int(v) for v in clip["px"]]}
 
 
