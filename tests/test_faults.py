@@ -518,7 +518,7 @@ def test_a_non_finite_loss_stops_train_in_one_line_and_keeps_the_checkpoint(tiny
 def test_nan_features_stop_training_naming_the_step_and_the_sample(tiny_run):
     from affordtissue.pipeline.train import TrainingDiverged, train_decoder
 
-    from conftest import cfg_of, TINY_MODEL
+    from conftest import TINY_MODEL, cfg_of
 
     data, sid = _poisoned(tiny_run, "train")
     with pytest.raises(TrainingDiverged, match=r"epoch 1, step \d+/\d+: loss nan; lr .*non-finite features") as e:
@@ -531,7 +531,7 @@ def test_a_nan_validation_loss_is_one_error_not_a_type_error(tiny_run):
 
     from affordtissue.pipeline.train import TrainingDiverged, train_decoder
 
-    from conftest import cfg_of, TINY_MODEL
+    from conftest import TINY_MODEL, cfg_of
 
     data, _ = _poisoned(tiny_run, "val")
     cfg = dataclasses.replace(tiny_run.configs["train"], select_metric="loss", epochs=1)
@@ -624,7 +624,7 @@ def test_a_pickled_object_as_weights_is_one_line(tiny_run, tmp_path, capsys, con
         weights.write_bytes(pickle.dumps(collections.Counter(a=1)))
     else:
         torch.save({"w": torch.zeros(2), "epoch": 3}, weights)
-    params, stores = _project(tiny_run, tmp_path, **{"vision_encoder.weights.swin3d_t": str(weights)})
+    params, _ = _project(tiny_run, tmp_path, **{"vision_encoder.weights.swin3d_t": str(weights)})
     assert main(["embed-video", "--params", str(params), "--samples", str(tiny_run.samples), "--encoder", "swin3d_t",
                  "--context", "clip", "--out", str(tmp_path / "v.zarr")]) == 2
     err = capsys.readouterr().err
