@@ -345,9 +345,9 @@ def test_evaluate_refuses_a_store_other_than_the_one_the_checkpoint_trained_on(t
 
 
 @pytest.mark.parametrize("override,named", [
-    ({"clip.size": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
+    ({"clip.px": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
     ({"vision_encoder.seed": 1}, "seed: stored 0, expected 1"),
-    ({"vision_encoder.stages": {"swin3d_t": [3], "r3d_18": [3, 4], "pixels": [0, 1]}}, "stages: stored [2, 3], expected [3]"),
+    ({"vision_encoder.stages.swin3d_t": [3]}, "stages: stored [2, 3], expected [3]"),
     ({"vision_encoder.amp": "none"}, "amp_requested: stored 'bf16', expected 'none'"),
 ])
 def test_train_refuses_caches_made_with_other_settings_naming_the_attribute(tiny_run, tmp_path, capsys,
@@ -375,8 +375,7 @@ def test_a_matching_pixels_checkpoint_is_accepted_with_params(tiny_run, tmp_path
     from affordtissue.cli import main
 
     params, stores = _project(tiny_run, tmp_path, **{"vision_encoder.name": "pixels",
-                                                     "vision_encoder.stages": {"swin3d_t": [2, 3], "r3d_18": [3, 4],
-                                                                               "pixels": [1]}})
+                                                     "vision_encoder.stages.pixels": [1]})
     embed.embed_video_store(tiny_run.samples, stores / "video_pixels_clip.zarr",
                             **{**SWIN_TINY, "name": "pixels", "stages": [1]})
     ckpt = tmp_path / "pixels.safetensors"
@@ -409,7 +408,7 @@ def _params_with(tmp_path, edit):
 
 
 @pytest.mark.parametrize("edit,message", [
-    (lambda p: p["clip"].update(size=[112]), "clip.size = [112]: expected a list of 2 values"),
+    (lambda p: p["clip"].update(px=[112]), "clip.px = [112]: expected a list of 2 values"),
     (lambda p: p["clip"].update(frames=0), "clip.frames = 0: must be >= 1"),
     (lambda p: p.update(trian=p.pop("train")), "unknown sections ['trian']"),
     (lambda p: p["train"].pop("lr"), "params section 'train': missing keys ['lr']"),
@@ -422,6 +421,12 @@ def _params_with(tmp_path, edit):
     (lambda p: p["vision_encoder"]["weights"].update(resnet="none"), "vision_encoder.weights.resnet: unknown encoder"),
     (lambda p: p["stores"]["video"].pop("r3d_18_clip"), "ablations.variants.vision_r3d_18 reads the r3d_18/clip video store"),
     (lambda p: p["vision_encoder"].update(context="frame", name="pixels"), "vision_encoder pixels/frame: no video store"),
+    (lambda p: p["ablations"].update(seeds=[0, 0]), "ablations.seeds = [0, 0]: seeds [0] repeat"),
+    (lambda p: p["ablations"].update(seeds=[]), "ablations.seeds = []: expected at least one seed"),
+    (lambda p: p["stores"]["video"].update(foo=p["stores"]["video"].pop("r3d_18_clip")),
+     "stores.video.foo: the key must be r3d_18_clip"),
+    (lambda p: p["stores"].update(video={}), "stores.video is empty"),
+    (lambda p: p["model"].update(heads=5), "model.heads = 5: must divide model.dim = 96"),
 ])
 def test_bad_params_are_one_line_naming_the_key(tmp_path, capsys, edit, message):
     from affordtissue.cli import main
@@ -482,3 +487,147 @@ def test_a_truncated_checkpoint_in_predict_is_one_line(tiny_run, tmp_path, capsy
                  "--action", ev.action, "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "bad.safetensors" in err and len(err.strip().splitlines()) == 1
+
+
+# ---- finite or stop: training ----
+
+
+def _poisoned(tiny_run, split):
+    """A copy of the tiny run's cached data whose first `split` sample has NaN features."""
+    import dataclasses
+
+    data = dataclasses.replace(tiny_run.data, feats=[f.clone() for f in tiny_run.data.feats])
+    row = int(data.index.select(split, views=False)[0])
+    data.feats[0][row] = float("nan")
+    return data, str(data.index.columns["sample_id"][row])
+
+
+def test_a_non_finite_loss_stops_train_in_one_line_and_keeps_the_checkpoint(tiny_run, tmp_path, capsys):
+    params, stores = _project(tiny_run, tmp_path, **{"train.lr": 1e30})
+    out = tmp_path / "model.safetensors"
+    shutil.copy(tiny_run.checkpoint, out)
+    before = out.read_bytes()
+    assert _train(params, stores, tiny_run, out) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue train: error: ") and len(err.strip().splitlines()) == 1, err
+    assert "training stopped at epoch 1, step " in err and "loss nan; lr " in err and "batch case" in err, err
+    assert "features and targets finite" in err and "no checkpoint written" in err, err
+    assert out.read_bytes() == before
+
+
+def test_nan_features_stop_training_naming_the_step_and_the_sample(tiny_run):
+    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
+
+    from conftest import TINY_MODEL, cfg_of
+
+    data, sid = _poisoned(tiny_run, "train")
+    with pytest.raises(TrainingDiverged, match=r"epoch 1, step \d+/\d+: loss nan; lr .*non-finite features") as e:
+        train_decoder(data, "adaln", cfg_of("model", **TINY_MODEL), cfg_of("loss"), tiny_run.configs["train"], "cpu")
+    assert sid in str(e.value) or "samples)" in str(e.value)
+
+
+def test_a_nan_validation_loss_is_one_error_not_a_type_error(tiny_run):
+    import dataclasses
+
+    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
+
+    from conftest import TINY_MODEL, cfg_of
+
+    data, _ = _poisoned(tiny_run, "val")
+    cfg = dataclasses.replace(tiny_run.configs["train"], select_metric="loss", epochs=1)
+    with pytest.raises(TrainingDiverged, match="epoch 1: validation loss nan .*non-finite logits"):
+        train_decoder(data, "adaln", cfg_of("model", **TINY_MODEL), cfg_of("loss"), cfg, "cpu")
+
+
+# ---- everything compared: samples, params and checkpoint ----
+
+
+@pytest.mark.parametrize("stage", ["train", "evaluate", "ablate"])
+def test_samples_decoded_with_other_params_are_refused_naming_each_key(tiny_run, tmp_path, capsys, stage):
+    from affordtissue.cli import main
+
+    params, stores = _project(tiny_run, tmp_path, **{"sampling.eval_bias": 3.0, "augment.hflip": 0.25})
+    out = tmp_path / "m" / "out.json"
+    if stage == "train":
+        rc = _train(params, stores, tiny_run, tmp_path / "model.safetensors")
+    elif stage == "evaluate":
+        rc = _evaluate(params, stores, tiny_run, tiny_run.checkpoint, out)
+    else:
+        rc = main(["ablate", "--params", str(params), "--variant", "full", "--samples", str(tiny_run.samples),
+                   "--stores", str(stores), "--out", str(out), "--runs-out", str(tmp_path / "runs.json")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"decoded samples {tiny_run.samples} does not match" in err and "re-run the decode stage" in err, err
+    assert "sampling.eval_bias: stored 2.0, expected 3.0" in err and "augment.hflip: stored 0.5, expected 0.25" in err
+    assert not out.exists() and not (tmp_path / "model.safetensors").exists()
+
+
+def test_evaluate_refuses_params_the_checkpoint_was_not_trained_with(tiny_run, tmp_path, capsys):
+    params, stores = _project(tiny_run, tmp_path, **{"clip.px": [48, 48], "vision_encoder.seed": 3})
+    metrics = tmp_path / "m" / "full.json"
+    assert _evaluate(params, stores, tiny_run, tiny_run.checkpoint, metrics) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint was trained with other settings" in err, err
+    assert "clip.px: checkpoint [32, 32], expected [48, 48]" in err and "vision_encoder.seed: checkpoint 0, expected 3" in err
+    assert not metrics.exists()
+
+
+def test_evaluate_reads_every_input_before_it_writes(tiny_run, tmp_path, capsys):
+    import csv as csv_
+
+    params, stores = _project(tiny_run, tmp_path)
+    synth = tmp_path / "synth"
+    shutil.copytree(tiny_run.synth_dir, synth)
+    p = __import__("yaml").safe_load(params.read_text())
+    p["data"]["root"] = str(synth)
+    params.write_text(__import__("yaml").safe_dump(p))
+    d = tmp_path / "m"
+    d.mkdir()
+    outs = {d / n: b"old " + n.encode() for n in ("full.json", "frames.csv", "curve.csv", "pred.npz", "fig.png")}
+    for path, data in outs.items():
+        path.write_bytes(data)
+    # the video of a test event is unreadable: only the figure reads it
+    with open(synth / "manifest.csv", newline="") as f:
+        test_video = next(r["video"] for r in csv_.DictReader(f) if r["split"] == "test")
+    (synth / test_video).write_bytes(b"not a video")
+    from affordtissue.cli import main
+
+    assert main(["evaluate", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(stores),
+                 "--manifest", str(synth / "manifest.csv"), "--checkpoint", str(tiny_run.checkpoint),
+                 "--out", str(d / "full.json"), "--frames-out", str(d / "frames.csv"), "--curve-out",
+                 str(d / "curve.csv"), "--predictions", str(d / "pred.npz"), "--figure", str(d / "fig.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue evaluate: error: ") and "cannot open video" in err, err
+    assert {path: path.read_bytes() for path in outs} == outs  # nothing was rewritten
+
+
+def test_predict_params_with_another_encoder_seed_are_refused(tiny_run, tmp_path, capsys):
+    from affordtissue.cli import main
+
+    params, _ = _project(tiny_run, tmp_path, **{"vision_encoder.seed": 1})
+    ev = tiny_run.events[0]
+    assert main(["predict", "--checkpoint", str(tiny_run.checkpoint), "--video", ev.video, "--tool", ev.tool,
+                 "--action", ev.action, "--frames", "5", "--overlay", "none", "--params", str(params),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "vision_encoder.seed: checkpoint 0, expected 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content", ["pickle", "mixed"])
+def test_a_pickled_object_as_weights_is_one_line(tiny_run, tmp_path, capsys, content):
+    import collections
+    import pickle
+
+    from affordtissue.cli import main
+
+    weights = tmp_path / "w.pth"
+    if content == "pickle":
+        weights.write_bytes(pickle.dumps(collections.Counter(a=1)))
+    else:
+        torch.save({"w": torch.zeros(2), "epoch": 3}, weights)
+    params, _ = _project(tiny_run, tmp_path, **{"vision_encoder.weights.swin3d_t": str(weights)})
+    assert main(["embed-video", "--params", str(params), "--samples", str(tiny_run.samples), "--encoder", "swin3d_t",
+                 "--context", "clip", "--out", str(tmp_path / "v.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("affordtissue embed-video: error: ") and len(err.strip().splitlines()) == 1, err
+    assert f"{weights}: " in err and ("a pickled object" in err if content == "pickle" else "holds a dict" in err)
+    assert not (tmp_path / "v.zarr").exists()

@@ -168,11 +168,20 @@ def _load_track(ev: Event, where: str) -> np.ndarray | None:
         track = np.load(ev.track)
     except Exception as e:
         raise DecodeError(f"{where}: track {ev.track}: unreadable ({e})") from None
+    if not isinstance(track, np.ndarray):  # np.load gives an NpzFile for a .npz archive
+        track.close()
+        raise DecodeError(f"{where}: track {ev.track}: a .npz archive; expected a .npy array (n_frames, 4, 2)")
     if track.ndim != 3 or track.shape[1:] != (4, 2):
         raise DecodeError(f"{where}: track {ev.track}: shape {track.shape}, expected (n_frames, 4, 2)")
     if track.shape[0] < ev.onset_frame:
         raise DecodeError(f"{where}: track {ev.track}: {track.shape[0]} frames, but target frames "
                           f"reach {ev.onset_frame - 1}")
+    if not np.issubdtype(track.dtype, np.number):
+        raise DecodeError(f"{where}: track {ev.track}: dtype {track.dtype}, expected numbers")
+    bad = np.flatnonzero(~np.isfinite(track.astype(np.float64)).all(axis=(1, 2)))
+    if bad.size:
+        raise DecodeError(f"{where}: track {ev.track}: non-finite keypoints at frame {int(bad[0])} "
+                          f"({bad.size} frames)")
     return track.astype(np.float64)
 
 
@@ -436,7 +445,7 @@ def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, co
     f.attrs["fingerprint"] = fingerprint(sample_ids, params)
     f.attrs["manifest"] = manifest
     f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: "
-                                "video_io.preprocess_frames (cv2.INTER_AREA) to clip.size; a sample is its "
+                                "video_io.preprocess_frames (cv2.INTER_AREA) to clip.px; a sample is its "
                                 "clip_frames rows, an augmented view rebuilt from them by augment.apply_view "
                                 "at read time; targets are geometry only (polygon, centroid, frame size): "
                                 "heatmaps are made from them at load time with the targets params")
@@ -493,7 +502,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
     scratch = final.with_name(final.name + ".scratch")
     store = dst = None
     try:
-        store = _Store(scratch, len(rows), clip.frames, tuple(clip.size))
+        store = _Store(scratch, len(rows), clip.frames, tuple(clip.px))
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
@@ -509,7 +518,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
             try:
                 with FrameSource.open(video, expected_fps=ev.fps, expected_size=(ev.height, ev.width),
                                       missing_frames=decode.missing_frames) as src:
-                    source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.size),
+                    source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.px),
                                                    augment=augment)
                     last = _check_end(src, items, manifest, row_numbers)
                     name = os.path.relpath(video, base) if base is not None else str(video)
