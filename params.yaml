@@ -20,7 +20,7 @@ synth:
   pre_action_s: 3.0            # seconds of usable pre-action video per event
   lead_in_s: 2.0               # video before the first usable pre-action frame
   post_action_s: 0.4
-  pair_floor: 0.15             # minimum share of every tool-action pair (0.08 left the ablations of the prompt within seed spread)
+  pair_floor: 0.15             # minimum share of every tool-action pair, so every pair can be scored (docs/synthetic-benchmark.md)
   occlusion_rate: 0.35         # events whose target is hidden at late pre-action frames
   smokeout_rate: 0.8           # events where smoke fills the view for 0.5-1 s (then clears)
   splits: {train: 0.6, val: 0.1, test: 0.3}
@@ -120,34 +120,27 @@ model:
   heads: 4
   mlp_ratio: 2.0
   text_hidden: 256
-  # Tokens on the coarsest stored grid (7x7 at 112 px); the finer 14x14 stage is folded into
-  # the channels (space-to-depth). Measured: as accurate as 14x14 tokens at a third of the time.
+  # coarse: tokens on the coarsest stored grid (7x7 at 112 px), the finer 14x14 stage folded into
+  # the channels (space-to-depth); fine: tokens on the finest stored grid (docs/training.md compares them).
   tokens: coarse               # coarse | fine
   patch: 8                     # output pixels per token: 7x7 tokens -> 56x56 heatmap (targets.px)
   # Output head: linear (unpatchify each token to patch x patch pixels) | skip (tokens upsampled
-  # with the finest stored stage through a skip connection). skip with train.batch_size 32 gave
-  # PCK@0.1 0.486, PCK@0.05 0.264 (linear: 0.413, 0.156) but left w/o action and w/o previous
-  # frames within the seed spread, so the benchmark's default stays linear (docs/localisation.md).
-  # With sampling.train_frames 6 and loss.spatial_ce 1.0 as well (presets/sharp.yaml): PCK@0.1 0.635,
-  # every prompt and context ablation beyond the spread, at ~4x the training time (docs/localisation.md).
-  # decoder cross_attn ends in a cross-attention readout (per-pixel queries scored against the
-  # text; width models.READOUT_WIDTH = 32): PCK@0.1 0.187 -> 0.409, HD 153.6 -> 84.9 (docs/localisation.md).
+  # with the finest stored stage through a skip connection; presets/sharp.yaml uses it). Both
+  # decoders end in it; cross_attn adds a cross-attention readout against the text
+  # (model/decoders.py). docs/localisation.md measures the heads and the readout.
   head: linear
 
 loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the paper's) + spatial_ce x CE
   bce: 1.0
   soft_iou: 1.0
   # Cross-entropy of the target map (normalised to sum 1) against the softmax of the logits over
-  # the pixels (models.spatial_ce_loss). At 0.3 (3 seeds, same training time): full model PCK@0.1
-  # 0.413 -> 0.502, ASSD 49.3 -> 38.1, but w/o previous frames fell within the seed spread (0.459 +-
-  # 0.030; at 0.1: 0.468 +- 0.012 against 0.476), so the default stays the paper's loss
-  # (docs/localisation.md, reports/spatial_ce/). The sharp preset uses 1.0.
+  # the pixels (model/decoders.py spatial_ce_loss); 0 is the paper's loss, presets/sharp.yaml uses
+  # 1.0 (docs/localisation.md, "The spatial cross-entropy").
   spatial_ce: 0.0
 
 train:
-  # The paper trains 100 epochs at lr 1e-4 on ~15k clips. At this scale (576 cached samples,
-  # 9 steps an epoch) lr 1e-4 barely moves the adaLN-Zero decoder in 30 epochs (val PCK@0.1
-  # 0.16, a prior's level); 2e-3 to 3e-3 for 24 epochs converges (docs/training.md).
+  # The paper trains 100 epochs at lr 1e-4 on ~15k clips; on the benchmark's few hundred cached
+  # samples a higher lr over fewer epochs converges (docs/training.md, presets/paper.yaml for the paper's).
   epochs: 24
   batch_size: 64
   lr: 3.0e-3
@@ -155,9 +148,7 @@ train:
   warmup_epochs: 1
   use_views: true              # train on the cached augmented views
   # Which epoch's weights are kept: last (the cosine schedule ends at lr 0) | loss | dice |
-  # pck@0.05 | pck@0.1 (best on the validation split). The 96 validation frames (4 patients) are
-  # too few to choose by: picking by val PCK@0.1 left test PCK@0.1 spread 0.34-0.47 over seeds
-  # where the last epochs gave 0.42-0.48 (docs/training.md).
+  # pck@0.05 | pck@0.1 (best on the validation split; docs/training.md on choosing by a small one).
   select_metric: last
   seed: 0
   # Autocast of the decoder's forward pass: none keeps this small decoder in float32 (the
@@ -175,14 +166,14 @@ eval:
 
 # How train, evaluate and ablate hold the cached tensors (docs/training.md, Streaming). When the
 # float32 cache of the whole video store plus its heatmap targets fits memory_budget_mb, it is
-# loaded into memory (the default benchmark's is 0.58 GB); otherwise the stages stream whole shards
+# loaded into memory; otherwise the stages stream whole shards
 # from the store with a background reader, and training visits the shards in a seeded shuffled
 # order, shuffling rows within windows of window_shards shards (another order than in memory, so
 # other weights; evaluation scores the same either way). The budget is per process: ablations.workers
 # processes hold up to workers x the budget.
 cache:
   memory_budget_mb: 4096
-  window_shards: 4             # shards whose rows one training shuffle mixes (~29 MB each at the default shapes)
+  window_shards: 4             # shards whose rows one training shuffle mixes
   prefetch_shards: 2           # shards the reader reads ahead of the consumer
 
 ablations:
