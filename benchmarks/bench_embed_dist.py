@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 DRIVER = """
 import logging, sys
-from affordtissue import embed
+from affordtissue.pipeline import embed
 from affordtissue.config import ClipConfig
 logging.basicConfig(level=logging.INFO, format="%(message)s")
 samples, out, name, frames, size, stride, shard_rows, batch = sys.argv[1:9]

@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 DRIVER = '''
 import argparse, logging, os, sys, time
-from affordtissue import embed
+from affordtissue.pipeline import embed
 from affordtissue.config import ClipConfig
 from affordtissue.encoders.video import VideoEncoder
 
