@@ -18,6 +18,21 @@ sampling.min_pre_action: 3
 sampling.on_short: skip
 # Real frames are wider than the synthetic 426x240: the Gaussian's floor stays a small share of them.
 targets.sigma_min_px: 24.0
-# Two training videos per leave-one-video-out fold overfit the default 24 epochs: 8 gave pooled
-# PCK@0.1 0.236 against 0.154 (4: 0.176, 12: 0.208), chosen on the development folds (docs/real-data.md).
-train.epochs: 8
+# The vision encoder: EfficientNet-Lite0 with its installed ImageNet weights, every context frame
+# at 224 px, its stride-16 and stride-32 stages (14x14 and 7x7, the decoder's grids); chosen with
+# the decoder settings below on the development videos' leave-one-video-out folds (docs/real-data.md).
+vision_encoder.name: efficientnet_lite0
+vision_encoder.stages.efficientnet_lite0: [3, 4]
+stores.video:                  # the default's stores (the ablation matrix reads them) and this encoder's
+  swin3d_t_clip: {encoder: swin3d_t, context: clip}
+  swin3d_t_frame: {encoder: swin3d_t, context: frame}
+  r3d_18_clip: {encoder: r3d_18, context: clip}
+  pixels_clip: {encoder: pixels, context: clip}
+  efficientnet_lite0_clip: {encoder: efficientnet_lite0, context: clip}
+clip.px: [224, 224]
+# The decoder on a few hundred real samples: 40 epochs at batch 16, the skip head and the spatial
+# cross-entropy term.
+train.epochs: 40
+train.batch_size: 16
+model.head: skip
+loss.spatial_ce: 1.0

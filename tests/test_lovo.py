@@ -27,7 +27,7 @@ needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID68.json").exists(),
 CUT = {"VID68": 75, "VID70": 190, "VID73": 300}
 TINY = ["clip.px=[32,32]", "clip.frames=4", "targets.px=[16,16]", "model.dim=32", "model.depth=1",
         "model.heads=2", "model.text_hidden=32", "train.epochs=2", "train.batch_size=8",
-        "vision_encoder.amp=bf16", "device=cpu"]
+        "vision_encoder.amp=bf16", "device=cpu", "vision_encoder.stages.efficientnet_lite0=[2,3]"]
 
 
 def _few_frames(dst: Path) -> tuple[Path, Path]:
@@ -61,7 +61,7 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
 
     doc = json.loads((tmp_path / "out" / "lovo.json").read_text())
     assert doc["videos"] == sorted(CUT) and doc["seeds"] == [0, 1]
-    assert doc["config"]["vision_encoder"] == "swin3d_t" and doc["config"]["text_encoder"] == "minilm"
+    assert doc["config"]["vision_encoder"] == "efficientnet_lite0" and doc["config"]["text_encoder"] == "minilm"
     assert set(doc["config"]["loss"]) == {"bce", "soft_iou", "spatial_ce"}
     metrics = {"pck@0.1", "pck@0.05", "assd", "hd", "dice"}
     n_test = 0

@@ -189,7 +189,7 @@ def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
                "--split", "VID68=train", "VID70=val", "VID73=test"], proj)
     assert "events from 3 videos" in out
     tiny = ["clip.px=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
-            "ablations.seeds=[0]", "ablations.variants={full:{}}"]
+            "ablations.seeds=[0]", "ablations.variants={full:{}}", "vision_encoder.stages.efficientnet_lite0=[2,3]"]
     cmd = [str(bin_ / "affordtissue"), "exp-preset", "cholect50"]
     for s in tiny:
         cmd += ["-S", s]
