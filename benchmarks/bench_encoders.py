@@ -71,6 +71,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--quick", action="store_true", help="default clip only")
     p.add_argument("--encoders", nargs="+", default=["swin3d_t", "r3d_18", "efficientnet_lite0"], choices=sorted(STAGES))
+    p.add_argument("--amp", nargs="+", default=["none", "bf16"], choices=["none", "bf16"],
+                   help="autocast modes to time (bf16 is emulated, and slow, on a CPU without it)")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -78,7 +80,8 @@ def main() -> None:
 
     print(f"# encoder benchmark: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    peak = {"fp32": matmul_gflops(torch.float32, 2048), "bf16": matmul_gflops(torch.bfloat16, 4096)}
+    peak = {"fp32": matmul_gflops(torch.float32, 2048),
+            "bf16": matmul_gflops(torch.bfloat16, 4096) if "bf16" in args.amp else float("nan")}
     print(f"matmul peak (start): fp32 {peak['fp32']:.0f} GFLOP/s (2048^3), bf16 {peak['bf16']:.0f} GFLOP/s (4096^3)\n")
 
     print("## feature shapes per stage (C, h, w)\n")
@@ -101,7 +104,7 @@ def main() -> None:
             if args.quick and not label.startswith("default"):
                 continue
             paper = not label.startswith("default")
-            for amp in ("none", "bf16"):
+            for amp in args.amp:
                 enc = load_video_encoder(name, "none", stored[name], seed=0, amp=amp)
                 fl, _ = flops_and_shapes(enc, t, h, w)
                 batch = 1 if paper else 4
@@ -115,7 +118,8 @@ def main() -> None:
                 print(f"| {name} | {stored[name]} | {label} | {amp} | {batch} | {fl / 1e9:.2f} | {cps:.2f} ({med:.2f}) | "
                       f"{rate:.0f} | {100 * rate / peak[dt]:.0f}% |", flush=True)
     # The cores are shared: measure the peak again and keep the better one (fractions use it).
-    again = {"fp32": matmul_gflops(torch.float32, 2048), "bf16": matmul_gflops(torch.bfloat16, 4096)}
+    again = {"fp32": matmul_gflops(torch.float32, 2048),
+             "bf16": matmul_gflops(torch.bfloat16, 4096) if "bf16" in args.amp else float("nan")}
     peak = {k: max(v, again[k]) for k, v in peak.items()}
     print(f"\nmatmul peak (best of start and end): fp32 {peak['fp32']:.0f}, bf16 {peak['bf16']:.0f} GFLOP/s; "
           f"fractions against it:")
