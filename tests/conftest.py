@@ -100,6 +100,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     from affordtissue.config import section
     from affordtissue.data.cache import load_for_params
     from affordtissue.data.manifest import load_manifest
+    from affordtissue.evaluation.regions import RegionRule
     from affordtissue.model.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
     from affordtissue.pipeline import train as tr
     from affordtissue.pipeline.decode import decode_events
@@ -135,7 +136,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     data = load_for_params(params, samples, root)
     model, model_args, history = tr.train_decoder(data, "adaln", cfg["model"], cfg["loss"], cfg["train"], "cpu")
     checkpoint = root / "model.safetensors"
-    save_checkpoint(checkpoint, model, model_args, checkpoint_meta(data, (), history, cfg["train"], tr.region_rule(params)))
+    save_checkpoint(checkpoint, model, model_args, checkpoint_meta(data, (), history, cfg["train"], RegionRule.from_config(section(params, "eval"))))
     _, _, meta = load_checkpoint(checkpoint)
     lap("train")
     return TinyRun(root=root, synth_dir=synth_dir, manifest=manifest, samples=samples, text_store=text_store,

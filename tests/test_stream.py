@@ -90,9 +90,10 @@ def test_streamed_batches_and_targets_are_the_in_memory_ones(tiny_run, sharded):
 
 def test_streamed_evaluation_gives_the_in_memory_metrics(tiny_run, sharded):
     from affordtissue.evaluation.scoring import evaluate_model
-    from affordtissue.pipeline.train import region_rule
+    from affordtissue.config import section
+    from affordtissue.evaluation.regions import RegionRule
 
-    rule = region_rule(tiny_run.params)
+    rule = RegionRule.from_config(section(tiny_run.params, "eval"))
     mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)
     for split in ("test", "train"):  # the tiny test split is 4 frames; train's view-0 rows span shards
         a = evaluate_model(tiny_run.model, mem, "cpu", rule, batch_size=8, split=split)

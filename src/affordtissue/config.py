@@ -23,7 +23,7 @@ from typing import Any
 
 import yaml
 
-from affordtissue.constants import VISION_ENCODERS
+from affordtissue.constants import VISION_ENCODERS, video_store_key
 
 
 class ConfigError(ValueError):
@@ -385,9 +385,9 @@ def _check_cross(params: dict) -> None:
         _value(store["encoder"], str, f"{where}.encoder", {"choices": choices("vision_encoder", "name")})
         _value(store["context"], str, f"{where}.context", {"choices": choices("vision_encoder", "context")})
         # dvc.yaml writes video_<key>.zarr; train, evaluate and ablate read video_<encoder>_<context>.zarr.
-        if key != f"{store['encoder']}_{store['context']}":
-            raise ConfigError(f"{where}: the key must be {store['encoder']}_{store['context']} (<encoder>_<context>: "
-                              f"the stores are read by that name)")
+        if key != video_store_key(store["encoder"], store["context"]):
+            raise ConfigError(f"{where}: the key must be {video_store_key(store['encoder'], store['context'])} "
+                              f"(<encoder>_<context>: the stores are read by that name)")
     have = {(s["encoder"], s["context"]) for s in params["stores"]["video"].values()}
     want = (params["vision_encoder"]["name"], params["vision_encoder"]["context"])
     if want not in have:

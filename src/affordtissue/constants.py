@@ -1,4 +1,7 @@
-"""The tool-action vocabulary of the AffordTissue paper (Table 1)."""
+"""The tool-action vocabulary of the AffordTissue paper (Table 1), the vision encoders, and where
+the stores live."""
+
+from pathlib import Path
 
 TOOLS = ("hook", "grasper", "scissors", "clipper")
 ACTIONS = ("dissect", "grasp", "clip", "cut")
@@ -19,6 +22,29 @@ SPLITS = ("train", "val", "test")
 # Vision encoders (encoders/video.py implements each): video networks, per-frame image networks,
 # and the pixels control.
 VISION_ENCODERS = ("swin3d_t", "r3d_18", "pixels", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
+
+# Where the embed stages write the stores (dvc.yaml's outs) and train, evaluate and ablate read
+# them; the text stores are in its TEXT_STORES folder.
+STORES_DIR = "data/embeddings"
+TEXT_STORES = "text"
+
+
+def video_store_key(encoder: str, context: str) -> str:
+    """The name of a video store, and its key in params' stores.video: <encoder>_<context>."""
+    return f"{encoder}_{context}"
+
+
+def text_store_path(text_dir, name: str) -> Path:
+    """The store of text encoder `name` in a folder of text stores: <name>.zarr."""
+    return Path(text_dir) / f"{name}.zarr"
+
+
+def store_path(root, kind: str, name: str, context: str | None = None) -> Path:
+    """A store under `root`: text/<name>.zarr for a text encoder, video_<name>_<context>.zarr
+    for a video encoder."""
+    if kind == "text":
+        return text_store_path(Path(root) / TEXT_STORES, name)
+    return Path(root) / f"video_{video_store_key(name, context)}.zarr"
 
 
 def pair_index(tool: str, action: str) -> int:

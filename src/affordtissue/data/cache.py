@@ -25,18 +25,18 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from affordtissue.constants import store_path
 from affordtissue.data.compat import TEXT_FEATURE_KEYS, VIDEO_FEATURE_KEYS, check, video_expectation
 from affordtissue.data.samples import SampleIndex, batch_heatmaps, load_index
 from affordtissue.data.stores import StoreMismatch
 from affordtissue.io.heap import release_freed
+from affordtissue.io.prefetch import Prefetch
 
 log = logging.getLogger(__name__)
 
@@ -96,46 +96,6 @@ class CachedData(_Cache):
         """(feats, text, targets) of rows[i:i + batch_size], in order."""
         for i in range(0, len(rows), batch_size):
             yield self.batch(rows[i:i + batch_size], device)
-
-
-class _ShardReader(threading.Thread):
-    """Reads the shards `blocks` of a StreamedData in order into a queue of at most `depth`."""
-
-    def __init__(self, data: "StreamedData", blocks, depth: int):
-        super().__init__(name="affordtissue-shard-reader", daemon=True)
-        self.data, self.blocks, self.q = data, [int(b) for b in blocks], queue.Queue(maxsize=depth)
-        self.stop = threading.Event()
-
-    def _put(self, item) -> bool:
-        while not self.stop.is_set():
-            try:
-                self.q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def run(self) -> None:
-        for b in self.blocks:
-            if self.stop.is_set():
-                return
-            try:
-                item = (b, self.data.read_shard(b))
-            except BaseException as err:  # handed to the consumer, which raises it
-                self._put((b, err))
-                return
-            if not self._put(item):
-                return
-
-    def get(self):
-        b, item = self.q.get()
-        if isinstance(item, BaseException):
-            raise item
-        return b, item
-
-    def close(self) -> None:
-        self.stop.set()
-        self.join()
 
 
 @dataclass
@@ -228,15 +188,15 @@ class StreamedData(_Cache):
         blocks, first = np.unique(shard_of, return_index=True)
         seq = blocks[np.argsort(first)]
         last = {int(b): int(len(shard_of) - 1 - np.argmax(shard_of[::-1] == b)) for b in blocks}
-        reader = _ShardReader(self, seq, self.prefetch_shards)
-        reader.start()
+        shards = ((int(b), self.read_shard(int(b))) for b in seq)  # read on the prefetch thread
         held: dict[int, list[np.ndarray]] = {}
-        try:
+        with Prefetch(shards, self.prefetch_shards, "affordtissue-shard-reader") as reader:
+            ahead = iter(reader)
             for i in range(0, len(rows), batch_size):
                 chunk, where = rows[i:i + batch_size], shard_of[i:i + batch_size]
                 for b in np.unique(where):
                     while int(b) not in held:
-                        got, block = reader.get()
+                        got, block = next(ahead)
                         held[got] = block
                 feats = []
                 for k, a in enumerate(self.arrays):
@@ -254,20 +214,12 @@ class StreamedData(_Cache):
                 if done:
                     release_freed()  # the dropped shards' buffers, back to the OS (heap.py)
                 yield feats, text, target
-        finally:
-            reader.close()
 
 
 def cache_bytes(n: int, shapes, target_size) -> int:
     """Bytes of the in-memory cache: n rows of float32 features of every stage and a float32 heatmap."""
     per_row = sum(int(np.prod(s)) for s in shapes) + int(np.prod(target_size))
     return int(n) * per_row * 4
-
-
-def store_path(root: str | Path, kind: str, name: str, context: str | None = None) -> Path:
-    """Where the embed stages write a store: text/<name>.zarr, video_<name>_<context>.zarr."""
-    root = Path(root)
-    return root / "text" / f"{name}.zarr" if kind == "text" else root / f"video_{name}_{context}.zarr"
 
 
 def _file_stats(root: Path) -> dict:

@@ -71,7 +71,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
-from affordtissue.data.compat import jsonable
+from affordtissue.data.compat import differences, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -129,17 +129,6 @@ def partial_path(path: str | Path) -> Path:
     """Where a store is built before it is renamed into place: `<path>.partial`."""
     path = Path(path)
     return path.with_name(path.name + ".partial")
-
-
-def mismatches(stored: dict, expect: dict) -> list[str]:
-    """One 'key: stored X, expected Y' line per key of `expect` whose stored value differs."""
-    out = []
-    for key, want in jsonable(expect).items():
-        if key not in stored:
-            out.append(f"{key}: not stored, expected {want!r}")
-        elif jsonable(stored[key]) != want:
-            out.append(f"{key}: stored {stored[key]!r}, expected {want!r}")
-    return out
 
 
 def read_attrs(path: str | Path) -> dict | None:
@@ -387,7 +376,7 @@ def _open(kind: str, path: Path, expect: dict | None):
         attrs = dict(g.attrs)
     except (OSError, ValueError, KeyError, zarr.errors.BaseZarrError) as err:
         raise _damaged(kind, path, [Damage("", META, f"(group metadata) is unreadable ({err})")], {}) from err
-    bad = mismatches(attrs, expect or {})
+    bad = differences(attrs, expect or {})
     if bad:
         raise StoreMismatch(f"{kind} store {path} does not match what this run expects (re-run "
                             f"embed_{kind} with the current params):\n  " + "\n  ".join(bad))

@@ -24,17 +24,9 @@ from pathlib import Path
 
 import affordtissue
 
-# Files whose edits change what a store holds: a store records their hash as its code version.
-_SOURCES = ("encoders/__init__.py", "encoders/text.py", "encoders/video.py")
-
-
 def code_version() -> str:
-    """`<package version>+<sha256[:12] of the encoder sources>`."""
-    root = Path(affordtissue.__file__).parent
-    h = hashlib.sha256()
-    for rel in _SOURCES:
-        h.update(rel.encode() + b"\0" + (root / rel).read_bytes() + b"\0")
-    return f"{affordtissue.__version__}+{h.hexdigest()[:12]}"
+    """The version of the encoder code (every module of this folder) that an embedding store records."""
+    return affordtissue.code_version([Path(__file__).parent])
 
 
 def file_sha256(paths) -> str:

@@ -127,7 +127,7 @@ def run(args) -> int:
     targets = section(params, "targets")
     eval_cfg = section(params, "eval")
     index = load_index(args.samples, targets)
-    rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
+    rule = RegionRule.from_config(eval_cfg)
     result = score_priors(index, targets.px, rule, eval_cfg.split)
     write_json(args.out, result)
     for name, s in result.items():

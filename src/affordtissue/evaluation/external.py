@@ -220,7 +220,7 @@ def run(args) -> int:
     name = args.name or Path(args.predictions).stem
     out = args.out or f"metrics/external/{name}.json"
     index = load_index(args.samples, targets)
-    rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
+    rule = RegionRule.from_config(eval_cfg)
     summary = score_external(args.predictions, index, targets, rule, split=eval_cfg.split,
                              point_sigma=args.point_sigma)
     write_json(out, {name: summary})

@@ -5,7 +5,7 @@ peak 1 like the targets and the priors) or `heatmap >= threshold` (mode `absolut
 that never reaches it has no region). The evaluate stage scores HD/ASSD on this region
 (`eval.threshold`, `eval.threshold_mode`), and a checkpoint records the rule it was trained and
 scored with, so `affordtissue predict`, the figures and the safety monitor draw and act on the
-same region the reported metrics scored (`RegionRule.from_meta`).
+same region the reported metrics scored (`RegionRule.from_config`, `RegionRule.from_meta`).
 """
 
 from __future__ import annotations
@@ -47,6 +47,11 @@ class RegionRule:
 
     def as_dict(self) -> dict:
         return {"threshold": float(self.threshold), "threshold_mode": self.mode}
+
+    @classmethod
+    def from_config(cls, eval_cfg) -> "RegionRule":
+        """The rule of params' `eval` section (a config.EvalConfig): what evaluate scores HD/ASSD on."""
+        return cls(float(eval_cfg.threshold), str(eval_cfg.threshold_mode))
 
     @classmethod
     def from_meta(cls, meta: dict) -> "RegionRule":

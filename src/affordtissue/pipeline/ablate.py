@@ -21,11 +21,13 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 from affordtissue.config import device_of, load_params, section, top, variant_params
+from affordtissue.constants import STORES_DIR
 from affordtissue.data.cache import load_for_params
+from affordtissue.evaluation.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import write_json
 from affordtissue.model.decoders import count_parameters
-from affordtissue.pipeline.train import region_rule, train_decoder
+from affordtissue.pipeline.train import train_decoder
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +47,7 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
                                                section(p, "loss"), train_cfg, device)
     train_s = time.perf_counter() - t0
     eval_cfg = section(p, "eval")
-    summary, records, _, _ = evaluate_model(model, data, device, region_rule(p), eval_cfg.batch_size,
+    summary, records, _, _ = evaluate_model(model, data, device, RegionRule.from_config(eval_cfg), eval_cfg.batch_size,
                                             split=eval_cfg.split)
     best = next(h for h in reversed(history) if h.get("best"))
     summary["run"] = {
@@ -132,7 +134,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", required=True)
     p.add_argument("--seeds", type=int, nargs="*", default=None, help="default: params ablations.seeds")
     p.add_argument("--samples", default="data/decoded/samples.h5")
-    p.add_argument("--stores", default="data/embeddings")
+    p.add_argument("--stores", default=STORES_DIR)
     p.add_argument("--out", required=True, help="metrics file: the mean and sd over seeds")
     p.add_argument("--runs-out", required=True, help="per-seed results (overall, per pair, the run)")
 

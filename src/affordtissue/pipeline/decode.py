@@ -31,12 +31,9 @@ Every video and track must lie under `data.root` (manifest.load_manifest's `root
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import os
-import queue
-import threading
 import time
 from collections import Counter, defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -46,7 +43,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from affordtissue import __version__
+from affordtissue import code_version
 from affordtissue.config import (
     AugmentConfig,
     ClipConfig,
@@ -65,6 +62,7 @@ from affordtissue.data.samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_CO
 from affordtissue.data.sampling import context_indices, eval_target_frames, event_rng, train_target_frames
 from affordtissue.data.targets import polygon_centroid
 from affordtissue.io.atomic import replacing
+from affordtissue.io.prefetch import Prefetch
 from affordtissue.io.video import FrameSource, VideoReadError, first_index, preprocess_frames
 
 log = logging.getLogger(__name__)
@@ -80,6 +78,7 @@ EXTRA_INT_COLUMNS = ("held",)
 # resize of a needed frame costs as much as decoding several (docs/benchmarks.md). With one
 # (2 cores), the caller's thread resizes: a pool's hand-offs cost more than they give there.
 RESIZE_THREADS = max(1, min(4, (os.cpu_count() or 2) - 1))
+PREFETCH_FRAMES = 32  # decoded frames the prefetch thread may run ahead of the resize
 
 
 class DecodeError(ValueError):
@@ -238,57 +237,6 @@ class _FrameWriter:
         self.row += 1
 
 
-class _Prefetch:
-    """Decode frames on a worker thread (cv2 releases the GIL) while the caller builds samples."""
-
-    _END = object()
-
-    def __init__(self, iterator, depth: int = 32):
-        self._it, self._q, self._stop = iterator, queue.Queue(maxsize=depth), threading.Event()
-        self._thread = threading.Thread(target=self._work, name="decode-prefetch", daemon=True)
-
-    def _work(self):
-        try:
-            for item in self._it:
-                while not self._put(item):
-                    if self._stop.is_set():
-                        return
-            self._put(self._END, block=True)
-        except BaseException as e:  # re-raised in the consumer
-            self._put(e, block=True)
-
-    def _put(self, item, block=False) -> bool:
-        while True:
-            try:
-                self._q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                if self._stop.is_set() or not block:
-                    return False
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __iter__(self):
-        while True:
-            item = self._q.get()
-            if item is self._END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        while self._thread.is_alive():  # unblock a worker waiting on a full queue, then join
-            try:
-                self._q.get_nowait()
-            except queue.Empty:
-                pass
-            self._thread.join(timeout=0.05)
-
-
 def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *, clip_size,
                   augment: AugmentConfig) -> int:
     """Decode one video's rows (`items`: (store row, Row)) in one forward pass; frames decoded.
@@ -316,7 +264,7 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     pool = (ThreadPoolExecutor(RESIZE_THREADS, thread_name_prefix="decode-resize")
             if RESIZE_THREADS > 1 else None)
     try:
-        with _Prefetch(decoded(pool)) as frames_in:
+        with Prefetch(decoded(pool), PREFETCH_FRAMES, "decode-prefetch") as frames_in:
             for idx, job in frames_in:
                 assert idx == next(expect), f"{src.path}: frame {idx} out of order"
                 writer.add(job.result()[0] if pool else preprocess_frames(job[None], clip_size)[0])
@@ -366,11 +314,7 @@ def _code_version() -> str:
     from affordtissue.data import samples, sampling, targets
     from affordtissue.io import video as video_io
 
-    h = hashlib.sha256()
-    for mod in (video_io, aug, targets, samples, sampling):
-        h.update(Path(mod.__file__).read_bytes())
-    h.update(Path(__file__).read_bytes())
-    return f"{__version__}+{h.hexdigest()[:12]}"
+    return code_version([mod.__file__ for mod in (video_io, aug, targets, samples, sampling)] + [__file__])
 
 
 def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store) -> None:

@@ -43,7 +43,8 @@ import h5py
 import numpy as np
 
 from affordtissue.config import choices, device_of, load_params, section
-from affordtissue.constants import PAIRS
+from affordtissue.constants import PAIRS, STORES_DIR, store_path, text_store_path
+from affordtissue.data.compat import differences
 from affordtissue.data.stores import (
     ATTRS_DIGEST,
     CHECKSUMS,
@@ -60,7 +61,6 @@ from affordtissue.data.stores import (
     create_video_store,
     file_digest,
     file_problem,
-    mismatches,
     move_into_place,
     partial_path,
     read_attrs,
@@ -255,7 +255,7 @@ def _settle_blocks(out: Path, g, work: Path, names: list[str]) -> None:
 
 def _differs(stored: dict, attrs: dict, n: int, shard_rows: int) -> list[str]:
     want = {**attrs, "n": n, "shard_rows": max(1, min(shard_rows, n))}
-    out = mismatches({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
+    out = differences({k: v for k, v in stored.items() if k not in PROGRESS_ATTRS}, want)
     if not isinstance(stored.get(CHECKSUMS), dict) or ATTRS_DIGEST not in stored:
         out.append(f"{CHECKSUMS}: no file checksums recorded (a store from before verified stores)")
     elif attrs_digest(stored) != stored[ATTRS_DIGEST]:
@@ -602,7 +602,7 @@ def text_store_current(path: Path, cfg) -> bool:
     want = {"encoder": cfg.name, "template": cfg.template, "surgery": cfg.surgery}
     if cfg.name == "siglip2":
         want.update(weights=cfg.siglip2_model, revision_requested=cfg.siglip2_revision)
-    if mismatches(attrs, want):
+    if differences(attrs, want):
         return False
     try:
         open_text_store(path)
@@ -623,7 +623,7 @@ def embed_text_stores(params: dict, out_dir) -> list[Path]:
     names = text_encoders_needed(params)
     paths = []
     for name in names:
-        path, c = out_dir / f"{name}.zarr", replace(cfg, name=name)
+        path, c = text_store_path(out_dir, name), replace(cfg, name=name)
         if text_store_current(path, c):
             log.info("text store %s is complete, current and verified; kept", path)
         else:
@@ -654,7 +654,7 @@ def add_embed_video_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", default="data/decoded/samples.h5", help="decoded HDF5 store")
     p.add_argument("--encoder", choices=choices("vision_encoder", "name"), help="default: vision_encoder.name")
     p.add_argument("--context", choices=choices("vision_encoder", "context"), help="default: vision_encoder.context")
-    p.add_argument("--out", help="store path (default data/embeddings/video_<encoder>_<context>.zarr)")
+    p.add_argument("--out", help=f"store path (default {STORES_DIR}/video_<encoder>_<context>.zarr)")
 
 
 def run_embed_video(args) -> int:
@@ -666,7 +666,7 @@ def run_embed_video(args) -> int:
     cfg, clip = section(params, "vision_encoder"), section(params, "clip")
     name, context = args.encoder or cfg.name, args.context or cfg.context
     embed_video_store(
-        args.samples, args.out or f"data/embeddings/video_{name}_{context}.zarr", name=name,
+        args.samples, args.out or store_path(STORES_DIR, "video", name, context), name=name,
         weights=cfg.weights_for(name), stages=cfg.stages_for(name), seed=cfg.seed, context=context,
         batch_size=cfg.batch_size, amp=cfg.amp, clip_cfg=clip, device=device_of(params),
     )

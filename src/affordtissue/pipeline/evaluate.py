@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from affordtissue.config import device_of, load_params, section
-from affordtissue.constants import PAIR_NAMES
+from affordtissue.constants import PAIR_NAMES, STORES_DIR
 from affordtissue.data.cache import CachedData, StreamedData, load_for_params, recorded_stores
 from affordtissue.data.manifest import load_manifest
 from affordtissue.data.samples import read_clips
@@ -92,7 +92,7 @@ def write_csv(path, rows: list[dict], columns=None) -> None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--samples", default="data/decoded/samples.h5")
-    p.add_argument("--stores", default="data/embeddings")
+    p.add_argument("--stores", default=STORES_DIR)
     p.add_argument("--manifest", default=None, help="manifest, to show original frames in the figure")
     p.add_argument("--checkpoint", default="models/full/model.safetensors")
     p.add_argument("--out", default="metrics/full.json")
@@ -114,7 +114,7 @@ def run(args) -> int:
     check_expectations(meta, expectations_from_params(params))
     video, text = recorded_stores(meta)
     data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
-    rule = RegionRule(eval_cfg.threshold, eval_cfg.threshold_mode)
+    rule = RegionRule.from_config(eval_cfg)
     events = ({e.event_id: e for e in load_manifest(args.manifest, root=section(params, "data").root)}
               if args.manifest else {})
     fps = {k: e.fps for k, e in events.items()} or None

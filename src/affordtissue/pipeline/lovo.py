@@ -45,8 +45,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from affordtissue import PACKAGE_ROOT, package_sources
+from affordtissue import package_sources, sources_digest
 from affordtissue.config import ConfigError, LossConfig, apply_overrides, device_of, load_params, section, top
+from affordtissue.constants import TEXT_STORES, store_path
 from affordtissue.io.atomic import write_json, write_text
 from affordtissue.pipeline.ablate import aggregate
 
@@ -104,8 +105,7 @@ def fold_key(params: dict, seeds, manifest, videos=()) -> str:
     h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds]}, sort_keys=True,
                                   default=str).encode())
     h.update(Path(manifest).read_bytes())
-    for src in package_sources():
-        h.update(src.relative_to(PACKAGE_ROOT).as_posix().encode() + b"\0" + src.read_bytes() + b"\0")
+    h.update(sources_digest(package_sources()).encode())
     for video in sorted({str(v) for v in videos}):
         path = Path(video)
         files = sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]
@@ -163,10 +163,11 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
     Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
     from affordtissue.data.cache import load_for_params
     from affordtissue.evaluation.metrics import summarize
+    from affordtissue.evaluation.regions import RegionRule
     from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.pipeline.decode import decode_manifest
     from affordtissue.pipeline.embed import embed_text_stores, embed_video_store
-    from affordtissue.pipeline.train import region_rule, train_decoder
+    from affordtissue.pipeline.train import train_decoder
 
     timings = {}
     samples, stores = fold_dir / "samples.h5", fold_dir / "embeddings"
@@ -175,15 +176,15 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
     timings["decode_s"] = round(time.perf_counter() - t, 2)
 
     t = time.perf_counter()
-    embed_text_stores(params, stores / "text")
+    embed_text_stores(params, stores / TEXT_STORES)
     v, clip = section(params, "vision_encoder"), section(params, "clip")
-    embed_video_store(samples, stores / f"video_{v.name}_{v.context}.zarr", name=v.name,
+    embed_video_store(samples, store_path(stores, "video", v.name, v.context), name=v.name,
                       weights=v.weights_for(v.name), stages=v.stages_for(v.name), seed=v.seed,
                       context=v.context, batch_size=v.batch_size, amp=v.amp, clip_cfg=clip, device=device)
     timings["embed_s"] = round(time.perf_counter() - t, 2)
 
     data = load_for_params(params, samples, stores)
-    index, rule = data.index, region_rule(params)
+    index, rule = data.index, RegionRule.from_config(section(params, "eval"))
     # The split is the video: no held-out video's row may be a training row (checked, not assumed).
     train_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("train")]))
     test_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("test")]))

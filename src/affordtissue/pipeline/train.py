@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from affordtissue.config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
+from affordtissue.constants import STORES_DIR
 from affordtissue.data.cache import CachedData, StreamedData, load_for_params, predict_logits
 from affordtissue.data.samples import SampleIndex
 from affordtissue.encoders import autocast, resolve_amp
@@ -180,15 +181,9 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--samples", default="data/decoded/samples.h5")
-    p.add_argument("--stores", default="data/embeddings", help="folder of the embedding stores")
+    p.add_argument("--stores", default=STORES_DIR, help="folder of the embedding stores")
     p.add_argument("--out", default="models/full/model.safetensors")
     p.add_argument("--live", default="dvclive/train", help="DVCLive folder ('' for none)")
-
-
-def region_rule(params: dict) -> RegionRule:
-    """The region rule of params' `eval` section (what evaluate scores HD/ASSD on)."""
-    e = section(params, "eval")
-    return RegionRule(e.threshold, e.threshold_mode)
 
 
 def run(args) -> int:
@@ -207,7 +202,7 @@ def run(args) -> int:
     log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
     if live is not None:
         live.end()
-    meta = checkpoint_meta(data, prompt.drop, history, train_cfg, region_rule(params))
+    meta = checkpoint_meta(data, prompt.drop, history, train_cfg, RegionRule.from_config(section(params, "eval")))
     if data.streamed:  # the sample order the weights came from (in memory: a permutation per epoch)
         c = section(params, "cache")
         meta["streamed"] = {"window_shards": c.window_shards, "shard_rows": data.shard_rows}
