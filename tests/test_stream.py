@@ -213,13 +213,34 @@ def test_predict_logits_is_the_same_streamed(tiny_run, sharded):
 # ---- parallel ablation seeds ----
 
 def test_seed_devices_spread_over_cuda_and_pin_explicit_ones():
-    from affordtissue.pipeline.ablate import seed_devices, worker_threads
+    from affordtissue.io.cores import threads_per_process
+    from affordtissue.pipeline.ablate import seed_devices
 
     assert seed_devices("cuda", 5, 2) == ["cuda:0", "cuda:1", "cuda:0", "cuda:1", "cuda:0"]
     assert seed_devices("cuda:1", 3, 2) == ["cuda:1"] * 3
     assert seed_devices("cuda", 2, 1) == ["cuda"] * 2
     assert seed_devices("cpu", 2, 4) == ["cpu"] * 2
-    assert worker_threads(2, 16) == 8 and worker_threads(3, 2) == 1
+    assert threads_per_process(2, 16, env={}) == 8 and threads_per_process(3, 2, env={}) == 1
+
+
+def test_usable_cores_follow_the_cgroup_quota(tmp_path):
+    import os
+
+    from affordtissue.io.cores import usable_cores
+
+    affinity = len(os.sched_getaffinity(0))
+    assert usable_cores(tmp_path) == affinity  # no cgroup files: the affinity mask
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert usable_cores(tmp_path) == affinity
+    (tmp_path / "cpu.max").write_text("50000 100000\n")  # half a CPU: one thread
+    assert usable_cores(tmp_path) == 1
+    (tmp_path / "cpu.max").unlink()
+    (tmp_path / "cpu").mkdir()
+    (tmp_path / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    (tmp_path / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert usable_cores(tmp_path) == affinity
+    (tmp_path / "cpu" / "cpu.cfs_quota_us").write_text("100000\n")
+    assert usable_cores(tmp_path) == 1
 
 
 def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
@@ -227,12 +248,13 @@ def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
     default) oneDNN may sum in another order on some CPUs, so equal to float rounding there."""
     import torch
 
-    from affordtissue.pipeline.ablate import run_seeds, worker_threads
+    from affordtissue.io.cores import threads_per_process
+    from affordtissue.pipeline.ablate import run_seeds
 
     params = params_with(MEMORY, **{"train.epochs": 2, "ablations.seeds": [0, 1]})
     serial_default = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
     threads = torch.get_num_threads()
-    torch.set_num_threads(worker_threads(2))
+    torch.set_num_threads(threads_per_process(2))
     try:
         serial = run_seeds(params, "full", [0, 1], str(tiny_run.samples), str(sharded), workers=1)
     finally:

@@ -1,4 +1,4 @@
-"""params.yaml as one typed, frozen `Params`: the only place defaults live.
+"""params.yaml, validated whole and read as typed, frozen sections.
 
 Every section is a frozen dataclass whose fields have no defaults: a key missing from params.yaml
 is an error, never a value filled in from code. Unknown sections and keys are refused, and so is
@@ -23,7 +23,7 @@ from typing import Any
 
 import yaml
 
-from affordtissue.constants import VISION_ENCODERS, video_store_key
+from affordtissue.constants import AMP_CHOICES, VISION_ENCODERS, video_store_key
 
 
 class ConfigError(ValueError):
@@ -148,7 +148,7 @@ class VisionEncoderConfig:
     seed: int = _f(min=0)
     stages: dict = _f()      # {encoder: [stage, ...]}
     batch_size: int = _f(min=1)
-    amp: str = _f(choices=("auto", "bf16", "fp16", "none"))
+    amp: str = _f(choices=AMP_CHOICES)
 
     def weights_for(self, encoder: str) -> str:
         """The weights named for `encoder`; `pixels` has none to name."""
@@ -207,7 +207,7 @@ class TrainConfig:
     use_views: bool = _f()
     select_metric: str = _f(choices=("last", "loss", "dice", "pck@0.05", "pck@0.1"))
     seed: int = _f(min=0)
-    amp: str = _f(choices=("auto", "bf16", "fp16", "none"))
+    amp: str = _f(choices=AMP_CHOICES)
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,9 @@ SPLITS = ("train", "val", "test")
 # and the pixels control.
 VISION_ENCODERS = ("swin3d_t", "r3d_18", "pixels", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
 
+# Autocast choices of the encoders and the decoder: auto picks bf16 where the device has it natively.
+AMP_CHOICES = ("auto", "bf16", "fp16", "none")
+
 # Where the embed stages write the stores (dvc.yaml's outs) and train, evaluate and ablate read
 # them; the text stores are in its TEXT_STORES folder.
 STORES_DIR = "data/embeddings"

@@ -23,6 +23,9 @@ from functools import lru_cache
 from pathlib import Path
 
 import affordtissue
+from affordtissue.constants import AMP_CHOICES
+
+
 
 def code_version() -> str:
     """The version of the encoder code (every module of this folder) that an embedding store records."""
@@ -62,7 +65,6 @@ def offline_reason() -> str:
 
 # ---- autocast ----
 
-AMP_CHOICES = ("auto", "bf16", "fp16", "none")
 _AMP_DTYPES = {"bf16": "bfloat16", "fp16": "float16"}
 
 

@@ -39,6 +39,7 @@ from affordtissue.data.targets import resize_heatmap
 from affordtissue.evaluation.regions import RegionRule
 from affordtissue.io.video import FrameSource, VideoReadError, preprocess_frames
 from affordtissue.model.checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
+from affordtissue.model.decoders import output_size
 
 log = logging.getLogger(__name__)
 
@@ -208,8 +209,7 @@ class AffordancePredictor:
         if channels != want:
             raise CheckpointMismatch(f"{path}: live encoder gives feature channels {channels}, the decoder "
                                      f"was trained on {want}")
-        grid = shapes[-1 if self.model_args.get("tokens", "fine") == "coarse" else 0][1:]  # the token grid
-        out = (grid[0] * int(self.model_args.get("patch", 1)), grid[1] * int(self.model_args.get("patch", 1)))
+        out = output_size([s[1:] for s in shapes], self.model_args["tokens"], int(self.model_args["patch"]))
         if self.target_size is not None and tuple(out) != tuple(self.target_size):
             raise CheckpointMismatch(f"{path}: decoder output {out} differs from the trained targets.px "
                                      f"{self.target_size}")

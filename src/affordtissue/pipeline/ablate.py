@@ -7,7 +7,7 @@ rerun the ablation matrix.
 
 `ablations.workers` > 1 runs a variant's seeds in that many spawned worker processes: on several
 CUDA devices seed i (its position in the list) runs on cuda:(i % count); on the CPU the cores are
-split between the workers (torch threads cpu_count // workers each). Each seed's training and
+split between the workers (io/cores.py: the usable cores // workers each). Each seed's training and
 scoring are the same computation as in the serial run (docs/training.md, Parallel seeds).
 """
 
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -26,6 +25,7 @@ from affordtissue.data.cache import load_for_params
 from affordtissue.evaluation.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import write_json
+from affordtissue.io.cores import threads_per_process
 from affordtissue.model.decoders import count_parameters
 from affordtissue.pipeline.train import train_decoder
 
@@ -75,11 +75,6 @@ def seed_devices(device, n_seeds: int, cuda_count: int) -> list[str]:
     return [str(device)] * n_seeds
 
 
-def worker_threads(workers: int, cores: int | None = None) -> int:
-    """Torch CPU threads per worker: the cores split between the workers (at least 1)."""
-    return max(1, (cores or os.cpu_count() or 1) // workers)
-
-
 def _seed_worker(params: dict, variant: str, seed: int, samples: str, stores: str, device: str,
                  threads: int | None):
     """One seed in a spawned worker process (module-level, so spawn can import it)."""
@@ -109,7 +104,7 @@ def run_seeds(params: dict, variant: str, seeds, samples: str, stores: str, work
         return per_seed
     n = min(workers, len(seeds))
     devices = seed_devices(device_of(params), len(seeds), torch.cuda.device_count())
-    threads = worker_threads(n) if all(d == "cpu" for d in devices) else None
+    threads = threads_per_process(n) if all(d == "cpu" for d in devices) else None
     log.info("%s: %d seeds in %d worker processes on %s%s", variant, len(seeds), n, sorted(set(devices)),
              f", {threads} torch threads each" if threads else "")
     with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:

@@ -62,6 +62,7 @@ from affordtissue.data.samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_CO
 from affordtissue.data.sampling import context_indices, eval_target_frames, event_rng, train_target_frames
 from affordtissue.data.targets import polygon_centroid
 from affordtissue.io.atomic import replacing
+from affordtissue.io.cores import usable_cores
 from affordtissue.io.prefetch import Prefetch
 from affordtissue.io.video import FrameSource, VideoReadError, first_index, preprocess_frames
 
@@ -77,7 +78,7 @@ EXTRA_INT_COLUMNS = ("held",)
 # Threads that area-resize decoded frames (cv2 releases the GIL) beside the one decoding: the
 # resize of a needed frame costs as much as decoding several (docs/benchmarks.md). With one
 # (2 cores), the caller's thread resizes: a pool's hand-offs cost more than they give there.
-RESIZE_THREADS = max(1, min(4, (os.cpu_count() or 2) - 1))
+RESIZE_THREADS = max(1, min(4, usable_cores() - 1))
 PREFETCH_FRAMES = 32  # decoded frames the prefetch thread may run ahead of the resize
 
 

@@ -74,6 +74,7 @@ from affordtissue.data.stores import (
 )
 from affordtissue.encoders import code_version
 from affordtissue.encoders.video import MIN_FRAMES
+from affordtissue.io.cores import env_threads, threads_per_process
 
 log = logging.getLogger(__name__)
 
@@ -265,7 +266,6 @@ def _differs(stored: dict, attrs: dict, n: int, shard_rows: int) -> list[str]:
 
 # ---- ranks: one process, or one of several under torchrun ----
 
-THREADS_ENV = "AFFORDTISSUE_THREADS"  # CPU threads per process (default: cores // ranks on the node)
 GROUP_TIMEOUT_S = 1800
 
 
@@ -382,19 +382,9 @@ def rank_threads(ranks: Ranks, env=None) -> int | None:
     """CPU threads for this process: $AFFORDTISSUE_THREADS when set, else the cores this
     process may use divided by the ranks on its node (at least 1) when several run, else
     None (torch's default). The thread count does not change the stored bits (docs/pipeline.md)."""
-    env = os.environ if env is None else env
-    if env.get(THREADS_ENV):
-        try:
-            threads = int(env[THREADS_ENV])
-        except ValueError:
-            threads = 0
-        if threads < 1:
-            raise ValueError(f"${THREADS_ENV} = {env[THREADS_ENV]!r}: expected a whole number >= 1")
-        return threads
     if not ranks.distributed:
-        return None
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // ranks.local_world)
+        return env_threads(env)
+    return threads_per_process(ranks.local_world, env=env)
 
 
 # ---- the video store build ----
