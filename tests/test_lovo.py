@@ -1,9 +1,9 @@
 """`affordtissue lovo` end to end on a few frames of the three CholecT50 development videos.
 
 The fixture cuts each video's label file and frame folder to its first frames (a handful of
-events per video), so the whole leave-one-video-out command (import, three folds of decode,
-embed, two seeds of training, scoring, the priors, the report) runs in seconds on the tiny
-clip and decoder.
+events per video), so the whole leave-one-video-out command (import, one decode and embed of
+every video, three folds of two seeds of training, scoring, the priors, the report) runs in
+seconds on the tiny clip and decoder.
 """
 
 from __future__ import annotations
@@ -55,9 +55,22 @@ def _lovo(labels, videos, work, out, *extra) -> int:
 
 @pytest.mark.slow
 @needs_dev
-def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
+def test_lovo_command_end_to_end_holds_each_video_out(tmp_path, monkeypatch):
+    from affordtissue.pipeline import decode, embed, lovo
+
+    calls = {"decode": 0, "embed_video": 0}
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return fn(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(decode, "decode_manifest", counted("decode", decode.decode_manifest))
+    monkeypatch.setattr(embed, "embed_video_store", counted("embed_video", embed.embed_video_store))
     labels, videos = _few_frames(tmp_path / "data")
     assert _lovo(labels, videos, tmp_path / "work", tmp_path / "out") == 0
+    assert calls == {"decode": 1, "embed_video": 1}  # every video decoded and embedded once for three folds
 
     doc = json.loads((tmp_path / "out" / "lovo.json").read_text())
     assert doc["videos"] == sorted(CUT) and doc["seeds"] == [0, 1]
@@ -65,6 +78,7 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
     assert set(doc["config"]["loss"]) == {"bce", "soft_iou", "spatial_ce"}
     metrics = {"pck@0.1", "pck@0.05", "assd", "hd", "dice"}
     n_test = 0
+    roles = load_index(tmp_path / "work" / "samples.h5", _targets())
     for vid, fold in doc["folds"].items():
         assert fold["test_video"] == [vid] and fold["train_videos"] == sorted(set(CUT) - {vid})
         assert fold["samples"]["val"] == 0 and fold["samples"]["test"] > 0
@@ -74,16 +88,26 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path):
         n = model["seeds"]["0"]["overall"]["n"]
         assert fold["pair_prior"]["overall"]["n"] == fold["centre_prior"]["overall"]["n"] == n
         n_test += n
-        # The held-out video never appears among the fold's training rows (views included).
-        index = load_index(tmp_path / "work" / vid / "samples.h5", _targets())
-        case, split = index.columns["case_id"], index.columns["split"]
+        # The held-out video never appears among the fold's training rows (views included), and
+        # a fold's rows are those a decode of its own train/test manifest gives.
+        case, split = lovo.own_cases(roles), lovo.fold_splits(roles, vid)
         assert vid not in set(case[split == "train"]) and set(case[split == "test"]) == {vid}
         assert set(case[split == "train"]) == set(CUT) - {vid}
+        role = roles.columns["split"]
+        assert (role[split == "train"] == "train").all() and (role[split == "test"] == "test").all()
+        assert fold["samples"] == {"train": int((split == "train").sum()), "val": 0, "test": int((split == "test").sum())}
+        assert not any("#test" in r["sample_id"] for r in json.loads(
+            (tmp_path / "work" / vid / "fold.json").read_text())["records"]["model"]["0"])
     pooled = doc["pooled"]
     assert pooled["model"]["seeds"]["1"]["overall"]["n"] == pooled["pair_prior"]["overall"]["n"] == n_test
     assert metrics <= set(pooled["model"]["mean"])
     md = (tmp_path / "out" / "lovo.md").read_text()
     assert "## Pooled" in md and all(f"Held out {v}" in md for v in CUT) and "pair prior" in md
+
+    # Kept folds decode and embed nothing.
+    assert _lovo(labels, videos, tmp_path / "work", tmp_path / "out3") == 0
+    assert calls == {"decode": 1, "embed_video": 1}
+    assert json.loads((tmp_path / "out3" / "lovo.json").read_text()) == doc
 
     # Deterministic: one fold again, into new folders, gives the same numbers.
     assert _lovo(labels, videos, tmp_path / "work2", tmp_path / "out2", "--videos", "VID70") == 0

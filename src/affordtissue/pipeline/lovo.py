@@ -11,16 +11,22 @@ What it does, with the pipeline's own functions (no re-implementation):
 
 1. import the labels once (`importers.cholect50.import_cholect50`, no split) into
    `<work>/manifest.csv`;
-2. per fold (held-out video V, sorted by id): write `<work>/<V>/manifest.csv` with V as `test`
-   and every other video as `train` (no validation split: with three videos one more held-out
-   video would leave one to train on; `train.select_metric` must then be `last` or `loss`, the
-   latter falling back to the training loss), decode it (`decode.decode_manifest`), embed the
-   text and video stores (`embed.embed_text_stores`, `embed.embed_video_store`), and for each
-   seed train the decoder (`train.train_decoder`, `train.seed` = the seed) and score the test
-   split (`scoring.evaluate_model`); the per-pair prior and the centre prior are built from the
-   fold's training rows (`baselines.pair_prior`, `baselines.centre_prior`) and scored on the same
-   held-out frames with the same metrics (`metrics.score_frames`);
-3. pool: per seed the held-out frames of every fold scored together (each frame by the model of
+2. decode and embed every video once for all folds: `<work>/roles/manifest.csv` holds each event
+   twice, in the role of a training event (split `train`: its drawn target frames and augmented
+   views) and of a test event (split `test`, event and case id + `#test`, as a case lies in one
+   split of a manifest: the evaluation frames), decoded
+   into `<work>/samples.h5` (`decode.decode_manifest`) and embedded into `<work>/embeddings`
+   (`embed.embed_text_stores`, `embed.embed_video_store`). A role's samples are those the
+   event's own split gives it, so a fold sees the samples a per-fold decode would make;
+3. per fold (held-out video V, sorted by id) only rows are selected (`fold_splits`): V's
+   test-role rows are `test`, every other video's training-role rows `train`, the rest unused
+   (no validation split: with three videos one more held-out video would leave one to train on;
+   `train.select_metric` must then be `last` or `loss`, the latter falling back to the training
+   loss). For each seed the decoder is trained (`train.train_decoder`, `train.seed` = the seed)
+   and scores the test split (`scoring.evaluate_model`); the per-pair prior and the centre prior
+   are built from the fold's training rows (`baselines.pair_prior`, `baselines.centre_prior`)
+   and scored on the same held-out frames with the same metrics (`metrics.score_frames`);
+4. pool: per seed the held-out frames of every fold scored together (each frame by the model of
    the fold that held its video out), and the mean and sd over seeds.
 
 Outputs: `<out>/lovo.json` (per fold and pooled: the model per seed and its mean and sd, the two
@@ -29,8 +35,10 @@ priors; the params it ran with and the folds' train/test videos), `<out>/lovo.md
 The metrics file and the report are deterministic: the same params and seeds give the same bytes.
 
 Params: `params.yaml`, then the preset (`presets/<name>.yaml`, checked like `exp-preset`), then
-`-S key=value` overrides; `data.root` is set to `--frames-root`. The decoded stores and the
-embeddings stay in `<work>` (a current video store is verified and kept on a re-run).
+`-S key=value` overrides; `data.root` is set to `--frames-root`. The decoded store and the
+embeddings stay in `<work>` (a current video store is verified and kept on a re-run); a fold's
+results are kept in `<work>/<V>/fold.json` under a key of everything they depend on (`fold_key`),
+and when every fold is kept nothing is decoded or embedded.
 """
 
 from __future__ import annotations
@@ -47,7 +55,7 @@ import yaml
 
 from affordtissue import package_sources, sources_digest
 from affordtissue.config import ConfigError, LossConfig, apply_overrides, device_of, load_params, section, top
-from affordtissue.constants import TEXT_STORES, store_path
+from affordtissue.constants import SPLITS, TEXT_STORES, store_path
 from affordtissue.io.atomic import write_json, write_text
 from affordtissue.pipeline.ablate import aggregate
 
@@ -56,6 +64,7 @@ log = logging.getLogger(__name__)
 METRICS = ("pck@0.1", "pck@0.05", "assd", "hd", "dice", "empty")
 LOWER_IS_BETTER = {"assd", "hd", "empty"}
 PRIORS = ("pair_prior", "centre_prior")
+TEST_ROLE = "#test"  # suffix of an event's and a case's id in the test role (roles manifest)
 
 
 # ----------------------------------------------------------------------------- params and folds
@@ -84,26 +93,48 @@ def lovo_params(params_path, preset: str | None, sets, frames_root) -> dict:
     return params
 
 
-def fold_manifest(events, held_out: str, path) -> dict:
-    """Write the fold's manifest (held_out -> test, every other case -> train); its case lists."""
+def roles_manifest(events, path) -> None:
+    """Write every event twice: as a training event (its ids) and as a test event (event and
+    case id + TEST_ROLE)."""
     from affordtissue.data.manifest import write_manifest
 
-    cases = sorted({e.case_id for e in events})
-    if held_out not in cases:
-        raise ValueError(f"held-out video {held_out!r} is not in the manifest (cases: {cases})")
-    fold = [dataclasses.replace(e, split="test" if e.case_id == held_out else "train") for e in events]
-    write_manifest(fold, path)
-    return {"test": [held_out], "train": [c for c in cases if c != held_out]}
+    test = [dataclasses.replace(e, split="test", event_id=e.event_id + TEST_ROLE, case_id=e.case_id + TEST_ROLE)
+            for e in events]
+    write_manifest([dataclasses.replace(e, split="train") for e in events] + test, path)
 
 
-def fold_key(params: dict, seeds, manifest, videos=()) -> str:
-    """What a fold's results depend on: the params, the seeds, the fold's manifest, every source
-    file of the package (an over-approximation of the modules a fold runs, so an edit anywhere
-    reruns it) and the files of its videos (name, size, mtime: new or changed frames rerun it)."""
+def own_cases(index) -> np.ndarray:
+    """Each row's video (case id without the test role's suffix)."""
+    return np.array([c.removesuffix(TEST_ROLE) for c in index.columns["case_id"].astype(str)])
+
+
+def fold_splits(index, held_out: str) -> np.ndarray:
+    """The split of each row of the roles store in the fold that holds `held_out` out: its
+    test-role rows `test`, the other videos' training-role rows `train`, every other row ''."""
+    test_role = np.char.endswith(index.columns["case_id"].astype(str), TEST_ROLE)
+    held = own_cases(index) == held_out
+    out = np.full(len(test_role), "", dtype="<U5")
+    out[test_role & held] = "test"
+    out[~test_role & ~held] = "train"
+    return out
+
+
+def fold_view(data, held_out: str):
+    """The cache `data` of the roles store as the fold holding `held_out` out sees it: the same
+    features, the split column replaced by `fold_splits` and the case ids by the videos'."""
+    cols = {**data.index.columns, "split": fold_splits(data.index, held_out), "case_id": own_cases(data.index)}
+    return dataclasses.replace(data, index=dataclasses.replace(data.index, columns=cols))
+
+
+def fold_key(params: dict, seeds, manifest, videos=(), held_out: str = "") -> str:
+    """What a fold's results depend on: the params, the seeds, the held-out video, the roles
+    manifest, every source file of the package (an over-approximation of the modules a fold
+    runs, so an edit anywhere reruns it) and the files of its videos (name, size, mtime: new or
+    changed frames rerun it)."""
     import hashlib
 
-    h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds]}, sort_keys=True,
-                                  default=str).encode())
+    h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds], "held_out": held_out},
+                                  sort_keys=True, default=str).encode())
     h.update(Path(manifest).read_bytes())
     h.update(sources_digest(package_sources()).encode())
     for video in sorted({str(v) for v in videos}):
@@ -157,24 +188,18 @@ def _priors(index, rule, size):
     return out
 
 
-def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dict, dict, dict]:
-    """Decode, embed, train every seed and score one fold.
-
-    Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
+def embed_roles(params: dict, manifest, work: Path, device):
+    """Decode the roles manifest into `<work>/samples.h5` and embed it into `<work>/embeddings`,
+    once for every fold; (the loaded cache, timings)."""
     from affordtissue.data.cache import load_for_params
-    from affordtissue.evaluation.metrics import summarize
-    from affordtissue.evaluation.regions import RegionRule
-    from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.pipeline.decode import decode_manifest
     from affordtissue.pipeline.embed import embed_text_stores, embed_video_store
-    from affordtissue.pipeline.train import train_decoder
 
     timings = {}
-    samples, stores = fold_dir / "samples.h5", fold_dir / "embeddings"
+    samples, stores = work / "samples.h5", work / "embeddings"
     t = time.perf_counter()
-    counts = decode_manifest(manifest, samples, params, root=section(params, "data").root)
+    decode_manifest(manifest, samples, params, root=section(params, "data").root)
     timings["decode_s"] = round(time.perf_counter() - t, 2)
-
     t = time.perf_counter()
     embed_text_stores(params, stores / TEXT_STORES)
     v, clip = section(params, "vision_encoder"), section(params, "clip")
@@ -182,14 +207,42 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
                       weights=v.weights_for(v.name), stages=v.stages_for(v.name), seed=v.seed,
                       context=v.context, batch_size=v.batch_size, amp=v.amp, clip_cfg=clip, device=device)
     timings["embed_s"] = round(time.perf_counter() - t, 2)
+    return load_for_params(params, samples, stores), timings
 
-    data = load_for_params(params, samples, stores)
+
+def _counts(index) -> dict:
+    """Samples (views included) and events of each split of a fold."""
+    split, events = index.columns["split"], index.columns["event_id"]
+    return {"samples": {s: int((split == s).sum()) for s in SPLITS},
+            "events": {s: len(set(events[split == s])) for s in SPLITS}}
+
+
+def _own_ids(records: list[dict]) -> list[dict]:
+    """Records with the test role's suffix taken off their sample ids (the event's own id)."""
+    for r in records:
+        event, sep, rest = r["sample_id"].partition("@")
+        r["sample_id"] = event.removesuffix(TEST_ROLE) + sep + rest
+    return records
+
+
+def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[dict, dict, dict]:
+    """Train every seed and score one fold on its rows of the roles cache (`fold_view`).
+
+    Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
+    from affordtissue.evaluation.metrics import summarize
+    from affordtissue.evaluation.regions import RegionRule
+    from affordtissue.evaluation.scoring import evaluate_model
+    from affordtissue.pipeline.train import train_decoder
+
+    timings = {}
+    data = fold_view(roles_data, held_out)
     index, rule = data.index, RegionRule.from_config(section(params, "eval"))
+    counts = _counts(index)
     # The split is the video: no held-out video's row may be a training row (checked, not assumed).
     train_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("train")]))
     test_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("test")]))
-    if set(train_cases) & set(test_cases) or index.select("val").size:
-        raise RuntimeError(f"{samples}: fold split leaks (train {train_cases}, test {test_cases})")
+    if set(train_cases) & set(test_cases) or test_cases != [held_out] or not train_cases:
+        raise RuntimeError(f"{index.path}: fold {held_out} split leaks (train {train_cases}, test {test_cases})")
 
     eval_cfg = section(params, "eval")
     records, per_seed, timings["train_s"] = {"model": {}}, {}, {}
@@ -201,12 +254,12 @@ def run_fold(params: dict, manifest, fold_dir: Path, seeds, device) -> tuple[dic
         timings["train_s"][str(s)] = round(time.perf_counter() - t, 2)
         summary, recs, _, _ = evaluate_model(model, data, device, rule, eval_cfg.batch_size, split="test")
         per_seed[str(s)] = summary
-        records["model"][str(s)] = recs
+        records["model"][str(s)] = _own_ids(recs)
         o = summary["overall"]
         log.info("fold %s seed %d: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f (%.1f s)",
                  ",".join(test_cases), s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
                  timings["train_s"][str(s)])
-    prior_recs = _priors(index, rule, section(params, "targets").px)
+    prior_recs = {name: _own_ids(r) for name, r in _priors(index, rule, section(params, "targets").px).items()}
     records.update(prior_recs)
     for name, r in prior_recs.items():
         o = summarize(r, [x["pair"] for x in r])["overall"]
@@ -343,19 +396,24 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
     if len(cases) < 2:
         raise ValueError(f"{manifest}: LOVO needs at least two videos with events, got {cases}")
     device = device_of(params)
+    roles = work / "roles" / "manifest.csv"
+    roles_manifest(events, roles)
     fold_docs, fold_records, timings = {}, [], {"import_s": round(time.perf_counter() - t_all, 2), "folds": {}}
+    roles_data = None
     for k, v in enumerate(folds):
         log.info("lovo: fold %d/%d, holding out %s", k + 1, len(folds), v)
         t = time.perf_counter()
         fdir = work / v
-        fold_manifest(events, v, fdir / "manifest.csv")
-        key = fold_key(params, seeds, fdir / "manifest.csv", {e.video for e in events})
+        key = fold_key(params, seeds, roles, {e.video for e in events}, held_out=v)
         done = _read_fold(fdir / "fold.json", key)
         if done is not None:
             log.info("lovo: fold %s is done with these params and seeds (%s); kept", v, fdir / "fold.json")
             doc, recs, tim = done["doc"], done["records"], done["timings"]
         else:
-            doc, recs, tim = run_fold(params, fdir / "manifest.csv", fdir, seeds, device)
+            if roles_data is None:  # every video decoded and embedded once, when a fold needs it
+                roles_data, timings["roles"] = embed_roles(params, roles, work, device)
+                t = time.perf_counter()
+            doc, recs, tim = run_fold(params, roles_data, v, seeds, device)
             tim["fold_s"] = round(time.perf_counter() - t, 2)
             write_json(fdir / "fold.json", {"key": key, "doc": doc, "records": recs, "timings": tim})
         fold_docs[v], timings["folds"][v] = doc, tim
