@@ -268,6 +268,122 @@ def test_an_unrecorded_block_is_incomplete_not_damaged(fault_clean, copy_of):
         open_video_store(store)
 
 
+# ---- one run at a time on a store ----
+
+HOLD_LOCK = """
+import sys, time
+from affordtissue.io.lock import OutputLock
+OutputLock(sys.argv[1]).acquire()
+print("locked", flush=True)
+time.sleep(600)
+"""
+
+
+def _subprocess_env() -> dict:
+    import os
+
+    src = str(Path(embed.__file__).resolve().parents[2])
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]),
+                OMP_NUM_THREADS="1", AFFORDTISSUE_THREADS="1")
+
+
+def test_a_second_embed_on_a_locked_store_stops_at_once_naming_the_holder(fault_samples, fault_clean, tmp_path,
+                                                                            capsys, encoder_calls):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from affordtissue.cli import main
+    from affordtissue.io.lock import lock_path
+
+    out = tmp_path / "video.zarr"
+    params = _params_with(tmp_path, lambda p: p["clip"].update(frames=4, stride=2, px=[32, 32]))
+    argv = ["embed-video", "--params", str(params), "--samples", str(fault_samples), "--encoder", "swin3d_t",
+            "--context", "clip", "--out", str(out)]
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True,
+                              env=_subprocess_env())
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("affordtissue embed-video: error: video store ") and len(err.strip().splitlines()) == 1
+        assert f"{out} is being built by another run, pid {holder.pid} on host " in err, err
+        assert str(lock_path(out)) in err
+        assert encoder_calls == []  # stopped before the encoder was loaded or run
+        assert not out.exists() and not partial_path(out).exists()
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait(timeout=30)
+    # the killed holder's lock file is left behind, and blocks nothing: the kernel released it
+    assert lock_path(out).exists()
+    embed.embed_video_store(fault_samples, out, **SWIN)
+    assert _files(out) == _files(fault_clean) and not lock_path(out).exists()
+
+
+def test_the_store_is_locked_while_it_is_built(fault_samples, fault_clean, tmp_path, monkeypatch):
+    import os
+
+    from affordtissue.io.lock import LockHeld, lock_path
+
+    out = tmp_path / "video.zarr"
+    real, seen = VideoEncoder.embed, []
+
+    def embed_and_try_again(self, clips, context="clip"):
+        if not seen:  # the shape probe: the build has begun, the lock file names this process
+            seen.append(json.loads(lock_path(out).read_text()))
+            with pytest.raises(LockHeld, match=f"video store {out} is being built by another run, pid {os.getpid()} "):
+                embed.embed_video_store(fault_samples, out, **SWIN)
+        return real(self, clips, context)
+
+    monkeypatch.setattr(VideoEncoder, "embed", embed_and_try_again)
+    embed.embed_video_store(fault_samples, out, **SWIN)
+    assert seen[0]["pid"] == os.getpid() and seen[0]["started"]
+    assert _files(out) == _files(fault_clean)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["video.zarr"]  # no lock file, partial store or records
+    # a build that fails lets go of the lock too
+    monkeypatch.setattr(VideoEncoder, "embed", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt("killed")))
+    shutil.rmtree(out)
+    with pytest.raises(KeyboardInterrupt):
+        embed.embed_video_store(fault_samples, out, **SWIN)
+    assert not lock_path(out).exists()
+
+
+@pytest.mark.slow
+def test_a_torchrun_embed_holds_the_lock_on_rank_0(fault_samples, tmp_path):
+    import subprocess
+    import time
+
+    from test_distributed import DRIVER, ROOT, torchrun
+
+    from affordtissue.data.stores import records_path
+    from affordtissue.io.lock import LockHeld, lock_path
+
+    out, driver = tmp_path / "video.zarr", tmp_path / "driver.py"
+    driver.write_text(DRIVER)
+    log = tmp_path / "torchrun.log"
+    with open(log, "w") as err:
+        proc = subprocess.Popen(torchrun(2, driver, fault_samples, out, "--slow", 1.0), env=_subprocess_env(),
+                                stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 240
+        while not records_path(partial_path(out)).is_dir():  # rank 0 has prepared the store
+            assert proc.poll() is None, log.read_text()[-3000:]
+            assert time.monotonic() < deadline, "the store was never prepared"
+            time.sleep(0.05)
+        holder = json.loads(lock_path(out).read_text())
+        with pytest.raises(LockHeld, match=f"pid {holder['pid']} on host "):
+            embed.embed_video_store(fault_samples, out, **SWIN)
+        assert proc.wait(timeout=240) == 0, log.read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert holder["pid"] != proc.pid  # a worker of torchrun's, rank 0
+    open_video_store(out)
+    assert not lock_path(out).exists()
+
+
 # ---- damaged or mismatched caches at their consumers (train, evaluate, predict) ----
 
 
@@ -489,6 +605,39 @@ def test_a_truncated_checkpoint_in_predict_is_one_line(tiny_run, tmp_path, capsy
     assert "bad.safetensors" in err and len(err.strip().splitlines()) == 1
 
 
+# ---- short videos: start padding is named ----
+
+
+def test_start_padding_is_a_warning_naming_the_video_and_a_video_shorter_than_a_clip_says_so(tmp_path, caplog):
+    import h5py
+    from test_decode import event, write_mp4
+    from test_decode import tiny_params as decode_params
+
+    from affordtissue.data.manifest import write_manifest
+    from affordtissue.pipeline.decode import decode_manifest
+
+    short, early, late = (write_mp4(tmp_path / f"{name}.mp4", n) for name, n in (("short", 5), ("early", 40),
+                                                                                   ("late", 40)))
+    # clip: 4 frames at stride 2, a span of 7 frames; 4 test frames per event (3 in the short one's [1, 4))
+    write_manifest([event(short, "s", 4, 1, "test"), event(early, "e", 20, 2, "test"),
+                    event(late, "l", 35, 20, "test")], tmp_path / "m.csv")
+    with caplog.at_level(logging.WARNING, logger="affordtissue.pipeline.decode"):
+        counts = decode_manifest(tmp_path / "m.csv", tmp_path / "s.h5", decode_params(**{"sampling.min_pre_action": 2}))
+    with h5py.File(tmp_path / "s.h5") as f:
+        ids = [s.decode() for s in f["index"]["sample_id"][:]]
+        frames = dict(zip(ids, f["frame_indices"][:].tolist()))
+    # t0 1, 2, 3 of the short video: 3 + 2 + 2 context frames before frame 0; t0 2 and 4 of the early one: 2 + 1
+    assert frames["s@1v0"] == [0, 0, 0, 1] and frames["s@3v0"] == [0, 0, 1, 3] and frames["e@2v0"] == [0, 0, 0, 2]
+    warned = {r.getMessage().split(": ", 2)[1]: r.getMessage() for r in caplog.records if r.levelno == logging.WARNING}
+    assert sorted(warned) == [str(early), str(short)], warned  # the late video needs no padding
+    assert warned[str(short)] == (
+        f"decode: {short}: 7 context frames of 3 of its 3 samples lie before its first frame 0 and repeat it "
+        f"(start padding); the video has 5 frames, fewer than the 7 a clip spans (clip.frames 4 at clip.stride 2): "
+        f"every sample from it is padded")
+    assert "3 context frames of 2 of its 4 samples" in warned[str(early)] and "fewer than" not in warned[str(early)]
+    assert counts["padded_frames"] == 10 and counts["padded_samples"] == 5
+
+
 # ---- finite or stop: training ----
 
 
@@ -537,6 +686,73 @@ def test_a_nan_validation_loss_is_one_error_not_a_type_error(tiny_run):
     cfg = dataclasses.replace(tiny_run.configs["train"], select_metric="loss", epochs=1)
     with pytest.raises(TrainingDiverged, match="epoch 1: validation loss nan .*non-finite logits"):
         train_decoder(data, "adaln", cfg_of("model", **TINY_MODEL), cfg_of("loss"), cfg, "cpu")
+
+
+def _tree(folder: Path) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _set_params(params: Path, **dotted) -> None:
+    import yaml
+
+    from affordtissue.config import apply_overrides
+
+    params.write_text(yaml.safe_dump(apply_overrides(yaml.safe_load(params.read_text()), dotted)))
+
+
+def test_a_train_that_stops_leaves_the_previous_dvclive_beside_the_previous_checkpoint(tiny_run, tmp_path, capsys,
+                                                                                         monkeypatch):
+    from affordtissue.cli import main
+    from affordtissue.pipeline import train
+
+    params, stores = _project(tiny_run, tmp_path)
+    ckpt, live = tmp_path / "model.safetensors", tmp_path / "dvclive" / "train"
+    argv = ["train", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(stores),
+            "--out", str(ckpt), "--live", str(live)]
+    assert main(argv) == 0
+    before, ckpt_before = _tree(live), ckpt.read_bytes()
+    assert Path("metrics.json") in before and Path("plots/metrics/val_loss.tsv") in before, sorted(before)
+    assert json.loads(before[Path("metrics.json")])["step"] == tiny_run.configs["train"].epochs - 1
+
+    def unchanged():
+        assert _tree(live) == before and ckpt.read_bytes() == ckpt_before
+        assert sorted(p.name for p in live.parent.iterdir()) == ["train"]  # no temporary folder left
+
+    # a non-finite loss at the first step
+    _set_params(params, **{"train.lr": 1e30})
+    capsys.readouterr()
+    assert main(argv) == 2 and "training stopped at epoch 1" in capsys.readouterr().err
+    unchanged()
+    # interrupted in epoch 2, after epoch 1 was logged
+    _set_params(params, **{"train.lr": tiny_run.configs["train"].lr})
+    real, calls = train.quick_metrics, []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        return real(*a, **k)
+
+    monkeypatch.setattr(train, "quick_metrics", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        main(argv)
+    unchanged()
+    # killed after training, while the checkpoint is written
+    monkeypatch.setattr(train, "quick_metrics", real)
+    monkeypatch.setattr(train, "save_checkpoint", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt("killed")))
+    with pytest.raises(KeyboardInterrupt):
+        main(argv)
+    unchanged()
+    # a finished run replaces both, and removes the folder a SIGKILLed run left behind
+    monkeypatch.undo()
+    stale = live.with_name(".train.tmp-0badf00d")
+    (stale / "plots").mkdir(parents=True)
+    _set_params(params, **{"train.epochs": 3})
+    assert main(argv) == 0
+    after = _tree(live)
+    assert json.loads(after[Path("metrics.json")])["step"] == 2 and after.keys() == before.keys()
+    assert ckpt.read_bytes() != ckpt_before
+    assert sorted(p.name for p in live.parent.iterdir()) == ["train"]
 
 
 # ---- everything compared: samples, params and checkpoint ----

@@ -5,7 +5,10 @@ The store layout is `samples.py`'s. Per event (docs/design.md 3):
   random draws for train events (the cache turns "random target frames" into K draws), and
   deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
 - the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
-  frame, resized by `video_io.preprocess_frames` (the predictor's resize);
+  frame, resized by `video_io.preprocess_frames` (the predictor's resize). A video whose samples
+  were padded gets one warning naming it, the padded frames and samples, and, when the whole
+  video is shorter than one clip's span, its frames against the span; the counts
+  `padded_frames` and `padded_samples` total them;
 - targets as geometry: the polygon in t0's coordinates (the event's track at t0, else the
   annotated keypoints), its centroid and the frame size. Heatmaps are made from these at load
   time (`samples.load_index` with the `targets` params), so changing the Gaussian's size
@@ -102,6 +105,7 @@ class Row:
     t0: int
     view: int
     frames: tuple        # context frame indices (start-padded)
+    padded: int = 0      # context frames before the video's first frame (its first frame repeats)
 
     @property
     def sample_id(self) -> str:
@@ -151,8 +155,10 @@ def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_
             raise DecodeError(f"{_where(manifest, row_numbers, ev)}: no split assigned")
         n_views = 1 + (views if ev.split == "train" else 0)
         for t0 in t0s:
-            ctx = tuple(context_indices(t0, clip_frames, clip_stride, first_of[ev.video]))
-            rows += [Row(ev.split, pos, ev, t0, v, ctx) for v in range(n_views)]
+            first = first_of[ev.video]
+            ctx = tuple(context_indices(t0, clip_frames, clip_stride, first))
+            padded = sum(1 for k in range(clip_frames) if t0 - k * clip_stride < first)
+            rows += [Row(ev.split, pos, ev, t0, v, ctx, padded) for v in range(n_views)]
     rows.sort(key=lambda r: (SPLITS.index(r.split), r.event_pos, r.t0, r.view))
     return rows, skipped
 
@@ -211,6 +217,7 @@ class _Store:
         self.frame_size = np.zeros((n, 2), np.int32)
         self.aug = [""] * n
         self.held = np.zeros(n, np.int64)   # held-over stand-ins among each sample's frames
+        self.padded = np.zeros(n, np.int64)  # start-padded frames of each sample (Row.padded)
         self.written = np.zeros(n, bool)
         self.rolled_back = False            # a video failed after writing frames (see _compact)
 
@@ -341,8 +348,26 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
         store.centroids[i] = polygon_centroid(poly)
         store.frame_size[i] = (height, width)
         store.held[i] = src.held(r.frames)
+        store.padded[i] = r.padded
         store.written[i] = True
     return max(on_disk) + 1 - src.first_index
+
+
+def _warn_padded(src: FrameSource, items: list, last: int, clip: ClipConfig) -> None:
+    """One warning for a video some of whose samples' contexts start before its first frame
+    (padded with it, docs/design.md 3): the file, the padded frames and samples, and the video's
+    frames against a clip's span when the video is shorter than one clip."""
+    padded = [r.padded for _, r in items if r.padded]
+    if not padded:
+        return
+    span = (clip.frames - 1) * clip.stride + 1
+    frames = last - src.first_index + 1
+    short = (f"; the video has {frames} frames, fewer than the {span} a clip spans "
+             f"(clip.frames {clip.frames} at clip.stride {clip.stride}): every sample from it is padded"
+             if frames < span else "")
+    log.warning("decode: %s: %d context frames of %d of its %d samples lie before its first frame %d and "
+                "repeat it (start padding)%s", src.path, sum(padded), len(padded), len(items), src.first_index,
+                short)
 
 
 def _check_end(src: FrameSource, items: list, manifest: str, row_numbers: dict) -> int:
@@ -521,6 +546,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
                     source_frames += _decode_video(src, items, store, tracks, clip_size=tuple(clip.px),
                                                    augment=augment)
                     last = _check_end(src, items, manifest, row_numbers)
+                    _warn_padded(src, items, last, clip)
                     name = os.path.relpath(video, base) if base is not None else str(video)
                     videos[name] = {"first_frame": int(src.first_index), "last_frame": int(last),
                                     "frames": int(last - src.first_index + 1 - src.missing),
@@ -545,6 +571,8 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
         counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)
         counts["held_frames"] = int(store.held[keep].sum())
         counts["held_samples"] = int((store.held[keep] > 0).sum())
+        counts["padded_frames"] = int(store.padded[keep].sum())
+        counts["padded_samples"] = int((store.padded[keep] > 0).sum())
         _write_index(f, rows, keep, store)
         _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
                      videos, {r.event.event_id: float(r.event.fps) for r in kept_rows})
@@ -592,6 +620,8 @@ def _log_counts(out: Path, c: dict) -> None:
              c["source_frames"])
     log.info("  held over: %d missing frames stood in for, in %d samples (decode.missing_frames)",
              c.get("held_frames", 0), c.get("held_samples", 0))
+    log.info("  start padding: %d context frames before their video's first frame, in %d samples",
+             c.get("padded_frames", 0), c.get("padded_samples", 0))
 
 
 def decode_manifest(manifest: str | Path, out: str | Path, params: dict,

@@ -21,6 +21,11 @@ verifies every block, writes the final attributes and renames the store into pla
 (`_finish`). Blocks and batches do not depend on the number of ranks, so the bytes are those of
 a one-process build and a partial store resumes under any number of ranks (docs/pipeline.md,
 "Distributed embedding").
+
+One run at a time builds a store: the run's rank 0 holds an exclusive lock on `<out>.lock`
+beside the store (io/lock.py) from its start to its end, and a second run on the same store
+stops at once naming the holder's pid. The lock file is removed when the run ends; a killed
+run's lock is released by the kernel, and its file is taken over by the next run.
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ from affordtissue.data.stores import (
 )
 from affordtissue.encoders import code_version
 from affordtissue.encoders.video import MIN_FRAMES
+from affordtissue.io.lock import OutputLock
 
 log = logging.getLogger(__name__)
 
@@ -412,10 +418,17 @@ def embed_video_store(samples_path, out_path, *, name: str, weights: str, stages
     threads = rank_threads(ranks)
     if threads is not None:
         torch.set_num_threads(threads)
+    lock = OutputLock(out_path, "video store")
     with process_group(ranks, device):
-        return _embed_video(ranks, samples_path, Path(out_path), name=name, weights=weights, stages=stages,
-                            seed=seed, context=context, batch_size=batch_size, amp=amp, clip_cfg=clip_cfg,
-                            device=device, shard_rows=shard_rows)
+        # Rank 0 alone holds the store's lock, from before the encoder loads to after the store
+        # is renamed into place; a second run on the store stops here, naming the holder.
+        ranks.from_leader(lambda: lock.acquire(), f"locking {out_path}")
+        try:
+            return _embed_video(ranks, samples_path, Path(out_path), name=name, weights=weights, stages=stages,
+                                seed=seed, context=context, batch_size=batch_size, amp=amp, clip_cfg=clip_cfg,
+                                device=device, shard_rows=shard_rows)
+        finally:
+            lock.release()
 
 
 def _plan(out: Path, attrs: dict, n: int, arrays: dict, shard_rows: int, ranks: Ranks) -> dict:

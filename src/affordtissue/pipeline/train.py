@@ -4,6 +4,11 @@ The cache (`cache.load_for_params`) is held in memory, or streamed from the stor
 fit `cache.memory_budget_mb` (another, shard-shuffled sample order: docs/training.md); the
 checkpoint (`checkpoint`) records the caches it was trained on and the region rule of `eval`, so
 every consumer draws the region the metrics scored.
+
+DVCLive logs each epoch into a temporary folder beside `--live` (io.atomic's `.<name>.tmp-*`),
+renamed into place only after the checkpoint is written: a run that stops early (a non-finite
+loss, an error, a kill) leaves the previous run's curves and metrics beside the previous
+checkpoint, as they were.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import argparse
 import logging
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import asdict
 
 import numpy as np
@@ -22,6 +28,7 @@ from affordtissue.data.cache import CachedData, StreamedData, load_for_params, p
 from affordtissue.data.samples import SampleIndex
 from affordtissue.encoders import autocast, resolve_amp
 from affordtissue.evaluation.regions import RegionRule
+from affordtissue.io.atomic import replacing
 from affordtissue.model.checkpoint import checkpoint_meta, save_checkpoint
 from affordtissue.model.decoders import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
 
@@ -191,26 +198,38 @@ def region_rule(params: dict) -> RegionRule:
     return RegionRule(e.threshold, e.threshold_mode)
 
 
+@contextmanager
+def live_logger(folder: str):
+    """A DVCLive logger writing into a temporary folder beside `folder`, which replaces `folder`
+    when the block ends without an exception, and is removed (leaving `folder` as it was) when
+    it raises; None for no folder (''). The caller ends the logger (`Live.end`)."""
+    if not folder:
+        yield None
+        return
+    from dvclive import Live
+
+    with replacing(folder, folder=True) as tmp:
+        # dvc.yaml declares the stage's metrics and plots itself: DVCLive must not rewrite it.
+        yield Live(str(tmp), report=None, save_dvc_exp=False, dvcyaml=None)
+
+
 def run(args) -> int:
     params = load_params(args.params)
     prompt, train_cfg = section(params, "prompt"), section(params, "train")
     device = device_of(params)
     data = load_for_params(params, args.samples, args.stores)
-    live = None
-    if args.live:
-        from dvclive import Live
-        # dvc.yaml declares the stage's metrics and plots itself: DVCLive must not rewrite it.
-        live = Live(args.live, report=None, save_dvc_exp=False, dvcyaml=None)
-    t0 = time.perf_counter()
-    model, model_args, history = train_decoder(
-        data, top(params, "decoder"), section(params, "model"), section(params, "loss"), train_cfg, device, live=live)
-    log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
-    if live is not None:
-        live.end()
-    meta = checkpoint_meta(data, prompt.drop, history, train_cfg, region_rule(params))
-    if data.streamed:  # the sample order the weights came from (in memory: a permutation per epoch)
-        c = section(params, "cache")
-        meta["streamed"] = {"window_shards": c.window_shards, "shard_rows": data.shard_rows}
-    save_checkpoint(args.out, model, model_args, meta)
+    with live_logger(args.live) as live:  # moved into place after the checkpoint is written
+        t0 = time.perf_counter()
+        model, model_args, history = train_decoder(
+            data, top(params, "decoder"), section(params, "model"), section(params, "loss"), train_cfg, device,
+            live=live)
+        log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
+        if live is not None:
+            live.end()
+        meta = checkpoint_meta(data, prompt.drop, history, train_cfg, region_rule(params))
+        if data.streamed:  # the sample order the weights came from (in memory: a permutation per epoch)
+            c = section(params, "cache")
+            meta["streamed"] = {"window_shards": c.window_shards, "shard_rows": data.shard_rows}
+        save_checkpoint(args.out, model, model_args, meta)
     log.info("checkpoint: %s", args.out)
     return 0
