@@ -36,6 +36,7 @@ from affordtissue.data.stores import (
     records_path,
 )
 from affordtissue.encoders.video import VideoEncoder
+from affordtissue.io import distributed
 from affordtissue.pipeline import embed
 
 from conftest import repo_params
@@ -50,6 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 DRIVER = '''
 import argparse, logging, os, sys, time
+from affordtissue.io import distributed
 from affordtissue.pipeline import embed
 from affordtissue.config import ClipConfig
 from affordtissue.encoders.video import VideoEncoder
@@ -147,13 +149,34 @@ def _kill_after_first_record(cmd, work: Path, timeout: float = 180) -> None:
             assert time.monotonic() < deadline, "no block record appeared"
             time.sleep(0.02)
     finally:
-        for pid in [proc.pid, *_descendants(proc.pid)]:
+        pids = [proc.pid, *_descendants(proc.pid)]
+        for pid in pids:
             for kill in (os.killpg, os.kill):
                 try:
                     kill(pid, signal.SIGKILL)
                 except (ProcessLookupError, PermissionError):
                     pass
         proc.wait(timeout=30)
+        _wait_gone(pids[1:])  # a kill is delivered later: a worker may hold the store's lock a moment
+
+
+def _wait_gone(pids, timeout: float = 30) -> None:
+    """Wait until every thread of every process of `pids` has exited: a killed process's leader
+    shows as a zombie while its other threads still exit, and its files (the store's lock) close
+    only with the last thread."""
+    deadline = time.monotonic() + timeout
+    for pid in pids:
+        while True:
+            states = []
+            for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
+                try:
+                    states.append(stat.read_text().rsplit(")", 1)[1].split()[0])
+                except OSError:
+                    pass
+            if all(s in ("Z", "X") for s in states):
+                break
+            assert time.monotonic() < deadline, f"process {pid} still runs {timeout} s after SIGKILL: {states}"
+            time.sleep(0.02)
 
 
 @pytest.mark.slow
@@ -180,7 +203,7 @@ def test_a_killed_two_rank_run_resumes_with_one_rank(samples, clean, driver, tmp
     assert kept and all(rec["world"] == 2 for rec in kept.values())
     with pytest.raises(StoreIncomplete):
         open_video_store(work)
-    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue"):
         embed.embed_video_store(samples, out, **SWIN)
     assert "written by a run of 2 rank(s); this run has 1" in caplog.text
     assert _files(out) == _files(clean)
@@ -271,34 +294,34 @@ def test_the_cli_under_torchrun_equals_one_process(tmp_path, capsys):
 # ---- the pieces: environment, device, threads, the launcher param ----
 
 def test_ranks_come_from_the_torchrun_environment():
-    assert embed.Ranks.from_env({}) == embed.Ranks()
+    assert distributed.Ranks.from_env({}) == distributed.Ranks()
     env = {"WORLD_SIZE": "4", "RANK": "3", "LOCAL_RANK": "1", "LOCAL_WORLD_SIZE": "2", "MASTER_ADDR": "h",
            "MASTER_PORT": "1"}
-    r = embed.Ranks.from_env(env)
+    r = distributed.Ranks.from_env(env)
     assert (r.rank, r.world, r.local_rank, r.local_world, r.distributed, r.leader) == (3, 4, 1, 2, True, False)
     with pytest.raises(ValueError, match=r"WORLD_SIZE=2 is set but \['RANK', 'LOCAL_RANK', 'MASTER_ADDR', "
                                          r"'MASTER_PORT'\] are not: start embed-video under torchrun"):
-        embed.Ranks.from_env({"WORLD_SIZE": "2"})
+        distributed.Ranks.from_env({"WORLD_SIZE": "2"})
     with pytest.raises(ValueError, match="rank 5 of 4"):
-        embed.Ranks.from_env({**env, "RANK": "5"})
+        distributed.Ranks.from_env({**env, "RANK": "5"})
 
 
 def test_each_rank_gets_its_device_and_threads():
-    one, two = embed.Ranks(), embed.Ranks(1, 2, 1, 2)
-    assert embed.rank_device("cpu", two) == torch.device("cpu")
-    assert embed.rank_device("cuda", one) == torch.device("cuda")
+    one, two = distributed.Ranks(), distributed.Ranks(1, 2, 1, 2)
+    assert distributed.rank_device("cpu", two) == torch.device("cpu")
+    assert distributed.rank_device("cuda", one) == torch.device("cuda")
     with pytest.raises(ValueError, match="device cuda:0 names one GPU, but torchrun started 2 ranks on this node"):
-        embed.rank_device("cuda:0", two)
+        distributed.rank_device("cuda:0", two)
     if torch.cuda.device_count() < 2:
         with pytest.raises(ValueError, match="local rank 1 has no GPU"):
-            embed.rank_device("cuda", two)
+            distributed.rank_device("cuda", two)
     cores = len(os.sched_getaffinity(0))
-    assert embed.rank_threads(one, {}) is None
-    assert embed.rank_threads(two, {}) == max(1, cores // 2)
-    assert embed.rank_threads(embed.Ranks(0, 64, 0, 64), {}) == 1
-    assert embed.rank_threads(two, {"AFFORDTISSUE_THREADS": "3"}) == 3
+    assert distributed.rank_threads(one, {}) is None
+    assert distributed.rank_threads(two, {}) == max(1, cores // 2)
+    assert distributed.rank_threads(distributed.Ranks(0, 64, 0, 64), {}) == 1
+    assert distributed.rank_threads(two, {"AFFORDTISSUE_THREADS": "3"}) == 3
     with pytest.raises(ValueError, match="AFFORDTISSUE_THREADS = '0'"):
-        embed.rank_threads(one, {"AFFORDTISSUE_THREADS": "0"})
+        distributed.rank_threads(one, {"AFFORDTISSUE_THREADS": "0"})
 
 
 @pytest.mark.parametrize("launcher, ok", [

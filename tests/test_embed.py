@@ -245,7 +245,7 @@ def test_the_text_stores_are_derived_from_params(tmp_path, caplog):
     assert sorted(p.name for p in out.iterdir()) == ["minilm.zarr", "none.zarr"]
     before = _files(out / "minilm.zarr")
     (out / "none.zarr" / "zarr.json").unlink()
-    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue"):
         assert main(["embed-text", "--params", str(path), "--out-dir", str(out)]) == 0
     assert "text store " + str(out / "minilm.zarr") + " is complete, current and verified; kept" in caplog.text
     assert _files(out / "minilm.zarr") == before

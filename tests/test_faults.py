@@ -212,7 +212,7 @@ def test_embed_repairs_a_damaged_store_to_the_clean_bytes(fault_clean, fault_sam
         _damage(store / rel, how)
     with pytest.raises(StoreMismatch):
         open_video_store(store)
-    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue"):
         embed.embed_video_store(fault_samples, store, **SWIN)
     assert encoder_calls == calls
     logged = [r.getMessage() for r in caplog.records if "rebuilding the damaged block" in r.getMessage()]
@@ -226,7 +226,7 @@ def test_embed_repairs_a_damaged_store_to_the_clean_bytes(fault_clean, fault_sam
 def test_a_verified_store_is_left_alone(fault_clean, fault_samples, copy_of, encoder_calls, caplog):
     store = copy_of(fault_clean)
     before = {p: p.stat().st_mtime_ns for p in store.rglob("*")}
-    with caplog.at_level(logging.INFO, logger="affordtissue.pipeline.embed"):
+    with caplog.at_level(logging.INFO, logger="affordtissue"):
         embed.embed_video_store(fault_samples, store, **SWIN)
     assert encoder_calls == [1] and "verified; nothing to do" in caplog.text
     assert {p: p.stat().st_mtime_ns for p in store.rglob("*")} == before

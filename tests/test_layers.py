@@ -28,3 +28,19 @@ def test_no_module_imports_a_later_layer():
 def test_every_folder_of_the_package_is_a_layer():
     folders = {p.name for p in PKG.iterdir() if p.is_dir() and p.name != "__pycache__"}
     assert folders == set(LAYERS) - {""}
+
+
+MAX_LINES = 450  # a module longer than this says in its docstring why it is one module
+
+
+def test_a_long_module_says_why_it_is_one():
+    import ast
+
+    unexplained = []
+    for path in sorted(PKG.rglob("*.py")):
+        text = path.read_text()
+        lines = text.count("\n")
+        if lines > MAX_LINES and "Why one module:" not in (ast.get_docstring(ast.parse(text)) or ""):
+            unexplained.append(f"{path.relative_to(PKG)} ({lines} lines)")
+    assert not unexplained, (f"modules over {MAX_LINES} lines without a 'Why one module:' paragraph in their "
+                             f"docstring:\n  " + "\n  ".join(unexplained))

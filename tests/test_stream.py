@@ -214,7 +214,7 @@ def test_predict_logits_is_the_same_streamed(tiny_run, sharded):
 
 def test_seed_devices_spread_over_cuda_and_pin_explicit_ones():
     from affordtissue.io.cores import threads_per_process
-    from affordtissue.pipeline.ablate import seed_devices
+    from affordtissue.io.distributed import seed_devices
 
     assert seed_devices("cuda", 5, 2) == ["cuda:0", "cuda:1", "cuda:0", "cuda:1", "cuda:0"]
     assert seed_devices("cuda:1", 3, 2) == ["cuda:1"] * 3

@@ -8,6 +8,9 @@ read as numbers.
 
 Stages load params.yaml once (`load_params` validates the whole file) and take the sections they
 list in dvc.yaml with `section(params, name)`; leaf functions get plain values.
+
+Why one module: every section's dataclass sits beside its validation, so each key's allowed
+values have one home.
 """
 
 from __future__ import annotations
@@ -121,7 +124,7 @@ class StoresConfig:
 class EmbedConfig:
     """How the embed_video stage is started: dvc.yaml runs `${embed.launcher} stages/embed_video.py`."""
 
-    launcher: str = _f()     # python | torchrun ... (several ranks: embed.Ranks)
+    launcher: str = _f()     # python | torchrun ... (several ranks: io.distributed.Ranks)
 
     def __post_init__(self):
         words = self.launcher.split()

@@ -50,10 +50,14 @@ StoreDamaged (a StoreMismatch, so a ValueError; `.damage` lists a Damage per fil
     re-run the embed_video stage (affordtissue embed-video --encoder swin3d_t --context clip
     --out data/embeddings/video_swin3d_t_clip.zarr), which rebuilds the damaged blocks only
 
-(embed.embed_video_store verifies a complete store before "nothing to do" and rebuilds only the
+(store_build.plan_build verifies a complete store before "nothing to do" and rebuilds only the
 damaged blocks; damaged group metadata or attributes rebuild the whole store, and a text
 store, one chunk, is always rebuilt whole). A store without these attributes (built before
 them) is a StoreMismatch: rebuild it.
+
+Why one module: the store format (layout, checksums, block records, verification, opening) is
+one contract shared by the readers and the builder (store_build.py); split, it would have
+several homes.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ from affordtissue.evaluation.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import write_json
 from affordtissue.io.cores import threads_per_process
+from affordtissue.io.distributed import seed_devices
 from affordtissue.model.decoders import count_parameters
 from affordtissue.pipeline.train import train_decoder
 
@@ -62,17 +63,6 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
     o = summary["overall"]
     log.info("%s seed %d: pck@0.1 %.3f dice %.3f hd %.1f (%.1f s)", variant, seed, o["pck@0.1"], o["dice"], o["hd"], train_s)
     return (summary, records) if with_records else summary
-
-
-def seed_devices(device, n_seeds: int, cuda_count: int) -> list[str]:
-    """The device of each seed's worker: `auto`/`cuda` spread over the CUDA devices (seed i on
-    cuda:(i % count)); an explicit cuda:K or cpu pins every worker."""
-    import torch
-
-    device = torch.device(device)
-    if device.type == "cuda" and device.index is None and cuda_count > 1:
-        return [f"cuda:{i % cuda_count}" for i in range(n_seeds)]
-    return [str(device)] * n_seeds
 
 
 def _seed_worker(params: dict, variant: str, seed: int, samples: str, stores: str, device: str,

@@ -29,6 +29,9 @@ Rows are ordered by (split, manifest order, t0, view) whatever order videos fini
 is built in a temporary file beside the output (`.<name>.p<pid>.*.tmp`) and renamed into place
 only when complete; a run first removes such files that a killed run left behind.
 Every video and track must lie under `data.root` (manifest.load_manifest's `root`).
+
+Why one module: planning the rows, decoding each video once and writing the store share one
+pass's state (`_Store`); the frame sources and sampling rules already live in io/ and data/.
 """
 
 from __future__ import annotations

@@ -39,6 +39,9 @@ Params: `params.yaml`, then the preset (`presets/<name>.yaml`, checked like `exp
 embeddings stay in `<work>` (a current video store is verified and kept on a re-run); a fold's
 results are kept in `<work>/<V>/fold.json` under a key of everything they depend on (`fold_key`),
 and when every fold is kept nothing is decoded or embedded.
+
+Why one module: the leave-one-video-out protocol (roles, folds, priors, pooling, its report) is
+one command's logic, and none of its pieces is used elsewhere.
 """
 
 from __future__ import annotations

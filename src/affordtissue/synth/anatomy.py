@@ -10,6 +10,9 @@ adhesion bands from the gallbladder's free side to the omentum below.
 
 `make_anatomy` draws the layout from a Generator; `render_world` paints it once per case into an
 RGB texture plus a specular (wetness) layer; `sample_target` picks an event's target quadrilateral.
+
+Why one module: the layout, its texture and the targets draw from one Generator in a fixed
+order, on which every benchmark byte depends; one file keeps that order visible.
 """
 
 from __future__ import annotations

@@ -4,6 +4,9 @@ Times are frame indices. `first` is the first usable pre-action frame and `onset
 onset; the acting tool's working point reaches the target centroid exactly at `onset`.
 View sizes scale with the frame width relative to `REF_WIDTH`, so a small test config shows the
 same scene as the default one.
+
+Why one module: an event's plan is one seeded sequence of draws; split over files, the order
+of the draws, on which every benchmark byte depends, would be hard to see.
 """
 
 from __future__ import annotations
