@@ -79,7 +79,7 @@ class Browser:
             self.proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            self.proc.wait()
+            self.proc.wait(timeout=20)
         self.w.close()
         self.r.close()
         self.log.close()

@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import pytest
 import yaml
-from test_pipeline import dvc, make_project, ran_stages, run, tiny_params
+from test_pipeline import SUBPROCESS_TIMEOUT_S, dvc, make_project, ran_stages, run, tiny_params
 
 VIDEO_STORE = "data/embeddings/video_swin3d_t_clip.zarr"
 # What the train stage reads that a stage writes (dvc.yaml, train's deps), for the tiny params.
@@ -39,7 +39,7 @@ CHECKPOINT = "models/full/model.safetensors"
 def _fails(cmd, cwd) -> str:
     """Run `cmd` expecting it to fail; its output."""
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="2")
-    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
     assert out.returncode != 0, f"{cmd} succeeded:\n{out.stdout[-2000:]}\n{out.stderr[-2000:]}"
     return out.stdout + out.stderr
 

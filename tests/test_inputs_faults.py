@@ -190,7 +190,7 @@ def test_kill_9_leftover_is_removed_by_the_next_run(tmp_path, caplog):
             print(tmp, flush=True)
             os.kill(os.getpid(), signal.SIGKILL)
     """)
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                           env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert proc.returncode == -signal.SIGKILL
     left = Path(proc.stdout.strip())

@@ -62,9 +62,13 @@ def dvc() -> str:
     return str(Path(sys.executable).with_name("dvc"))
 
 
-def run(cmd, cwd) -> str:
+# A subprocess (dvc, git, the CLI) of the tiny project that runs longer than this has hung.
+SUBPROCESS_TIMEOUT_S = 1200
+
+
+def run(cmd, cwd, timeout: float = SUBPROCESS_TIMEOUT_S) -> str:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="2")
-    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert out.returncode == 0, f"{cmd} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
     return out.stdout + out.stderr
 

@@ -55,8 +55,8 @@ def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
     params = tiny_params()
     proj = make_project(tmp_path, params)
     _dvc(["repro", "evaluate"], proj)
-    subprocess.run(["git", "add", "-A"], cwd=proj, check=True)
-    subprocess.run(["git", "commit", "-qm", "first run"], cwd=proj, check=True)
+    subprocess.run(["git", "add", "-A"], cwd=proj, check=True, timeout=60)
+    subprocess.run(["git", "commit", "-qm", "first run"], cwd=proj, check=True, timeout=60)
     kept = {f: (proj / f).read_bytes() for f in ("models/full/model.safetensors", "dvclive/train/metrics.json")}
 
     # A failed repro: DVC removes train's outputs first; the README's commands bring them back.
@@ -67,9 +67,9 @@ def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
                             capture_output=True, text=True, timeout=900, check=False)
     assert failed.returncode != 0 and "training stopped at epoch 1" in failed.stdout + failed.stderr
     assert not any((proj / f).exists() for f in kept)
-    subprocess.run(["git", "checkout", "--", "params.yaml"], cwd=proj, check=True)
+    subprocess.run(["git", "checkout", "--", "params.yaml"], cwd=proj, check=True, timeout=60)
     _dvc(["checkout", "train"], proj)
-    subprocess.run(["git", "checkout", "--", "metrics/", "dvclive/"], cwd=proj, check=True)
+    subprocess.run(["git", "checkout", "--", "metrics/", "dvclive/"], cwd=proj, check=True, timeout=60)
     assert {f: (proj / f).read_bytes() for f in kept} == kept
     assert "Data and pipelines are up to date" in _dvc(["status", "evaluate"], proj)
 
