@@ -14,11 +14,12 @@ Paths (`--paths`, default all three):
   `ONEDNN_MAX_CPU_ISA`, `MKL_ENABLE_INSTRUCTIONS`: AVX512 -> AVX2, AVX2 -> SSE4.2/default).
 
 Each child reports the capability torch and oneDNN ran with (a probe under `ONEDNN_VERBOSE`), so
-a path that did not take effect shows. The stores are the workspace's: what varies is the
-decoder's training and scoring; the float path of the encoders is that of the `dvc repro` that
-made the stores.
+a path that did not take effect shows. By default the stores are the workspace's, so what varies
+is the decoder's training and scoring; `--embed` also rebuilds, under each path, the text stores
+and the video stores the variants read (a CPU's floats change the stores too), into a temporary
+folder, from the workspace's decoded samples.
 
-    python benchmarks/bench_float_paths.py [--paths default threads1 lower-isa] [--out floats.json]
+    python benchmarks/bench_float_paths.py [--paths default threads1 lower-isa] [--embed] [--out floats.json]
 """
 
 from __future__ import annotations
@@ -65,14 +66,42 @@ def probe(env: dict) -> dict:
     return {"torch": cap[1] if len(cap) > 1 else "?", "threads": int(cap[3]) if len(cap) > 3 else None, "onednn": isa}
 
 
-def child(params_path: str, samples: str, stores: str, variants, out: str) -> int:
-    """Every variant's seeds in this process (the float path is its environment)."""
+def embed_stores(params: dict, samples: str, stores: Path, variants) -> dict:
+    """Build the text stores and the video stores `variants` read into `stores` (this process's
+    float path); seconds per store."""
+    from affordtissue.config import device_of, section, variant_params
+    from affordtissue.constants import TEXT_STORES, store_path
+    from affordtissue.pipeline.embed import embed_text_stores, embed_video_store
+
+    timings = {}
+    t = time.perf_counter()
+    embed_text_stores(params, stores / TEXT_STORES)
+    timings["text"] = round(time.perf_counter() - t, 1)
+    clip = section(params, "clip")
+    for key in sorted({(section(p, "vision_encoder").name, section(p, "vision_encoder").context)
+                       for p in (variant_params(params, v, 0) for v in variants)}):
+        v = section(params, "vision_encoder")
+        name, context = key
+        t = time.perf_counter()
+        embed_video_store(samples, store_path(stores, "video", name, context), name=name,
+                          weights=v.weights_for(name), stages=v.stages_for(name), seed=v.seed, context=context,
+                          batch_size=v.batch_size, amp=v.amp, clip_cfg=clip, device=device_of(params))
+        timings[f"{name}_{context}"] = round(time.perf_counter() - t, 1)
+    return timings
+
+
+def child(params_path: str, samples: str, stores: str, variants, out: str, embed_into: str | None) -> int:
+    """Every variant's seeds in this process (the float path is its environment); with
+    `embed_into`, on stores built there first under the same path."""
     from affordtissue.config import load_params, section
     from affordtissue.pipeline.ablate import aggregate, run_seeds
 
     params = load_params(params_path)
     seeds = [int(s) for s in section(params, "ablations").seeds]
     doc = {}
+    if embed_into:
+        doc["_embed_s"] = embed_stores(params, samples, Path(embed_into), variants)
+        stores = embed_into
     for v in variants:
         t = time.perf_counter()
         per_seed = run_seeds(params, v, seeds, samples, stores, workers=1)
@@ -103,17 +132,20 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", default=str(REPO / "data" / "decoded" / "samples.h5"))
     ap.add_argument("--stores", default=str(REPO / "data" / "embeddings"))
     ap.add_argument("--variants", nargs="+", default=["full", *COMPARED])
+    ap.add_argument("--embed", action="store_true",
+                    help="rebuild the stores the variants read under each path (else the workspace's)")
     ap.add_argument("--out", default=None, help="JSON file of every path's runs and verdicts")
+    ap.add_argument("--embed-into", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        return child(args.params, args.samples, args.stores, args.variants, args.child)
+        return child(args.params, args.samples, args.stores, args.variants, args.child, args.embed_into)
 
     import torch
 
     cap = torch.backends.cpu.get_cpu_capability()
     print(f"CPU capability {cap}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; "
-          f"stores {args.stores}")
+          f"stores {'rebuilt under each path' if args.embed else args.stores}")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.paths:
@@ -123,15 +155,18 @@ def main(argv=None) -> int:
                   f"torch {ran['torch']}, {ran['threads']} threads, oneDNN {ran['onednn']}", flush=True)
             out = Path(tmp) / f"{name}.json"
             t = time.perf_counter()
+            embed = ["--embed-into", str(Path(tmp) / f"stores-{name}")] if args.embed else []
             subprocess.run([sys.executable, __file__, "--child", str(out), "--params", args.params,
-                            "--samples", args.samples, "--stores", args.stores, "--variants", *args.variants],
+                            "--samples", args.samples, "--stores", args.stores, "--variants", *args.variants, *embed],
                            env={**os.environ, **env}, check=True, timeout=6 * 3600)
             doc = json.loads(out.read_text())
+            embed_s = doc.pop("_embed_s", None)
             rows = verdicts(doc)
             results[name] = {"env": env, "ran_with": ran, "wall_s": round(time.perf_counter() - t, 1),
-                             "runs": doc, "verdicts": rows}
+                             "embed_s": embed_s, "runs": doc, "verdicts": rows}
             f = doc["full"]
-            print(f"full {f['mean']['pck@0.1']:.3f} ± {f['std']['pck@0.1']:.3f} ({results[name]['wall_s']:.0f} s)")
+            print(f"full {f['mean']['pck@0.1']:.3f} ± {f['std']['pck@0.1']:.3f} ({results[name]['wall_s']:.0f} s"
+                  f"{f'; stores rebuilt: {embed_s}' if embed_s else ''})")
             print("| ablation | PCK@0.1 | gap to full | summed sd | |\n|---|---|---|---|---|")
             for r in rows:
                 print(f"| {r['variant']} | {r['mean']:.3f} ± {r['sd']:.3f} | {r['gap']:+.3f} | {r['summed_sd']:.3f} | "
