@@ -39,10 +39,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def repo_params() -> dict:
-    """The repository's params.yaml, validated: the only place defaults live."""
-    from affordtissue.config import load_params
+    """The repository's params.yaml, validated (the only place defaults live), as a plain mapping a
+    test may edit (load_params' Params is read-only)."""
+    from affordtissue.config import load_params, thaw
 
-    return load_params(REPO / "params.yaml")
+    return thaw(load_params(REPO / "params.yaml"))
 
 
 def cfg_of(name: str, params: dict | None = None, **overrides):

@@ -523,6 +523,34 @@ def _params_with(tmp_path, edit):
     return path
 
 
+def test_loaded_params_are_typed_and_read_only():
+    import copy
+    import pickle
+
+    import yaml
+    from conftest import REPO
+
+    from affordtissue.config import Params, apply_overrides, load_params, section, variant_params
+
+    p = load_params(REPO / "params.yaml")
+    assert isinstance(p, Params) and p == yaml.safe_load((REPO / "params.yaml").read_text())
+    assert p.train == section(p, "train") and p.train.lr == p["train"]["lr"] and p.decoder == p["decoder"]
+    with pytest.raises(AttributeError, match="no section or top-level key 'trian'"):
+        p.trian
+    for edit in (lambda: p.__setitem__("decoder", "cross_attn"), lambda: p["train"].update(lr=1.0),
+                 lambda: p["ablations"]["seeds"].append(9), lambda: p["stores"]["video"].pop("pixels_clip")):
+        with pytest.raises(TypeError, match="read-only: apply_overrides"):
+            edit()
+    edited = apply_overrides(p, {"train.lr": 0.5})  # an edited copy, a plain mapping
+    edited["train"]["epochs"] = 1
+    assert p["train"]["lr"] != 0.5 and type(edited) is dict and type(copy.deepcopy(p)["train"]) is dict
+    assert variant_params(p, "no_tool", 2)["train"]["seed"] == 2
+    assert json.dumps(p, sort_keys=True) == json.dumps(copy.deepcopy(p), sort_keys=True)
+    assert yaml.safe_load(yaml.safe_dump(p)) == p
+    back = pickle.loads(pickle.dumps(p))  # how ablate's spawned workers receive it
+    assert isinstance(back, Params) and back == p and back.train == p.train
+
+
 @pytest.mark.parametrize("edit,message", [
     (lambda p: p["clip"].update(px=[112]), "clip.px = [112]: expected a list of 2 values"),
     (lambda p: p["clip"].update(frames=0), "clip.frames = 0: must be >= 1"),

@@ -6,8 +6,11 @@ a bad value of any key, top-level ones included; each error names the key, the v
 is allowed. Numbers written as YAML strings (`lr: 3e-3`, which YAML 1.1 reads as a string) are
 read as numbers.
 
-Stages load params.yaml once (`load_params` validates the whole file) and take the sections they
-list in dvc.yaml with `section(params, name)`; leaf functions get plain values.
+Stages load params.yaml once: `load_params` validates the whole file and returns a `Params`, a
+read-only mapping of the file's values (what DVC and the caches' hashes see) whose sections are
+typed, frozen configs by attribute (`params.train.lr`, `params.decoder`; `section(params, name)`
+is the same for any params mapping). An edited copy is `apply_overrides`'s, a plain mapping;
+leaf functions get plain values.
 
 Why one module: every section's dataclass sits beside its validation, so each key's allowed
 values have one home.
@@ -441,8 +444,8 @@ def validate(params: Any, cross: bool = True) -> dict:
     return params
 
 
-def load_params(path: str | Path = "params.yaml") -> dict:
-    """params.yaml as a plain mapping, validated whole (ConfigError naming the file otherwise)."""
+def load_params(path: str | Path = "params.yaml") -> "Params":
+    """params.yaml validated whole, as `Params` (ConfigError naming the file otherwise)."""
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"params file not found: {path}")
@@ -452,9 +455,87 @@ def load_params(path: str | Path = "params.yaml") -> dict:
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
     try:
-        return validate(params)
+        return Params(validate(params))
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
+
+
+# ---- the loaded params: read-only ----------------------------------------------------------
+
+def _read_only(self, *args, **kwargs):
+    raise TypeError("params loaded from params.yaml are read-only: apply_overrides(params, {'key.sub': value}) "
+                    "returns an edited copy")
+
+
+def thaw(value):
+    """A plain, mutable deep copy of params values (FrozenDict/FrozenList -> dict/list)."""
+    if isinstance(value, dict):
+        return {k: thaw(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [thaw(v) for v in value]
+    return copy.deepcopy(value)
+
+
+def _freeze(value):
+    if isinstance(value, dict):
+        return FrozenDict({k: _freeze(v) for k, v in value.items()})
+    if isinstance(value, list):
+        return FrozenList(_freeze(v) for v in value)
+    return value
+
+
+class FrozenList(list):
+    """A list that refuses changes (a params value); its deep copy is a plain list."""
+
+    __setitem__ = __delitem__ = __iadd__ = __imul__ = _read_only
+    append = extend = insert = pop = remove = clear = sort = reverse = _read_only
+
+    def __deepcopy__(self, memo):
+        return thaw(self)
+
+    def __reduce__(self):
+        return FrozenList, (list(self),)
+
+
+class FrozenDict(dict):
+    """A mapping that refuses changes (a params section); its deep copy is a plain dict."""
+
+    __setitem__ = __delitem__ = __ior__ = _read_only
+    clear = pop = popitem = setdefault = update = _read_only
+
+    def __deepcopy__(self, memo):
+        return thaw(self)
+
+    def __reduce__(self):
+        return type(self), (dict(self),)
+
+
+class Params(FrozenDict):
+    """params.yaml, validated whole (`load_params`): a read-only mapping of its values, nested
+    mappings and lists read-only too (json.dumps and yaml.safe_dump take it as they would the
+    file's), with each section's typed, frozen config by attribute (`params.train`, built once)
+    and the top-level keys (`params.decoder`, `params.device`)."""
+
+    def __init__(self, raw: dict):
+        super().__init__({k: _freeze(v) for k, v in raw.items()})
+
+    def __getattr__(self, name: str):
+        if name in SECTIONS:
+            typed = self.__dict__.setdefault("_sections", {})
+            if name not in typed:
+                typed[name] = section(self, name)
+            return typed[name]
+        if name in TOP_LEVEL:
+            return top(self, name)
+        raise AttributeError(f"params has no section or top-level key {name!r}")
+
+    def __reduce__(self):
+        return Params, (thaw(self),)
+
+
+# yaml.safe_dump writes the read-only values as the plain ones they hold.
+yaml.SafeDumper.add_multi_representer(FrozenDict, yaml.representer.SafeRepresenter.represent_dict)
+yaml.SafeDumper.add_multi_representer(FrozenList, yaml.representer.SafeRepresenter.represent_list)
 
 
 def section(params: dict, name: str):
