@@ -4,7 +4,7 @@ For swin3d_t, r3d_18 and efficientnet_lite0 (`--encoders`; seeded random init: t
 depend on the weights), at the embedded default clip (8 x 112 x 112), 8 x 224 x 224 and the
 paper's (32 x 224 x 224), in fp32 and bf16
 autocast: clips/s through VideoEncoder.embed (preprocess + forward, as the embed stage runs it),
-FLOPs per clip (torch.utils.flop_counter on meta tensors), and the fraction of a large
+FLOPs per clip (torch.utils.flop_counter on meta tensors), r3d_18 in both memory layouts, and the fraction of a large
 torch.matmul's GFLOP/s in the same dtype that the encoder reaches. Also the feature shape of
 every stage, to choose which to store.
 
@@ -28,6 +28,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from affordtissue.config import load_params, section
 from affordtissue.encoders.video import STAGES, load_video_encoder
 
+# The memory layouts timed side by side per encoder (the first is the one the encoder uses).
+LAYOUTS = {"r3d_18": ["channels_last_3d", "contiguous_format"]}
 CLIPS = {"default 8x112x112": (8, 112, 112), "8x224x224": (8, 224, 224), "paper 32x224x224": (32, 224, 224)}
 
 
@@ -76,7 +78,8 @@ def main() -> None:
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
-    stored = section(load_params(Path(__file__).resolve().parents[1] / "params.yaml"), "vision_encoder").stages
+    vision = section(load_params(Path(__file__).resolve().parents[1] / "params.yaml"), "vision_encoder")
+    stored, embed_batch = vision.stages, vision.batch_size  # the default clip runs at the embed stage's batch
 
     print(f"# encoder benchmark: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
@@ -104,18 +107,21 @@ def main() -> None:
             if args.quick and not label.startswith("default"):
                 continue
             paper = not label.startswith("default")
-            for amp in args.amp:
+            for amp, layout in ((a, m) for a in args.amp for m in LAYOUTS.get(name, [None])):
                 enc = load_video_encoder(name, "none", stored[name], seed=0, amp=amp)
+                if layout is not None:
+                    enc.backbone.set_memory_format(getattr(torch, layout))
                 fl, _ = flops_and_shapes(enc, t, h, w)
-                batch = 1 if paper else 4
+                batch = 1 if paper else embed_batch
                 cps, med = clips_per_s(enc, t, h, w, batch, reps=2 if paper else 5, min_s=0 if paper else 4.0)
                 dt = "bf16" if amp == "bf16" else "fp32"
                 rate = fl * cps / 1e9
-                row = {"encoder": name, "stages": stored[name], "clip": label, "amp": amp, "batch": batch,
-                       "gflops_per_clip": fl / 1e9, "clips_per_s": cps, "clips_per_s_median": med, "gflops_per_s": rate,
-                       "fraction_of_matmul_peak": rate / peak[dt]}
+                row = {"encoder": name, "stages": stored[name], "clip": label, "amp": amp, "layout": layout,
+                       "batch": batch, "gflops_per_clip": fl / 1e9, "clips_per_s": cps, "clips_per_s_median": med,
+                       "gflops_per_s": rate, "fraction_of_matmul_peak": rate / peak[dt]}
                 rows.append(row)
-                print(f"| {name} | {stored[name]} | {label} | {amp} | {batch} | {fl / 1e9:.2f} | {cps:.2f} ({med:.2f}) | "
+                shown = f"{name} ({layout})" if layout else name
+                print(f"| {shown} | {stored[name]} | {label} | {amp} | {batch} | {fl / 1e9:.2f} | {cps:.2f} ({med:.2f}) | "
                       f"{rate:.0f} | {100 * rate / peak[dt]:.0f}% |", flush=True)
     # The cores are shared: measure the peak again and keep the better one (fractions use it).
     again = {"fp32": matmul_gflops(torch.float32, 2048),
@@ -126,7 +132,7 @@ def main() -> None:
     for r in rows:
         dt = "bf16" if r["amp"] == "bf16" else "fp32"
         r["fraction_of_matmul_peak"] = r["gflops_per_s"] / peak[dt]
-        print(f"- {r['encoder']} {r['clip']} {dt}: {100 * r['fraction_of_matmul_peak']:.0f}%")
+        print(f"- {r['encoder']}{' ' + r['layout'] if r['layout'] else ''} {r['clip']} {dt}: {100 * r['fraction_of_matmul_peak']:.0f}%")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"threads": torch.get_num_threads(), "matmul_gflops": peak, "shapes": shapes,

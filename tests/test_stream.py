@@ -243,6 +243,31 @@ def test_usable_cores_follow_the_cgroup_quota(tmp_path):
     assert usable_cores(tmp_path) == 1
 
 
+def test_a_command_runs_on_the_usable_cores_unless_told_otherwise(tmp_path):
+    """The CLI sets torch's threads from process_threads: the usable cores, $AFFORDTISSUE_THREADS
+    over them, and torch's own count left alone when $OMP_NUM_THREADS set it."""
+    import os
+    import subprocess
+    import sys
+
+    from affordtissue.io.cores import process_threads, usable_cores
+
+    assert process_threads({}) == usable_cores()
+    assert process_threads({"AFFORDTISSUE_THREADS": "3", "OMP_NUM_THREADS": "1"}) == 3
+    assert process_threads({"OMP_NUM_THREADS": "1"}) is None
+    # Through the CLI: a command module that imports torch runs with the threads asked for.
+    (tmp_path / "probe_cmd.py").write_text(
+        "import torch\n\ndef add_arguments(p):\n    pass\n\n"
+        "def run(args):\n    print('threads', torch.get_num_threads())\n")
+    script = "import affordtissue.cli as c; c.COMMANDS['probe'] = ('probe_cmd', ''); c.main(['probe'])"
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "AFFORDTISSUE_THREADS")}
+    env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), env.get("PYTHONPATH", "")])
+    for extra, want in (({"AFFORDTISSUE_THREADS": "1"}, 1), ({"OMP_NUM_THREADS": "1"}, 1), ({}, usable_cores())):
+        out = subprocess.run([sys.executable, "-c", script], env={**env, **extra}, capture_output=True,
+                             text=True, timeout=120, check=True).stdout
+        assert f"threads {want}" in out, (extra, out)
+
+
 def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
     """Bit for bit at the workers' thread count; at another thread count (the serial stage's
     default) oneDNN may sum in another order on some CPUs, so equal to float rounding there."""

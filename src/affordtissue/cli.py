@@ -13,6 +13,8 @@ import sys
 import traceback
 from pathlib import Path
 
+from affordtissue.io.cores import process_threads
+
 # name -> (module, one-line help)
 COMMANDS = {
     "synthesize": ("affordtissue.synth.cli", "render the seeded synthetic cholecystectomy benchmark: mp4 videos, a manifest and a contact sheet"),
@@ -80,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if known.verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    torch = sys.modules.get("torch")  # commands that compute import it with their module
+    if torch is not None and (threads := process_threads()) is not None:
+        torch.set_num_threads(threads)
     try:
         return int(runner(args) or 0)
     except Exception as e:

@@ -182,20 +182,29 @@ class SwinStages(nn.Module):
 
 
 class ResNetStages(nn.Module):
-    """torchvision r3d_18 truncated after the last wanted stage; stage k = layer{k}."""
+    """torchvision r3d_18 truncated after the last wanted stage; stage k = layer{k}.
 
-    def __init__(self, net, stages):
+    Weights and activations are channels-last 3D: oneDNN's 3D convolutions run faster on it
+    (`benchmarks/bench_encoders.py` times both layouts)."""
+
+    def __init__(self, net, stages, memory_format=torch.channels_last_3d):
         super().__init__()
         self.stages = list(stages)
         self.stem = net.stem
         self.layers = nn.ModuleList([net.layer1, net.layer2, net.layer3, net.layer4][: max(stages)])
+        self.set_memory_format(memory_format)
+
+    def set_memory_format(self, memory_format) -> None:
+        """Lay the weights, and the activations of later forwards, out in `memory_format`."""
+        self.memory_format = memory_format
+        self.to(memory_format=memory_format)
 
     def forward(self, x):
-        x = self.stem(x)                                        # (B, 64, T, H/2, W/2)
+        x = self.stem(x.contiguous(memory_format=self.memory_format))  # (B, 64, T, H/2, W/2)
         out = {}
         for k, layer in enumerate(self.layers, start=1):
             x = layer(x)                                        # (B, C, T', h, w)
-            out[k] = pool_time(x.float())                       # (B, 2C, h, w)
+            out[k] = pool_time(x.float()).contiguous()          # (B, 2C, h, w)
         return [out[s] for s in self.stages]
 
 

@@ -52,3 +52,14 @@ def threads_per_process(processes: int, cores: int | None = None, env=None) -> i
     """Torch CPU threads for each of `processes` processes sharing the usable cores (at least 1);
     $AFFORDTISSUE_THREADS when set."""
     return env_threads(env) or max(1, (cores or usable_cores()) // processes)
+
+
+def process_threads(env=None) -> int | None:
+    """Torch threads for a command running alone: $AFFORDTISSUE_THREADS when set; None (torch
+    keeps the count it read) when $OMP_NUM_THREADS is set; else the usable cores. torch's own
+    default counts the machine's cores, not the affinity mask or the cgroup quota."""
+    env = os.environ if env is None else env
+    threads = env_threads(env)
+    if threads is None and env.get("OMP_NUM_THREADS"):
+        return None
+    return threads or usable_cores()
