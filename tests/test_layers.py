@@ -5,13 +5,14 @@ from __future__ import annotations
 
 from test_dvc_deps import PKG, imports_of
 
-# Earlier layers first; the top-level modules (cli, config, constants, presets) come before all.
-LAYERS = ("", "io", "encoders", "data", "model", "evaluation", "inference", "pipeline", "synth")
+# Earlier layers first; the top-level modules (config, constants, presets) come before all, and
+# cli.py, the console command that dispatches to every layer's commands, after all.
+LAYERS = ("", "io", "encoders", "data", "model", "evaluation", "inference", "pipeline", "synth", "cli.py")
 
 
 def layer_of(path) -> str:
     rel = path.relative_to(PKG).parts
-    return rel[0] if len(rel) > 1 else ""
+    return rel[0] if len(rel) > 1 or rel[0] == "cli.py" else ""
 
 
 def test_no_module_imports_a_later_layer():
@@ -27,7 +28,7 @@ def test_no_module_imports_a_later_layer():
 
 def test_every_folder_of_the_package_is_a_layer():
     folders = {p.name for p in PKG.iterdir() if p.is_dir() and p.name != "__pycache__"}
-    assert folders == set(LAYERS) - {""}
+    assert folders == set(LAYERS) - {"", "cli.py"}
 
 
 MAX_LINES = 450  # a module longer than this says in its docstring why it is one module
