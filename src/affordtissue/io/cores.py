@@ -59,7 +59,6 @@ def process_threads(env=None) -> int | None:
     keeps the count it read) when $OMP_NUM_THREADS is set; else the usable cores. torch's own
     default counts the machine's cores, not the affinity mask or the cgroup quota."""
     env = os.environ if env is None else env
-    threads = env_threads(env)
-    if threads is None and env.get("OMP_NUM_THREADS"):
+    if env_threads(env) is None and env.get("OMP_NUM_THREADS"):
         return None
-    return threads or usable_cores()
+    return threads_per_process(1, env=env)
