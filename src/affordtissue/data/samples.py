@@ -47,10 +47,9 @@ INT_COLUMNS = ("pair", "view", "t0", "onset", "first_frame")
 OBJECT_COLUMNS = ("aug",)  # str columns held as object arrays (load_index)
 # The store layout this code reads and decode writes (the `layout` attribute).
 LAYOUT = "frames/2"
-# HDF5 filter of `frames` (h5py `compression`; None: stored raw). Measured on 565 synthetic
-# 112x112 frames (docs/benchmarks.md): lzf keeps 84% of the bytes and gzip-1 72%, but they write
-# 11x and 24x slower and read 12x and 19x slower than raw chunks, which would cost decode its
-# throughput target and every embed stage its reads: not worth it.
+# HDF5 filter of `frames` (h5py `compression`; None: stored raw). lzf and gzip save some bytes
+# but write and read far slower than raw chunks, which would cost decode its throughput and every
+# embed stage its reads (docs/benchmarks.md, "The frame store's choices").
 FRAMES_FILTER = None
 
 

@@ -74,7 +74,7 @@ NSS_FIXATION_LEVEL = 0.5  # fixations: target >= 0.5 * max(target), the half-max
 
 def soft_dice(pred: np.ndarray, target: np.ndarray) -> float:
     """2 sum(p g) / (sum p + sum g); 0.0 when both maps are all zero (eps only avoids 0/0)."""
-    # Products in (at least) float32, sums accumulated in float64 (3x faster than float64 copies).
+    # Products in (at least) float32, sums accumulated in float64: faster than float64 copies.
     pred, target = np.asarray(pred), np.asarray(target)
     pred = pred.astype(np.result_type(pred.dtype, np.float32), copy=False)
     target = target.astype(np.result_type(target.dtype, np.float32), copy=False)

@@ -3,9 +3,8 @@
 A long embedding or streamed-training run allocates and frees the same large buffers (a block of
 clips, encoder activations, a shard of features) many times. glibc keeps freed chunks in its
 arenas, so the resident size creeps up with the number of blocks while the live heap stays flat:
-the embed stage's live heap at its peak was 487 MiB for 1,248 and for 4,992 samples (memray), its
-peak RSS 1,175 against 1,243 MiB; with `release_freed()` once per block, 1,134 against 1,151 MiB
-(docs/scale.md). A no-op where the C library has no malloc_trim (macOS, musl).
+`release_freed()` once per block keeps it near the live heap (docs/scale.md has the
+measurements). A no-op where the C library has no malloc_trim (macOS, musl).
 """
 
 from __future__ import annotations

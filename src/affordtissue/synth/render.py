@@ -1,6 +1,6 @@
 """Frame rendering: warp the case's world texture through the camera, draw instruments and effects.
 
-Per frame: one `cv2.warpAffine` of the world (stored RGBA: OpenCV's 4-channel warp is about 3x
+Per frame: one `cv2.warpAffine` of the world (stored RGBA: OpenCV's 4-channel warp is
 faster than its 3-channel one), the optional tissue flap, the tools, smoke, blur, sensor noise
 and the scope's vignette. All heavy work is cv2 on uint8 images.
 """
@@ -25,7 +25,7 @@ NOISE_LEVELS = (0.7, 1.0, 1.3)   # x sigma; events pick one
 def noise_bank(rng: np.random.Generator, height: int, width: int, sigma: float = 4.0) -> dict:
     """Sensor-noise frames per amplitude level: {level: [(positive, negative) uint8 parts, ...]}.
 
-    Adding the positive and subtracting the negative part (saturating uint8) is about 7x faster
+    Adding the positive and subtracting the negative part (saturating uint8) is faster
     than a signed add; an event picks the level nearest its `plan.noise`.
     """
     bank = {}
