@@ -63,12 +63,14 @@ decode:
   on_bad_video: error          # error | skip
   missing_frames: error        # error | hold: a gap in a numbered frame folder fails, or the last earlier frame stands in (counted per sample)
 
-# Video stores, one embed_video stage each. (Text stores are derived: the embed_text stage builds
-# one for text_encoder.name and for every ablation variant's text encoder.)
+# Video stores, one embed_video stage each: the main model's and every ablation variant's.
+# (Text stores are derived: the embed_text stage builds one for text_encoder.name and for every
+# ablation variant's text encoder.)
 stores:
   video:
+    efficientnet_lite0_clip: {encoder: efficientnet_lite0, context: clip}
+    efficientnet_lite0_frame: {encoder: efficientnet_lite0, context: frame}
     swin3d_t_clip: {encoder: swin3d_t, context: clip}
-    swin3d_t_frame: {encoder: swin3d_t, context: frame}
     r3d_18_clip: {encoder: r3d_18, context: clip}
     pixels_clip: {encoder: pixels, context: clip}
 
@@ -91,8 +93,12 @@ text_encoder:
 
 vision_encoder:
   # swin3d_t | r3d_18 (video networks) | efficientnet_lite0 | efficientnet_lite1 | efficientnet_lite2
-  # (image networks run on every context frame) | pixels (control: downsampled frames)
-  name: swin3d_t
+  # (image networks run on every context frame) | pixels (control: downsampled frames).
+  # efficientnet_lite0: the pretrained encoder that loads offline (ImageNet weights from its wheel).
+  # The paper's Video Swin has no pretrained weights here without the hub (presets/paper.yaml
+  # fetches them), and random-init swin3d_t features place the heatmap little better than the
+  # pixels control (docs/results.md).
+  name: efficientnet_lite0
   context: clip                # clip (past frames) | frame (the target frame alone)
   weights:                     # per encoder: a path to a state-dict file | none (seeded random init) | ...
     swin3d_t: none             # ... | KINETICS400_V1 (torchvision, fetched)
@@ -134,9 +140,10 @@ loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the pape
   bce: 1.0
   soft_iou: 1.0
   # Cross-entropy of the target map (normalised to sum 1) against the softmax of the logits over
-  # the pixels (model/decoders.py spatial_ce_loss); 0 is the paper's loss, presets/sharp.yaml uses
-  # 1.0 (docs/localisation.md, "The spatial cross-entropy").
-  spatial_ce: 0.0
+  # the pixels (model/decoders.py spatial_ce_loss); 0 is the paper's loss (presets/paper.yaml).
+  # At 1.0 the decoder on the ImageNet features trains on every seed; without it some seeds stay
+  # near the no-language score (docs/results.md).
+  spatial_ce: 1.0
 
 train:
   # The paper trains 100 epochs at lr 1e-4 on ~15k clips; on the benchmark's few hundred cached
@@ -187,7 +194,7 @@ ablations:
   base:
     decoder: adaln
     text_encoder.name: minilm
-    vision_encoder.name: swin3d_t
+    vision_encoder.name: efficientnet_lite0
     vision_encoder.context: clip
     prompt.drop: []
     train.use_views: true
@@ -197,6 +204,7 @@ ablations:
     # full model here already uses MiniLM (no SigLIP 2 weights), so the report fills that row
     # with the full model's runs instead of training the same configuration again; add the
     # variant back when ablations.base uses siglip2.
+    vision_swin3d_t: {vision_encoder.name: swin3d_t}   # the paper's encoder (random init here)
     vision_r3d_18: {vision_encoder.name: r3d_18}
     cross_attn: {decoder: cross_attn}
     no_language: {text_encoder.name: none}

@@ -23,12 +23,12 @@ targets.sigma_min_px: 24.0
 # the decoder settings below on the development videos' leave-one-video-out folds (docs/real-data.md).
 vision_encoder.name: efficientnet_lite0
 vision_encoder.stages.efficientnet_lite0: [3, 4]
-stores.video:                  # the default's stores (the ablation matrix reads them) and this encoder's
+stores.video:                  # the default's stores: this encoder's and the ablation matrix's
+  efficientnet_lite0_clip: {encoder: efficientnet_lite0, context: clip}
+  efficientnet_lite0_frame: {encoder: efficientnet_lite0, context: frame}
   swin3d_t_clip: {encoder: swin3d_t, context: clip}
-  swin3d_t_frame: {encoder: swin3d_t, context: frame}
   r3d_18_clip: {encoder: r3d_18, context: clip}
   pixels_clip: {encoder: pixels, context: clip}
-  efficientnet_lite0_clip: {encoder: efficientnet_lite0, context: clip}
 clip.px: [224, 224]
 # The decoder on a few hundred real samples: 40 epochs at batch 16, the skip head and the spatial
 # cross-entropy term.

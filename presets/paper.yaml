@@ -7,6 +7,7 @@
 # preset is applied, or on first use); a GPU makes the 224 px, 32-frame clips affordable.
 text_encoder.name: siglip2
 text_encoder.siglip2_model: google/siglip2-so400m-patch14-384
+vision_encoder.name: swin3d_t
 vision_encoder.weights: {swin3d_t: KINETICS400_V1, r3d_18: KINETICS400_V1}
 vision_encoder.amp: auto
 clip.frames: 32

@@ -27,10 +27,10 @@ import pytest
 import yaml
 from test_pipeline import SUBPROCESS_TIMEOUT_S, dvc, make_project, ran_stages, run, tiny_params
 
-VIDEO_STORE = "data/embeddings/video_swin3d_t_clip.zarr"
+VIDEO_STORE = "data/embeddings/video_efficientnet_lite0_clip.zarr"
 # What the train stage reads that a stage writes (dvc.yaml, train's deps), for the tiny params.
 TRAIN_INPUTS = ("data/decoded/samples.h5", "data/embeddings/text/minilm.zarr", VIDEO_STORE)
-UPSTREAM = {"synthesize", "decode", "embed_text", "embed_video@swin3d_t_clip"}
+UPSTREAM = {"synthesize", "decode", "embed_text", "embed_video@efficientnet_lite0_clip"}
 # Every stage downstream of the stores in the tiny project (one video store, two ablation variants).
 DOWNSTREAM = {"train", "evaluate", "baselines", "ablate@full", "ablate@no_tool", "report"}
 CHECKPOINT = "models/full/model.safetensors"
@@ -174,7 +174,7 @@ def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tmp_pat
     assert status["synthesize"] == [{"changed outs": {"data/synthetic": "not in cache"}}], status["synthesize"]
     assert status["decode"] == [{"changed deps": {"data/synthetic": "deleted",
                                                   "data/synthetic/manifest.csv": "deleted"}}], status["decode"]
-    assert not set(status) & {"embed_text", "embed_video@swin3d_t_clip"}
+    assert not set(status) & {"embed_text", "embed_video@efficientnet_lite0_clip"}
 
     log = run([dvc(), "repro", "--allow-missing", "train"], two)
     assert ran_stages(log) == {"train"}, log[-3000:]
@@ -217,7 +217,7 @@ def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tmp_pat
     # run alone on it, refuses it, naming the store.
     shard = next(p for p in sorted((two / VIDEO_STORE).glob("stage*/c*")) if p.is_file())
     shard.unlink()
-    assert "embed_video@swin3d_t_clip" in json.loads(run([dvc(), "status", "--json", "embed_video@swin3d_t_clip"], two))
+    assert "embed_video@efficientnet_lite0_clip" in json.loads(run([dvc(), "status", "--json", "embed_video@efficientnet_lite0_clip"], two))
     refused = _fails([dvc(), "repro", "--single-item", "train"], two)
     assert "affordtissue train: error:" in refused and f"{VIDEO_STORE} is damaged" in refused, refused[-3000:]
     assert shard.relative_to(two / VIDEO_STORE).as_posix() in refused, refused[-3000:]

@@ -33,7 +33,7 @@ def tiny_params() -> dict:
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     for sec, vals in TINY.items():
         params[sec].update(vals)
-    params["stores"]["video"] = {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}}
+    params["stores"]["video"] = {"efficientnet_lite0_clip": {"encoder": "efficientnet_lite0", "context": "clip"}}
     params["ablations"]["seeds"] = [0]
     params["ablations"]["variants"] = {"full": {}, "no_tool": {"prompt.drop": ["tool"]}}
     return params

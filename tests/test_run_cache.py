@@ -73,15 +73,15 @@ def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
     assert {f: (proj / f).read_bytes() for f in kept} == kept
     assert "Data and pipelines are up to date" in _dvc(["status", "evaluate"], proj)
 
-    # clip.px [32, 32] -> [48, 48]: a 3x3 swin3d_t stage-3 grid, 24x24 heatmaps at model.patch 8
+    # clip.px [32, 32] -> [48, 48]: a 3x3 efficientnet_lite0 stage-3 grid, 24x24 heatmaps at model.patch 8
     # (decode and embed_video read clip, not targets).
     params["clip"]["px"], params["targets"]["px"] = [48, 48], [24, 24]
     (proj / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     log = _dvc(["repro", "evaluate"], proj)
     ran = set(re.findall(r"Running stage '([^']+)'", log))
     restored = set(re.findall(r"Stage '([^']+)' is cached - skipping run", log))
-    assert {"decode", "embed_video@swin3d_t_clip", "train", "evaluate"} <= ran, log[-3000:]
-    assert not restored & {"decode", "embed_video@swin3d_t_clip", "train", "evaluate"}, log[-3000:]
+    assert {"decode", "embed_video@efficientnet_lite0_clip", "train", "evaluate"} <= ran, log[-3000:]
+    assert not restored & {"decode", "embed_video@efficientnet_lite0_clip", "train", "evaluate"}, log[-3000:]
     with h5py.File(proj / "data/decoded/samples.h5", "r") as f:
         assert json.loads(f.attrs["params"])["clip"]["px"] == [48, 48]
         assert f["frames"].shape[1:3] == (48, 48)

@@ -317,21 +317,25 @@ def test_wanted_reads_plain_params():
 
     from conftest import repo_params
 
-    kin = {"swin3d_t": "KINETICS400_V1", "r3d_18": "KINETICS400_V1"}
+    lite = {"kind": "wheel", "encoder": "efficientnet_lite0", "weights": "imagenet"}
+    weights = repo_params()["vision_encoder"]["weights"]
+    kin = {**weights, "swin3d_t": "KINETICS400_V1", "r3d_18": "KINETICS400_V1"}
     params = apply_overrides(repo_params(), {"vision_encoder.weights": kin, "text_encoder.siglip2_model": REPO})
     assert wanted(params) == [{"kind": "torchvision", "encoder": "swin3d_t", "weights": "KINETICS400_V1"},
-                              {"kind": "torchvision", "encoder": "r3d_18", "weights": "KINETICS400_V1"}]
+                              {"kind": "torchvision", "encoder": "r3d_18", "weights": "KINETICS400_V1"}, lite]
     # a store that no params use needs no weights
+    swin = {"vision_encoder.name": "swin3d_t", "ablations.base": {"vision_encoder.name": "swin3d_t"}}
     only = apply_overrides(params, {"stores.video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}},
-                                    "ablations.variants": {"full": {}}})
+                                    "ablations.variants": {"full": {}}, **swin})
     assert [w["encoder"] for w in wanted(only)] == ["swin3d_t"]
-    params = apply_overrides(params, {"vision_encoder.weights": {"swin3d_t": "none", "r3d_18": "/some/file.pth"},
+    params = apply_overrides(params, {"vision_encoder.weights": {**weights, "swin3d_t": "none", "r3d_18": "/some/file.pth"},
                                       "text_encoder.name": "siglip2", "text_encoder.siglip2_revision": COMMIT})
-    assert wanted(params) == [{"kind": "siglip2", "model": REPO, "revision": COMMIT}]
+    assert wanted(params) == [lite, {"kind": "siglip2", "model": REPO, "revision": COMMIT}]
     # an ablation variant on siglip2 needs it too
     variant = apply_overrides(repo_params(), {"ablations.variants": {"full": {}, "s": {"text_encoder.name": "siglip2"}}})
-    assert [w["kind"] for w in wanted(variant)] == ["siglip2"]
-    assert wanted(repo_params()) == []  # the default pipeline runs offline
+    assert [w["kind"] for w in wanted(variant)] == ["wheel", "siglip2"]
+    # the default pipeline runs offline: its only weights come installed (named, never fetched)
+    assert wanted(repo_params()) == [lite]
     # EfficientNet-Lite's ImageNet weights come installed: named, never fetched
     lite = apply_overrides(repo_params(), {"vision_encoder.name": "efficientnet_lite0",
                                            "stores.video": {"efficientnet_lite0_clip": {"encoder": "efficientnet_lite0", "context": "clip"}}})
@@ -374,9 +378,11 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
 
     params.write_text(yaml.safe_dump(apply_overrides(repo_params(), {
         "stores.video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}},
+        "vision_encoder.name": "swin3d_t", "ablations.base": {"vision_encoder.name": "swin3d_t"},
         "ablations.variants": {"full": {}, "paper_text": {"text_encoder.name": "siglip2"}},
         "text_encoder.siglip2_model": REPO, "text_encoder.siglip2_revision": COMMIT,
-        "vision_encoder.weights": {"swin3d_t": "KINETICS400_V1", "r3d_18": "none"}})))
+        "vision_encoder.weights": {**repo_params()["vision_encoder"]["weights"], "swin3d_t": "KINETICS400_V1",
+                                   "r3d_18": "none"}})))
     assert main(["fetch-weights", "--params", str(params), "--quiet"]) == 0
     out = capsys.readouterr().out
     ckpt = tmp_path / "torch" / "hub" / "checkpoints" / name

@@ -38,6 +38,7 @@ PAPER = {
 VARIANT_ROW = {
     "full": "full model",
     "text_minilm": "BERT-based text encoder",
+    "vision_swin3d_t": None,
     "vision_r3d_18": "3D ResNet-18 vision encoder",
     "cross_attn": "cross-attention decoder",
     "no_augmentation": "w/o augmentation",
@@ -47,8 +48,10 @@ VARIANT_ROW = {
     "no_tool": "w/o tool in prompt",
     "pixels_control": None,
 }
+# Labels of the variants without a row of their own in the paper's tables.
+OWN_LABEL = {"vision_swin3d_t": "Video Swin-T vision encoder (the paper's full model's)"}
 TABLES = (
-    ("Table 3: encoders and decoder", ("text_minilm", "vision_r3d_18", "cross_attn", "pixels_control")),
+    ("Table 3: encoders and decoder", ("text_minilm", "vision_swin3d_t", "vision_r3d_18", "cross_attn", "pixels_control")),
     ("Table 4: augmentation and language", ("no_augmentation", "no_language")),
     ("Table 5: prompt content and temporal context", ("no_action", "no_tool", "no_previous_frames")),
 )
@@ -163,7 +166,7 @@ def ablations_md(ablations: dict) -> str:
         for v in variants:
             doc = ablations.get(v)
             prow = VARIANT_ROW.get(v)
-            label = prow or f"{v} (not in the paper)"
+            label = prow or OWN_LABEL.get(v) or f"{v} (not in the paper)"
             if doc is None and v == "text_minilm" and full_run.get("text_encoder") == "minilm":
                 doc, label = full, f"{label} (= the full model here, which uses MiniLM)"
             if prow:
