@@ -71,7 +71,6 @@ stores:
     efficientnet_lite0_clip: {encoder: efficientnet_lite0, context: clip}
     efficientnet_lite0_frame: {encoder: efficientnet_lite0, context: frame}
     swin3d_t_clip: {encoder: swin3d_t, context: clip}
-    r3d_18_clip: {encoder: r3d_18, context: clip}
     pixels_clip: {encoder: pixels, context: clip}
 
 # How dvc.yaml starts the embed_video stage (`${embed.launcher} stages/embed_video.py ...`):
@@ -205,7 +204,11 @@ ablations:
     # with the full model's runs instead of training the same configuration again; add the
     # variant back when ablations.base uses siglip2.
     vision_swin3d_t: {vision_encoder.name: swin3d_t}   # the paper's encoder (random init here)
-    vision_r3d_18: {vision_encoder.name: r3d_18}
+    # The paper's 3D ResNet-18 row is not in the default matrix: at a random init it measures an
+    # untrained network, and its store took about 5 of the run's 22 minutes on 2 CPU cores (5x
+    # swin3d_t's FLOPs a clip; docs/results.md). presets/paper.yaml runs it with Kinetics weights;
+    # here: -S 'stores.video.r3d_18_clip={encoder: r3d_18, context: clip}'
+    #       -S 'ablations.variants.vision_r3d_18={vision_encoder.name: r3d_18}'
     cross_attn: {decoder: cross_attn}
     no_language: {text_encoder.name: none}
     no_augmentation: {train.use_views: false}

@@ -27,7 +27,6 @@ stores.video:                  # the default's stores: this encoder's and the ab
   efficientnet_lite0_clip: {encoder: efficientnet_lite0, context: clip}
   efficientnet_lite0_frame: {encoder: efficientnet_lite0, context: frame}
   swin3d_t_clip: {encoder: swin3d_t, context: clip}
-  r3d_18_clip: {encoder: r3d_18, context: clip}
   pixels_clip: {encoder: pixels, context: clip}
 clip.px: [224, 224]
 # The decoder on a few hundred real samples: 40 epochs at batch 16, the skip head and the spatial

@@ -321,8 +321,11 @@ def test_wanted_reads_plain_params():
     weights = repo_params()["vision_encoder"]["weights"]
     kin = {**weights, "swin3d_t": "KINETICS400_V1", "r3d_18": "KINETICS400_V1"}
     params = apply_overrides(repo_params(), {"vision_encoder.weights": kin, "text_encoder.siglip2_model": REPO})
-    assert wanted(params) == [{"kind": "torchvision", "encoder": "swin3d_t", "weights": "KINETICS400_V1"},
-                              {"kind": "torchvision", "encoder": "r3d_18", "weights": "KINETICS400_V1"}, lite]
+    assert wanted(params) == [{"kind": "torchvision", "encoder": "swin3d_t", "weights": "KINETICS400_V1"}, lite]
+    # r3d_18's weights are wanted once a store uses it
+    r3d = apply_overrides(params, {"stores.video": {**params["stores"]["video"],
+                                                    "r3d_18_clip": {"encoder": "r3d_18", "context": "clip"}}})
+    assert {"kind": "torchvision", "encoder": "r3d_18", "weights": "KINETICS400_V1"} in wanted(r3d)
     # a store that no params use needs no weights
     swin = {"vision_encoder.name": "swin3d_t", "ablations.base": {"vision_encoder.name": "swin3d_t"}}
     only = apply_overrides(params, {"stores.video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}},
