@@ -213,7 +213,9 @@ def test_cli_embeds_both_stores(samples, tmp_path):
 
     params = apply_overrides(repo_params(), {
         "device": "cpu", "clip.frames": 4, "clip.stride": 2, "clip.px": [32, 32], "text_encoder.name": "none",
-        "vision_encoder.name": "r3d_18", "vision_encoder.weights": {"r3d_18": "none", "swin3d_t": "none"},
+        "vision_encoder.name": "r3d_18",
+        "vision_encoder.weights": {**repo_params()["vision_encoder"]["weights"], "r3d_18": "none", "swin3d_t": "none"},
+        "stores.video": {**repo_params()["stores"]["video"], "r3d_18_clip": {"encoder": "r3d_18", "context": "clip"}},
         "vision_encoder.amp": "bf16", "vision_encoder.batch_size": 4,
         "vision_encoder.stages.r3d_18": [3], "vision_encoder.stages.swin3d_t": [2], "vision_encoder.stages.pixels": [0]})
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
