@@ -93,10 +93,9 @@ text_encoder:
 vision_encoder:
   # swin3d_t | r3d_18 (video networks) | efficientnet_lite0 | efficientnet_lite1 | efficientnet_lite2
   # (image networks run on every context frame) | pixels (control: downsampled frames).
-  # efficientnet_lite0: the pretrained encoder that loads offline (ImageNet weights from its wheel).
-  # The paper's Video Swin has no pretrained weights here without the hub (presets/paper.yaml
-  # fetches them), and random-init swin3d_t features place the heatmap little better than the
-  # pixels control (docs/results.md).
+  # efficientnet_lite0 (the default): pretrained, its ImageNet weights load offline from its wheel.
+  # The paper's Video Swin needs the hub for its Kinetics weights (presets/paper.yaml); docs/results.md
+  # compares the encoders.
   name: efficientnet_lite0
   context: clip                # clip (past frames) | frame (the target frame alone)
   weights:                     # per encoder: a path to a state-dict file | none (seeded random init) | ...
@@ -140,8 +139,7 @@ loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the pape
   soft_iou: 1.0
   # Cross-entropy of the target map (normalised to sum 1) against the softmax of the logits over
   # the pixels (model/decoders.py spatial_ce_loss); 0 is the paper's loss (presets/paper.yaml).
-  # At 1.0 the decoder on the ImageNet features trains on every seed; without it some seeds stay
-  # near the no-language score (docs/results.md).
+  # The default adds it (docs/results.md, "The pretrained default", says why).
   spatial_ce: 1.0
 
 train:
@@ -204,10 +202,9 @@ ablations:
     # with the full model's runs instead of training the same configuration again; add the
     # variant back when ablations.base uses siglip2.
     vision_swin3d_t: {vision_encoder.name: swin3d_t}   # the paper's encoder (random init here)
-    # The paper's 3D ResNet-18 row is not in the default matrix: at a random init it measures an
-    # untrained network, and its store took about 5 of the run's 22 minutes on 2 CPU cores (5x
-    # swin3d_t's FLOPs a clip; docs/results.md). presets/paper.yaml runs it with Kinetics weights;
-    # here: -S 'stores.video.r3d_18_clip={encoder: r3d_18, context: clip}'
+    # The paper's 3D ResNet-18 row is not in the default matrix: at a random init it is an
+    # untrained network, and its store is the costliest on a CPU (docs/results.md).
+    # presets/paper.yaml runs it with Kinetics weights; to add it here: -S 'stores.video.r3d_18_clip={encoder: r3d_18, context: clip}'
     #       -S 'ablations.variants.vision_r3d_18={vision_encoder.name: r3d_18}'
     cross_attn: {decoder: cross_attn}
     no_language: {text_encoder.name: none}
