@@ -22,18 +22,18 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from affordtissue.config import load_params, section, variant_params  # noqa: E402
+from affordtissue.config import load_params, section, top, variant_params  # noqa: E402
 from affordtissue.data.cache import load_for_params  # noqa: E402
 from affordtissue.io.cores import process_threads  # noqa: E402
 from affordtissue.model.decoders import build_decoder, heatmap_loss  # noqa: E402
 from affordtissue.pipeline.train import train_rows  # noqa: E402
 
 
-def make_step(data, params, batches, channels_last=False, compiled=False):
-    """A training step function of a fresh decoder, and the batches in the layout it takes."""
+def make_step(data, p, batches, channels_last=False, compiled=False):
+    """A training step function of a fresh decoder (the params `p` of a variant), and the batches
+    in the layout it takes."""
     torch.manual_seed(0)
-    p = variant_params(params, "full", 0)
-    model = build_decoder(p["ablations"]["base"]["decoder"], feat_channels=data.feat_channels,
+    model = build_decoder(top(p, "decoder"), feat_channels=data.feat_channels,
                           feat_grids=data.feat_grids, text_dim=int(data.text_table.shape[1]),
                           **asdict(section(p, "model")))
     loss_cfg = section(p, "loss")
@@ -72,7 +72,7 @@ def main() -> int:
           f"{len(batches)} batches of {bs}, features {[tuple(f.shape[1:]) for f in batches[0][0]]}")
     ways = {"eager": {}, "channels_last": {"channels_last": True}, "compile": {"compiled": True}}
     for name in [*ways, *ways]:
-        step, bb = make_step(data, params, batches, **ways[name])
+        step, bb = make_step(data, p, batches, **ways[name])
         t = time.perf_counter()
         step(*bb[0])
         first = time.perf_counter() - t
