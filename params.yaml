@@ -145,7 +145,7 @@ loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the pape
 train:
   # The paper trains 100 epochs at lr 1e-4 on ~15k clips; on the benchmark's few hundred cached
   # samples a higher lr over fewer epochs converges (docs/training.md, presets/paper.yaml for the paper's).
-  epochs: 24
+  epochs: 12
   batch_size: 64
   lr: 3.0e-3
   weight_decay: 0.05
