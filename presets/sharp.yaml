@@ -7,3 +7,4 @@ sampling.train_frames: 6
 model.head: skip
 train.batch_size: 32
 loss.spatial_ce: 1.0
+train.epochs: 24                 # the schedule it was measured with (the default trains 12)

@@ -119,3 +119,19 @@ def test_the_trained_decoder_is_a_dvc_artifact_labelled_with_its_encoders():
     assert art.labels == [f"text-{params['text_encoder']['name']}", f"vision-{params['vision_encoder']['name']}",
                           f"decoder-{params['decoder']}"]
     assert params["decoder"] in art.desc
+
+
+def test_the_gitignore_dvc_writes_is_outside_every_directory_dep():
+    # DVC writes a .gitignore beside each output it caches. Inside a directory dependency (the
+    # ablate stages' data/embeddings) that git-side file would be part of the dependency's hash,
+    # so a git edit to it would rerun every stage that reads the directory.
+    from dvc.repo import Repo
+
+    with Repo(str(ROOT)) as repo:
+        stages = list(repo.index.stages)
+        outs = {Path(o.def_path).as_posix() for st in stages for o in st.outs if o.use_cache}
+        dirs = {Path(d.def_path).as_posix() for st in stages for d in st.deps
+                if any(o.startswith(Path(d.def_path).as_posix() + "/") for o in outs)}
+        assert "data/embeddings" in dirs  # the case this guards
+        exposed = sorted(d for d in dirs if not repo.dvcignore.is_ignored_file(str(ROOT / d / ".gitignore")))
+    assert not exposed, f"add '/<dir>/.gitignore' to .dvcignore for: {exposed}"
