@@ -4,9 +4,9 @@ Each stage the two checkouts share runs forced (`dvc repro -f -s <stage>`) in on
 in the other, alternating which goes first, so a slow drift of the machine (another job, thermal
 state, the page cache) falls on both sides alike. Prints seconds per stage for both, the ratio
 (this / base) and the totals: of the shared stages, and of every stage, a stage one checkout
-alone has timed there only (placed after the stage that precedes it there). Both checkouts need their stages' inputs in the workspace (a
-`dvc repro` or `dvc checkout` done); the runs rewrite each checkout's outputs and `dvc.lock`
-with what its own code computes.
+alone has timed there only (placed after the stage that precedes it there). Both checkouts need
+their stages' inputs in the workspace (a `dvc repro` or `dvc checkout` done); the runs rewrite
+each checkout's outputs and `dvc.lock` with what its own code computes.
 
     python benchmarks/bench_repro.py --base ../affordtissue-v0 [--stages decode train ...] [--out timings.json]
 

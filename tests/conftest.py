@@ -65,21 +65,19 @@ def tiny_params() -> dict:
     from affordtissue.config import apply_overrides
 
     repo = repo_params()
+    name, context = TINY_VISION["name"], TINY_VISION["context"]
     over = {f"{sec}.{k}": list(v) if isinstance(v, tuple) else v
             for sec, vals in (("synth", TINY_SYNTH), ("clip", TINY_CLIP), ("targets", TINY_TARGETS),
                               ("sampling", TINY_SAMPLING), ("model", TINY_MODEL), ("train", TINY_TRAIN))
             for k, v in vals.items()}
-    base = {**repo["ablations"]["base"], "vision_encoder.name": TINY_VISION["name"],
-            "vision_encoder.context": TINY_VISION["context"]}
-    over.update({"vision_encoder.weights": {**repo["vision_encoder"]["weights"], "swin3d_t": "none", "r3d_18": "none"},
-                 "ablations.base": base,
+    over.update({"vision_encoder.weights": {**repo["vision_encoder"]["weights"], name: TINY_VISION["weights"], "r3d_18": "none"},
+                 "ablations.base": {**repo["ablations"]["base"], "vision_encoder.name": name, "vision_encoder.context": context},
                  # the matrix on the tiny encoder reads its clip and frame stores
                  "stores.video": {**repo["stores"]["video"],
-                                  **{f"{TINY_VISION['name']}_{c}": {"encoder": TINY_VISION["name"], "context": c}
-                                     for c in ("clip", "frame")}},
-                 "vision_encoder.name": TINY_VISION["name"], "vision_encoder.context": TINY_VISION["context"],
+                                  **{f"{name}_{c}": {"encoder": name, "context": c} for c in ("clip", "frame")}},
+                 "vision_encoder.name": name, "vision_encoder.context": context,
                  "vision_encoder.amp": TINY_VISION["amp"], "vision_encoder.seed": TINY_VISION["seed"],
-                 "vision_encoder.stages": {**repo["vision_encoder"]["stages"], "swin3d_t": TINY_VISION["stages"]},
+                 "vision_encoder.stages": {**repo["vision_encoder"]["stages"], name: TINY_VISION["stages"]},
                  "device": "cpu"})
     return apply_overrides(repo, over)
 
