@@ -74,13 +74,13 @@ def test_strip_frames_are_prediction_frames_before_the_onset(tiny_run):
     from affordtissue.inference.predictor import AffordancePredictor
     from affordtissue.inference.safety import MonitorConfig
     from affordtissue.inference.strips import event_strip
-    from affordtissue.pipeline.report import synthetic_tips
+    from affordtissue.data.manifest import load_tips
 
     predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
     ev = next(e for e in tiny_run.events if e.split == "test")
-    tips = synthetic_tips(tiny_run.synth_dir)
-    assert tips[ev.event_id].ndim == 2 and tips[ev.event_id].shape[1] == 2
-    frames = event_strip(predictor, ev, 4, tips[ev.event_id], MonitorConfig(refresh_every=2))
+    tips = load_tips(ev)
+    assert tips.ndim == 2 and tips.shape == (ev.onset_frame + 2, 2)  # 32 frames: onset 30 + 0.2 s at 10 fps
+    frames = event_strip(predictor, ev, 4, tips, MonitorConfig(refresh_every=2))
     assert len(frames) >= 2
     for f in frames:
         assert f.frame < ev.onset_frame and f.state.refreshed and f.state.prediction_age == 0

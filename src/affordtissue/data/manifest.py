@@ -20,6 +20,7 @@ Fields (CSV keypoints and tracks are JSON text):
 | annot_frame | the frame the keypoints were annotated on |
 | keypoints | 4 points [[x, y], ...] in pixels of the annotated frame |
 | track | optional: a .npy (n_frames, 4, 2) of the keypoints in every frame's coordinates |
+| tips | optional: a .npy (n_frames, 2) float32 of the acting tool's tip (x, y px) per frame, NaN where unknown (the safety monitor's evaluation reads it) |
 | split | optional: train / val / test; assigned by case when the column is absent |
 """
 
@@ -38,9 +39,9 @@ from affordtissue.constants import ACTIONS, PAIRS, SPLITS, TOOLS
 
 FIELDS = (
     "event_id", "case_id", "source", "video", "fps", "width", "height", "tool", "action",
-    "onset_frame", "first_frame", "annot_frame", "keypoints", "track", "split",
+    "onset_frame", "first_frame", "annot_frame", "keypoints", "track", "tips", "split",
 )
-OPTIONAL = ("track", "split")
+OPTIONAL = ("track", "tips", "split")
 
 
 class ManifestError(ValueError):
@@ -63,6 +64,7 @@ class Event:
     annot_frame: int
     keypoints: tuple    # ((x, y),) * 4, pixels of the annotated frame
     track: str = ""     # absolute path or ""
+    tips: str = ""      # absolute path or ""
     split: str = ""
 
     @property
@@ -114,7 +116,7 @@ def _contained(path: Path, i: int, raw: dict, name: str, root: _Root) -> Path:
     resolved = (path.parent / given).resolve()
     if not resolved.is_relative_to(root.path):
         via = "" if str(resolved) == given else f" (it resolves to {resolved})"
-        what = "videos" if name == "video" else "tracks"
+        what = "videos" if name == "video" else f"{name} files"
         raise ManifestError(
             f"{path}: row {i} (event {str(raw.get('event_id'))!r}) field {name}: {given} resolves outside "
             f"{root.label} {root.shown}{via}; put the {what} under it")
@@ -195,6 +197,12 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
         if not t.exists():
             raise _err(path, i, "track", f"not found: {t}")
         track = str(t)
+    tips = ""
+    if raw.get("tips"):
+        t = _contained(path, i, raw, "tips", root)
+        if not t.exists():
+            raise _err(path, i, "tips", f"not found: {t}")
+        tips = str(t)
     split = str(raw.get("split") or "")
     if split and split not in SPLITS:
         raise _err(path, i, "split", f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
@@ -202,7 +210,7 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
         event_id=str(raw["event_id"]), case_id=str(raw["case_id"]), source=str(raw["source"]),
         video=str(video), fps=fps, width=width, height=height, tool=tool, action=action,
         onset_frame=onset, first_frame=first, annot_frame=annot, keypoints=pts, track=track,
-        split=split,
+        tips=tips, split=split,
     )
 
 
@@ -278,6 +286,7 @@ def write_manifest(events: list[Event], path: str | Path) -> None:
                 row = asdict(e)
                 row["video"] = os.path.relpath(e.video, base)
                 row["track"] = os.path.relpath(e.track, base) if e.track else ""
+                row["tips"] = os.path.relpath(e.tips, base) if e.tips else ""
                 row["keypoints"] = json.dumps([[round(x, 2), round(y, 2)] for x, y in e.keypoints])
                 row["fps"] = f"{e.fps:g}"
                 w.writerow(row)
@@ -287,3 +296,20 @@ def write_manifest(events: list[Event], path: str | Path) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def load_tips(event: Event) -> "np.ndarray | None":
+    """The event's tip track, float32 (n_frames, 2) x, y px with NaN rows where the tip is unknown,
+    or None when the event has none; an error naming the file when it is not such an array."""
+    import numpy as np
+
+    if not event.tips:
+        return None
+    try:
+        tips = np.load(event.tips, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ManifestError(f"event {event.event_id!r}: tips {event.tips}: unreadable ({e})") from None
+    if not isinstance(tips, np.ndarray) or tips.ndim != 2 or tips.shape[1] != 2 or not np.issubdtype(tips.dtype, np.number):
+        shape = getattr(tips, "shape", type(tips).__name__)
+        raise ManifestError(f"event {event.event_id!r}: tips {event.tips}: {shape}, expected a numeric (n_frames, 2) array")
+    return tips.astype(np.float32)

@@ -5,9 +5,8 @@ The page holds the two reports' tables and figures, and for `--strip-events` tes
 events evaluate scored, from its per-frame CSV, one per tool-action pair first) a strip of
 `--strip-frames` frames before the onset with the predicted heatmap, its region, the annotated
 region and the safety monitor's verdict (`inference.strips`: the checkpoint's predictor run
-live, through the monitor). The monitor needs the acting tool's tip per frame: the synthetic
-benchmark records it (`tools.npz` and `synth_meta.json` in `data.root`); for other data there is
-none and every verdict is `unknown` (no tip).
+live, through the monitor). The monitor needs the acting tool's tip per frame: the manifest's
+`tips` field (the synthetic benchmark records it); an event without it gets `unknown` verdicts.
 """
 
 from __future__ import annotations
@@ -58,25 +57,9 @@ def pick_events(frames_csv, n: int) -> list[str]:
     return out
 
 
-def synthetic_tips(root) -> dict[str, np.ndarray]:
-    """Per event id, the acting tool's tip (n_frames, 2) px, when `root` holds the synthetic
-    benchmark's tools.npz and synth_meta.json (synth.dataset's layout); else {}."""
-    root = Path(root)
-    if not ((root / "tools.npz").exists() and (root / "synth_meta.json").exists()):
-        return {}
-    meta = json.loads((root / "synth_meta.json").read_text()).get("events", {})
-    out = {}
-    with np.load(root / "tools.npz") as tools:
-        for eid, m in meta.items():
-            roles = [t.get("role") for t in m.get("tools", [])]
-            if eid in tools.files and "acting" in roles:
-                out[eid] = np.asarray(tools[eid][roles.index("acting")], np.float32)
-    return out
-
-
 def build_strips(params, args) -> tuple[list, str]:
     """The event strips (evaluation.html.Strip) and a note on how they were made."""
-    from affordtissue.data.manifest import load_manifest
+    from affordtissue.data.manifest import load_manifest, load_tips
     from affordtissue.inference.predictor import AffordancePredictor
     from affordtissue.inference.strips import event_strip
 
@@ -88,7 +71,7 @@ def build_strips(params, args) -> tuple[list, str]:
     manifest = args.manifest or data.manifest
     events = {e.event_id: e for e in load_manifest(manifest, root=data.root)}
     chosen = [e for e in pick_events(args.frames, args.strip_events) if e in events]
-    tips = synthetic_tips(data.root)
+    tips = {eid: t for eid, t in ((eid, load_tips(events[eid])) for eid in chosen) if t is not None}
     predictor = AffordancePredictor.from_checkpoint(args.checkpoint, device_of(params))
     strips = []
     for eid in chosen:

@@ -8,6 +8,7 @@ failed run leaves neither a half-written dataset nor a missing previous one):
 | manifest.csv | one row per event, `affordtissue.data.manifest` schema, paths relative to the folder |
 | videos/<event_id>.mp4 | the event's video, mp4v, RGB frames written as BGR |
 | tracks/<event_id>.npy | float32 (n_frames, 4, 2): the target keypoints in every frame's pixels |
+| tips/<event_id>.npy | float32 (n_frames, 2): the acting tool's tip in every frame's pixels (the manifest's `tips`) |
 | tools.npz | per event id: float32 (n_tools, n_frames, 2) instrument working points (view px) |
 | synth_meta.json | per event: target site, occluder and its frames, instruments and roles, coverage |
 """
@@ -209,6 +210,7 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
     with replacing(out, folder=True) as tmp:
         (tmp / "videos").mkdir()
         (tmp / "tracks").mkdir()
+        (tmp / "tips").mkdir()
         events, meta, tips = [], {}, {}
         noise = noise_for(cfg, H, W)
         ws = world_scale(W)
@@ -235,11 +237,13 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                 render_event(video, world_ev, plan, W, H, cfg.fps, noise, erng, ws)
                 track = tmp / "tracks" / f"{eid}.npy"
                 np.save(track, plan.track.astype(np.float32))
+                tip_file = tmp / "tips" / f"{eid}.npy"
+                np.save(tip_file, plan.acting.tip.astype(np.float32))
                 kp = tuple((float(x), float(y)) for x, y in plan.track[onset])
                 events.append(Event(
                     event_id=eid, case_id=case_id(ci), source="synthetic", video=str(video), fps=float(cfg.fps),
                     width=W, height=H, tool=tool, action=action, onset_frame=onset, first_frame=first,
-                    annot_frame=onset, keypoints=kp, track=str(track), split=split[case_id(ci)],
+                    annot_frame=onset, keypoints=kp, track=str(track), tips=str(tip_file), split=split[case_id(ci)],
                 ))
                 tips[eid] = np.stack([tp.tip for tp in plan.tools]).astype(np.float32)
                 cov = ([round(_coverage(plan, t, W, H), 3) for t in (plan.occl_start, (plan.occl_start + onset) // 2, onset - 1)]
@@ -276,5 +280,7 @@ def _save_npz(path: Path, arrays: dict) -> None:
 
 
 def _rebase(e: Event, old: Path, new: Path) -> Event:
-    return replace(e, video=str(new / Path(e.video).relative_to(old)),
-                   track=str(new / Path(e.track).relative_to(old)) if e.track else "")
+    def moved(p: str) -> str:
+        return str(new / Path(p).relative_to(old)) if p else ""
+
+    return replace(e, video=moved(e.video), track=moved(e.track), tips=moved(e.tips))
