@@ -17,7 +17,9 @@ artifacts:
 
 stages:
   synthesize:
-    cmd: python stages/synthesize.py --params params.yaml --out data/synthetic --figures reports/figures
+    # The embedded benchmark, written as the AffordTissue contract (index.csv, clips/, videos/);
+    # with another data.source it renders nothing.
+    cmd: python stages/synthesize.py --params params.yaml --out data/synthetic
     deps:
     - stages/synthesize.py
     - src/affordtissue/__init__.py
@@ -29,19 +31,41 @@ stages:
     - src/affordtissue/synth
     params:
     - synth
-    - data
-    - decode.missing_frames
+    - data.source
     outs:
     - data/synthetic
+
+  import:
+    # data.source read from data.input under data.root into the manifest decode reads.
+    cmd: python stages/import.py --params params.yaml --out data/imported --figures reports/figures
+    deps:
+    - ${data.root}
+    - ${data.input}
+    - stages/import.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/data
+    - src/affordtissue/evaluation
+    - src/affordtissue/io
+    - src/affordtissue/pipeline/ingest.py
+    params:
+    - data
+    - importer
+    - split
+    - decode.missing_frames
+    outs:
+    - data/imported
     plots:
     - reports/figures/contact_sheet.png:
         cache: false
 
   decode:
-    cmd: python stages/decode.py --params params.yaml --manifest ${data.manifest} --out data/decoded/samples.h5
+    cmd: python stages/decode.py --params params.yaml --manifest data/imported/manifest.csv --out data/decoded/samples.h5
     deps:
     - ${data.root}
-    - ${data.manifest}
+    - data/imported
     - stages/decode.py
     - src/affordtissue/__init__.py
     - src/affordtissue/cli.py
@@ -51,7 +75,6 @@ stages:
     - src/affordtissue/io
     - src/affordtissue/pipeline/decode.py
     params:
-    - data.manifest
     - data.root
     - split
     - clip
@@ -155,12 +178,12 @@ stages:
   evaluate:
     cmd: >-
       python stages/evaluate.py --params params.yaml --samples data/decoded/samples.h5
-      --stores data/embeddings --manifest ${data.manifest} --checkpoint models/full/model.safetensors
+      --stores data/embeddings --manifest data/imported/manifest.csv --checkpoint models/full/model.safetensors
       --out metrics/full.json --frames-out metrics/full_frames.csv --curve-out metrics/pck_by_time.csv
       --predictions data/predictions/full.npz --figure reports/figures/predictions.png
     deps:
     - models/full/model.safetensors
-    - ${data.manifest}
+    - data/imported
     - data/decoded/samples.h5
     - data/embeddings/text/${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
@@ -275,7 +298,7 @@ stages:
     cmd: >-
       python stages/report.py --params params.yaml --metrics metrics --figures reports/figures
       --results reports/results.md --ablations reports/ablations.md --chart reports/ablations.csv
-      --html reports/index.html --checkpoint models/full/model.safetensors --manifest ${data.manifest}
+      --html reports/index.html --checkpoint models/full/model.safetensors --manifest data/imported/manifest.csv
       --frames metrics/full_frames.csv --strip-events 4 --strip-frames 6
     deps:
     - metrics/full.json
@@ -285,7 +308,7 @@ stages:
     - metrics/ablation_runs
     - metrics/external
     - models/full/model.safetensors
-    - ${data.manifest}
+    - data/imported
     - ${data.root}
     - reports/figures/contact_sheet.png
     - reports/figures/predictions.png
@@ -303,7 +326,6 @@ stages:
     - src/affordtissue/pipeline/report.py
     params:
     - ablations
-    - data.manifest
     - data.root
     outs:
     - reports/results.md:

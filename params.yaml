@@ -5,10 +5,31 @@ decoder: adaln
 # Compute device for every stage: auto (CUDA when present, else CPU) | cpu | cuda | cuda:N.
 device: auto
 
+# What the import stage reads (docs/pipeline.md, "Data sources"); it writes data/imported, the
+# manifest decode reads.
 data:
-  source: synthetic            # synthetic (the embedded benchmark) | manifest (your own data)
-  manifest: data/synthetic/manifest.csv   # the manifest decode reads
-  root: data/synthetic         # the folder holding the manifest's videos (a DVC dependency)
+  # synthetic (the embedded benchmark, rendered by synthesize as the AffordTissue contract) |
+  # affordtissue (the paper's annotation contract) | cholect50 (label files) | manifest (a ready manifest)
+  source: synthetic
+  input: data/synthetic/index.csv   # the source's own file: index CSV | label file or folder | manifest
+  root: data/synthetic         # the folder of its videos and frames (a DVC dependency); the source's paths resolve in it
+
+importer:
+  # The vocabulary: a source's tool and action names (case and spacing ignored) -> the six pairs' names.
+  tools: {hook: hook, grasper: grasper, scissors: scissors, clipper: clipper}
+  actions: {dissect: dissect, dissecting: dissect, grasp: grasp, grasping: grasp, clip: clip, clipping: clip,
+            cut: cut, cutting: cut}
+  affordtissue:                # the AffordTissue contract (index CSV + clip JSONs + mp4 clips or frame folders)
+    reroot: auto               # auto (strip the prefix the index's absolute paths share) | that prefix, replaced by data.root
+    prefer: mp4                # mp4 | frames: the clip medium when an index row names both
+    splits: index              # index (split_name, one split per case_dir) | by_case (the split params assign cases)
+    on_unknown_pair: error     # error | skip (counted in data/imported/summary.json)
+    on_no_target: error        # error | skip: a clip with no contact point in its target frames
+  cholect50:                   # CholecT50 label files; data.root holds <VIDxx>/ frame folders
+    anticipation_s: 5.0        # seconds before an onset that are target frames
+    quiet_s: 15.0              # seconds without a label of the action before its onset (>= anticipation_s)
+    splits: {}                 # {VIDxx: train | val | test}; {} lets the split params assign them
+    on_bad_label_file: error   # error | skip (named in data/imported/summary.json)
 
 synth:
   seed: 0
@@ -25,7 +46,7 @@ synth:
   smokeout_rate: 0.8           # events where smoke fills the view for 0.5-1 s (then clears)
   splits: {train: 0.6, val: 0.1, test: 0.3}
 
-split:                         # used when a manifest has no split column
+split:                         # by case, where the source gives no split (the import stage assigns it)
   seed: 0
   fractions: {train: 0.6, val: 0.2, test: 0.2}
 

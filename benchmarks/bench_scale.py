@@ -94,15 +94,16 @@ def scale_run(work: Path, params: dict, overrides: dict, epochs: int, env: dict,
 
     work.mkdir(parents=True, exist_ok=True)
     data = work / "synthetic"
-    p = apply_overrides(params, {**overrides, "data.manifest": str(data / "manifest.csv"),
+    p = apply_overrides(params, {**overrides, "data.input": str(data / "index.csv"),
                                  "data.root": str(data), "train.epochs": epochs})
     pfile = work / "params.yaml"
     pfile.write_text(yaml.safe_dump(p, sort_keys=False))
     samples, emb = work / "decoded" / "samples.h5", work / "embeddings"
     video = emb / "video_swin3d_t_clip.zarr"
     out, P = {}, ["--params", str(pfile)]
-    out["synthesize"] = run_stage("synthesize", [*P, "--out", str(data), "--figures", str(work / "figures")], env)
-    out["decode"] = run_stage("decode", [*P, "--manifest", str(data / "manifest.csv"), "--out", str(samples)], env)
+    out["synthesize"] = run_stage("synthesize", [*P, "--out", str(data)], env)
+    out["import"] = run_stage("import", [*P, "--out", str(work / "imported"), "--figures", str(work / "figures")], env)
+    out["decode"] = run_stage("decode", [*P, "--manifest", str(work / "imported" / "manifest.csv"), "--out", str(samples)], env)
     out["embed_text"] = run_stage("embed_text", [*P, "--out-dir", str(emb / "text")], env)
     out["embed_video"] = run_stage("embed_video", [*P, "--samples", str(samples), "--encoder", "swin3d_t",
                                                    "--context", "clip", "--out", str(video)], env)
@@ -250,7 +251,7 @@ def main() -> int:
 def _events(work: Path) -> int:
     import csv
 
-    with open(work / "synthetic" / "manifest.csv", newline="") as f:
+    with open(work / "imported" / "manifest.csv", newline="") as f:
         return sum(1 for _ in csv.DictReader(f))
 
 

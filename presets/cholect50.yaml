@@ -1,12 +1,12 @@
-# CholecT50 (real surgery): frame folders at 1 fps with triplet labels, imported into a manifest by
-#   affordtissue import-cholect50 --labels <labels> --frames-root <videos> \
-#       --out data/cholect50/manifest.csv --anticipation-s 5 --split VID68=train VID70=val VID73=test
-# then one experiment:
-#   affordtissue exp-preset cholect50 -S data.root=<videos>
+# CholecT50 (real surgery): frame folders at 1 fps with triplet labels, read by the import stage
+# (importer.cholect50 in params.yaml holds its settings). One experiment:
+#   affordtissue exp-preset cholect50 -S data.input=<labels> -S data.root=<videos> \
+#       -S 'importer.cholect50.splits={VID68: train, VID70: val, VID73: test}'
+# (without splits, the split params assign the videos).
 # The public snapshot keeps only labelled frames: gaps in the folders are held (the last earlier
 # frame stands in; the count is recorded per sample). At 1 fps the stride counts seconds.
-data.source: manifest
-data.manifest: data/cholect50/manifest.csv
+data.source: cholect50
+data.input: data/cholect50/labels
 data.root: data/cholect50/videos
 decode.missing_frames: hold
 clip.frames: 8

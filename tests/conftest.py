@@ -4,7 +4,8 @@
 15-30 s on two CPU cores, once per test session:
 
 1. synthesize: 6 cases x 2 events of the synthetic benchmark at 160x96, 10 fps (32 frames per
-   event: 1 s lead-in, 2 s pre-action, 0.2 s after onset), `synth.dataset.synthesize`;
+   event: 1 s lead-in, 2 s pre-action, 0.2 s after onset), `synth.dataset.synthesize`, then the
+   import stage's reader of its contract (`ingest.import_source`) into `imported/`;
 2. decode: clip 4 frames at stride 2, 32x32; targets 16x16; 2 target frames per clip (train,
    val, test), one augmented view per training sample, `decode.decode_events`;
 3. embed: text `minilm` (the real pretrained sentence encoder; it loads offline) and video
@@ -87,8 +88,8 @@ class TinyRun:
     """Paths and objects of the tiny trained run (see the module docstring)."""
 
     root: Path                 # the folder holding everything below
-    synth_dir: Path            # synthesize output: manifest.csv, videos/, tracks/, tools.npz, synth_meta.json
-    manifest: Path
+    synth_dir: Path            # synthesize output: index.csv, clips/, videos/, tools.npz, synth_meta.json
+    manifest: Path             # the import's manifest.csv (beside its tracks.npz, tips.npz)
     samples: Path              # decoded HDF5 store
     text_store: Path           # text/minilm.zarr
     video_store: Path          # video_swin3d_t_clip.zarr
@@ -112,7 +113,9 @@ def build_tiny_run(root: Path) -> TinyRun:
     from affordtissue.model.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
     from affordtissue.pipeline import train as tr
     from affordtissue.pipeline.decode import decode_events
+    from affordtissue.config import Params, apply_overrides
     from affordtissue.pipeline.embed import embed_text_store, embed_video_store
+    from affordtissue.pipeline.ingest import import_source
     from affordtissue.synth.dataset import synthesize
 
     secs, t = {}, time.perf_counter()
@@ -127,9 +130,11 @@ def build_tiny_run(root: Path) -> TinyRun:
     cfg = {name: section(params, name) for name in ("synth", "clip", "targets", "sampling", "augment", "decode",
                                                      "split", "model", "loss", "train", "text_encoder", "eval")}
     synth_dir = root / "synthetic"
-    synthesize(cfg["synth"], synth_dir)
-    manifest = synth_dir / "manifest.csv"
-    events = load_manifest(manifest)
+    index = synthesize(cfg["synth"], synth_dir)
+    imported = root / "imported"
+    import_source(Params(apply_overrides(params, {"data.input": str(index), "data.root": str(synth_dir)})), imported)
+    manifest = imported / "manifest.csv"
+    events = load_manifest(manifest, root=synth_dir, own_files=True)
     lap("synthesize")
     samples = root / "samples.h5"
     decode_events(events, samples, clip=cfg["clip"], sampling=cfg["sampling"],

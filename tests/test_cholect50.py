@@ -4,6 +4,7 @@ the three development videos (VID68, VID70, VID73) and on label files made here.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,18 @@ from affordtissue.data.samples import load_index, read_clips
 from affordtissue.pipeline.decode import decode_manifest
 
 from conftest import repo_params
+
+
+def settings(**over) -> dict:
+    """read_cholect50's settings from params.yaml (importer.cholect50, its vocabulary), the
+    sparse folders held, with `over`."""
+    from affordtissue.config import load_params
+
+    p = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    c = p.importer.cholect50
+    return {"anticipation_s": c.anticipation_s, "quiet_s": c.quiet_s, "missing_frames": "hold", "splits": {},
+            "on_bad_label_file": c.on_bad_label_file, "tools": p.importer.tool_names(),
+            "actions": p.importer.action_names(), **over}
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "realdata"  # beside the checkout
 SAMPLE, DEV = SHARED / "cholect50-sample", SHARED / "cholect50-dev"
@@ -38,7 +51,7 @@ def test_the_sample_holds_no_onset_with_frames_before_it(tmp_path):
     cuts = [o.frame for o in action_onsets(lf.frames, 15) if (o.instrument, o.verb) == (3, 5)]
     assert 612 in cuts and not {621, 630} & set(cuts)
     with pytest.raises(ValueError, match="no events found") as e:
-        import_cholect50(SAMPLE / "VID70" / "VID70.json", SAMPLE, tmp_path / "manifest.csv", anticipation_s=5)
+        import_cholect50(SAMPLE / "VID70" / "VID70.json", SAMPLE, tmp_path / "manifest.csv", **settings(anticipation_s=5))
     assert '"no_pre_action_on_disk": ' in str(e.value) and not (tmp_path / "manifest.csv").exists()
 
 
@@ -48,7 +61,7 @@ def test_the_sample_holds_no_onset_with_frames_before_it(tmp_path):
 # Box at 177: x 0.17974*612 = 110, y 0.31977*344 = 110, w 0.30392*612 = 186, h 0.42151*344 = 145.
 @needs_dev
 def test_dev_event_by_hand(tmp_path):
-    summary = import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "m.csv", anticipation_s=5)
+    summary = import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "m.csv", **settings(anticipation_s=5))
     events = load_manifest(tmp_path / "m.csv", root=DEV / "videos")   # passes the validator
     grasps = [e for e in events if (e.tool, e.action) == ("grasper", "grasp") and 170 <= e.onset_frame <= 200]
     assert [(e.event_id, e.onset_frame, e.first_frame) for e in grasps] == [("VID70-000177-grasp-grasper-t10", 177, 172)]
@@ -63,7 +76,7 @@ def test_no_event_can_see_a_label_of_its_own_action(tmp_path):
     """On the whole development set (sparse folders: a missing frame shows the last earlier one):
     no frame shown in an event's quiet time before its onset carries a label of its instrument and
     verb, so neither its pre-action range nor its context frames (up to 10 s before the range) do."""
-    import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "m.csv", anticipation_s=5, quiet_s=15)
+    import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "m.csv", **settings(anticipation_s=5, quiet_s=15))
     events = load_manifest(tmp_path / "m.csv", root=DEV / "videos")
     labels = {v: read_label_file(DEV / "labels" / f"{v}.json") for v in ("VID68", "VID70", "VID73")}
     ids = {"grasper": 0, "hook": 2, "scissors": 3, "clipper": 4, "grasp": 0, "dissect": 2, "clip": 4, "cut": 5}
@@ -82,13 +95,13 @@ def test_no_event_can_see_a_label_of_its_own_action(tmp_path):
 @needs_dev
 def test_quiet_time_shorter_than_the_anticipation_window_is_refused(tmp_path):
     with pytest.raises(ValueError, match="quiet_s 3 is shorter than anticipation_s 5"):
-        import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "m.csv", anticipation_s=5, quiet_s=3)
+        import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "m.csv", **settings(anticipation_s=5, quiet_s=3))
     assert not (tmp_path / "m.csv").exists()
 
 
 @needs_dev
 def test_decode_runs_on_the_import(tmp_path):
-    import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "manifest.csv", anticipation_s=5)
+    import_cholect50(DEV / "labels" / "VID70.json", DEV / "videos", tmp_path / "manifest.csv", **settings(anticipation_s=5))
     params = apply_overrides(repo_params(), {
         "clip.frames": 4, "clip.stride": 2, "clip.px": [48, 84], "targets.px": [24, 42],
         "sampling.train_frames": 3, "sampling.val_frames": 2, "sampling.eval_frames": 4,
@@ -110,7 +123,7 @@ def test_decode_runs_on_the_import(tmp_path):
 @needs_dev
 def test_cli(tmp_path, capsys):
     rc = cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root",
-                   str(DEV / "videos"), "--out", str(tmp_path / "m.csv"), "--anticipation-s", "5", "--quiet-s", "15"])
+                   str(DEV / "videos"), "--missing-frames", "hold", "--out", str(tmp_path / "m.csv"), "--anticipation-s", "5", "--quiet-s", "15"])
     out = capsys.readouterr().out
     assert rc == 0 and "grasp-grasper" in out and "unmapped:grasper-retract" in out and "action onsets" in out
     rc = cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root", str(tmp_path),
@@ -118,10 +131,10 @@ def test_cli(tmp_path, capsys):
     assert rc == 2 and not (tmp_path / "none.csv").exists()
     assert "import-cholect50: error: no events found" in capsys.readouterr().err
     rc = cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root",
-                   str(DEV / "videos"), "--out", str(tmp_path / "s.csv"), "--split", "VID70=test"])
+                   str(DEV / "videos"), "--missing-frames", "hold", "--out", str(tmp_path / "s.csv"), "--split", "VID70=test"])
     assert rc == 0 and {e.split for e in load_manifest(tmp_path / "s.csv", root=DEV / "videos")} == {"test"}
     assert cli_main(["import-cholect50", "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root",
-                     str(DEV / "videos"), "--out", str(tmp_path / "x.csv"), "--split", "VID70=holdout"]) == 2
+                     str(DEV / "videos"), "--missing-frames", "hold", "--out", str(tmp_path / "x.csv"), "--split", "VID70=holdout"]) == 2
     assert "unknown splits {'VID70': 'holdout'}" in capsys.readouterr().err
 
 
@@ -160,9 +173,79 @@ def test_synthetic_labels_skips_and_clipping(tmp_path):
     }
     ann["106"] = ann["106"] + [_row(60, 2, 2, 0, (0.9, 0.5, 0.3, 0.25))]
     (tmp_path / "VID01.json").write_text(json.dumps({"video": 1, "fps": 1, "annotations": ann}))
-    s = import_cholect50(tmp_path / "VID01.json", tmp_path, tmp_path / "m.csv", anticipation_s=3)
+    s = import_cholect50(tmp_path / "VID01.json", tmp_path, tmp_path / "m.csv", **settings(anticipation_s=3))
     (ev,) = load_manifest(tmp_path / "m.csv", root=tmp_path)
     assert (ev.event_id, ev.onset_frame, ev.first_frame, ev.width, ev.height) == ("VID01-000104-dissect-hook-t60", 104, 101, 80, 40)
     np.testing.assert_allclose(ev.keypoints, [[72, 20], [80, 20], [80, 30], [72, 30]])
     assert s["skipped"] == {"no_tip_box": 1, "no_pre_action_on_disk": 1, "unmapped:bipolar-coagulate": 1}
     assert s["label_frames_not_on_disk"] == 2
+
+
+def _frames_and_labels(tmp_path, ann=None, **doc):
+    """VID01: ten frames on disk (100-109) and a label file with a hook-dissect onset at 104."""
+    frames = tmp_path / "VID01" / "frames"
+    frames.mkdir(parents=True, exist_ok=True)
+    for i in range(100, 110):
+        cv2.imwrite(str(frames / f"{i:06d}.png"), np.zeros((40, 80, 3), np.uint8))
+    ann = ann or {str(f): [_row(60, 2, 2, 0, (0.4, 0.4, 0.2, 0.2))] for f in range(104, 108)}
+    labels = tmp_path / "labels"
+    labels.mkdir(exist_ok=True)
+    (labels / "VID01.json").write_text(json.dumps({"video": 1, "fps": 1, "annotations": ann, **doc}))
+    return labels
+
+
+# Each case below was silent or a raw traceback before the importer was strict.
+def test_a_malformed_label_file_in_a_folder_is_named_or_a_counted_skip(tmp_path):
+    from affordtissue.data.importers.cholect50 import read_cholect50
+
+    labels = _frames_and_labels(tmp_path)
+    (labels / "VID02.json").write_text('{"video": 2, "fps": 1, "annotations": {"5": [[1, 2, 3]]}}')
+    with pytest.raises(ValueError, match=r"VID02.json: frame 5 label row 0: 3 values, expected 15"):
+        read_cholect50(labels, tmp_path, **settings(anticipation_s=3))
+    got = read_cholect50(labels, tmp_path, **settings(anticipation_s=3, on_bad_label_file="skip"))
+    assert list(got.summary["label_files_skipped"]) == [str(labels / "VID02.json")] and len(got.events) == 1
+    (labels / "VID01.json").unlink()
+    with pytest.raises(ValueError, match=r"no CholecT50 label files in .* \(1 skipped as bad\)"):
+        read_cholect50(labels, tmp_path, **settings(anticipation_s=3, on_bad_label_file="skip"))
+
+
+@pytest.mark.parametrize("doc,message", [
+    ({"fps": 0}, "field 'fps' = 0: expected the labels' positive frame rate"),
+    ({"fps": None}, "field 'fps' = None"),
+    ({"annotations": {"104": [[60, 2, 1.0, 0.4, 0.4, 0.2, 0.2, 2, 0, 1.0, -1, -1, -1, -1]]}},
+     "frame 104 label row 0: 14 values, expected 15"),
+    ({"annotations": {"104": [[60, 2, 1.0, None, 0.4, 0.2, 0.2, 2, 0, 1.0, -1, -1, -1, -1, 2]]}},
+     "frame 104 label row 0 value 3: None is not a finite number"),
+    ({"annotations": {"x7": []}}, "annotation key 'x7' is not a frame number"),
+])
+def test_bad_label_values_are_errors_naming_file_frame_and_field(tmp_path, doc, message):
+    from affordtissue.data.importers.cholect50 import read_cholect50
+
+    labels = _frames_and_labels(tmp_path, **doc)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        read_cholect50(labels, tmp_path, **settings(anticipation_s=3))
+
+
+def test_splits_naming_an_unlabelled_video_and_a_failed_import_keep_the_previous_manifest(tmp_path):
+    labels = _frames_and_labels(tmp_path)
+    out = tmp_path / "m.csv"
+    import_cholect50(labels, tmp_path, out, **settings(anticipation_s=3, splits={"VID01": "test"}))
+    before = out.read_bytes()
+    with pytest.raises(ValueError, match=r"splits name \['VID99'\], which no label file labels \(videos: \['VID01'\]\)"):
+        import_cholect50(labels, tmp_path, out, **settings(anticipation_s=3, splits={"VID01": "test", "VID99": "test"}))
+    (labels / "VID01.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable CholecT50 label file"):
+        import_cholect50(labels, tmp_path, out, **settings(anticipation_s=3))
+    assert out.read_bytes() == before and [p.name for p in tmp_path.iterdir() if p.name.startswith(".m.csv")] == []
+
+
+def test_non_finite_importer_settings_are_refused_by_params(tmp_path, capsys):
+    import yaml
+
+    params = repo_params()
+    params["importer"]["cholect50"]["quiet_s"] = float("nan")
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    rc = cli_main(["import-cholect50", "--params", str(tmp_path / "params.yaml"), "--labels", str(tmp_path),
+                   "--frames-root", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "importer.cholect50.quiet_s = nan: expected a finite number" in err[0]

@@ -123,21 +123,21 @@ def test_context_indices_hand_computed():
 
 def test_eval_target_frames_hand_computed_stable_and_early():
     # range [10, 30): L = 20; q = ((i + .5) / 4) ** 2 = .015625, .140625, .390625, .765625
-    assert eval_target_frames(10, 30, 4, 2.0) == [10, 12, 17, 25]
-    assert eval_target_frames(0, 10, 5, 1.0) == [1, 3, 5, 7, 9]      # unbiased: mid-quantiles
-    assert eval_target_frames(0, 8, 8, 2.0) == list(range(8))        # collisions -> next free
-    assert eval_target_frames(0, 5, 8, 2.0) == list(range(5))        # fewer frames than asked
-    runs = [eval_target_frames(100, 175, 8, 2.0) for _ in range(3)]
+    assert eval_target_frames(range(10, 30), 4, 2.0) == [10, 12, 17, 25]
+    assert eval_target_frames(range(0, 10), 5, 1.0) == [1, 3, 5, 7, 9]      # unbiased: mid-quantiles
+    assert eval_target_frames(range(0, 8), 8, 2.0) == list(range(8))        # collisions -> next free
+    assert eval_target_frames(range(0, 5), 8, 2.0) == list(range(5))        # fewer frames than asked
+    runs = [eval_target_frames(range(100, 175), 8, 2.0) for _ in range(3)]
     assert runs[0] == runs[1] == runs[2] and len(set(runs[0])) == 8
     assert np.mean(runs[0]) < 100 + 75 / 2 - 10                       # biased towards early frames
     assert all(100 <= t < 175 for t in runs[0])
 
 
 def test_train_target_frames_distinct_in_range_seeded():
-    a = train_target_frames(20, 40, 5, np.random.default_rng(3))
+    a = train_target_frames(range(20, 40), 5, np.random.default_rng(3))
     assert a == sorted(set(a)) and len(a) == 5 and all(20 <= t < 40 for t in a)
-    assert a == train_target_frames(20, 40, 5, np.random.default_rng(3))
-    assert train_target_frames(0, 3, 5, np.random.default_rng(0)) == [0, 1, 2]
+    assert a == train_target_frames(range(20, 40), 5, np.random.default_rng(3))
+    assert train_target_frames(range(0, 3), 5, np.random.default_rng(0)) == [0, 1, 2]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -559,7 +559,7 @@ def test_loaded_params_are_typed_and_read_only():
     (lambda p: p["train"].update(lr="fast"), "train.lr = 'fast': expected a number"),
     (lambda p: p.update(decoder="unet"), "decoder = 'unet': choose one of ['adaln', 'cross_attn']"),
     (lambda p: p.update(device="gpu"), "device = 'gpu'"),
-    (lambda p: p["data"].update(source="s3"), "data.source = 's3': choose one of ['synthetic', 'manifest']"),
+    (lambda p: p["data"].update(source="s3"), "data.source = 's3': choose one of ['synthetic', 'affordtissue', 'cholect50', 'manifest']"),
     (lambda p: p["stores"]["video"].update(x={"encoder": "vit", "context": "clip"}), "stores.video.x.encoder = 'vit'"),
     (lambda p: p["ablations"]["variants"].update(bad={"train.lrr": 1}), "ablations.variants.bad: override 'train.lrr'"),
     (lambda p: p["vision_encoder"]["weights"].update(resnet="none"), "vision_encoder.weights.resnet: unknown encoder"),

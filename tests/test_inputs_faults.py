@@ -365,10 +365,10 @@ def test_a_non_finite_track_is_named_with_its_row_and_frame(tmp_path, capsys):
     assert not (tmp_path / "s.h5").exists()
 
 
-def test_a_npz_track_is_one_line_not_a_traceback(tmp_path, capsys):
+def test_a_npz_track_without_the_events_array_is_one_line_not_a_traceback(tmp_path, capsys):
     root = tmp_path / "root"
     root.mkdir()
-    np.savez(root / "t.npz", track=np.zeros((40, 4, 2), np.float32))
+    np.savez(root / "t.npz", track=np.zeros((40, 4, 2), np.float32))  # an .npz names each event's array by its id
     m = _csv_with(tmp_path, track="t.npz")
     params = tiny_params()
     params["data"]["root"] = str(root)
@@ -376,4 +376,4 @@ def test_a_npz_track_is_one_line_not_a_traceback(tmp_path, capsys):
     assert cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(m),
                      "--out", str(tmp_path / "s.h5")]) == 2
     err = capsys.readouterr().err
-    assert "t.npz: a .npz archive; expected a .npy array" in err and len(err.strip().splitlines()) == 1, err
+    assert "t.npz: the archive holds no array named 'e1'" in err and len(err.strip().splitlines()) == 1, err

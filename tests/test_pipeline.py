@@ -81,7 +81,7 @@ def ran_stages(log: str) -> set[str]:
 def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evaluate(tmp_path):
     proj = make_project(tmp_path, tiny_params())
     first = run([dvc(), "repro"], proj)
-    assert {"synthesize", "decode", "train", "evaluate", "report", "ablate@full"} <= ran_stages(first)
+    assert {"synthesize", "import", "decode", "train", "evaluate", "report", "ablate@full"} <= ran_stages(first)
     full = json.loads((proj / "metrics/full.json").read_text())
     assert 0 <= full["overall"]["pck@0.1"] <= 1 and full["overall"]["n"] > 0
     assert set(json.loads((proj / "metrics/baselines.json").read_text())) == {"pair_prior", "centre_prior"}
@@ -105,9 +105,10 @@ DEV = ROOT.parent / "shared" / "realdata" / "cholect50-dev"
 @pytest.mark.skipif(not (DEV / "labels" / "VID70.json").exists(),
                     reason="the CholecT50 development videos are not beside the checkout")
 def test_own_manifest_from_a_cholect50_video_runs_end_to_end(tmp_path):
-    """Bring-your-own-data: `data.source: manifest` runs every stage on an imported manifest."""
+    """Bring-your-own-data: `data.source: manifest` runs every stage on a ready manifest (here the
+    one `affordtissue import-cholect50` writes)."""
     params = tiny_params()
-    params["data"] = {"source": "manifest", "manifest": "data/cholect50/manifest.csv", "root": str(DEV / "videos")}
+    params["data"] = {"source": "manifest", "input": "data/cholect50/manifest.csv", "root": str(DEV / "videos")}
     params["decode"]["missing_frames"] = "hold"   # the development folders keep labelled frames only
     params["clip"].update(frames=4, stride=1)
     params["sampling"].update(train_frames=2, val_frames=2, eval_frames=2, min_pre_action=4)
@@ -119,7 +120,7 @@ def test_own_manifest_from_a_cholect50_video_runs_end_to_end(tmp_path):
          "--out", "data/cholect50/manifest.csv", "--anticipation-s", "5"], proj)
     events = (proj / "data/cholect50/manifest.csv").read_text().count("cholect50,")
     log = run([dvc(), "repro"], proj)
-    assert {"decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
+    assert {"import", "decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
     assert not (proj / "data/synthetic/videos").exists()  # nothing synthetic was rendered
     full = json.loads((proj / "metrics/full.json").read_text())
     assert events >= 5 and full["overall"]["n"] == 2 * events  # 2 frames per event
@@ -184,21 +185,21 @@ DEV = ROOT.parent / "shared" / "realdata" / "cholect50-dev"
 @pytest.mark.slow
 @pytest.mark.skipif(not DEV.exists(), reason="the shared CholecT50 development videos are not beside the checkout")
 def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
-    """Label files + sparse 1 fps frame folders -> reports through the documented commands (the
-    import with a case split, then `exp-preset cholect50`), with tiny model settings."""
+    """Label files + sparse 1 fps frame folders -> reports through the documented command
+    (`exp-preset cholect50` naming the labels, the frames and a case split: the import stage reads
+    them), with tiny model settings."""
     proj = make_project(tmp_path, tiny_params())
     bin_ = Path(sys.executable).parent
-    out = run([str(bin_ / "affordtissue"), "import-cholect50", "--labels", str(DEV / "labels"),
-               "--frames-root", str(DEV / "videos"), "--out", "data/cholect50/manifest.csv",
-               "--split", "VID68=train", "VID70=val", "VID73=test"], proj)
-    assert "events from 3 videos" in out
     tiny = ["clip.px=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
+            f"data.input={DEV / 'labels'}", "importer.cholect50.splits={VID68: train, VID70: val, VID73: test}",
             "ablations.seeds=[0]", "ablations.variants={full:{}}", "vision_encoder.stages.efficientnet_lite0=[2,3]"]
     cmd = [str(bin_ / "affordtissue"), "exp-preset", "cholect50"]
     for s in tiny:
         cmd += ["-S", s]
     log = run(cmd, proj)
-    assert {"decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
+    assert {"import", "decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
+    summary = json.loads((proj / "data/imported/summary.json").read_text())
+    assert summary["videos"] == 3 and summary["cases_per_split"] == {"train": 1, "val": 1, "test": 1}
     assert "missing frames stood in for" in log  # the sparse folders were held, and it says so
     full = json.loads((proj / "metrics/full.json").read_text())
     assert full["overall"]["n"] > 0

@@ -23,7 +23,7 @@ def report(tiny_run, tmp_path_factory):
     from affordtissue.config import apply_overrides
 
     d = tmp_path_factory.mktemp("report")
-    params = apply_overrides(tiny_params(), {"data.manifest": str(tiny_run.manifest),
+    params = apply_overrides(tiny_params(), {"data.input": str(tiny_run.synth_dir / "index.csv"),
                                              "data.root": str(tiny_run.synth_dir)})
     # conftest.tiny_params' stages name only swin3d_t, r3d_18 and pixels; params need every encoder's
     params["vision_encoder"]["stages"] = {**repo_params()["vision_encoder"]["stages"],
@@ -39,7 +39,7 @@ def report(tiny_run, tmp_path_factory):
                  "--results", str(d / "reports" / "results.md"), "--ablations", str(d / "reports" / "ablations.md"),
                  "--chart", str(d / "reports" / "ablations.csv"), "--html", str(d / "reports" / "index.html"),
                  "--checkpoint", str(tiny_run.checkpoint), "--frames", str(m / "full_frames.csv"),
-                 "--strip-events", str(N_EVENTS), "--strip-frames", str(N_FRAMES)]) == 0
+                 "--manifest", str(tiny_run.manifest), "--strip-events", str(N_EVENTS), "--strip-frames", str(N_FRAMES)]) == 0
     return d / "reports" / "index.html"
 
 
@@ -81,10 +81,12 @@ def test_strip_frames_are_prediction_frames_before_the_onset(tiny_run):
     tips = load_tips(ev)
     assert tips.ndim == 2 and tips.shape == (ev.onset_frame + 2, 2)  # 32 frames: onset 30 + 0.2 s at 10 fps
     frames = event_strip(predictor, ev, 4, tips, MonitorConfig(refresh_every=2))
-    assert len(frames) >= 2
+    assert len(frames) >= 2 and np.isfinite(tips[frames[-1].frame]).all()
     for f in frames:
         assert f.frame < ev.onset_frame and f.state.refreshed and f.state.prediction_age == 0
-        assert f.state.status in ("inside", "outside") and f.image.shape == (ev.height, ev.width, 3)
+        known = bool(np.isfinite(tips[f.frame]).all())  # the tip is recorded where it is in view
+        assert f.state.status in (("inside", "outside") if known else ("unknown",))
+        assert f.image.shape == (ev.height, ev.width, 3)
         assert f.s_before_onset == pytest.approx((ev.onset_frame - f.frame) / ev.fps)
 
 

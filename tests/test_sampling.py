@@ -31,13 +31,13 @@ def test_context_indices_hand_computed():
 
 def test_event_rng_draws_are_the_ones_decode_made():
     # Pinned draws: moving the helper out of decode.py must not change a single training frame.
-    assert train_target_frames(20, 40, 3, event_rng(0, "train_frames", "a1")) == \
-        train_target_frames(20, 40, 3, np.random.default_rng([0, int.from_bytes(
+    assert train_target_frames(range(20, 40), 3, event_rng(0, "train_frames", "a1")) == \
+        train_target_frames(range(20, 40), 3, np.random.default_rng([0, int.from_bytes(
             __import__("hashlib").sha256(b"train_frames:a1").digest()[:8], "little")]))
     a = event_rng(0, "train_frames", "e").integers(0, 1 << 30, 3).tolist()
     assert a == event_rng(0, "train_frames", "e").integers(0, 1 << 30, 3).tolist()
     assert a != event_rng(1, "train_frames", "e").integers(0, 1 << 30, 3).tolist()
-    assert eval_target_frames(10, 30, 4, 2.0) == [10, 12, 17, 25]
+    assert eval_target_frames(range(10, 30), 4, 2.0) == [10, 12, 17, 25]
 
 
 def test_context_at_one_fps_training_on_a_25_fps_video():

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from affordtissue.constants import PAIRS
-from affordtissue.data.manifest import load_manifest
+from affordtissue.data.importers.contract import import_contract
 from affordtissue.synth import anatomy, cli, dataset
 from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, timing
 
@@ -23,6 +23,15 @@ from conftest import cfg_of, repo_params
 TINY = dict(seed=0, cases=2, events_per_case=3, width=96, height=64, fps=10, pre_action_s=1.0,
             lead_in_s=0.6, post_action_s=0.2, pair_floor=0.16, occlusion_rate=0.5,
             smokeout_rate=0.5, splits={"train": 0.6, "val": 0.2, "test": 0.2})
+
+
+def contract(folder):
+    """The contract in `folder` read by the import stage's reader: (events, tracks, tips)."""
+    from affordtissue.config import load_params
+
+    imp = load_params(Path(__file__).resolve().parents[1] / "params.yaml").importer
+    got = import_contract(Path(folder) / "index.csv", folder, imp.affordtissue, imp.tool_names(), imp.action_names())
+    return got.events, got.tracks, got.tips
 
 
 def frames(video: str) -> np.ndarray:
@@ -47,29 +56,30 @@ def built(tmp_path_factory):
     params.write_text(yaml.safe_dump(full))
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
-    args = parser.parse_args(["--params", str(params), "--out", str(root / "data"), "--figures", str(root / "fig")])
+    args = parser.parse_args(["--params", str(params), "--out", str(root / "data")])
     assert cli.run(args) == 0
     return root
 
 
 def test_cli_outputs(built):
     data = built / "data"
-    assert (data / "manifest.csv").is_file() and (data / "tools.npz").is_file()
-    sheet = cv2.imread(str(built / "fig" / "contact_sheet.png"))
-    assert sheet is not None and sheet.shape[0] > 6 * 64  # six rows, one per pair
+    assert (data / "index.csv").is_file() and (data / "tools.npz").is_file()
+    assert len(list((data / "clips").glob("*.json"))) == len(list((data / "videos").glob("*.mp4"))) == 6
     assert not [p for p in built.iterdir() if p.name.startswith(".data.")]  # no temp folder left
 
 
-def test_manifest_loads_and_matches_config(built):
-    events = load_manifest(built / "data" / "manifest.csv")
+def test_contract_imports_and_matches_config(built):
+    events, tracks, tips = contract(built / "data")
     cfg = cfg_of("synth", **TINY)
     n, first, onset = timing(cfg)
     assert len(events) == cfg.cases * cfg.events_per_case
     assert {(e.action, e.tool) for e in events} == set(PAIRS)
     for e in events:
         assert e.source == "synthetic" and e.split in ("train", "val", "test")
-        assert (e.first_frame, e.onset_frame, e.annot_frame) == (first, onset, onset)
+        # the contract's target frames: every frame of [first, onset), the annotated one the last
+        assert (e.first_frame, e.last_frame, e.onset_frame, e.annot_frame) == (first, onset - 1, onset, onset - 1)
         assert (e.width, e.height, e.fps) == (96, 64, 10.0)
+        assert tracks[e.event_id].shape == (n, 4, 2) and tips[e.event_id].shape == (n, 2)
     # split is a function of the case
     by_case = {}
     for e in events:
@@ -77,7 +87,7 @@ def test_manifest_loads_and_matches_config(built):
 
 
 def test_videos_decode_to_manifest_frame_count_and_fps(built):
-    events = load_manifest(built / "data" / "manifest.csv")
+    events, _, _ = contract(built / "data")
     n, _, _ = timing(cfg_of("synth", **TINY))
     for e in events:
         cap = cv2.VideoCapture(e.video)
@@ -91,11 +101,13 @@ def test_videos_decode_to_manifest_frame_count_and_fps(built):
 
 
 def test_target_polygon_inside_frame_at_every_pre_action_frame(built):
-    for e in load_manifest(built / "data" / "manifest.csv"):
-        track = np.load(e.track)
+    events, tracks, _ = contract(built / "data")
+    for e in events:
+        track = tracks[e.event_id]
         n, _, _ = timing(cfg_of("synth", **TINY))
         assert track.dtype == np.float32 and track.shape == (n, 4, 2)
-        np.testing.assert_allclose(track[e.annot_frame], np.asarray(e.keypoints), atol=0.006)
+        np.testing.assert_array_equal(track[e.annot_frame], np.asarray(e.keypoints, np.float32))
+        assert np.isnan(track[:e.first_frame]).all() and np.isnan(track[e.onset_frame + 1:]).all()
         pre = track[e.first_frame:e.onset_frame + 1]
         assert (pre[..., 0] >= 0).all() and (pre[..., 0] <= e.width).all()
         assert (pre[..., 1] >= 0).all() and (pre[..., 1] <= e.height).all()
@@ -105,13 +117,17 @@ def test_target_polygon_inside_frame_at_every_pre_action_frame(built):
 
 
 def test_acting_tool_reaches_target_at_onset_and_starts_far(built):
-    events = load_manifest(built / "data" / "manifest.csv")
+    events, tracks, tip_tracks = contract(built / "data")
     meta = json.loads((built / "data" / "synth_meta.json").read_text())["events"]
     tips = np.load(built / "data" / "tools.npz")
     for e in events:
         roles = [t["role"] for t in meta[e.event_id]["tools"]]
         acting = tips[e.event_id][roles.index("acting")]
-        centroid = np.load(e.track)[e.onset_frame].mean(axis=0)
+        # the contract's tool_tip points are the acting tool's tip wherever it is in view
+        seen = np.isfinite(tip_tracks[e.event_id]).all(axis=1)
+        assert seen[e.onset_frame]
+        np.testing.assert_array_equal(tip_tracks[e.event_id][seen], acting[seen])
+        centroid = tracks[e.event_id][e.onset_frame].mean(axis=0)
         assert np.linalg.norm(acting[e.onset_frame] - centroid) < 1.0
         # kinds in the scene: the acting type once, others distinct from it
         kinds = [t["kind"] for t in meta[e.event_id]["tools"]]
@@ -136,7 +152,8 @@ def test_smokeouts_hide_the_whole_view_then_clear(built, tmp_path):
     # longer clips than TINY's, so that there are clear frames on both sides of the smoke
     cfg = cfg_of("synth", **{**TINY, "cases": 1, "pre_action_s": 2.4, "lead_in_s": 1.2, "smokeout_rate": 1.0,
                          "occlusion_rate": 0.0, "pair_floor": 0.0, "splits": {"train": 1.0}})
-    events = synthesize(cfg, tmp_path / "smoky")
+    synthesize(cfg, tmp_path / "smoky")
+    events, _, _ = contract(tmp_path / "smoky")
     meta = json.loads((tmp_path / "smoky" / "synth_meta.json").read_text())["events"]
     for e in events:
         a, b = meta[e.event_id]["smokeout_frames"]
@@ -153,17 +170,17 @@ def test_smokeouts_hide_the_whole_view_then_clear(built, tmp_path):
 
 
 def test_same_seed_gives_identical_dataset(built, tmp_path):
-    events = synthesize(cfg_of("synth", **TINY), tmp_path / "again")
+    synthesize(cfg_of("synth", **TINY), tmp_path / "again")
     a, b = built / "data", tmp_path / "again"
-    assert (a / "manifest.csv").read_bytes() == (b / "manifest.csv").read_bytes()
+    assert (a / "index.csv").read_bytes() == (b / "index.csv").read_bytes()
     # every file, videos included, is byte-identical (DVC sees an unchanged output)
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
     assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+    events, _, _ = contract(b)
     for e in events:
         name = Path(e.video).name
         np.testing.assert_array_equal(frames(str(a / "videos" / name)), frames(e.video))
-        np.testing.assert_array_equal(np.load(a / "tracks" / Path(e.track).name), np.load(e.track))
 
 
 def test_different_seed_gives_different_layout(built, tmp_path):
@@ -171,8 +188,8 @@ def test_different_seed_gives_different_layout(built, tmp_path):
     g1 = anatomy.make_anatomy(dataset.case_rng(1, 0)).gb.center
     assert np.abs(g0 - g1).max() > 5.0
     synthesize(cfg_of("synth", **{**TINY, "seed": 1}), tmp_path / "seed1")
-    k0 = {e.event_id: e.keypoints for e in load_manifest(built / "data" / "manifest.csv")}
-    k1 = {e.event_id: e.keypoints for e in load_manifest(tmp_path / "seed1" / "manifest.csv")}
+    k0 = {e.event_id: e.keypoints for e in contract(built / "data")[0]}
+    k1 = {e.event_id: e.keypoints for e in contract(tmp_path / "seed1")[0]}
     assert all(np.abs(np.subtract(k0[i], k1[i])).max() > 1.0 for i in k0)
 
 

@@ -17,7 +17,8 @@ from affordtissue.io.cores import process_threads
 
 # name -> (module, one-line help)
 COMMANDS = {
-    "synthesize": ("affordtissue.synth.cli", "render the seeded synthetic cholecystectomy benchmark: mp4 videos, a manifest and a contact sheet"),
+    "synthesize": ("affordtissue.synth.cli", "render the seeded synthetic cholecystectomy benchmark as the AffordTissue annotation contract (index, clip JSONs, mp4 videos)"),
+    "import": ("affordtissue.pipeline.ingest", "read the data source params name (the AffordTissue contract, CholecT50 labels or a manifest) into the manifest decode reads, and its contact sheet"),
     "decode": ("affordtissue.pipeline.decode", "decode a manifest's clips into model-ready samples, targets and augmented views (one HDF5 store)"),
     "embed-text": ("affordtissue.pipeline.embed", "run a frozen text encoder once over every prompt into a Zarr store"),
     "embed-video": ("affordtissue.pipeline.embed", "run a frozen video encoder once over every decoded sample into a sharded Zarr store"),

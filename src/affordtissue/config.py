@@ -29,7 +29,7 @@ from typing import Any
 
 import yaml
 
-from affordtissue.constants import AMP_CHOICES, VISION_ENCODERS, video_store_key
+from affordtissue.constants import ACTIONS, AMP_CHOICES, SPLITS, TOOLS, VISION_ENCODERS, video_store_key
 
 
 class ConfigError(ValueError):
@@ -44,11 +44,93 @@ def _f(**rules) -> Any:
 # ---- sections --------------------------------------------------------------------------------
 
 
+DATA_SOURCES = ("synthetic", "affordtissue", "cholect50", "manifest")
+
+
 @dataclass(frozen=True)
 class DataConfig:
-    source: str = _f(choices=("synthetic", "manifest"))
-    manifest: str = _f()
-    root: str = _f()
+    """What the import stage reads: the source's kind, its own file and the folder of its media."""
+
+    source: str = _f(choices=DATA_SOURCES)
+    input: str = _f()     # index CSV (synthetic, affordtissue) | label file or folder (cholect50) | manifest
+    root: str = _f()      # the folder of the videos and frames (a DVC dependency); the source's paths resolve in it
+
+    def __post_init__(self):
+        for name in ("input", "root"):
+            if not getattr(self, name).strip():
+                raise ConfigError(f"data.{name} = {getattr(self, name)!r}: expected a path")
+
+
+def normal_name(name) -> str:
+    """A vocabulary name as importers match it: lower case, runs of white space as one space."""
+    return " ".join(str(name).lower().split())
+
+
+def _vocabulary(mapping: dict, valid: tuple, where: str) -> dict:
+    """{normal_name(key): value} of a vocabulary mapping; every value in `valid`, and no two keys
+    the same name once normalised."""
+    out, first = {}, {}
+    for key, value in mapping.items():
+        if value not in valid:
+            raise ConfigError(f"{where}.{key} = {value!r}: expected one of {list(valid)}")
+        k = normal_name(key)
+        if k in out:
+            raise ConfigError(f"{where}: keys {first[k]!r} and {key!r} are one name once case and spacing are ignored")
+        out[k], first[k] = value, key
+    return out
+
+
+@dataclass(frozen=True)
+class ContractImportConfig:
+    """importer.affordtissue: reading the AffordTissue annotation contract (data/importers/contract.py)."""
+
+    reroot: str = _f()                                      # auto | the path prefix data.root replaces
+    prefer: str = _f(choices=("mp4", "frames"))             # the clip medium when a row names both
+    splits: str = _f(choices=("index", "by_case"))          # split_name, or the split params by case
+    on_unknown_pair: str = _f(choices=("error", "skip"))
+    on_no_target: str = _f(choices=("error", "skip"))
+
+
+@dataclass(frozen=True)
+class Cholect50ImportConfig:
+    """importer.cholect50: reading CholecT50 label files and frame folders (data/importers/cholect50.py)."""
+
+    anticipation_s: float = _f(gt=0)
+    quiet_s: float = _f(gt=0)
+    splits: dict = _f()                                     # {VIDxx: train|val|test}; {}: the split params
+    on_bad_label_file: str = _f(choices=("error", "skip"))
+
+    def __post_init__(self):
+        if self.quiet_s < self.anticipation_s:
+            raise ConfigError(f"importer.cholect50.quiet_s = {self.quiet_s:g} is shorter than anticipation_s = "
+                              f"{self.anticipation_s:g}: the pre-action range could hold labels of the action it "
+                              f"anticipates")
+        for video, split in self.splits.items():
+            if split not in SPLITS:
+                raise ConfigError(f"importer.cholect50.splits.{video} = {split!r}: choose one of {list(SPLITS)}")
+
+
+@dataclass(frozen=True)
+class ImporterConfig:
+    """The import stage's settings: the vocabulary every source maps its names through, and each
+    source's own section (typed by __post_init__: `params.importer.affordtissue.reroot`)."""
+
+    tools: dict = _f()          # source name (case and spacing ignored) -> tool
+    actions: dict = _f()        # source name -> action
+    affordtissue: dict = _f()   # ContractImportConfig
+    cholect50: dict = _f()      # Cholect50ImportConfig
+
+    def __post_init__(self):
+        _vocabulary(self.tools, TOOLS, "importer.tools")
+        _vocabulary(self.actions, ACTIONS, "importer.actions")
+        object.__setattr__(self, "affordtissue", build(ContractImportConfig, self.affordtissue, "importer.affordtissue"))
+        object.__setattr__(self, "cholect50", build(Cholect50ImportConfig, self.cholect50, "importer.cholect50"))
+
+    def tool_names(self) -> dict:
+        return _vocabulary(self.tools, TOOLS, "importer.tools")
+
+    def action_names(self) -> dict:
+        return _vocabulary(self.actions, ACTIONS, "importer.actions")
 
 
 @dataclass(frozen=True)
@@ -249,6 +331,7 @@ class AblationsConfig:
 
 SECTIONS: dict[str, type] = {
     "data": DataConfig,
+    "importer": ImporterConfig,
     "synth": SynthConfig,
     "split": SplitConfig,
     "clip": ClipConfig,

@@ -1,10 +1,13 @@
 """The event manifest (docs/design.md section 3): one row per annotated tool-action event.
 
-A manifest is a CSV or JSONL file. Paths inside it are relative to the manifest's folder, and
-every video and track must resolve (`..` and symlinks followed) inside the data root: params
-`data.root`, the folder DVC hashes for the decode stage, or the manifest's folder when no root
-is given. A file outside it would change without DVC noticing, so it is an error.
-Fields (CSV keypoints and tracks are JSON text):
+A manifest is a CSV or JSONL file; the import stage writes it from any source (pipeline/ingest.py)
+and decode reads it. Paths inside it are relative to the manifest's folder, and every video must
+resolve (`..` and symlinks followed) inside the data root: params `data.root`, the folder DVC
+hashes for the import and decode stages, or the manifest's folder when no root is given. A file
+outside it would change without DVC noticing, so it is an error. Track and tips files must lie
+there too, or, for the import stage's own manifest (`own_files=True`), in the manifest's folder,
+which is that stage's DVC output.
+Fields (CSV keypoints are JSON text):
 
 | field | meaning |
 |---|---|
@@ -17,10 +20,11 @@ Fields (CSV keypoints and tracks are JSON text):
 | tool, action | one of the six pairs of `constants.PAIRS` |
 | onset_frame | first frame of the action |
 | first_frame | first usable pre-action frame (target frames are in [first_frame, onset_frame)) |
+| last_frame | optional: the last target frame (at most onset_frame - 1, the default) |
 | annot_frame | the frame the keypoints were annotated on |
 | keypoints | 4 points [[x, y], ...] in pixels of the annotated frame |
-| track | optional: a .npy (n_frames, 4, 2) of the keypoints in every frame's coordinates |
-| tips | optional: a .npy (n_frames, 2) float32 of the acting tool's tip (x, y px) per frame, NaN where unknown (the safety monitor's evaluation reads it) |
+| track | optional: a .npy (n_frames, 4, 2) of the keypoints in every frame's coordinates, or a .npz holding that array under the event's id; a frame whose row is all NaN has no annotation and is no target frame |
+| tips | optional: a .npy (n_frames, 2) of the acting tool's tip (x, y px) per frame, NaN where unknown, or a .npz holding it under the event's id (the safety monitor's evaluation reads it) |
 | split | optional: train / val / test; assigned by case when the column is absent |
 """
 
@@ -39,9 +43,9 @@ from affordtissue.constants import ACTIONS, PAIRS, SPLITS, TOOLS
 
 FIELDS = (
     "event_id", "case_id", "source", "video", "fps", "width", "height", "tool", "action",
-    "onset_frame", "first_frame", "annot_frame", "keypoints", "track", "tips", "split",
+    "onset_frame", "first_frame", "last_frame", "annot_frame", "keypoints", "track", "tips", "split",
 )
-OPTIONAL = ("track", "tips", "split")
+OPTIONAL = ("last_frame", "track", "tips", "split")
 
 
 class ManifestError(ValueError):
@@ -66,6 +70,11 @@ class Event:
     track: str = ""     # absolute path or ""
     tips: str = ""      # absolute path or ""
     split: str = ""
+    last_frame: int | None = None   # last target frame; None: onset_frame - 1
+
+    def __post_init__(self):
+        if self.last_frame is None:
+            object.__setattr__(self, "last_frame", self.onset_frame - 1)
 
     @property
     def pair(self) -> int:
@@ -108,15 +117,17 @@ class _Root:
     path: Path      # resolved
     shown: str      # as given, for messages
     label: str      # "data.root" or "the manifest's folder"
+    side: Path | None = None   # resolved folder track and tips files may also lie in
 
 
 def _contained(path: Path, i: int, raw: dict, name: str, root: _Root) -> Path:
     """The resolved path of field `name`; an error when it resolves outside the root."""
     given = str(raw[name])
     resolved = (path.parent / given).resolve()
-    if not resolved.is_relative_to(root.path):
+    side = root.side is not None and name != "video" and resolved.is_relative_to(root.side)
+    if not (resolved.is_relative_to(root.path) or side):
         via = "" if str(resolved) == given else f" (it resolves to {resolved})"
-        what = "videos" if name == "video" else f"{name} files"
+        what = {"video": "videos", "track": "tracks"}.get(name, f"{name} files")
         raise ManifestError(
             f"{path}: row {i} (event {str(raw.get('event_id'))!r}) field {name}: {given} resolves outside "
             f"{root.label} {root.shown}{via}; put the {what} under it")
@@ -167,6 +178,12 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
                    f"onset {onset} is not after the first pre-action frame {first}")
     if annot < 0:
         raise _err(path, i, "annot_frame", f"must be >= 0, got {annot}")
+    last = onset - 1
+    if raw.get("last_frame") not in (None, ""):
+        last = num("last_frame", int)
+        if not first <= last < onset:
+            raise _err(path, i, "last_frame", f"last target frame {last} is not in [first_frame {first}, "
+                                              f"onset_frame {onset})")
 
     kp = raw["keypoints"]
     if isinstance(kp, str):
@@ -209,8 +226,8 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
     return Event(
         event_id=str(raw["event_id"]), case_id=str(raw["case_id"]), source=str(raw["source"]),
         video=str(video), fps=fps, width=width, height=height, tool=tool, action=action,
-        onset_frame=onset, first_frame=first, annot_frame=annot, keypoints=pts, track=track,
-        tips=tips, split=split,
+        onset_frame=onset, first_frame=first, last_frame=last, annot_frame=annot, keypoints=pts,
+        track=track, tips=tips, split=split,
     )
 
 
@@ -231,11 +248,14 @@ def assign_splits(case_ids, seed: int, fractions: dict) -> dict[str, str]:
 
 
 def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict | None = None,
-                  root: str | Path | None = None) -> list[Event]:
-    """Read and validate every row; assign splits by case where the manifest has none.
+                  root: str | Path | None = None, own_files: bool = False,
+                  keep_splits: bool = False) -> list[Event]:
+    """Read and validate every row; assign splits by case where the manifest has none (unless
+    `keep_splits`: then rows without a split keep none).
 
     `root` (params `data.root`): the folder every video and track must resolve inside;
-    None takes the manifest's folder.
+    None takes the manifest's folder. `own_files`: track and tips files may also lie in the
+    manifest's folder (the import stage's output, which DVC tracks as a whole).
     """
     path = Path(path)
     if not path.exists():
@@ -246,6 +266,8 @@ def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict |
         if not Path(root).is_dir():
             raise ManifestError(f"{path}: data.root {root} is not a folder")
         where = _Root(Path(root).resolve(), str(root), "data.root")
+    if own_files:
+        where = replace(where, side=path.parent.resolve())
     rows = _read_rows(path)
     if not rows:
         raise ManifestError(f"{path}: manifest has no rows")
@@ -265,7 +287,7 @@ def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict |
     if with_split and len(with_split) != len(events):
         row = next(i for (i, _), e in zip(rows, events) if not e.split)
         raise _err(path, row, "split", "some rows have a split and this one has none")
-    if not with_split:
+    if not with_split and not keep_splits:
         fr = split_fractions or {"train": 0.6, "val": 0.2, "test": 0.2}
         mapping = assign_splits([e.case_id for e in events], split_seed, fr)
         events = [replace(e, split=mapping[e.case_id]) for e in events]
@@ -287,6 +309,7 @@ def write_manifest(events: list[Event], path: str | Path) -> None:
                 row["video"] = os.path.relpath(e.video, base)
                 row["track"] = os.path.relpath(e.track, base) if e.track else ""
                 row["tips"] = os.path.relpath(e.tips, base) if e.tips else ""
+                row["last_frame"] = "" if e.last_frame == e.onset_frame - 1 else e.last_frame
                 row["keypoints"] = json.dumps([[round(x, 2), round(y, 2)] for x, y in e.keypoints])
                 row["fps"] = f"{e.fps:g}"
                 w.writerow(row)
@@ -298,18 +321,62 @@ def write_manifest(events: list[Event], path: str | Path) -> None:
         raise
 
 
-def load_tips(event: Event) -> "np.ndarray | None":
-    """The event's tip track, float32 (n_frames, 2) x, y px with NaN rows where the tip is unknown,
-    or None when the event has none; an error naming the file when it is not such an array."""
+
+def _event_array(event: Event, field_name: str, shape_tail: tuple, what: str):
+    """The event's .npy file of `field_name`, or its array in a .npz (keyed by event id), as
+    float64, checked against (n_frames, *shape_tail); None when the field is empty."""
     import numpy as np
 
-    if not event.tips:
+    file = getattr(event, field_name)
+    if not file:
         return None
+    where = f"event {event.event_id!r}: {field_name} {file}"
     try:
-        tips = np.load(event.tips, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise ManifestError(f"event {event.event_id!r}: tips {event.tips}: unreadable ({e})") from None
-    if not isinstance(tips, np.ndarray) or tips.ndim != 2 or tips.shape[1] != 2 or not np.issubdtype(tips.dtype, np.number):
-        shape = getattr(tips, "shape", type(tips).__name__)
-        raise ManifestError(f"event {event.event_id!r}: tips {event.tips}: {shape}, expected a numeric (n_frames, 2) array")
-    return tips.astype(np.float32)
+        got = np.load(file, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise ManifestError(f"{where}: unreadable ({e})") from None
+    if not isinstance(got, np.ndarray):  # an NpzFile
+        with got:
+            if event.event_id not in got.files:
+                raise ManifestError(f"{where}: the archive holds no array named {event.event_id!r}")
+            try:
+                got = got[event.event_id]
+            except (OSError, ValueError, EOFError) as e:
+                raise ManifestError(f"{where}: array {event.event_id!r} unreadable ({e})") from None
+    if got.ndim != 1 + len(shape_tail) or got.shape[1:] != shape_tail or not np.issubdtype(got.dtype, np.number):
+        raise ManifestError(f"{where}: {got.dtype} {got.shape}, expected a numeric (n_frames, "
+                            f"{', '.join(map(str, shape_tail))}) array of {what}")
+    return got.astype(np.float64)
+
+
+def load_track(event: Event):
+    """The event's keypoint track, float64 (n_frames, 4, 2), rows all NaN on frames without an
+    annotation; None when the event has none. A row partly NaN, or inf, is an error naming the frame."""
+    import numpy as np
+
+    track = _event_array(event, "track", (4, 2), "keypoints")
+    if track is None:
+        return None
+    flat = track.reshape(len(track), -1)
+    bad = np.flatnonzero(~(np.isfinite(flat).all(axis=1) | np.isnan(flat).all(axis=1)))
+    if bad.size:
+        raise ManifestError(f"event {event.event_id!r}: track {event.track}: non-finite keypoints at frame "
+                            f"{int(bad[0])} ({bad.size} frames); a frame without an annotation has all its "
+                            f"values NaN")
+    return track
+
+
+def labelled_frames(track) -> "np.ndarray":
+    """Bool (n_frames,): the frames of a track (load_track) that hold an annotation."""
+    import numpy as np
+
+    return np.isfinite(track.reshape(len(track), -1)).all(axis=1)
+
+
+def load_tips(event: Event):
+    """The event's tip track, float32 (n_frames, 2) x, y px with NaN rows where the tip is unknown,
+    or None when the event has none."""
+    import numpy as np
+
+    tips = _event_array(event, "tips", (2,), "tip positions")
+    return None if tips is None else tips.astype(np.float32)

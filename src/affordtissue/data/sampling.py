@@ -49,27 +49,30 @@ def context_indices_at(t0: int, frames: int, stride: int, first: int, trained_fp
     return out
 
 
-def train_target_frames(first: int, onset: int, k: int, rng: np.random.Generator) -> list[int]:
-    """k distinct frames drawn uniformly in [first, onset), sorted; all of them when fewer."""
-    n = int(onset) - int(first)
-    k = min(int(k), n)
-    return sorted(int(first) + int(i) for i in rng.choice(n, size=k, replace=False))
+def train_target_frames(candidates, k: int, rng: np.random.Generator) -> list[int]:
+    """k distinct frames of `candidates` (sorted target frames, e.g. range(first, onset)) drawn
+    uniformly, sorted; all of them when fewer."""
+    cand = [int(c) for c in candidates]
+    k = min(int(k), len(cand))
+    return sorted(cand[int(i)] for i in rng.choice(len(cand), size=k, replace=False))
 
 
-def eval_target_frames(first: int, onset: int, n: int, bias: float) -> list[int]:
-    """n distinct frames of [first, onset) at quantiles ((i + 0.5) / n) ** bias; deterministic.
+def eval_target_frames(candidates, n: int, bias: float) -> list[int]:
+    """n distinct frames of `candidates` (sorted target frames, e.g. range(first, onset)) at
+    quantiles ((i + 0.5) / n) ** bias of their positions; deterministic.
 
     bias > 1 prefers early frames (the paper evaluates on early pre-action frames). Where
-    quantiles collide, a frame moves to the next free one; a range shorter than n gives all of
-    its frames (`sampling.min_pre_action` decides which events are long enough to keep).
+    quantiles collide, a frame moves to the next free one; fewer candidates than n gives all of
+    them (`sampling.min_pre_action` decides which events have enough to keep).
     """
-    length = int(onset) - int(first)
+    cand = [int(c) for c in candidates]
+    length = len(cand)
     n = min(int(n), length)
     picks, prev = [], -1
     for i in range(n):
         q = ((i + 0.5) / n) ** float(bias)
         r = min(max(int(np.floor(q * length)), prev + 1), length - (n - i))
-        picks.append(int(first) + r)
+        picks.append(cand[r])
         prev = r
     return picks
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from affordtissue.data.manifest import Event
+from affordtissue.data.manifest import Event, load_track
 from affordtissue.evaluation.figures import caption, overlay
 from affordtissue.inference.predictor import iter_source
 from affordtissue.inference.safety import MonitorConfig, MonitorState, SafetyMonitor
@@ -48,10 +48,12 @@ def strip_times(event: Event, n: int, refresh_every: int, first_index: int = 0) 
     return sorted(t for t in snapped if t >= max(lo - refresh_every + 1, first_index))
 
 
-def annotated_polygon(event: Event, frame: int, track: np.ndarray | None) -> np.ndarray:
-    """(4, 2) x, y px of the annotated region in `frame` (the track's, else the keypoints)."""
+def annotated_polygon(event: Event, frame: int, track: np.ndarray | None) -> np.ndarray | None:
+    """(4, 2) x, y px of the annotated region in `frame` (the track's, else the keypoints); None
+    where the track leaves the frame unannotated."""
     if track is not None and 0 <= frame < len(track):
-        return np.asarray(track[frame], np.float64)
+        poly = np.asarray(track[frame], np.float64)
+        return poly if np.isfinite(poly).all() else None
     return np.asarray(event.keypoints, np.float64)
 
 
@@ -83,7 +85,7 @@ def event_strip(predictor, event: Event, n_frames: int = 6, tips: np.ndarray | N
     """
     fps = float(event.fps)
     cfg = config or MonitorConfig.for_fps(fps, refresh_every=max(1, round(0.2 * fps)))
-    track = np.load(event.track) if event.track else None
+    track = load_track(event)
     monitor = SafetyMonitor(predictor, event.tool, event.action, cfg, fps=fps)
     out = []
     with FrameSource.open(event.video, missing_frames=predictor.missing_frames) as src:
@@ -93,7 +95,8 @@ def event_strip(predictor, event: Event, n_frames: int = 6, tips: np.ndarray | N
             return []
         wanted = set(times)
         for i, frame in iter_source(src, times[-1]):
-            tip = None if tips is None or not 0 <= i < len(tips) else tuple(float(v) for v in tips[i])
+            tip = None if tips is None or not 0 <= i < len(tips) or not np.isfinite(tips[i]).all() \
+                else tuple(float(v) for v in tips[i])
             state = monitor.update(frame, tip)
             if i in wanted:
                 img = draw_strip_frame(frame, monitor.heatmap, state, monitor.rule,

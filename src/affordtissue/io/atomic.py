@@ -103,3 +103,18 @@ def write_text(path, text: str) -> None:
 def write_json(path, obj) -> None:
     """Write `obj` as indented JSON atomically."""
     write_text(path, json.dumps(obj, indent=2) + "\n")
+
+
+def save_npz(path, arrays: dict) -> None:
+    """An uncompressed .npz of `arrays` (name -> array), members in name order with fixed zip
+    timestamps, so the same arrays give the same bytes (np.savez stamps the current time)."""
+    import io
+    import zipfile
+
+    import numpy as np
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())

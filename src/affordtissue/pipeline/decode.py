@@ -61,7 +61,7 @@ from affordtissue.config import (
 )
 from affordtissue.constants import SPLITS
 from affordtissue.data import augment as aug
-from affordtissue.data.manifest import Event, _read_rows, load_manifest
+from affordtissue.data.manifest import Event, ManifestError, _read_rows, labelled_frames, load_manifest, load_track
 from affordtissue.data.samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
 
 # The sampling rules live in sampling.py; these names stay importable from decode.
@@ -130,19 +130,34 @@ def _manifest_rows(path) -> dict:
         return {}
 
 
+def target_candidates(ev: Event, track: np.ndarray | None) -> list[int]:
+    """The event's possible target frames: [first_frame, last_frame] (last_frame < onset), less the
+    frames its track leaves without an annotation."""
+    frames = range(ev.first_frame, min(ev.last_frame, ev.onset_frame - 1) + 1)
+    if track is None:
+        return list(frames)
+    labelled = labelled_frames(track)
+    return [t for t in frames if t < len(labelled) and labelled[t]]
+
+
 def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_frames: int,
               val_frames: int, eval_frames: int, eval_bias: float, min_pre_action: int,
               on_short: str, seed: int, views: int, first_of: dict, manifest: str = "",
-              row_numbers: dict | None = None) -> tuple[list[Row], list[dict]]:
-    """Rows in store order and the skipped events. `first_of`: video -> first frame index."""
-    row_numbers = row_numbers or {}
+              row_numbers: dict | None = None, tracks: dict | None = None) -> tuple[list[Row], list[dict]]:
+    """Rows in store order and the skipped events. `first_of`: video -> first frame index;
+    `tracks`: event id -> keypoint track (load_track), whose unannotated frames are no targets."""
+    row_numbers, tracks = row_numbers or {}, tracks or {}
     rows, skipped = [], []
     per_split = {"train": train_frames, "val": val_frames, "test": eval_frames}
     for pos, ev in enumerate(events):
-        length = ev.onset_frame - ev.first_frame
+        candidates = target_candidates(ev, tracks.get(ev.event_id))
+        length = len(candidates)
         if length < min_pre_action:
+            which = "frames"
+            if ev.event_id in tracks or ev.last_frame != ev.onset_frame - 1:
+                which = f"target frames (annotated frames in [{ev.first_frame}, {ev.last_frame}])"
             msg = (f"{_where(manifest, row_numbers, ev)}: pre-action range [{ev.first_frame}, "
-                   f"{ev.onset_frame}) has {length} frames, fewer than sampling.min_pre_action="
+                   f"{ev.onset_frame}) has {length} {which}, fewer than sampling.min_pre_action="
                    f"{min_pre_action}")
             if on_short != "skip":
                 raise DecodeError(msg + " (set sampling.on_short: skip to skip such events)")
@@ -150,10 +165,9 @@ def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_
             skipped.append({"event_id": ev.event_id, "reason": "short_pre_action", "detail": msg})
             continue
         if ev.split == "train":
-            t0s = train_target_frames(ev.first_frame, ev.onset_frame, train_frames,
-                                      event_rng(seed, "train_frames", ev.event_id))
+            t0s = train_target_frames(candidates, train_frames, event_rng(seed, "train_frames", ev.event_id))
         elif ev.split in per_split:
-            t0s = eval_target_frames(ev.first_frame, ev.onset_frame, per_split[ev.split], eval_bias)
+            t0s = eval_target_frames(candidates, per_split[ev.split], eval_bias)
         else:
             raise DecodeError(f"{_where(manifest, row_numbers, ev)}: no split assigned")
         n_views = 1 + (views if ev.split == "train" else 0)
@@ -171,27 +185,14 @@ def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_
 
 
 def _load_track(ev: Event, where: str) -> np.ndarray | None:
-    if not ev.track:
-        return None
     try:
-        track = np.load(ev.track)
-    except Exception as e:
-        raise DecodeError(f"{where}: track {ev.track}: unreadable ({e})") from None
-    if not isinstance(track, np.ndarray):  # np.load gives an NpzFile for a .npz archive
-        track.close()
-        raise DecodeError(f"{where}: track {ev.track}: a .npz archive; expected a .npy array (n_frames, 4, 2)")
-    if track.ndim != 3 or track.shape[1:] != (4, 2):
-        raise DecodeError(f"{where}: track {ev.track}: shape {track.shape}, expected (n_frames, 4, 2)")
-    if track.shape[0] < ev.onset_frame:
+        track = load_track(ev)
+    except ManifestError as e:  # `where` names the event already
+        raise DecodeError(f"{where}: {str(e).removeprefix(f'event {ev.event_id!r}: ')}") from None
+    if track is not None and track.shape[0] <= ev.last_frame:
         raise DecodeError(f"{where}: track {ev.track}: {track.shape[0]} frames, but target frames "
-                          f"reach {ev.onset_frame - 1}")
-    if not np.issubdtype(track.dtype, np.number):
-        raise DecodeError(f"{where}: track {ev.track}: dtype {track.dtype}, expected numbers")
-    bad = np.flatnonzero(~np.isfinite(track.astype(np.float64)).all(axis=(1, 2)))
-    if bad.size:
-        raise DecodeError(f"{where}: track {ev.track}: non-finite keypoints at frame {int(bad[0])} "
-                          f"({bad.size} frames)")
-    return track.astype(np.float64)
+                          f"reach {ev.last_frame}")
+    return track
 
 
 def target_polygon(ev: Event, t0: int, track: np.ndarray | None) -> np.ndarray:
@@ -448,14 +449,14 @@ def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
 
     first_of, bad_videos = _check_videos(events, manifest, row_numbers, skip_bad, decode.missing_frames)
     good = [ev for ev in events if ev.video not in bad_videos]
+    tracks = {ev.event_id: _load_track(ev, _where(manifest, row_numbers, ev)) for ev in good if ev.track}
     rows, skipped = plan_rows(
         good, clip_frames=clip.frames, clip_stride=clip.stride, train_frames=sampling.train_frames,
         val_frames=sampling.val_frames, eval_frames=sampling.eval_frames,
         eval_bias=sampling.eval_bias, min_pre_action=sampling.min_pre_action,
         on_short=sampling.on_short, seed=sampling.seed,
         views=augment.views if augment.enabled else 0, first_of=first_of, manifest=manifest,
-        row_numbers=row_numbers)
-    tracks = {ev.event_id: _load_track(ev, _where(manifest, row_numbers, ev)) for ev in good if ev.track}
+        row_numbers=row_numbers, tracks=tracks)
     if not rows:
         raise DecodeError(f"{manifest or 'events'}: no samples to decode "
                           f"({len(skipped)} short events, {len(bad_videos)} bad videos skipped)")
@@ -573,14 +574,16 @@ def _log_counts(out: Path, c: dict) -> None:
 
 
 def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
-                    root: str | Path | None = None) -> dict:
+                    root: str | Path | None = None, own_files: bool = False) -> dict:
     """Validate a manifest and decode it with the params sections this stage reads.
 
-    `root`: the folder every video and track must lie in (params `data.root`; the CLI passes
-    it); None takes the manifest's folder.
+    `root`: the folder every video must lie in (params `data.root`; the CLI passes it); None
+    takes the manifest's folder. `own_files`: tracks may also lie in the manifest's folder (the
+    import stage's output; the CLI passes True).
     """
     cfg = {name: section(params, name) for name in READS}
-    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions), root=root)
+    events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions), root=root,
+                           own_files=own_files)
     log.info("decode: %d events from %s", len(events), manifest)
     return decode_events(events, out, clip=cfg["clip"],
                          sampling=cfg["sampling"], augment=cfg["augment"], decode=cfg["decode"],
@@ -589,7 +592,8 @@ def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
 
 def add_arguments(parser) -> None:
     parser.add_argument("--params", default="params.yaml", help="params file (reads %s)" % ", ".join(READS))
-    parser.add_argument("--manifest", required=True, help="event manifest (CSV or JSONL)")
+    parser.add_argument("--manifest", required=True,
+                        help="event manifest (CSV or JSONL): the import stage's, whose folder may hold its tracks")
     parser.add_argument("--out", default="data/decoded/samples.h5", help="output HDF5 store")
 
 
@@ -597,5 +601,5 @@ def run(args) -> int:
     params = load_params(args.params)
     data = params.get("data") or {}
     root = data.get("root") if isinstance(data, dict) else None
-    decode_manifest(args.manifest, args.out, params, root=root)
+    decode_manifest(args.manifest, args.out, params, root=root, own_files=True)
     return 0

@@ -93,7 +93,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--samples", default="data/decoded/samples.h5")
     p.add_argument("--stores", default=STORES_DIR)
-    p.add_argument("--manifest", default=None, help="manifest, to show original frames in the figure")
+    p.add_argument("--manifest", default=None, help="the import stage's manifest, to show original frames in the figure")
     p.add_argument("--checkpoint", default="models/full/model.safetensors")
     p.add_argument("--out", default="metrics/full.json")
     p.add_argument("--frames-out", default="metrics/full_frames.csv")
@@ -115,7 +115,8 @@ def run(args) -> int:
     video, text = recorded_stores(meta)
     data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
     rule = RegionRule.from_config(eval_cfg)
-    events = ({e.event_id: e for e in load_manifest(args.manifest, root=section(params, "data").root)}
+    events = ({e.event_id: e for e in load_manifest(args.manifest, root=section(params, "data").root,
+                                                                    own_files=True)}
               if args.manifest else {})
     fps = {k: e.fps for k, e in events.items()} or None
     summary, records, probs, rows = evaluate_model(model, data, device, rule, eval_cfg.batch_size,

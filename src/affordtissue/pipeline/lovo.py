@@ -1,4 +1,4 @@
-"""`affordtissue lovo`: leave-one-video-out evaluation on CholecT50 (or any case-split manifest).
+"""`affordtissue lovo`: leave-one-video-out evaluation on CholecT50 (or any source the import stage reads).
 
 With only a few real videos (the development set has three), one fixed train/val/test split says
 little: LOVO holds each video out in turn, trains on the others and scores the held-out one. The
@@ -7,11 +7,13 @@ split unit is the video (CholecT50's case), never the clip. One command from a f
     affordtissue lovo --labels <labels> --frames-root <videos> --preset cholect50 \
         --seeds 0 1 2 --work data/lovo --out reports/lovo
 
-What it does, with the pipeline's own functions (no re-implementation):
+(`--labels` and `--frames-root` set `data.input` and `data.root`; any source the import stage
+reads works the same way, e.g. `--preset '' -S data.source=affordtissue -S data.input=<index.csv>
+--frames-root <root>`.) What it does, with the pipeline's own functions (no re-implementation):
 
-1. import the labels once (`importers.cholect50.import_cholect50`, no split) into
-   `<work>/manifest.csv`;
-2. decode and embed every video once for all folds: `<work>/roles/manifest.csv` holds each event
+1. import the source once (`ingest.read_source`, the import stage's reader and params) into
+   `<work>/import/manifest.csv`;
+2. decode and embed every video once for all folds: `<work>/import/roles.csv` holds each event
    twice, in the role of a training event (split `train`: its drawn target frames and augmented
    views) and of a test event (split `test`, event and case id + `#test`, as a case lies in one
    split of a manifest: the evaluation frames), decoded
@@ -35,7 +37,7 @@ priors; the params it ran with and the folds' train/test videos), `<out>/lovo.md
 The metrics file and the report are deterministic: the same params and seeds give the same bytes.
 
 Params: `params.yaml`, then the preset (`presets/<name>.yaml`, checked like `exp-preset`), then
-`-S key=value` overrides; `data.root` is set to `--frames-root`. The decoded store and the
+`-S key=value` overrides, then `--labels` (data.input) and `--frames-root` (data.root). The decoded store and the
 embeddings stay in `<work>` (a current video store is verified and kept on a re-run); a fold's
 results are kept in `<work>/<V>/fold.json` under a key of everything they depend on (`fold_key`),
 and when every fold is kept nothing is decoded or embedded.
@@ -73,8 +75,9 @@ TEST_ROLE = "#test"  # suffix of an event's and a case's id in the test role (ro
 # ----------------------------------------------------------------------------- params and folds
 
 
-def lovo_params(params_path, preset: str | None, sets, frames_root) -> dict:
-    """params.yaml, then the preset's overrides, then `-S` items, with data.root = frames_root."""
+def lovo_params(params_path, preset: str | None, sets, source_input=None, root=None) -> dict:
+    """params.yaml, then the preset's overrides, then `-S` items, then data.input = source_input
+    and data.root = root where given."""
     from affordtissue.presets import load_preset
 
     params = load_params(params_path)
@@ -87,8 +90,10 @@ def lovo_params(params_path, preset: str | None, sets, frames_root) -> dict:
         if not sep:
             raise ConfigError(f"-S {item!r}: expected key=value")
         over[key.lstrip("+")] = yaml.safe_load(value)
-    over["data.root"] = str(frames_root)
-    over.setdefault("data.source", "manifest")
+    if source_input is not None:
+        over["data.input"] = str(source_input)
+    if root is not None:
+        over["data.root"] = str(root)
     params = apply_overrides(params, over)
     sel = section(params, "train").select_metric
     if sel not in ("last", "loss"):
@@ -130,15 +135,16 @@ def fold_view(data, held_out: str):
 
 
 def fold_key(params: dict, seeds, manifest, videos=(), held_out: str = "") -> str:
-    """What a fold's results depend on: the params, the seeds, the held-out video, the roles
-    manifest, every source file of the package (an over-approximation of the modules a fold
+    """What a fold's results depend on: the params, the seeds, the held-out video, the bytes of
+    the roles manifest (a path, or a list of paths: with its tracks and tips files), every source file of the package (an over-approximation of the modules a fold
     runs, so an edit anywhere reruns it) and the files of its videos (name, size, mtime: new or
     changed frames rerun it)."""
     import hashlib
 
     h = hashlib.sha256(json.dumps({"params": params, "seeds": [int(s) for s in seeds], "held_out": held_out},
                                   sort_keys=True, default=str).encode())
-    h.update(Path(manifest).read_bytes())
+    for m in [manifest] if isinstance(manifest, (str, Path)) else manifest:
+        h.update(Path(m).read_bytes())
     h.update(sources_digest(package_sources()).encode())
     for video in sorted({str(v) for v in videos}):
         path = Path(video)
@@ -201,7 +207,7 @@ def embed_roles(params: dict, manifest, work: Path, device):
     timings = {}
     samples, stores = work / "samples.h5", work / "embeddings"
     t = time.perf_counter()
-    decode_manifest(manifest, samples, params, root=section(params, "data").root)
+    decode_manifest(manifest, samples, params, root=section(params, "data").root, own_files=True)
     timings["decode_s"] = round(time.perf_counter() - t, 2)
     t = time.perf_counter()
     embed_text_stores(params, stores / TEXT_STORES)
@@ -374,11 +380,11 @@ def report_md(doc: dict) -> str:
 # ----------------------------------------------------------------------------- the command
 
 
-def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipation_s: float = 5.0,
-                  videos=None, quiet_s: float = 15.0) -> dict:
+def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
     """The whole LOVO evaluation; returns the metrics document (also written to out/lovo.json)."""
-    from affordtissue.data.importers.cholect50 import import_cholect50
-    from affordtissue.data.manifest import load_manifest
+    from affordtissue.config import Params
+    from affordtissue.data.importers import write_import
+    from affordtissue.pipeline.ingest import read_source
 
     if not seeds:
         raise ConfigError("lovo: give at least one seed")
@@ -386,11 +392,10 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
         raise ConfigError(f"lovo: repeated seeds {list(seeds)}")
     work, out = Path(work), Path(out)
     t_all = time.perf_counter()
-    manifest = work / "manifest.csv"
-    missing = section(params, "decode").missing_frames
-    summary = import_cholect50(labels, frames_root, manifest, anticipation_s, missing, None, quiet_s)
-    log.info("lovo: %d events imported into %s", summary["events"], manifest)
-    events = load_manifest(manifest, root=frames_root)
+    params = Params(params) if not isinstance(params, Params) else params
+    manifest = work / "import" / "manifest.csv"
+    events = write_import(manifest.parent, read_source(params), params.data.root)
+    log.info("lovo: %d events imported into %s", len(events), manifest)
     cases = sorted({e.case_id for e in events})
     folds = sorted(videos) if videos else cases
     unknown = sorted(set(folds) - set(cases))
@@ -399,7 +404,7 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
     if len(cases) < 2:
         raise ValueError(f"{manifest}: LOVO needs at least two videos with events, got {cases}")
     device = device_of(params)
-    roles = work / "roles" / "manifest.csv"
+    roles = manifest.parent / "roles.csv"  # beside the import's tracks.npz and tips.npz, which it names
     roles_manifest(events, roles)
     fold_docs, fold_records, timings = {}, [], {"import_s": round(time.perf_counter() - t_all, 2), "folds": {}}
     roles_data = None
@@ -407,7 +412,8 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
         log.info("lovo: fold %d/%d, holding out %s", k + 1, len(folds), v)
         t = time.perf_counter()
         fdir = work / v
-        key = fold_key(params, seeds, roles, {e.video for e in events}, held_out=v)
+        side = sorted({f for e in events for f in (e.track, e.tips) if f})
+        key = fold_key(params, seeds, [roles, *side], {e.video for e in events}, held_out=v)
         done = _read_fold(fdir / "fold.json", key)
         if done is not None:
             log.info("lovo: fold %s is done with these params and seeds (%s); kept", v, fdir / "fold.json")
@@ -423,8 +429,9 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
         fold_records.append(recs)
     vcfg, tcfg = section(params, "vision_encoder"), section(params, "train")
     doc = {
-        "videos": folds, "seeds": [int(s) for s in seeds], "anticipation_s": float(anticipation_s),
-        "quiet_s": float(quiet_s),
+        "videos": folds, "seeds": [int(s) for s in seeds], "source": params.data.source,
+        "importer": dataclasses.asdict(params.importer.cholect50) if params.data.source == "cholect50"
+        else dataclasses.asdict(params.importer.affordtissue) if params.data.source in ("synthetic", "affordtissue") else {},
         "config": {"decoder": top(params, "decoder"), "vision_encoder": vcfg.name,
                    "vision_weights": vcfg.weights_for(vcfg.name) if vcfg.name != "pixels" else "none",
                    "context": vcfg.context, "text_encoder": section(params, "text_encoder").name,
@@ -447,26 +454,25 @@ def evaluate_lovo(labels, frames_root, work, out, params: dict, seeds, anticipat
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--labels", nargs="+", required=True, metavar="DIR_OR_JSON",
-                   help="CholecT50 label JSON files or folders holding them")
-    p.add_argument("--frames-root", required=True, metavar="DIR",
-                   help="folder holding <VIDxx>/frames (or <VIDxx>) frame folders (becomes data.root)")
+    p.add_argument("--labels", "--input", dest="input", default=None, metavar="PATH",
+                   help="the source's own file (becomes data.input): CholecT50 labels (a JSON or a folder of them), "
+                        "an AffordTissue index CSV or a manifest, as data.source says")
+    p.add_argument("--frames-root", "--root", dest="root", default=None, metavar="DIR",
+                   help="the folder of the source's videos and frames (becomes data.root), for CholecT50 the "
+                        "<VIDxx>/frames (or <VIDxx>) folders")
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--preset", default="cholect50", help="presets/<name>.yaml applied over params ('' for none)")
     p.add_argument("-S", "--set-param", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="a further override after the preset's")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="decoder seeds (default: ablations.seeds)")
     p.add_argument("--videos", nargs="+", default=None, help="held-out videos (default: every imported video)")
-    p.add_argument("--anticipation-s", type=float, default=5.0, help="the importer's anticipation window")
-    p.add_argument("--quiet-s", type=float, default=15.0, help="the importer's quiet time before an onset")
     p.add_argument("--work", default="data/lovo", help="folder of the manifests, decoded stores and embeddings")
     p.add_argument("--out", default="reports/lovo", help="folder of lovo.json, lovo.md, timings.json")
 
 
 def run(args) -> int:
-    params = lovo_params(args.params, args.preset or None, args.sets, args.frames_root)
+    params = lovo_params(args.params, args.preset or None, args.sets, args.input, args.root)
     seeds = args.seeds if args.seeds else [int(s) for s in section(params, "ablations").seeds]
-    doc = evaluate_lovo(args.labels, args.frames_root, args.work, args.out, params, seeds,
-                        args.anticipation_s, args.videos, args.quiet_s)
+    doc = evaluate_lovo(args.work, args.out, params, seeds, args.videos)
     print("\n".join(["pooled:"] + verdict(doc["pooled"])))
     return 0

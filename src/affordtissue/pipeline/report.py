@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     md_report.add_arguments(p)
     p.add_argument("--html", default=None, help="also write the self-contained page here (reports/index.html)")
     p.add_argument("--checkpoint", default="models/full/model.safetensors", help="the model the strips run")
-    p.add_argument("--manifest", default=None, help="the events' videos (default: params data.manifest)")
+    p.add_argument("--manifest", default="data/imported/manifest.csv", help="the import stage's manifest: the events' videos and tips")
     p.add_argument("--frames", default="metrics/full_frames.csv", help="evaluate's per-frame results: the test events")
     p.add_argument("--strip-events", type=int, default=4, help="events shown as strips (0: none)")
     p.add_argument("--strip-frames", type=int, default=6, help="frames per strip")
@@ -68,8 +68,7 @@ def build_strips(params, args) -> tuple[list, str]:
     if not Path(args.frames).exists():
         return [], f"No strips: {args.frames} (evaluate's per-frame results) not found."
     data = section(params, "data")
-    manifest = args.manifest or data.manifest
-    events = {e.event_id: e for e in load_manifest(manifest, root=data.root)}
+    events = {e.event_id: e for e in load_manifest(args.manifest, root=data.root, own_files=True)}
     chosen = [e for e in pick_events(args.frames, args.strip_events) if e in events]
     tips = {eid: t for eid, t in ((eid, load_tips(events[eid])) for eid in chosen) if t is not None}
     predictor = AffordancePredictor.from_checkpoint(args.checkpoint, device_of(params))

@@ -5,23 +5,24 @@ failed run leaves neither a half-written dataset nor a missing previous one):
 
 | path | content |
 |---|---|
-| manifest.csv | one row per event, `affordtissue.data.manifest` schema, paths relative to the folder |
+| index.csv | the AffordTissue contract's index (data/importers/contract.py), one row per event clip |
+| clips/<event_id>.json | the clip's annotation: tool, action, ranges, and per frame the 4 target keypoints (contact points, every pre-action frame and the onset) and the acting tool's tip (tool_tip, every frame where it is in view) |
 | videos/<event_id>.mp4 | the event's video, mp4v, RGB frames written as BGR |
-| tracks/<event_id>.npy | float32 (n_frames, 4, 2): the target keypoints in every frame's pixels |
-| tips/<event_id>.npy | float32 (n_frames, 2): the acting tool's tip in every frame's pixels (the manifest's `tips`) |
 | tools.npz | per event id: float32 (n_tools, n_frames, 2) instrument working points (view px) |
 | synth_meta.json | per event: target site, occluder and its frames, instruments and roles, coverage |
+
+So the benchmark reaches the pipeline as a user's data does: the import stage reads it with the
+contract importer. A case is one source video whose consecutive clips are its events (event k
+spans source frames k * n .. k * n + n - 1); coordinates are written as the exact float32 values.
 """
 
 from __future__ import annotations
 
-import io
+import csv
 import json
 import logging
 import math
 import time
-import zipfile
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -29,9 +30,10 @@ import numpy as np
 
 from affordtissue.config import SynthConfig
 from affordtissue.constants import PAIR_NAMES, PAIRS, PAPER_PAIR_COUNTS
-from affordtissue.data.manifest import Event, assign_splits, write_manifest
+from affordtissue.data.importers.contract import INDEX_COLUMNS
+from affordtissue.data.manifest import assign_splits
 from affordtissue.data.targets import polygon_mask
-from affordtissue.io.atomic import replacing
+from affordtissue.io.atomic import replacing, save_npz
 from affordtissue.synth.anatomy import draw_clips, make_anatomy, render_world
 from affordtissue.synth.render import noise_bank, render_event, world_rgba, world_scale
 from affordtissue.synth.scene import MARGIN_PX, OCCLUDERS, inside_view, plan_event
@@ -189,8 +191,8 @@ def _coverage(plan, t: int, width: int, height: int) -> float:
     return float((m & poly).sum() / poly.sum())
 
 
-def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
-    """Render the benchmark into `out_dir` (replaced atomically); returns its events."""
+def synthesize(cfg: SynthConfig, out_dir) -> Path:
+    """Render the benchmark into `out_dir` (replaced atomically); returns its index CSV."""
     out = Path(out_dir).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     n, first, onset = timing(cfg)
@@ -209,9 +211,8 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
     t0 = time.perf_counter()
     with replacing(out, folder=True) as tmp:
         (tmp / "videos").mkdir()
-        (tmp / "tracks").mkdir()
-        (tmp / "tips").mkdir()
-        events, meta, tips = [], {}, {}
+        (tmp / "clips").mkdir()
+        rows, meta, tips = [], {}, {}
         noise = noise_for(cfg, H, W)
         ws = world_scale(W)
         for ci in range(cfg.cases):
@@ -235,16 +236,15 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                 world_ev = world_rgba(draw_clips(world, plan.target.clips, ws), spec, blur=soft) if plan.target.clips else world4
                 video = tmp / "videos" / f"{eid}.mp4"
                 render_event(video, world_ev, plan, W, H, cfg.fps, noise, erng, ws)
-                track = tmp / "tracks" / f"{eid}.npy"
-                np.save(track, plan.track.astype(np.float32))
-                tip_file = tmp / "tips" / f"{eid}.npy"
-                np.save(tip_file, plan.acting.tip.astype(np.float32))
-                kp = tuple((float(x), float(y)) for x, y in plan.track[onset])
-                events.append(Event(
-                    event_id=eid, case_id=case_id(ci), source="synthetic", video=str(video), fps=float(cfg.fps),
-                    width=W, height=H, tool=tool, action=action, onset_frame=onset, first_frame=first,
-                    annot_frame=onset, keypoints=kp, track=str(track), tips=str(tip_file), split=split[case_id(ci)],
-                ))
+                start = ei * n
+                doc = clip_annotation(plan, tool, action, start, first, onset, n, W, H)
+                (tmp / "clips" / f"{eid}.json").write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+                rows.append({"case_dir": case_id(ci), "clip_stem": f"e{ei:02d}", "json_path": f"clips/{eid}.json",
+                             "mp4_path": f"videos/{eid}.mp4", "frames_dir": "", "start_frame": start,
+                             "end_frame": start + n - 1, "video_num_frames": cfg.events_per_case * n,
+                             "video_fps": f"{cfg.fps:g}",
+                             "video_duration_ms": int(round(cfg.events_per_case * n * 1000 / cfg.fps)),
+                             "clip_num_frames": n, "split_name": split[case_id(ci)], "source": "synthetic"})
                 tips[eid] = np.stack([tp.tip for tp in plan.tools]).astype(np.float32)
                 cov = ([round(_coverage(plan, t, W, H), 3) for t in (plan.occl_start, (plan.occl_start + onset) // 2, onset - 1)]
                        if plan.occluder else [])
@@ -259,28 +259,35 @@ def synthesize(cfg: SynthConfig, out_dir) -> list[Event]:
                     "smokeout_frames": list(plan.smokeout_frames),
                     "haze": plan.haze is not None, "extra_blur_max_px": round(float(plan.blur.max()), 2),
                 }
-        write_manifest(events, tmp / "manifest.csv")
-        _save_npz(tmp / "tools.npz", tips)
+        index = tmp / "index.csv"
+        with open(index, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=[*INDEX_COLUMNS, "source"], lineterminator="\n")
+            w.writeheader()
+            w.writerows(rows)
+        save_npz(tmp / "tools.npz", tips)
         info = {"n_frames": n, "first_frame": first, "onset_frame": onset, "pair_counts": dict(zip(PAIR_NAMES, map(int, counts))),
                 "tool_order": "tools.npz rows follow 'tools' here (drawing order)", "events": meta}
         (tmp / "synth_meta.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     dt = time.perf_counter() - t0
-    log.info("wrote %d events (%d frames) to %s in %.1f s (%.0f frames/s)", len(events), len(events) * n, out, dt,
-             len(events) * n / max(dt, 1e-9))
-    return [_rebase(e, tmp, out) for e in events]
+    log.info("wrote %d events (%d frames) to %s in %.1f s (%.0f frames/s)", len(rows), len(rows) * n, out, dt,
+             len(rows) * n / max(dt, 1e-9))
+    return out / "index.csv"
 
 
-def _save_npz(path: Path, arrays: dict) -> None:
-    """np.savez with fixed zip timestamps, so the same seed gives the same bytes."""
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as zf:
-        for name in sorted(arrays):
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buf.getvalue())
-
-
-def _rebase(e: Event, old: Path, new: Path) -> Event:
-    def moved(p: str) -> str:
-        return str(new / Path(p).relative_to(old)) if p else ""
-
-    return replace(e, video=moved(e.video), track=moved(e.track), tips=moved(e.tips))
+def clip_annotation(plan, tool: str, action: str, start: int, first: int, onset: int, n: int,
+                    width: int, height: int) -> dict:
+    """The event's clip JSON of the contract (frame indices of the case's source video: the clip's
+    frame t is start + t): the target keypoints as contact points on every frame of
+    [first, onset] (the onset's too: where the action starts), the acting tool's tip on every
+    frame where it lies in the view."""
+    points = []
+    for t in range(n):
+        if first <= t <= onset:
+            points += [{"frameIndex": start + t, "type": "contact", "x": float(x), "y": float(y)}
+                       for x, y in plan.track[t].astype(np.float32)]
+        x, y = plan.acting.tip[t].astype(np.float32)
+        if 0 <= x <= width and 0 <= y <= height:
+            points.append({"frameIndex": start + t, "type": "tool_tip", "x": float(x), "y": float(y)})
+    return {"tool": tool, "action": action,
+            "affordance_range": {"start": start + first, "end": start + onset - 1},
+            "action_range": {"start": start + onset, "end": start + n - 1}, "points": points}

@@ -6,9 +6,10 @@ CholecT50 (Nwoye et al., MedIA 2022) labels 1 fps frames with action triplets
 with (bx, by, bw, bh) a box over the instrument tip, normalised to the frame (-1: absent).
 
 How rows become events:
-- pair: instrument + verb must name one of the six pairs of `constants.PAIRS` (grasper, hook,
-  scissors, clipper x dissect, grasp, clip, cut); any other triplet (retract, coagulate, bipolar,
-  irrigator, hook-cut, ...) is skipped and counted as `unmapped:<instrument>-<verb>`.
+- pair: instrument + verb, mapped through params' vocabulary (importer.tools, importer.actions),
+  must name one of the six pairs of `constants.PAIRS` (grasper, hook, scissors, clipper x
+  dissect, grasp, clip, cut); any other triplet (retract, coagulate, bipolar, irrigator,
+  hook-cut, ...) is skipped and counted as `unmapped:<instrument>-<verb>`.
 - onset: a labelled frame where an instrument starts a verb, i.e. with no label of the same
   instrument and verb in the `quiet_s` seconds before it (in a sparse folder, from the frame shown
   `quiet_s` before it: a gap shows the last earlier frame). Labels of one action separated by
@@ -33,13 +34,17 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+from affordtissue.config import normal_name
 from affordtissue.constants import PAIR_NAMES, PAIRS, SPLITS
+from affordtissue.data.importers.contract import Imported
 from affordtissue.data.manifest import Event, load_manifest, write_manifest
+from affordtissue.io.atomic import replacing
 from affordtissue.io.video import FrameSource, VideoReadError, scan_frame_folder
 
 log = logging.getLogger(__name__)
@@ -48,9 +53,6 @@ log = logging.getLogger(__name__)
 INSTRUMENTS = {0: "grasper", 1: "bipolar", 2: "hook", 3: "scissors", 4: "clipper", 5: "irrigator"}
 VERBS = {0: "grasp", 1: "retract", 2: "dissect", 3: "coagulate", 4: "clip", 5: "cut", 6: "aspirate",
          7: "irrigate", 8: "pack", 9: "null_verb"}
-# CholecT50 names that are AffordTissue tools / actions under the same name.
-TOOL_OF = {"grasper": "grasper", "hook": "hook", "scissors": "scissors", "clipper": "clipper"}
-ACTION_OF = {"dissect": "dissect", "grasp": "grasp", "clip": "clip", "cut": "cut"}
 
 
 @dataclass
@@ -91,25 +93,48 @@ def _names(cats: dict, key: str, default: dict) -> dict:
     return {int(k): str(v) for k, v in got.items()} if isinstance(got, dict) else dict(default)
 
 
+def _label_row(path: Path, frame, k: int, row) -> list:
+    if not isinstance(row, list) or len(row) != 15:
+        n = len(row) if isinstance(row, list) else type(row).__name__
+        raise ValueError(f"{path}: frame {frame} label row {k}: {n} values, expected 15 "
+                         f"[triplet, instrument, conf, bx, by, bw, bh, verb, target, conf, tx, ty, tw, th, phase]")
+    for j, v in enumerate(row):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{path}: frame {frame} label row {k} value {j}: {v!r} is not a finite number")
+    return row
+
+
 def read_label_file(path: str | Path) -> LabelFile:
-    """Parse a CholecT50 label JSON (`{"video": 70, "fps": 1, "annotations": {frame: rows}}`)."""
+    """Parse a CholecT50 label JSON (`{"video": 70, "fps": 1, "annotations": {frame: rows}}`);
+    ValueError naming the file (and frame, row, value) for anything else."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: not a readable CholecT50 label file ({e})") from None
     if not isinstance(data, dict) or not isinstance(data.get("annotations"), dict):
         raise ValueError(f"{path}: no 'annotations' mapping; not a CholecT50 label file")
+    fps = data.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise ValueError(f"{path}: field 'fps' = {fps!r}: expected the labels' positive frame rate (CholecT50: 1)")
     m = re.fullmatch(r"(VID\d+)", path.stem)
-    video_id = m.group(1) if m else f"VID{int(data['video']):02d}" if "video" in data else path.stem
+    if m:
+        video_id = m.group(1)
+    elif isinstance(data.get("video"), int) and not isinstance(data.get("video"), bool):
+        video_id = f"VID{data['video']:02d}"
+    else:
+        raise ValueError(f"{path}: neither the file name (VIDnn.json) nor field 'video' names the video")
     frames = {}
     for k, rows in data["annotations"].items():
         try:
-            frames[int(k)] = [list(r) for r in rows if len(r) >= 15]
+            frame = int(k)
         except (TypeError, ValueError):
             raise ValueError(f"{path}: annotation key {k!r} is not a frame number") from None
+        if not isinstance(rows, list):
+            raise ValueError(f"{path}: frame {k}: expected a list of label rows, got {rows!r}")
+        frames[frame] = [_label_row(path, k, j, r) for j, r in enumerate(rows)]
     cats = data.get("categories", {})
-    return LabelFile(path, video_id, float(data.get("fps", 1) or 1), frames,
+    return LabelFile(path, video_id, float(fps), frames,
                      _names(cats, "instrument", INSTRUMENTS), _names(cats, "verb", VERBS),
                      _names(cats, "target", {}))
 
@@ -160,62 +185,67 @@ def find_frames_folder(frames_root: str | Path, video_id: str) -> Path | None:
     return None
 
 
-def _label_paths(labels) -> list[tuple[Path, bool]]:
-    """(path, named explicitly) for each label JSON given or found in a given folder."""
+def _label_paths(labels) -> list[Path]:
+    """Each label JSON given, or found (recursively) in a given folder."""
     out = []
     for item in [labels] if isinstance(labels, (str, Path)) else labels:
         p = Path(item)
         if p.is_dir():
-            out += [(q, False) for q in sorted(p.rglob("*.json")) if not q.name.startswith(".")]
+            out += [q for q in sorted(p.rglob("*.json")) if not q.name.startswith(".")]
         elif p.is_file():
-            out.append((p, True))
+            out.append(p)
         else:
             raise FileNotFoundError(f"{p}: CholecT50 label file or folder not found")
     return out
 
 
-def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
-                     anticipation_s: float = 5.0, missing_frames: str = "hold",
-                     splits: dict | None = None, quiet_s: float = 15.0) -> dict:
-    """Write a manifest of CholecT50 action events; returns the summary (counts, skips).
+def read_cholect50(labels, frames_root: str | Path, *, anticipation_s: float, quiet_s: float,
+                   missing_frames: str, splits: dict, on_bad_label_file: str, tools: dict,
+                   actions: dict) -> Imported:
+    """CholecT50 action events (module docstring) as an `Imported` (no tracks, no tips).
 
-    `labels`: label JSON files and/or folders holding them (searched recursively; JSON files
-    without `annotations` are ignored). `frames_root`: folder holding <VIDxx>/frames (or
-    <VIDxx>) image folders named by frame number. `missing_frames`: `hold` reads the sparse
-    frame folders of the public snapshot (only labelled frames are on disk; decode must use the
-    same policy), `error` refuses a folder with a gap. `splits`: {video id: train|val|test}, the
-    case split written into the manifest (every imported video must have one); None leaves the
-    split to the pipeline's `split` params. `quiet_s`: seconds without a label of an
-    instrument's verb before its onset (at least `anticipation_s`).
+    `labels`: label JSON files and/or folders holding them (searched recursively). Every JSON
+    found must be a label file: one that is not is an error naming it, or with
+    `on_bad_label_file: skip` skipped and named in the summary. `frames_root`: folder holding
+    <VIDxx>/frames (or <VIDxx>) image folders named by frame number. `missing_frames`: `hold`
+    reads the sparse frame folders of the public snapshot (decode must use the same policy),
+    `error` refuses a folder with a gap. `splits`: {video id: train|val|test} naming every video
+    imported ({}: the pipeline's split params assign them). `quiet_s`: seconds without a label of
+    an instrument's verb before its onset (at least `anticipation_s`). `tools`, `actions`: the
+    vocabulary, {config.normal_name(name): tool or action}; other names are counted as unmapped.
     """
-    if anticipation_s <= 0:
-        raise ValueError(f"anticipation_s must be positive, got {anticipation_s}")
-    if quiet_s < anticipation_s:
+    if not (math.isfinite(anticipation_s) and anticipation_s > 0):
+        raise ValueError(f"anticipation_s must be a positive number, got {anticipation_s}")
+    if not (math.isfinite(quiet_s) and quiet_s >= anticipation_s):
         raise ValueError(f"quiet_s {quiet_s} is shorter than anticipation_s {anticipation_s}: the "
                          f"pre-action range could hold labels of the action it anticipates")
-    bad = {v: s for v, s in (splits or {}).items() if s not in SPLITS}
+    bad = {v: s for v, s in splits.items() if s not in SPLITS}
     if bad:
-        raise ValueError(f"--split: unknown splits {bad}; choose from {list(SPLITS)}")
-    files = []
-    for p, explicit in _label_paths(labels):
+        raise ValueError(f"splits: unknown splits {bad}; choose from {list(SPLITS)}")
+    files, bad_files = [], {}
+    for p in _label_paths(labels):
         try:
             files.append(read_label_file(p))
         except ValueError as e:
-            if explicit:
-                raise
-            log.debug("ignoring %s: %s", p, e)  # other JSON in a label folder
+            if on_bad_label_file != "skip":
+                raise ValueError(f"{e} (importer.cholect50.on_bad_label_file: skip skips such files)") from None
+            bad_files[str(p)] = str(e)
+            log.warning("skipping label file %s: %s", p, e)
     seen = {}
     for lf in files:
         if lf.video_id in seen:
             raise ValueError(f"{lf.path}: video {lf.video_id} already labelled by {seen[lf.video_id]}")
         seen[lf.video_id] = lf.path
     if not files:
-        raise ValueError(f"no CholecT50 label files found in {labels}")
+        raise ValueError(f"no CholecT50 label files in {labels}" + (f" ({len(bad_files)} skipped as bad)" if bad_files else ""))
+    unknown = sorted(set(splits) - set(seen))
+    if unknown:
+        raise ValueError(f"splits name {unknown}, which no label file labels (videos: {sorted(seen)})")
 
     events: list[Event] = []
     skipped, per_pair = Counter(), Counter()
-    summary = {"videos": len(files), "videos_skipped": {}, "label_frames": 0, "label_frames_not_on_disk": 0,
-               "onsets": 0}
+    summary = {"source": "cholect50", "videos": len(files), "videos_skipped": {}, "label_files_skipped": bad_files,
+               "label_frames": 0, "label_frames_not_on_disk": 0, "onsets": 0}
     for lf in sorted(files, key=lambda x: x.video_id):
         summary["label_frames"] += len(lf.frames)
         folder = find_frames_folder(frames_root, lf.video_id)
@@ -231,8 +261,8 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
             summary["videos_skipped"][lf.video_id] = str(e)
             log.warning("%s: video skipped: %s", lf.video_id, e)
             continue
-        if splits is not None and lf.video_id not in splits:
-            raise ValueError(f"--split names no split for {lf.video_id} (given: {sorted(splits)})")
+        if splits and lf.video_id not in splits:
+            raise ValueError(f"splits name no split for {lf.video_id} (given: {sorted(splits)})")
         first, last, on_disk = indices[0], indices[-1], set(indices)
         summary["label_frames_not_on_disk"] += sum(1 for f in lf.frames if f not in on_disk)
         window = max(1, int(round(anticipation_s * lf.fps)))
@@ -242,7 +272,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
         for on in onsets:
             inst = lf.instruments.get(on.instrument, str(on.instrument))
             verb = lf.verbs.get(on.verb, str(on.verb))
-            tool, action = TOOL_OF.get(inst), ACTION_OF.get(verb)
+            tool, action = tools.get(normal_name(inst)), actions.get(normal_name(verb))
             if (action, tool) not in PAIRS:
                 skipped[f"unmapped:{inst}-{verb}"] += 1
                 continue
@@ -269,7 +299,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
                 fps=lf.fps, width=width, height=height, tool=tool, action=action, onset_frame=onset,
                 first_frame=first_frame, annot_frame=onset,
                 keypoints=((x1, y1), (x2, y1), (x2, y2), (x1, y2)),
-                split=splits[lf.video_id] if splits is not None else ""))
+                split=splits.get(lf.video_id, "")))
             per_pair[f"{action}-{tool}"] += 1
 
     summary["events"] = len(events)
@@ -279,10 +309,20 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path,
     summary["quiet_s"] = quiet_s
     summary["missing_frames"] = missing_frames
     if not events:
-        raise ValueError(f"no events found; nothing written to {out_manifest}. Summary: {json.dumps(summary)}")
-    write_manifest(events, out_manifest)
-    load_manifest(out_manifest, root=frames_root)  # the manifest must pass the pipeline's validator
-    summary["manifest"] = str(out_manifest)
+        raise ValueError(f"no events found. Summary: {json.dumps(summary)}")
+    return Imported(events, summary=summary)
+
+
+def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path, **settings) -> dict:
+    """`read_cholect50(labels, frames_root, **settings)` written as the manifest `out_manifest`
+    (validated before it replaces a previous one); returns the summary."""
+    imported = read_cholect50(labels, frames_root, **settings)
+    out_manifest = Path(out_manifest)
+    out_manifest.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(out_manifest) as tmp:
+        write_manifest(imported.events, tmp)
+        load_manifest(tmp, root=frames_root)  # the manifest must pass the pipeline's validator
+    summary = dict(imported.summary, manifest=str(out_manifest))
     return summary
 
 
@@ -304,17 +344,21 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames-root", required=True, metavar="DIR",
                         help="folder holding <VIDxx>/frames (or <VIDxx>) frame folders")
     parser.add_argument("--out", default="data/cholect50/manifest.csv", help="output manifest (CSV)")
-    parser.add_argument("--anticipation-s", type=float, default=5.0,
-                        help="seconds before onset that are target frames (default 5)")
-    parser.add_argument("--quiet-s", type=float, default=15.0,
-                        help="seconds with no label of an instrument's verb before its onset; shorter "
-                             "label gaps continue the action (default 15; at least --anticipation-s)")
-    parser.add_argument("--missing-frames", choices=("hold", "error"), default="hold",
-                        help="sparse frame folders (the public snapshot keeps labelled frames only): hold "
-                             "(the last earlier frame stands in; set decode.missing_frames: hold too) or error")
+    parser.add_argument("--params", default="params.yaml",
+                        help="params file: the vocabulary (importer.tools, importer.actions), and importer.cholect50 "
+                             "and decode.missing_frames where the options below are not given")
+    parser.add_argument("--anticipation-s", type=float, default=None,
+                        help="seconds before onset that are target frames (default: importer.cholect50.anticipation_s)")
+    parser.add_argument("--quiet-s", type=float, default=None,
+                        help="seconds with no label of an instrument's verb before its onset; shorter label gaps "
+                             "continue the action (default: importer.cholect50.quiet_s; at least --anticipation-s)")
+    parser.add_argument("--missing-frames", choices=("hold", "error"), default=None,
+                        help="sparse frame folders (the public snapshot keeps labelled frames only): hold (the last "
+                             "earlier frame stands in; set decode.missing_frames: hold too) or error "
+                             "(default: decode.missing_frames)")
     parser.add_argument("--split", nargs="+", metavar="VIDEO=SPLIT",
-                        help="the case split, e.g. VID68=train VID70=val VID73=test (default: the "
-                             "pipeline's split params assign it)")
+                        help="the case split, e.g. VID68=train VID70=val VID73=test (default: "
+                             "importer.cholect50.splits; empty: the pipeline's split params assign it)")
 
 
 def parse_splits(items) -> dict | None:
@@ -331,7 +375,17 @@ def parse_splits(items) -> dict | None:
 
 
 def run(args) -> int:
-    summary = import_cholect50(args.labels, args.frames_root, args.out, args.anticipation_s,
-                               args.missing_frames, parse_splits(args.split), args.quiet_s)
+    from affordtissue.config import load_params
+
+    params = load_params(args.params)
+    imp, cfg = params.importer, params.importer.cholect50
+    splits = parse_splits(args.split)
+    summary = import_cholect50(
+        args.labels, args.frames_root, args.out,
+        anticipation_s=cfg.anticipation_s if args.anticipation_s is None else args.anticipation_s,
+        quiet_s=cfg.quiet_s if args.quiet_s is None else args.quiet_s,
+        missing_frames=params.decode.missing_frames if args.missing_frames is None else args.missing_frames,
+        splits=dict(cfg.splits) if splits is None else splits, on_bad_label_file=cfg.on_bad_label_file,
+        tools=imp.tool_names(), actions=imp.action_names())
     print(format_summary(summary))
     return 0

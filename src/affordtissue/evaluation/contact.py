@@ -1,4 +1,5 @@
-"""Contact sheet: one event per tool-action pair, frames at several times before onset."""
+"""Contact sheet: one event per tool-action pair, frames at several times before onset, the
+annotated region drawn (the import stage writes it for every source)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import cv2
 import numpy as np
 
 from affordtissue.constants import PAIRS
+from affordtissue.data.manifest import load_track
 from affordtissue.io.atomic import replacing
 
 BEFORE_S = (3.0, 2.0, 1.0, 0.2)   # seconds before onset shown per row (clamped to first_frame)
@@ -47,16 +49,17 @@ def contact_sheet(events, path, meta: dict | None = None, before_s=BEFORE_S, mis
     meta = meta or {}
     rows = []
     for e in pick_events(events, meta):
-        idx = [max(e.first_frame, e.onset_frame - int(round(s * e.fps))) for s in before_s]
+        idx = [min(max(e.first_frame, e.onset_frame - int(round(s * e.fps))), e.last_frame) for s in before_s]
         frames = read_frames(e.video, idx, missing_frames)
-        track = np.load(e.track) if e.track else None
+        track = load_track(e)
         cells = []
         for s, i in zip(before_s, idx):
             img = frames[i].copy()
             poly = track[i] if track is not None else np.asarray(e.keypoints)
-            cv2.polylines(img, [np.round(poly * 16).astype(np.int32)], True, (60, 255, 60), 1, cv2.LINE_AA, shift=4)
-            c = poly.mean(axis=0)
-            cv2.circle(img, (int(c[0]), int(c[1])), 2, (60, 255, 60), -1, cv2.LINE_AA)
+            if np.isfinite(poly).all():  # a track frame without an annotation draws none
+                cv2.polylines(img, [np.round(poly * 16).astype(np.int32)], True, (60, 255, 60), 1, cv2.LINE_AA, shift=4)
+                c = poly.mean(axis=0)
+                cv2.circle(img, (int(c[0]), int(c[1])), 2, (60, 255, 60), -1, cv2.LINE_AA)
             big = cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2), interpolation=cv2.INTER_LINEAR)
             fs = float(np.clip(big.shape[1] / 1400.0, 0.28, 0.5))
             _label(big, f"onset - {s:g} s (frame {i})", (6, int(10 + 30 * fs)), fs)
@@ -99,8 +102,9 @@ def _label(img, text, org, size=0.5):
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, size, (255, 255, 255), 1, cv2.LINE_AA)
 
 
-def load_meta(out_dir) -> dict:
-    p = Path(out_dir) / "synth_meta.json"
+def load_meta(root) -> dict:
+    """Per event id, the synthetic benchmark's record (synth_meta.json in `root`), or {}."""
+    p = Path(root) / "synth_meta.json"
     return json.loads(p.read_text())["events"] if p.exists() else {}
 
 
