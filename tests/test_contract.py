@@ -242,6 +242,44 @@ def test_a_failed_import_leaves_the_previous_one_whole(copy, tmp_path):
     assert labelled_frames(load_track(one)).sum() == 1 and one.last_frame == 24
 
 
+def assert_causal(samples: Path, events) -> set:
+    """Every decoded sample's context frames and target frame lie before its event's action start,
+    the target in the event's target range and annotated; returns the event ids seen."""
+    by_id = {e.event_id: e for e in events}
+    with h5py.File(samples, "r") as f:
+        ids = [s.decode() for s in f["index/event_id"][:]]
+        t0, onset, ctx = f["index/t0"][:], f["index/onset"][:], f["frame_indices"][:]
+    for eid, t, o, c in zip(ids, t0, onset, ctx):
+        e = by_id[eid]
+        assert c.max() <= t < o == e.onset_frame, eid  # no context or target frame at or after the action
+        assert e.first_frame <= t <= e.last_frame, eid
+        track = load_track(e)
+        assert track is None or labelled_frames(track)[t], eid
+    return set(ids)
+
+
+def test_decoded_synthetic_samples_are_causal(tiny_run):
+    assert assert_causal(tiny_run.samples, tiny_run.events) == {e.event_id for e in tiny_run.events}
+
+
+DEV = REPO.parent / "shared" / "realdata" / "cholect50-dev"
+
+
+@pytest.mark.skipif(not (DEV / "labels" / "VID70.json").exists(),
+                    reason="CholecT50 development videos not present (../shared/realdata/cholect50-dev)")
+def test_decoded_cholect50_samples_are_causal(tmp_path):
+    from affordtissue.pipeline.decode import decode_manifest
+
+    params = Params(apply_overrides(load_params(REPO / "params.yaml"), {
+        "data.source": "cholect50", "data.input": str(DEV / "labels" / "VID70.json"), "data.root": str(DEV / "videos"),
+        "decode.missing_frames": "hold", "sampling.min_pre_action": 3, "sampling.on_short": "skip",
+        "clip.frames": 4, "clip.stride": 1, "clip.px": [32, 32]}))
+    events, _ = import_source(params, tmp_path / "imported")
+    decode_manifest(tmp_path / "imported" / "manifest.csv", tmp_path / "s.h5", params, root=DEV / "videos",
+                    own_files=True)
+    assert len(assert_causal(tmp_path / "s.h5", events)) >= 5
+
+
 def test_decoded_samples_of_the_contract_are_causal_and_only_annotated_frames(copy, tmp_path):
     from affordtissue.pipeline.decode import decode_manifest
 
@@ -251,14 +289,8 @@ def test_decoded_samples_of_the_contract_are_causal_and_only_annotated_frames(co
     events, _ = import_source(params, tmp_path / "imported")
     samples = tmp_path / "samples.h5"
     decode_manifest(tmp_path / "imported" / "manifest.csv", samples, params, root=root, own_files=True)
-    by_id = {e.event_id: e for e in events}
+    assert assert_causal(samples, events) == {e.event_id for e in events}
     with h5py.File(samples, "r") as f:
         ids = [s.decode() for s in f["index/event_id"][:]]
-        t0, onset, ctx = f["index/t0"][:], f["index/onset"][:], f["frame_indices"][:]
-    assert set(ids) == set(by_id)
-    for eid, t, o, c in zip(ids, t0, onset, ctx):
-        e = by_id[eid]
-        assert c.max() <= t < o == e.onset_frame  # no context or target frame at or after the action
-        assert e.first_frame <= t <= e.last_frame and labelled_frames(load_track(e))[t]
-    one = [t for eid, t in zip(ids, t0) if eid == "heichole_1_0500_0529"]
-    assert set(one) == {21}  # annotated on that frame only
+        one = {int(t) for eid, t in zip(ids, f["index/t0"][:]) if eid == "heichole_1_0500_0529"}
+    assert one == {21}  # annotated on that frame only

@@ -98,6 +98,43 @@ def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evalu
     assert ran_stages(second) == {"train", "evaluate", "report"}, second[-2000:]
 
 
+@pytest.mark.slow
+def test_a_dataset_in_the_affordtissue_contract_runs_with_dvc_repro_and_import_settings_are_params(tmp_path):
+    """The paper's annotation contract (index CSV, clip JSONs, mp4 clips and frame folders, two
+    sources, the authors' absolute paths) as written by tests/contract_data.py: `dvc repro` with
+    data.source pointing at it runs every stage, no hand edits; an importer setting shows in
+    `dvc params diff` and reruns import and what follows."""
+    from contract_data import write_contract
+
+    index = write_contract(tmp_path / "contract")
+    params = tiny_params()
+    params["data"] = {"source": "affordtissue", "input": str(index), "root": str(tmp_path / "contract")}
+    params["sampling"].update(min_pre_action=1)  # one clip is annotated on one frame only
+    params["ablations"]["variants"] = {"full": {}}
+    proj = make_project(tmp_path, params)
+    log = run([dvc(), "repro"], proj)
+    assert {"import", "decode", "embed_text", "embed_video@efficientnet_lite0_clip", "train", "evaluate",
+            "report"} <= ran_stages(log)
+    summary = json.loads((proj / "data/imported/summary.json").read_text())
+    assert summary["events"] == 8 and summary["events_per_split"] == {"train": 4, "val": 2, "test": 2}
+    full = json.loads((proj / "metrics/full.json").read_text())
+    assert full["overall"]["n"] == 2 * 2 and set(full["per_pair"]) >= {"dissect-hook", "grasp-grasper"}
+    run(["git", "add", "-A"], proj)
+    run(["git", "commit", "-qm", "contract run"], proj)
+
+    p = yaml.safe_load((proj / "params.yaml").read_text())
+    p["importer"]["affordtissue"]["on_unknown_pair"] = "skip"
+    p["importer"]["actions"].pop("cutting")  # the scissors clip's "Cutting" no longer maps: skipped
+    (proj / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
+    diff = run([dvc(), "params", "diff"], proj)
+    assert "importer.affordtissue.on_unknown_pair" in diff and "importer.actions" in diff, diff
+    again = run([dvc(), "repro"], proj)
+    assert {"import", "decode", "embed_video@efficientnet_lite0_clip", "train", "evaluate"} <= ran_stages(again)
+    assert "synthesize" not in ran_stages(again)
+    summary = json.loads((proj / "data/imported/summary.json").read_text())
+    assert summary["events"] == 7 and summary["skipped"] == {"unknown_pair:scissors/cutting": 1}
+
+
 DEV = ROOT.parent / "shared" / "realdata" / "cholect50-dev"
 
 

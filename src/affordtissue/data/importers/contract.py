@@ -210,6 +210,60 @@ def _range(doc: dict, name: str, keys: tuple, where: str) -> dict:
     return out
 
 
+def _ranges(doc: dict, jat: str, start: int, end: int) -> tuple[dict, dict]:
+    """The clip's affordance_range {start, end} and action_range {start}, checked against each
+    other and the clip's frames [start, end]."""
+    aff = _range(doc, "affordance_range", ("start", "end"), jat)
+    act = _range(doc, "action_range", ("start",), jat)
+    if aff["end"] < aff["start"]:
+        raise ContractError(f"{jat}: field affordance_range.end: {aff['end']} is before its start {aff['start']}")
+    if act["start"] < aff["start"]:
+        raise ContractError(f"{jat}: field action_range.start: {act['start']} is before affordance_range.start "
+                            f"{aff['start']}")
+    if act["start"] == aff["start"]:
+        raise ContractError(f"{jat}: field action_range.start: {act['start']} leaves no frame before the action "
+                            f"(affordance_range.start is {aff['start']})")
+    for name, v in (("affordance_range.start", aff["start"]), ("affordance_range.end", aff["end"]),
+                    ("action_range.start", act["start"])):
+        if not start <= v <= end:
+            raise ContractError(f"{jat}: field {name}: frame {v} is outside the clip [{start}, {end}]")
+    return aff, act
+
+
+def _points(doc: dict, jat: str, start: int, end: int, width: int, height: int) -> tuple[dict, dict]:
+    """({clip frame: [(x, y), ...]} of the contact points, the same of the tool tips), every point
+    checked: its keys, type, frame inside the clip, position inside the frame; at most four
+    contact points a frame."""
+    points = doc.get("points")
+    if not isinstance(points, list):
+        raise ContractError(f"{jat}: field 'points' missing (expected a list of {{frameIndex, type, x, y}})")
+    contacts, tipped = {}, {}
+    for k, pt in enumerate(points):
+        pat = f"{jat}: field points[{k}]"
+        if not isinstance(pt, dict):
+            raise ContractError(f"{pat}: expected {{frameIndex, type, x, y}}, got {pt!r}")
+        for key in ("frameIndex", "type", "x", "y"):
+            if pt.get(key) is None:
+                raise ContractError(f"{pat}.{key}: missing")
+        if pt["type"] not in POINT_TYPES:
+            raise ContractError(f"{pat}.type: {pt['type']!r} is none of {list(POINT_TYPES)}")
+        f = _int(pt["frameIndex"], f"{pat}.frameIndex")
+        if not start <= f <= end:
+            raise ContractError(f"{pat}.frameIndex: frame {f} is outside the clip [{start}, {end}]")
+        x, y = _float(pt["x"], f"{pat}.x"), _float(pt["y"], f"{pat}.y")
+        if not (0 <= x <= width and 0 <= y <= height):
+            raise ContractError(f"{pat}: point ({x:g}, {y:g}) lies outside the {width}x{height} frame")
+        if pt["type"] == "contact":
+            contacts.setdefault(f - start, []).append((x, y))
+        elif pt["type"] == "tool_tip":
+            tipped.setdefault(f - start, []).append((x, y))
+    crowded = sorted(t for t, ps in contacts.items() if len(ps) > MAX_CONTACTS)
+    if crowded:
+        raise ContractError(f"{jat}: field points: frame {crowded[0] + start} has {len(contacts[crowded[0]])} "
+                            f"contact points; the contract has at most {MAX_CONTACTS}")
+    return contacts, tipped
+
+
 def import_contract(index, root, settings: ContractImportConfig, tools: dict, actions: dict) -> Imported:
     """Read an index CSV, its clip JSONs and clips (under `root`) into events (module docstring).
 
@@ -282,47 +336,8 @@ def import_contract(index, root, settings: ContractImportConfig, tools: dict, ac
             raise ContractError(f"{jat}: fields tool/action: {what}{got} is not one of the six pairs "
                                 f"({', '.join(PAIR_NAMES)}); add the names to importer.tools / importer.actions, "
                                 f"or set importer.affordtissue.on_unknown_pair: skip")
-        aff = _range(doc, "affordance_range", ("start", "end"), jat)
-        act = _range(doc, "action_range", ("start",), jat)
-        if aff["end"] < aff["start"]:
-            raise ContractError(f"{jat}: field affordance_range.end: {aff['end']} is before its start {aff['start']}")
-        if act["start"] < aff["start"]:
-            raise ContractError(f"{jat}: field action_range.start: {act['start']} is before affordance_range.start "
-                                f"{aff['start']}")
-        if act["start"] == aff["start"]:
-            raise ContractError(f"{jat}: field action_range.start: {act['start']} leaves no frame before the action "
-                                f"(affordance_range.start is {aff['start']})")
-        for name, v in (("affordance_range.start", aff["start"]), ("affordance_range.end", aff["end"]),
-                        ("action_range.start", act["start"])):
-            if not start <= v <= end:
-                raise ContractError(f"{jat}: field {name}: frame {v} is outside the clip [{start}, {end}]")
-        points = doc.get("points")
-        if not isinstance(points, list):
-            raise ContractError(f"{jat}: field 'points' missing (expected a list of {{frameIndex, type, x, y}})")
-        contacts, tipped = {}, {}
-        for k, pt in enumerate(points):
-            pat = f"{jat}: field points[{k}]"
-            if not isinstance(pt, dict):
-                raise ContractError(f"{pat}: expected {{frameIndex, type, x, y}}, got {pt!r}")
-            for key in ("frameIndex", "type", "x", "y"):
-                if pt.get(key) is None:
-                    raise ContractError(f"{pat}.{key}: missing")
-            if pt["type"] not in POINT_TYPES:
-                raise ContractError(f"{pat}.type: {pt['type']!r} is none of {list(POINT_TYPES)}")
-            f = _int(pt["frameIndex"], f"{pat}.frameIndex")
-            if not start <= f <= end:
-                raise ContractError(f"{pat}.frameIndex: frame {f} is outside the clip [{start}, {end}]")
-            x, y = _float(pt["x"], f"{pat}.x"), _float(pt["y"], f"{pat}.y")
-            if not (0 <= x <= width and 0 <= y <= height):
-                raise ContractError(f"{pat}: point ({x:g}, {y:g}) lies outside the {width}x{height} frame")
-            if pt["type"] == "contact":
-                contacts.setdefault(f - start, []).append((x, y))
-            elif pt["type"] == "tool_tip":
-                tipped.setdefault(f - start, []).append((x, y))
-        crowded = sorted(t for t, ps in contacts.items() if len(ps) > MAX_CONTACTS)
-        if crowded:
-            raise ContractError(f"{jat}: field points: frame {crowded[0] + start} has {len(contacts[crowded[0]])} "
-                                f"contact points; the contract has at most {MAX_CONTACTS}")
+        aff, act = _ranges(doc, jat, start, end)
+        contacts, tipped = _points(doc, jat, start, end, width, height)
         first, onset = aff["start"] - start, act["start"] - start
         last = min(aff["end"], act["start"] - 1) - start
         targets = [t for t in sorted(contacts) if first <= t <= last]
