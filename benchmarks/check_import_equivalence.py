@@ -43,6 +43,7 @@ def run(repo: Path, *args) -> None:
 
 
 def build(repo: Path, work: Path, imported: bool) -> Path:
+    work.mkdir(parents=True, exist_ok=True)
     data, params = work / "synthetic", work / "params.yaml"
     params.write_text(yaml.safe_dump(small_params(repo, data)))
     if imported:
