@@ -35,3 +35,8 @@ train.epochs: 40
 train.batch_size: 16
 model.head: skip
 loss.spatial_ce: 1.0
+# The ablation matrix at 224 px: swin3d_t's stride-16 and stride-32 stages give the same 7x7 token
+# grid, and the pixels control (no stride-32 stage) keeps its 14x14 grid at model.patch 4, so every
+# variant's decoder outputs targets.px (config.check_token_grid).
+vision_encoder.stages.swin3d_t: [3, 4]
+ablations.variants.pixels_control: {vision_encoder.name: pixels, model.patch: 4}

@@ -237,7 +237,7 @@ def test_store_frames_and_indices(four_sources, tmp_path):
         # Each needed source frame once: no two stored frames of a video are the same index.
         assert len(f["frames"]) == len({(c, int(i)) for c, row in zip(cols["case_id"], ix.frame_indices)
                                         for i in row})
-    assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"])
+    assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"], ix.attrs["frames_sha256"])
     assert ix.attrs["params"]["clip"] == {"frames": 4, "stride": 2, "px": [60, 80]}
     assert set(ix.attrs["params"]) == {"clip", "sampling", "augment", "decode", "split"}
     assert ix.attrs["code_version"]
@@ -417,6 +417,10 @@ def test_cli_decode(four_sources, tmp_path):
     manifest, _ = four_sources
     params = tiny_params()
     params["data"]["root"] = str(tmp_path)  # the folder holding the manifest's videos
+    # load_params checks the whole file: the decoder's output at 60x80 is 32x40 (the pixels
+    # control's, rounded down, would be 24x40: not in this file's ablation matrix)
+    params["targets"]["px"] = [32, 40]
+    params["ablations"]["variants"] = {"full": {}}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     out = tmp_path / "data" / "decoded" / "samples.h5"
     rc = cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(manifest), "--out", str(out)])

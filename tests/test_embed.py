@@ -217,7 +217,9 @@ def test_cli_embeds_both_stores(samples, tmp_path):
         "vision_encoder.weights": {**repo_params()["vision_encoder"]["weights"], "r3d_18": "none", "swin3d_t": "none"},
         "stores.video": {**repo_params()["stores"]["video"], "r3d_18_clip": {"encoder": "r3d_18", "context": "clip"}},
         "vision_encoder.amp": "bf16", "vision_encoder.batch_size": 4,
-        "vision_encoder.stages.r3d_18": [3], "vision_encoder.stages.swin3d_t": [2], "vision_encoder.stages.pixels": [0]})
+        "vision_encoder.stages.r3d_18": [3], "vision_encoder.stages.swin3d_t": [2], "vision_encoder.stages.pixels": [0],
+        # every stride-8 grid at 32 px is 4x4: 32x32 heatmaps (load_params checks the token grid)
+        "vision_encoder.stages.efficientnet_lite0": [2], "targets.px": [32, 32]})
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     video, text = tmp_path / "v.zarr", tmp_path / "t.zarr"
     assert main(["embed-video", "--params", str(tmp_path / "params.yaml"), "--samples", str(samples),

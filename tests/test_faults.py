@@ -298,7 +298,8 @@ def test_a_second_embed_on_a_locked_store_stops_at_once_naming_the_holder(fault_
     from affordtissue.io.lock import lock_path
 
     out = tmp_path / "video.zarr"
-    params = _params_with(tmp_path, lambda p: p["clip"].update(frames=4, stride=2, px=[32, 32]))
+    params = _params_with(tmp_path, lambda p: (p["clip"].update(frames=4, stride=2, px=[32, 32]),
+                                               p["targets"].update(px=[16, 16])))
     argv = ["embed-video", "--params", str(params), "--samples", str(fault_samples), "--encoder", "swin3d_t",
             "--context", "clip", "--out", str(out)]
     holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(out)], stdout=subprocess.PIPE, text=True,
@@ -461,7 +462,7 @@ def test_evaluate_refuses_a_store_other_than_the_one_the_checkpoint_trained_on(t
 
 
 @pytest.mark.parametrize("override,named", [
-    ({"clip.px": [48, 48]}, "clip_size: stored [32, 32], expected [48, 48]"),
+    ({"clip.px": [48, 48], "targets.px": [24, 24]}, "clip_size: stored [32, 32], expected [48, 48]"),
     ({"vision_encoder.seed": 1}, "seed: stored 0, expected 1"),
     ({"vision_encoder.stages.swin3d_t": [3]}, "stages: stored [2, 3], expected [3]"),
     ({"vision_encoder.amp": "none"}, "amp_requested: stored 'bf16', expected 'none'"),
@@ -807,7 +808,8 @@ def test_samples_decoded_with_other_params_are_refused_naming_each_key(tiny_run,
 
 
 def test_evaluate_refuses_params_the_checkpoint_was_not_trained_with(tiny_run, tmp_path, capsys):
-    params, stores = _project(tiny_run, tmp_path, **{"clip.px": [48, 48], "vision_encoder.seed": 3})
+    params, stores = _project(tiny_run, tmp_path, **{"clip.px": [48, 48], "targets.px": [24, 24],
+                                                     "vision_encoder.seed": 3})
     metrics = tmp_path / "m" / "full.json"
     assert _evaluate(params, stores, tiny_run, tiny_run.checkpoint, metrics) == 2
     err = capsys.readouterr().err

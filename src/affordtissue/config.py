@@ -29,11 +29,17 @@ from typing import Any
 
 import yaml
 
-from affordtissue.constants import AMP_CHOICES, VISION_ENCODERS, video_store_key
+from affordtissue.constants import AMP_CHOICES, VISION_ENCODERS, VISION_STAGES, feature_grid, video_store_key
 
 
 class ConfigError(ValueError):
     """A params key is missing or unknown, or has a value of the wrong type or range."""
+
+
+# A name that becomes a path or a word of a stage's shell command (ablation variants, store keys).
+NAME = r"[A-Za-z0-9_-]+"
+# The largest lr a float32 parameter update can hold (torch.finfo(torch.float32).max).
+FLOAT32_MAX = 3.4028234663852886e38
 
 
 def _f(**rules) -> Any:
@@ -47,8 +53,8 @@ def _f(**rules) -> Any:
 @dataclass(frozen=True)
 class DataConfig:
     source: str = _f(choices=("synthetic", "manifest"))
-    manifest: str = _f()
-    root: str = _f()
+    manifest: str = _f(nonempty=True)
+    root: str = _f(nonempty=True)
 
 
 @dataclass(frozen=True)
@@ -78,14 +84,14 @@ class SplitConfig:
 class ClipConfig:
     frames: int = _f(min=1)
     stride: int = _f(min=1)
-    px: tuple = _f(length=2, min=8)
+    px: tuple = _f(length=2, min=8, int=True)
 
 
 @dataclass(frozen=True)
 class TargetConfig:
     sigma_scale: float = _f(gt=0)
     sigma_min_px: float = _f(min=0)
-    px: tuple = _f(length=2, min=1)
+    px: tuple = _f(length=2, min=1, int=True)
 
 
 @dataclass(frozen=True)
@@ -105,7 +111,7 @@ class AugmentConfig:
     views: int = _f(min=0)
     seed: int = _f(min=0)
     hflip: float = _f(min=0, max=1)
-    scale: tuple = _f(length=2, gt=0)
+    scale: tuple = _f(length=2, gt=0, ordered=True)
     rotate_deg: float = _f(min=0)
     translate: float = _f(min=0, max=1)
     brightness: float = _f(min=0, max=1)
@@ -144,6 +150,18 @@ class TextEncoderConfig:
     surgery: str = _f()
     template: str = _f()
     batch_size: int = _f(min=1)
+
+    def __post_init__(self):
+        import string
+
+        try:
+            fields = [f for _, f, _, _ in string.Formatter().parse(self.template) if f is not None]
+        except ValueError as e:  # an unbalanced brace
+            raise ConfigError(f"text_encoder.template = {self.template!r}: {e} (write a literal brace as {{{{ or }}}})") from None
+        bad = [f for f in fields if f not in ("surgery", "tool", "action")]
+        if bad:
+            raise ConfigError(f"text_encoder.template = {self.template!r}: field {{{bad[0]}}}; allowed: "
+                              f"{{surgery}}, {{tool}}, {{action}}")
 
 
 @dataclass(frozen=True)
@@ -207,7 +225,7 @@ class LossConfig:
 class TrainConfig:
     epochs: int = _f(min=1)
     batch_size: int = _f(min=1)
-    lr: float = _f(gt=0)
+    lr: float = _f(gt=0, max=FLOAT32_MAX)
     weight_decay: float = _f(min=0)
     warmup_epochs: int = _f(min=0)
     use_views: bool = _f()
@@ -325,6 +343,8 @@ def _value(value: Any, hint: Any, where: str, rules: dict):
             raise ConfigError(f"{where} = {value!r}: choose one of {list(rules['choices'])}")
         if "pattern" in rules and not re.fullmatch(rules["pattern"], value):
             raise ConfigError(f"{where} = {value!r}: expected {rules['pattern']}")
+        if rules.get("nonempty") and not value.strip():
+            raise ConfigError(f"{where} = {value!r}: expected a non-empty path")
         return value
     if hint is tuple:
         if not isinstance(value, (list, tuple)):
@@ -337,9 +357,17 @@ def _value(value: Any, hint: Any, where: str, rules: dict):
                 raise ConfigError(f"{where} = {list(value)!r}: {bad} not among {list(rules['items'])}")
             return tuple(value)
         if "length" in rules:  # a fixed-size numeric list (sizes, ranges)
-            return tuple(_ranged(_number(v, f"{where}[{i}]", float), f"{where}[{i}]", rules)
-                         if not isinstance(v, int) or isinstance(v, bool)
-                         else _ranged(v, f"{where}[{i}]", rules) for i, v in enumerate(value))
+            if rules.get("int"):  # sizes in pixels: whole numbers written as such
+                bad = [v for v in value if isinstance(v, bool) or not isinstance(v, int)]
+                if bad:
+                    raise ConfigError(f"{where} = {list(value)!r}: expected {rules['length']} whole numbers "
+                                      f"(pixels), got {bad[0]!r}")
+            out = tuple(_ranged(_number(v, f"{where}[{i}]", float), f"{where}[{i}]", rules)
+                        if not isinstance(v, int) or isinstance(v, bool)
+                        else _ranged(v, f"{where}[{i}]", rules) for i, v in enumerate(value))
+            if rules.get("ordered") and out[0] > out[1]:
+                raise ConfigError(f"{where} = {list(value)!r}: a range [low, high], low <= high")
+            return out
         return tuple(value)
     if hint is dict:
         if not isinstance(value, dict):
@@ -347,8 +375,11 @@ def _value(value: Any, hint: Any, where: str, rules: dict):
         if "keys" in rules:
             if sorted(value) != sorted(rules["keys"]):
                 raise ConfigError(f"{where} = {value!r}: expected keys {list(rules['keys'])}")
-            return {k: _ranged(_number(v, f"{where}.{k}", float), f"{where}.{k}", {"min": 0, "max": 1})
-                    for k, v in value.items()}
+            out = {k: _ranged(_number(v, f"{where}.{k}", float), f"{where}.{k}", {"min": 0, "max": 1})
+                   for k, v in value.items()}
+            if not sum(out.values()) > 0:
+                raise ConfigError(f"{where} = {value!r}: the fractions are all 0; at least one must be > 0")
+            return out
         return dict(value)
     raise TypeError(f"{where}: unsupported field type {hint!r}")
 
@@ -370,9 +401,62 @@ def build(cls: type, raw: Any, name: str):
     return cls(**{k: _value(raw[k], hints[k], f"{name}.{k}", dict(fields[k].metadata)) for k in fields})
 
 
+def _check_stages(v: dict) -> None:
+    """vision_encoder.stages: per known encoder a non-empty list of its stages, finest first."""
+    for enc, stages in v["stages"].items():
+        where = f"vision_encoder.stages.{enc}"
+        if enc not in VISION_STAGES:
+            raise ConfigError(f"{where}: unknown encoder; known: {list(VISION_STAGES)}")
+        if not isinstance(stages, (list, tuple)) or not stages:
+            raise ConfigError(f"{where} = {stages!r}: expected a non-empty list of stages from {list(VISION_STAGES[enc])}")
+        bad = [s for s in stages if isinstance(s, bool) or not isinstance(s, int) or s not in VISION_STAGES[enc]]
+        if bad:
+            raise ConfigError(f"{where} = {list(stages)!r}: {bad[0]!r} is not a stage of {enc}; "
+                              f"choose from {list(VISION_STAGES[enc])}")
+        if list(stages) != sorted(set(stages)):
+            raise ConfigError(f"{where} = {list(stages)!r}: stages are listed finest first, each once")
+
+
+def check_token_grid(params: dict, where: str = "") -> None:
+    """The decoder's output (the token grid of the stored stages at clip.px, times model.patch)
+    must be targets.px: derived here, before decode and embed run."""
+    v, m = params["vision_encoder"], params["model"]
+    enc, px, tpx = v["name"], list(params["clip"]["px"]), list(params["targets"]["px"])
+    stages = [int(s) for s in v["stages"][enc]]
+    grids = [feature_grid(enc, s, px) for s in stages]
+    if any(g < 1 for grid in grids for g in grid):
+        raise ConfigError(f"{where}clip.px = {px}: {enc} stage {stages[-1]} has an empty feature grid at this size")
+    gh, gw = grids[-1 if m["tokens"] == "coarse" else 0]
+    out = [gh * int(m["patch"]), gw * int(m["patch"])]
+    if out != tpx:
+        raise ConfigError(f"{where}targets.px = {tpx}: the decoder outputs {out} ({enc} stages {stages} at clip.px "
+                          f"{px}: a {gh}x{gw} {m['tokens']} token grid x model.patch {m['patch']}); set targets.px "
+                          f"to {out}, or clip.px / model.patch so that they match")
+
+
+def check_device(name: str) -> None:
+    """A cuda device must exist on this machine (`auto` and `cpu` always do)."""
+    if not name.startswith("cuda"):
+        return
+    import torch
+
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    index = int(name.split(":", 1)[1]) if ":" in name else 0
+    if index >= count:
+        raise ConfigError(f"device = {name!r}: this machine has {count} CUDA device(s)"
+                          + (f" (cuda:0..cuda:{count - 1})" if count else "") + "; use auto, cpu"
+                          + (" or one of them" if count else ""))
+
+
 def _check_cross(params: dict) -> None:
     """Rules that span keys: the names one section uses must exist in another."""
     v = params["vision_encoder"]
+    _check_stages(v)
+    for kind, names in (("ablations.variants", params["ablations"]["variants"]), ("stores.video", params["stores"]["video"])):
+        for key in names:
+            if not isinstance(key, str) or not re.fullmatch(NAME, key):
+                raise ConfigError(f"{kind}: name {key!r} must match {NAME} (it becomes a path and a word of "
+                                  f"a stage's shell command)")
     for enc in sorted({s.get("encoder") for s in params["stores"]["video"].values() if isinstance(s, dict)}):
         if enc in VISION_ENCODERS and enc not in v["stages"]:
             raise ConfigError(f"vision_encoder.stages has no entry for {enc!r}, which stores.video embeds "
@@ -395,6 +479,11 @@ def _check_cross(params: dict) -> None:
             raise ConfigError(f"{where}: the key must be {video_store_key(store['encoder'], store['context'])} "
                               f"(<encoder>_<context>: the stores are read by that name)")
     have = {(s["encoder"], s["context"]) for s in params["stores"]["video"].values()}
+    missing = sorted({e for e, _ in have if e != "pixels"} - set(v["weights"]))
+    if missing:
+        raise ConfigError(f"vision_encoder.weights = {v['weights']!r}: no entry for {missing}, which stores.video "
+                          f"embeds (a state-dict file, none, or the encoder's named weights)")
+    check_token_grid(params)
     want = (params["vision_encoder"]["name"], params["vision_encoder"]["context"])
     if want not in have:
         raise ConfigError(f"vision_encoder {want[0]}/{want[1]}: no video store builds it; add "
@@ -418,6 +507,7 @@ def _check_cross(params: dict) -> None:
             v = validate(apply_overrides(apply_overrides(params, ab["base"], validate_result=False), overrides,
                                          validate_result=False), cross=False)
             enc = (v["vision_encoder"]["name"], v["vision_encoder"]["context"])
+            check_token_grid(v, f"ablations.{name}: ")
             if enc not in have:
                 raise ConfigError(f"ablations.{name} reads the {enc[0]}/{enc[1]} video store, which stores.video "
                                   f"does not build; add {{encoder: {enc[0]}, context: {enc[1]}}} to it")
@@ -449,15 +539,86 @@ def load_params(path: str | Path = "params.yaml") -> "Params":
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"params file not found: {path}")
+    params = _read_yaml(path)
     try:
-        with open(path, encoding="utf-8") as f:
-            params = yaml.safe_load(f)
-    except (yaml.YAMLError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
-    try:
-        return Params(validate(params))
+        loaded = Params(validate(params))
+        check_device(loaded.device)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
+    loaded.__dict__["_source"] = (path, thaw(loaded))
+    return loaded
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.safe_load that refuses a key written twice in one mapping (DVC refuses such a file)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise _DuplicateKey(f"line {key_node.start_mark.line + 1}: duplicate key {key!r} (first on line "
+                                    f"{seen[key] + 1}); DVC refuses such a file too")
+            seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+def _read_yaml(path: Path):
+    try:
+        with open(path, encoding="utf-8") as f:
+            return yaml.load(f, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader
+    except _DuplicateKey as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+
+
+def _dotted(value, where: str = "") -> dict:
+    if isinstance(value, dict) and value:
+        out = {}
+        for k, v in value.items():
+            out.update(_dotted(v, f"{where}.{k}" if where else str(k)))
+        return out
+    return {where: value}
+
+
+def params_changed(params: "Params") -> list[str]:
+    """'key: was X, now Y' for every dotted key whose value in the params file on disk differs from
+    what `load_params` read at the start of the run (an edit, or a `dvc exp run -S` in the same
+    workspace, while it ran); [] when none does."""
+    source = params.__dict__.get("_source")
+    if source is None:
+        return []
+    path, start = source
+    try:
+        now = _read_yaml(path) if path.exists() else None
+    except ConfigError as e:
+        return [f"{path}: no longer readable ({e})"]
+    if now is None:
+        return [f"{path}: removed"]
+    was, cur = _dotted(start), _dotted(now)
+    return [f"{k}: was {was.get(k, '(absent)')!r}, now {cur.get(k, '(absent)')!r}"
+            for k in sorted(set(was) | set(cur)) if was.get(k, object()) != cur.get(k, object())]
+
+
+class ParamsChanged(ConfigError):
+    """The params file changed while a run read it: its outputs would be recorded with params they
+    were not made with."""
+
+
+def check_unchanged(params: "Params", what: str = "outputs") -> None:
+    """ParamsChanged naming each key when the params file changed since `load_params` read it; a
+    stage calls it before it writes (or renames into place) its outputs."""
+    changed = params_changed(params)
+    if changed:
+        path = params.__dict__["_source"][0]
+        raise ParamsChanged(f"{path} changed while this run ran ({'; '.join(changed)}); its {what} were made with "
+                            f"the params it started with and are not written (run `dvc exp run` in this workspace "
+                            f"only when nothing else runs, or with --temp / --queue)")
 
 
 # ---- the loaded params: read-only ----------------------------------------------------------

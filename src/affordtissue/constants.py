@@ -22,6 +22,21 @@ SPLITS = ("train", "val", "test")
 # Vision encoders (encoders/video.py implements each): video networks, per-frame image networks,
 # and the pixels control.
 VISION_ENCODERS = ("swin3d_t", "r3d_18", "pixels", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
+# Stage numbers each vision encoder can return, finest first, and their spatial stride (the
+# encoders' own; config.py derives the token grid from them before any work).
+_LITE_STRIDES = {1: 4, 2: 8, 3: 16, 4: 32}
+VISION_STRIDES = {"swin3d_t": {1: 4, 2: 8, 3: 16, 4: 32}, "r3d_18": {1: 2, 2: 4, 3: 8, 4: 16}, "pixels": {0: 8, 1: 16},
+                  **{f"efficientnet_lite{k}": _LITE_STRIDES for k in (0, 1, 2)}}
+VISION_STAGES = {name: tuple(strides) for name, strides in VISION_STRIDES.items()}
+
+
+def feature_grid(encoder: str, stage: int, px) -> tuple[int, int]:
+    """The (h, w) grid of `encoder`'s stage at input `px` (height, width): the padded convolutions
+    and patch merges round up; the pixels control's area resize rounds down."""
+    s = VISION_STRIDES[encoder][stage]
+    if encoder == "pixels":
+        return int(px[0]) // s, int(px[1]) // s
+    return -(-int(px[0]) // s), -(-int(px[1]) // s)
 
 # Autocast choices of the encoders and the decoder: auto picks bf16 where the device has it natively.
 AMP_CHOICES = ("auto", "bf16", "fp16", "none")

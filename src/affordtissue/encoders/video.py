@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from affordtissue.constants import VISION_ENCODERS
+from affordtissue.constants import VISION_ENCODERS, VISION_STAGES, VISION_STRIDES
 from affordtissue.encoders import (
     FETCH_COMMAND,
     EncoderWeightsMissing,
@@ -43,11 +43,9 @@ MIN_FRAMES = 2  # the encoders' smallest temporal input (swin3d_t's patch is 2 f
 CONTEXTS = ("clip", "frame")
 
 # Stage numbers each encoder can return, finest first, and their spatial stride.
-STAGES = {"swin3d_t": (1, 2, 3, 4), "r3d_18": (1, 2, 3, 4), "pixels": (0, 1),
-          **{name: frame.STAGES for name in frame.LITE}}
-STRIDES = {"swin3d_t": {1: 4, 2: 8, 3: 16, 4: 32}, "r3d_18": {1: 2, 2: 4, 3: 8, 4: 16}, "pixels": {0: 8, 1: 16},
-           **{name: frame.STRIDES for name in frame.LITE}}
+STAGES, STRIDES = VISION_STAGES, VISION_STRIDES
 assert tuple(STAGES) == VISION_ENCODERS
+assert all(STRIDES[name] == frame.STRIDES and STAGES[name] == frame.STAGES for name in frame.LITE)
 
 
 def preprocess(clips, mean=KINETICS_MEAN, std=KINETICS_STD, device=None) -> torch.Tensor:
@@ -252,6 +250,10 @@ def read_state_dict(path: Path) -> dict:
             sd = sd[key]
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         raise ValueError(f"{path}: holds a {type(sd).__name__}, not a state dict of tensors")
+    bad = [k for k, v in sd.items() if v.is_floating_point() and not bool(v.isfinite().all())]
+    if bad:
+        raise ValueError(f"{path}: weights are not finite: {bad[0]} has {int((~sd[bad[0]].isfinite()).sum())} "
+                         f"NaN/inf values" + (f" (and {len(bad) - 1} more tensors)" if len(bad) > 1 else ""))
     return {k.removeprefix("module."): v for k, v in sd.items()}
 
 
