@@ -288,11 +288,16 @@ def load_for_params(params: dict, samples, stores, expect_video: dict | None = N
     from affordtissue.config import section
 
     t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
-    want_video = {**video_expectation(params, v_cfg.name, v_cfg.context), **(expect_video or {})}
+    from_params = video_expectation(params, v_cfg.name, v_cfg.context)
+    want_video = {**from_params, **(expect_video or {})}
     want_text = {"encoder": t_cfg.name, **(expect_text or {})}
-    data = load_cached(samples, store_path(stores, "text", t_cfg.name),
-                       store_path(stores, "video", v_cfg.name, v_cfg.context), section(params, "prompt").drop,
+    video = store_path(stores, "video", v_cfg.name, v_cfg.context)
+    data = load_cached(samples, store_path(stores, "text", t_cfg.name), video, section(params, "prompt").drop,
                        section(params, "targets"), want_video, want_text, section(params, "cache"))
+    if "weights_sha256" in from_params:  # also when a checkpoint's record set the expectation
+        check(f"video store {video}", data.video_attrs, {"weights_sha256": from_params["weights_sha256"]},
+              fix=f"the weights file of vision_encoder.weights.{v_cfg.name} changed since the store was built: "
+                  f"re-run the embed_video stage", error=StoreMismatch)
     check_samples_params(data.index, params)
     return data
 

@@ -24,8 +24,9 @@ T * H * W * 3 stored bytes).
 `clip_shape(f)` their shape for all N rows.
 Attributes: `layout` (`LAYOUT`; a store without it is the old "clips" layout, refused with a
 call to re-run decode), `params` (JSON of the sections decode read), `code_version`,
-`fingerprint` (sha256 over sample ids and params: embedding stores copy it so a stale cache is
-detected).
+`frames_sha256` (sha256 over the bytes of `frames`, hashed by decode as it writes them, per
+video then over the videos), `fingerprint` (sha256 over sample ids, params and `frames_sha256`:
+embedding stores copy it so a stale cache, re-decoded pixels included, is detected).
 
 The store holds target *geometry* only. `load_index(path, targets)` makes the heatmaps (at
 `targets.px`) and sigmas from the polygons with the `targets` params, so the Gaussian's size is
@@ -111,9 +112,12 @@ class SampleIndex:
         return np.flatnonzero(keep)
 
 
-def fingerprint(sample_ids, params: dict) -> str:
+def fingerprint(sample_ids, params: dict, frames_sha256: str | None = None) -> str:
+    """sha256 prefix over the params, the sample ids and (decode's) the stored frames' bytes."""
     h = hashlib.sha256()
     h.update(json.dumps(params, sort_keys=True).encode())
+    if frames_sha256 is not None:
+        h.update(b"frames:" + frames_sha256.encode() + b"\0")
     for s in sample_ids:
         h.update(str(s).encode() + b"\0")
     return h.hexdigest()[:16]

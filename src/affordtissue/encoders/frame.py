@@ -48,6 +48,48 @@ def wheel_weights_path(name: str) -> Path:
     return Path(holder.get_model_file_path())
 
 
+_TOP = ("_conv_stem", "_bn0", "_blocks", "_conv_head", "_bn1", "_fc")
+_BLOCK = ("_expand_conv", "_bn0", "_depthwise_conv", "_bn1", "_project_conv", "_bn2")
+_LEAF = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+
+
+def _module_order(key: str):
+    """Where an EfficientNet-PyTorch state-dict key comes in the network's own order (the wheel's
+    file order), or None for a key of another naming."""
+    parts = key.split(".")
+    try:
+        if parts[0] == "_blocks" and len(parts) == 4:
+            return (_TOP.index("_blocks"), int(parts[1]), _BLOCK.index(parts[2]), _LEAF.index(parts[3]))
+        if len(parts) == 2 and parts[0] != "_blocks":
+            return (_TOP.index(parts[0]), -1, -1, _LEAF.index(parts[1]))
+    except ValueError:
+        return None
+    return None
+
+
+def network_order(src: dict) -> dict:
+    """`src` in the network's module order when every key is an EfficientNet-PyTorch name (a
+    .safetensors file stores its keys sorted by name); otherwise as given."""
+    order = {k: _module_order(k) for k in src}
+    if any(v is None for v in order.values()):
+        return src
+    return {k: src[k] for k in sorted(src, key=order.__getitem__)}
+
+
+def check_wheel_file(name: str, path: Path) -> None:
+    """The wheel's file must be there and be the published one: its name carries the prefix of
+    its sha256 (`efficientnet-lite0-57934424.pth`)."""
+    if not path.is_file():
+        module = LITE[name][1].replace("_", "-")
+        raise EncoderWeightsMissing(f"{name} imagenet weights: {path}, the file the {module} package installs, is "
+                                    f"missing: reinstall it (`pip install --force-reinstall {module}`)")
+    prefix = path.stem.rsplit("-", 1)[-1]
+    digest = file_sha256(path)
+    if len(prefix) >= 8 and not digest.startswith(prefix):
+        raise ValueError(f"{path}: sha256 {digest[:16]}... does not start with {prefix}, the hash in its name; the "
+                         f"file is not the one the {LITE[name][1].replace('_', '-')} package published: reinstall it")
+
+
 def map_by_position(src: dict, model: nn.Module, where: str) -> dict:
     """`src`'s tensors under `model`'s state-dict names, matched by position; a different count,
     shape or kind (a BatchNorm buffer against a weight) is an error naming the first misfit."""
@@ -79,10 +121,12 @@ def build_lite(name: str, weights: str, seed: int):
     if weights == "none":
         return net, {"weights": "none", "weights_sha256": f"random-init seed {seed}"}, (LITE_MEAN, LITE_STD)
     path = wheel_weights_path(name) if weights == IMAGENET else Path(weights)
+    if weights == IMAGENET:
+        check_wheel_file(name, path)
     if not path.is_file():
         raise EncoderWeightsMissing(f"vision_encoder.weights.{name} = {weights!r} is neither {IMAGENET} "
                                     f"nor an existing state-dict file, nor none")
-    net.load_state_dict(map_by_position(read_state_dict(path), net, str(path)), strict=True)
+    net.load_state_dict(map_by_position(network_order(read_state_dict(path)), net, str(path)), strict=True)
     info = {"weights": str(weights), "weights_file": str(path), "weights_sha256": file_sha256(path),
             "revision": f"timm {timm.__version__} {arch}"}
     return net, info, (LITE_MEAN, LITE_STD)
