@@ -178,11 +178,14 @@ stages:
     params:
     - data.root
     - decode.missing_frames
+    - decoder
     - clip
     - text_encoder.name
     - vision_encoder
     - prompt
     - targets
+    - model
+    - train
     - eval
     - cache
     outs:

@@ -221,6 +221,7 @@ def score_frames(
     frame_sizes: np.ndarray,
     threshold: float = 0.5,
     relative: bool = False,
+    names=None,
 ) -> list[dict]:
     """Score N low-resolution predictions at their frames' resolution (the evaluate stage's path).
 
@@ -230,7 +231,8 @@ def score_frames(
     names rows whose centroid is more than 0.5 px from its polygon's: misaligned arrays);
     centroids: (N, 2) (x, y) and sigmas: (N,) in original-frame px define each target, the
     Gaussian `targets.gaussian_heatmap(centroid, sigma, H, W)` exactly as training builds it;
-    frame_sizes: (N, 2) (H, W). Returns one `score_frame` dict per row.
+    frame_sizes: (N, 2) (H, W); names: (N,) sample ids an error names (else the row number).
+    Returns one `score_frame` dict per row.
     """
     preds_lowres = np.asarray(preds_lowres)
     centroids = np.asarray(centroids, np.float64)
@@ -256,7 +258,12 @@ def score_frames(
         if pred.shape != (height, width):
             pred = resize_heatmap(pred, height, width)
         target = gaussian_heatmap(centroids[i], float(sigmas[i]), height, width)
-        records.append(score_frame(pred, target, centroids[i], threshold, relative))
+        try:
+            records.append(score_frame(pred, target, centroids[i], threshold, relative))
+        except ValueError as e:  # name the frame (and its centroid and sigma: a NaN there is the usual cause)
+            who = f"sample {names[i]}" if names is not None else f"row {i}"
+            raise ValueError(f"{who}: {e} (centroid {centroids[i].tolist()}, sigma {float(sigmas[i]):g}, "
+                             f"frame {height}x{width})") from None
     return records
 
 

@@ -17,7 +17,8 @@ def score_rows(probs: np.ndarray, data: CachedData | StreamedData, rows, rule: R
 
     idx = data.index
     records = score_frames(probs, idx.polygons[rows], idx.centroids[rows], idx.sigmas[rows],
-                           idx.frame_size[rows], threshold=rule.threshold, relative=rule.relative)
+                           idx.frame_size[rows], threshold=rule.threshold, relative=rule.relative,
+                           names=[str(s) for s in idx.columns["sample_id"][rows]])
     for r, row in zip(records, rows):
         ev = str(idx.columns["event_id"][row])
         t0, onset = int(idx.columns["t0"][row]), int(idx.columns["onset"][row])

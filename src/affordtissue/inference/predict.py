@@ -21,6 +21,19 @@ from affordtissue.model.checkpoint import expectations_from_params, read_metadat
 log = logging.getLogger(__name__)
 
 
+def positive_fps(text: str) -> float:
+    """--fps: a finite frame rate above 0 (argparse type)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: a frame rate is a finite number > 0")
+    return value
+
+
 def parse_times(frames: Sequence[int] | None, seconds: Sequence[float] | None,
                 fps: float | None) -> list[int] | None:
     """Target frame indices from --frames and --seconds (None when neither: every frame)."""
@@ -40,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, nargs="+", help="target frame indices (default: every frame)")
     p.add_argument("--seconds", type=float, nargs="+", help="target times in seconds")
     p.add_argument("--every", type=int, help="predict every N-th frame")
-    p.add_argument("--fps", type=float, help="frame rate of a frame folder (for --seconds and the overlay video)")
+    p.add_argument("--fps", type=positive_fps, help="frame rate of a frame folder (for --seconds and the overlay video)")
     p.add_argument("--out", required=True, help="output folder (heatmaps, regions.json, overlay)")
     p.add_argument("--heatmap-format", choices=("npy", "h5"), default="npy")
     p.add_argument("--overlay", choices=("mp4", "png", "none"), default="mp4")

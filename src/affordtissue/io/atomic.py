@@ -10,6 +10,7 @@ and folders get the usual permissions (the umask's), not mkstemp's 0600.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -20,6 +21,18 @@ from pathlib import Path
 from typing import Iterator
 
 log = logging.getLogger(__name__)
+
+
+# Errors of the disk, not of the program: a full disk or quota, a read-only filesystem.
+DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG)
+
+
+class OutputWriteFailed(OSError):
+    """Writing an output failed on the disk (full, over quota, read-only): the output named is
+    left as it was (the previous one, or none)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 def _tmp_prefix(path: Path) -> str:
@@ -65,6 +78,12 @@ def replacing(path, folder: bool = False) -> Iterator[Path]:
             _replace_folder(tmp, path)
         else:
             os.replace(tmp, path)
+    except OSError as err:
+        _remove(tmp)
+        if err.errno in DISK_ERRNOS and not isinstance(err, OutputWriteFailed):
+            raise OutputWriteFailed(err.errno, f"{path}: writing it failed ({os.strerror(err.errno)}); the previous "
+                                    f"{path.name} is kept as it was: free space and re-run") from err
+        raise
     except BaseException:
         _remove(tmp)
         raise

@@ -77,6 +77,21 @@ def scan_frame_folder(folder: str | Path, missing_frames: str = "error") -> tupl
     return idx, [f for _, f in numbered]
 
 
+def links_outside(folder: str | Path, root: str | Path) -> list[tuple[Path, Path]]:
+    """(entry, where it resolves) of every symbolic link in a frame folder that resolves outside
+    `root` (a frame DVC, hashing the folder under root, would not see change); [] for a video file."""
+    folder, root = Path(folder), Path(root).resolve()
+    if not folder.is_dir():
+        return []
+    out = []
+    for e in os.scandir(folder):
+        if e.is_symlink():
+            target = Path(e.path).resolve()
+            if not target.is_relative_to(root):
+                out.append((Path(e.path), target))
+    return sorted(out)
+
+
 def first_index(path: str | Path, missing_frames: str = "error") -> int:
     """Index of the first available frame: 0 for a video file, the first stem for a folder."""
     path = Path(path)

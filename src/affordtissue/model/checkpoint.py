@@ -76,6 +76,12 @@ def load_checkpoint(path, device="cpu"):
         state = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: weights unreadable ({e}); re-run the train stage") from None
+    bad = [k for k, v in sorted(state.items()) if v.is_floating_point() and not bool(v.isfinite().all())]
+    if bad:
+        n = int((~state[bad[0]].isfinite()).sum())
+        raise CheckpointError(f"{path}: weights are not finite: {bad[0]} has {n} NaN/inf values"
+                              + (f" (and {len(bad) - 1} more tensors)" if len(bad) > 1 else "")
+                              + "; re-run the train stage")
     try:
         model.load_state_dict(state)
     except RuntimeError as e:
@@ -146,6 +152,21 @@ def trained_settings(meta: dict) -> dict:
             "vision_encoder.seed": None if vs.get("encoder") == "pixels" else vs.get("seed"),
             "text_encoder.name": ts.get("encoder"),
             "prompt.drop": list(meta.get("prompt_drop", []))}
+
+
+def check_trained_with(meta: dict, model_args: dict, params: dict) -> None:
+    """CheckpointMismatch naming every key of params' `decoder`, `model` and `train` the checkpoint
+    records other values for (a checkpoint params.yaml no longer describes: re-run train)."""
+    from affordtissue.config import section, top
+
+    have = {"decoder": model_args.get("decoder"), **{f"model.{k}": model_args.get(k) for k in asdict(section(params, "model"))},
+            **{f"train.{k}": v for k, v in (meta.get("train") or {}).items()}}
+    want = {"decoder": top(params, "decoder"), **{f"model.{k}": v for k, v in asdict(section(params, "model")).items()},
+            **{f"train.{k}": v for k, v in asdict(section(params, "train")).items()}}
+    bad = differences(have, want, labels=("checkpoint", "params"))
+    if bad:
+        raise CheckpointMismatch("checkpoint was trained with other params than params.yaml has (re-run the train "
+                                 "stage):\n  " + "\n  ".join(bad))
 
 
 def check_expectations(meta: dict, expect: dict | None) -> None:

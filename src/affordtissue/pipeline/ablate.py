@@ -19,7 +19,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
-from affordtissue.config import device_of, load_params, section, top, variant_params
+from affordtissue.config import check_unchanged, device_of, load_params, section, top, variant_params
 from affordtissue.constants import STORES_DIR
 from affordtissue.data.cache import load_for_params
 from affordtissue.evaluation.regions import RegionRule
@@ -130,6 +130,7 @@ def run(args) -> int:
     seeds = args.seeds if args.seeds else [int(s) for s in ab.seeds]
     per_seed = run_seeds(params, args.variant, seeds, args.samples, args.stores, ab.workers)
     first = next(iter(per_seed.values()))
+    check_unchanged(params, f"metrics of {args.variant}")
     # What `dvc metrics diff` / `dvc exp show` compare: the variant's mean and sd over seeds.
     write_json(args.out, {"seeds": len(seeds), **aggregate(per_seed)})
     write_json(args.runs_out, {"variant": args.variant, "overrides": first["run"]["overrides"],

@@ -37,6 +37,7 @@ pass's state (`_Store`); the frame sources and sampling rules already live in io
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -70,7 +71,7 @@ from affordtissue.data.targets import polygon_centroid
 from affordtissue.io.atomic import replacing
 from affordtissue.io.cores import usable_cores
 from affordtissue.io.prefetch import Prefetch
-from affordtissue.io.video import FrameSource, VideoReadError, first_index, preprocess_frames
+from affordtissue.io.video import FrameSource, VideoReadError, first_index, links_outside, preprocess_frames
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +224,7 @@ class _Store:
         self.padded = np.zeros(n, np.int64)  # start-padded frames of each sample (Row.padded)
         self.written = np.zeros(n, bool)
         self.rolled_back = False            # a video failed after writing frames (see _compact)
+        self.last_sha256 = ""               # sha256 of the frames the last decoded video wrote
 
     def truncate(self, n_frames: int) -> None:
         """Drop the frames written after the first `n_frames` (a video that failed mid-pass)."""
@@ -239,10 +241,13 @@ class _FrameWriter:
     def __init__(self, ds, start: int):
         self.ds, self.row = ds, start
         self.raw = ds.compression is None and ds.chunks == (1, *ds.shape[1:])
+        self.sha256 = hashlib.sha256()  # the bytes written, in order (samples' frames_sha256)
 
     def add(self, frame: np.ndarray) -> None:
+        frame = np.ascontiguousarray(frame, np.uint8)
+        self.sha256.update(frame.data)
         if self.raw:
-            self.ds.id.write_direct_chunk((self.row, 0, 0, 0), np.ascontiguousarray(frame, np.uint8))
+            self.ds.id.write_direct_chunk((self.row, 0, 0, 0), frame)
         else:
             self.ds[self.row] = frame
         self.row += 1
@@ -283,6 +288,7 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
     assert next(expect, None) is None, f"{src.path}: not every needed frame was decoded"
+    store.last_sha256 = writer.sha256.hexdigest()
     height, width = src.size
     for i, r in sorted(items, key=lambda it: (it[1].t0, it[0])):
         poly = target_polygon(r.event, r.t0, tracks.get(r.event.event_id))
@@ -409,13 +415,14 @@ def _compact(store: _Store, path: Path) -> h5py.File:
 
 
 def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
-                 skipped: list, bad_videos: dict, videos: dict, event_fps: dict) -> None:
+                 skipped: list, bad_videos: dict, videos: dict, event_fps: dict, frames_sha256: str) -> None:
     import cv2
 
     f.attrs["layout"] = LAYOUT
     f.attrs["params"] = json.dumps(params, sort_keys=True)
     f.attrs["code_version"] = _code_version()
-    f.attrs["fingerprint"] = fingerprint(sample_ids, params)
+    f.attrs["frames_sha256"] = frames_sha256
+    f.attrs["fingerprint"] = fingerprint(sample_ids, params, frames_sha256)
     f.attrs["manifest"] = manifest
     f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: "
                                 "video_io.preprocess_frames (cv2.INTER_AREA) to clip.px; a sample is its "
@@ -479,7 +486,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
-        source_frames, videos = 0, {}
+        source_frames, videos, digests = 0, {}, []
         base = Path(manifest_path).resolve().parent if manifest_path else None
         t_start, every = time.perf_counter(), max(1, len(items_of) // 10)
         for k, (video, items) in enumerate(items_of.items()):
@@ -499,6 +506,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
                     videos[name] = {"first_frame": int(src.first_index), "last_frame": int(last),
                                     "frames": int(last - src.first_index + 1 - src.missing),
                                     "missing": int(src.missing)}
+                    digests.append(f"{name}\0{store.last_sha256}")
             except VideoReadError as e:
                 evs = sorted({r.event for _, r in items}, key=lambda e_: e_.event_id)
                 bad_videos[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
@@ -522,8 +530,9 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
         counts["padded_frames"] = int(store.padded[keep].sum())
         counts["padded_samples"] = int((store.padded[keep] > 0).sum())
         _write_index(f, rows, keep, store)
+        frames_sha256 = hashlib.sha256("\n".join(digests).encode()).hexdigest()
         _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
-                     videos, {r.event.event_id: float(r.event.fps) for r in kept_rows})
+                     videos, {r.event.event_id: float(r.event.fps) for r in kept_rows}, frames_sha256)
         f.close()
         if dst is None:
             os.replace(scratch, final)
@@ -572,6 +581,18 @@ def _log_counts(out: Path, c: dict) -> None:
              c.get("padded_frames", 0), c.get("padded_samples", 0))
 
 
+def check_frames_inside(events: list[Event], root, label: str) -> None:
+    """DecodeError naming the first frame of a frame folder that is a link resolving outside
+    `root` (the manifest's check resolves the folder, not the frames in it)."""
+    for video in dict.fromkeys(ev.video for ev in events):
+        bad = links_outside(video, root)
+        if bad:
+            entry, target = bad[0]
+            raise DecodeError(f"{entry}: a link to {target}, outside {label} {root}"
+                              + (f" ({len(bad)} such frames in {video})" if len(bad) > 1 else "")
+                              + "; a frame outside it changes without DVC noticing: copy the frames in")
+
+
 def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
                     root: str | Path | None = None) -> dict:
     """Validate a manifest and decode it with the params sections this stage reads.
@@ -581,6 +602,8 @@ def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
     """
     cfg = {name: section(params, name) for name in READS}
     events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions), root=root)
+    check_frames_inside(events, root if root is not None else Path(manifest).parent,
+                        "data.root" if root is not None else "the manifest's folder")
     log.info("decode: %d events from %s", len(events), manifest)
     return decode_events(events, out, clip=cfg["clip"],
                          sampling=cfg["sampling"], augment=cfg["augment"], decode=cfg["decode"],

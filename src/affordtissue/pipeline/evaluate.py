@@ -16,7 +16,7 @@ import math
 import cv2
 import numpy as np
 
-from affordtissue.config import device_of, load_params, section
+from affordtissue.config import check_unchanged, device_of, load_params, section
 from affordtissue.constants import PAIR_NAMES, STORES_DIR
 from affordtissue.data.cache import CachedData, StreamedData, load_for_params, recorded_stores
 from affordtissue.data.manifest import load_manifest
@@ -26,7 +26,7 @@ from affordtissue.evaluation.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import replacing, write_json, write_text
 from affordtissue.io.video import FrameSource
-from affordtissue.model.checkpoint import check_expectations, expectations_from_params, load_checkpoint
+from affordtissue.model.checkpoint import check_expectations, check_trained_with, expectations_from_params, load_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +112,7 @@ def run(args) -> int:
     # Refuse a checkpoint trained with other settings than params name (each differing key), then
     # one whose recorded stores differ from the stores on disk in any feature attribute.
     check_expectations(meta, expectations_from_params(params))
+    check_trained_with(meta, model_args, params)
     video, text = recorded_stores(meta)
     data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
     rule = RegionRule.from_config(eval_cfg)
@@ -129,6 +130,7 @@ def run(args) -> int:
     # metrics files go last, so a failed run leaves the previous ones.
     curve = pck_by_time(records)
     grid = figure_rows(records, probs, data, rows, events, missing_frames=section(params, "decode").missing_frames)
+    check_unchanged(params, "metrics, predictions and figure")
     figure_grid(grid, args.figure, rule)
     with replacing(args.predictions) as tmp:
         np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))

@@ -23,7 +23,8 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from affordtissue.config import LossConfig, ModelConfig, TrainConfig, device_of, load_params, section, top
+from affordtissue.config import (LossConfig, ModelConfig, TrainConfig, check_unchanged, device_of, load_params, section,
+                                 top)
 from affordtissue.constants import STORES_DIR
 from affordtissue.data.cache import CachedData, StreamedData, load_for_params, predict_logits
 from affordtissue.data.samples import SampleIndex
@@ -225,6 +226,9 @@ def run(args) -> int:
         if data.streamed:  # the sample order the weights came from (in memory: a permutation per epoch)
             c = section(params, "cache")
             meta["streamed"] = {"window_shards": c.window_shards, "shard_rows": data.shard_rows}
+        # params.yaml edited (a `dvc exp run -S` in this workspace) while this ran: DVC would
+        # record the new values for weights trained with the old ones.
+        check_unchanged(params, "checkpoint and training curves")
         save_checkpoint(args.out, model, model_args, meta)
     log.info("checkpoint: %s", args.out)
     return 0
