@@ -120,6 +120,23 @@ def test_1_ablate_whose_params_change_while_it_runs_writes_nothing(tmp_path, mon
     assert not out.exists()
 
 
+def test_1_report_whose_params_change_while_it_runs_writes_nothing(tmp_path, monkeypatch):
+    from affordtissue.config import ParamsChanged
+    from affordtissue.evaluation import report
+
+    params = _params_with(tmp_path, lambda p: None)
+    (tmp_path / "metrics").mkdir()
+    (tmp_path / "metrics" / "full.json").write_text("{}")
+    monkeypatch.setattr(report, "results_md", lambda *a: (_set(params, **{"ablations.seeds": [0]}), "results")[1])
+    monkeypatch.setattr(report, "ablations_md", lambda *a: "ablations")
+    args = SimpleNamespace(params=str(params), metrics=str(tmp_path / "metrics"), figures=str(tmp_path / "f"),
+                           results=str(tmp_path / "results.md"), ablations=str(tmp_path / "ablations.md"),
+                           chart=str(tmp_path / "chart.csv"))
+    with pytest.raises(ParamsChanged, match=r"ablations.seeds: was \[0, 1, 2\], now \[0\]"):
+        report.write_reports(args)
+    assert not (tmp_path / "results.md").exists() and not (tmp_path / "ablations.md").exists()
+
+
 def test_1_evaluate_refuses_a_checkpoint_trained_with_other_train_params(tiny_run, tmp_path, capsys):
     params, stores = _project(tiny_run, tmp_path, **{"train.epochs": 3, "model.depth": 2})
     metrics = tmp_path / "m" / "full.json"

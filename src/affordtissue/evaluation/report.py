@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 
-from affordtissue.config import load_params, section
+from affordtissue.config import check_unchanged, load_params, section
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.io.atomic import write_text
 
@@ -224,6 +224,7 @@ def write_reports(args) -> dict:
     figures = os.path.relpath(args.figures, Path(args.results).parent)
     docs = {"results": results_md(full, _read(m / "baselines.json"), ablations, externals, figures),
             "ablations": ablations_md(ablations)}
+    check_unchanged(params, "reports")
     write_text(args.results, docs["results"])
     write_text(args.ablations, docs["ablations"])
     write_text(args.chart, ablation_chart(ablations))

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from affordtissue.config import device_of, load_params, section
+from affordtissue.config import check_unchanged, device_of, load_params, section
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.evaluation import html as page_html
 from affordtissue.evaluation import report as md_report
@@ -129,6 +129,7 @@ def run(args) -> int:
     if args.html:
         params = load_params(args.params)
         strips, note = build_strips(params, args)
+        check_unchanged(params, "page")
         # Image references in the Markdown are relative to results.md's folder.
         write_text(args.html, html_page(docs, strips, note, Path(args.results).parent))
         log.info("wrote %s (%d strips)", args.html, len(strips))
