@@ -130,7 +130,9 @@ def write_store(path, n_train=4, n_test=3, frame=(24, 32), size=(8, 8)):
 
 def write_params(path, threshold=0.5):
     params = apply_overrides(repo_params(), {"targets.sigma_scale": 0.5, "targets.sigma_min_px": 4.0,
-                                             "targets.px": [8, 8], "eval.threshold": threshold})
+                                             "targets.px": [8, 8], "eval.threshold": threshold,
+                                             # a decoder grid that outputs 8x8 (load_params checks it)
+                                             "clip.px": [16, 16]})
     path.write_text(yaml.safe_dump(params))
 
 

@@ -39,7 +39,10 @@ def tiny_params(**overrides) -> dict:
     p = repo_params()
     for sec, vals in {
         "clip": {"frames": 4, "stride": 2, "px": [60, 80]},
-        "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "px": [30, 40]},
+        # decode reads no targets; 32x40 is the decoder's output at 60x80, so the file loads whole
+        # (load_params checks the token grid; the pixels control's grid, rounded down, is 3x5: left out)
+        "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "px": [32, 40]},
+        "ablations": {"variants": {"full": {}}},
         "sampling": {"train_frames": 3, "val_frames": 2, "eval_frames": 4, "eval_bias": 2.0,
                      "min_pre_action": 6, "on_short": "error"},
         "augment": {"enabled": True, "views": 1, "seed": 0, "hflip": 0.5, "scale": [0.9, 1.15],
@@ -417,10 +420,6 @@ def test_cli_decode(four_sources, tmp_path):
     manifest, _ = four_sources
     params = tiny_params()
     params["data"]["root"] = str(tmp_path)  # the folder holding the manifest's videos
-    # load_params checks the whole file: the decoder's output at 60x80 is 32x40 (the pixels
-    # control's, rounded down, would be 24x40: not in this file's ablation matrix)
-    params["targets"]["px"] = [32, 40]
-    params["ablations"]["variants"] = {"full": {}}
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     out = tmp_path / "data" / "decoded" / "samples.h5"
     rc = cli_main(["decode", "--params", str(tmp_path / "params.yaml"), "--manifest", str(manifest), "--out", str(out)])

@@ -257,6 +257,7 @@ def test_checkpoint_not_matching_params_is_refused(tiny_run, tmp_path, capsys):
     params["clip"] = {"frames": 4, "stride": 2, "px": [32, 32]}
     params["vision_encoder"]["name"] = "r3d_18"
     params["stores"]["video"]["r3d_18_clip"] = {"encoder": "r3d_18", "context": "clip"}
+    params["targets"]["px"] = [16, 16]  # the decoder's output at 32 px (load_params checks the whole file)
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     assert predict_cli(tiny_run, tmp_path, "--params", str(tmp_path / "params.yaml")) == 2
     err = capsys.readouterr().err
