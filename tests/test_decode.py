@@ -39,7 +39,10 @@ def tiny_params(**overrides) -> dict:
     p = repo_params()
     for sec, vals in {
         "clip": {"frames": 4, "stride": 2, "px": [60, 80]},
-        "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "px": [30, 40]},
+        # decode reads no targets; 32x40 is the decoder's output at 60x80, so the file loads whole
+        # (load_params checks the token grid; the pixels control's grid, rounded down, is 3x5: left out)
+        "targets": {"sigma_scale": 0.5, "sigma_min_px": 2.0, "px": [32, 40]},
+        "ablations": {"variants": {"full": {}}},
         "sampling": {"train_frames": 3, "val_frames": 2, "eval_frames": 4, "eval_bias": 2.0,
                      "min_pre_action": 6, "on_short": "error"},
         "augment": {"enabled": True, "views": 1, "seed": 0, "hflip": 0.5, "scale": [0.9, 1.15],
@@ -237,7 +240,7 @@ def test_store_frames_and_indices(four_sources, tmp_path):
         # Each needed source frame once: no two stored frames of a video are the same index.
         assert len(f["frames"]) == len({(c, int(i)) for c, row in zip(cols["case_id"], ix.frame_indices)
                                         for i in row})
-    assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"])
+    assert ix.attrs["fingerprint"] == fingerprint(cols["sample_id"], ix.attrs["params"], ix.attrs["frames_sha256"])
     assert ix.attrs["params"]["clip"] == {"frames": 4, "stride": 2, "px": [60, 80]}
     assert set(ix.attrs["params"]) == {"clip", "sampling", "augment", "decode", "split"}
     assert ix.attrs["code_version"]
