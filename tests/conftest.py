@@ -83,6 +83,17 @@ def tiny_params() -> dict:
     return apply_overrides(repo, over)
 
 
+def import_synthetic(synth_dir: Path, out_dir: Path, params: dict | None = None) -> Path:
+    """The import stage's reading of a synthetic benchmark folder (its contract) into `out_dir`,
+    with `params` (tiny_params() by default); returns the manifest it wrote."""
+    from affordtissue.config import Params, apply_overrides
+    from affordtissue.pipeline.ingest import import_source
+
+    over = {"data.input": str(Path(synth_dir) / "index.csv"), "data.root": str(synth_dir)}
+    import_source(Params(apply_overrides(params or tiny_params(), over)), out_dir)
+    return Path(out_dir) / "manifest.csv"
+
+
 @dataclass
 class TinyRun:
     """Paths and objects of the tiny trained run (see the module docstring)."""
@@ -113,9 +124,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     from affordtissue.model.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
     from affordtissue.pipeline import train as tr
     from affordtissue.pipeline.decode import decode_events
-    from affordtissue.config import Params, apply_overrides
     from affordtissue.pipeline.embed import embed_text_store, embed_video_store
-    from affordtissue.pipeline.ingest import import_source
     from affordtissue.synth.dataset import synthesize
 
     secs, t = {}, time.perf_counter()
@@ -130,10 +139,8 @@ def build_tiny_run(root: Path) -> TinyRun:
     cfg = {name: section(params, name) for name in ("synth", "clip", "targets", "sampling", "augment", "decode",
                                                      "split", "model", "loss", "train", "text_encoder", "eval")}
     synth_dir = root / "synthetic"
-    index = synthesize(cfg["synth"], synth_dir)
-    imported = root / "imported"
-    import_source(Params(apply_overrides(params, {"data.input": str(index), "data.root": str(synth_dir)})), imported)
-    manifest = imported / "manifest.csv"
+    synthesize(cfg["synth"], synth_dir)
+    manifest = import_synthetic(synth_dir, root / "imported", params)
     events = load_manifest(manifest, root=synth_dir, own_files=True)
     lap("synthesize")
     samples = root / "samples.h5"

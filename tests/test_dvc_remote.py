@@ -30,7 +30,7 @@ from test_pipeline import SUBPROCESS_TIMEOUT_S, dvc, make_project, ran_stages, r
 VIDEO_STORE = "data/embeddings/video_efficientnet_lite0_clip.zarr"
 # What the train stage reads that a stage writes (dvc.yaml, train's deps), for the tiny params.
 TRAIN_INPUTS = ("data/decoded/samples.h5", "data/embeddings/text/minilm.zarr", VIDEO_STORE)
-UPSTREAM = {"synthesize", "decode", "embed_text", "embed_video@efficientnet_lite0_clip"}
+UPSTREAM = {"synthesize", "import", "decode", "embed_text", "embed_video@efficientnet_lite0_clip"}
 # Every stage downstream of the stores in the tiny project (one video store, two ablation variants).
 DOWNSTREAM = {"train", "evaluate", "baselines", "ablate@full", "ablate@no_tool", "report"}
 CHECKPOINT = "models/full/model.safetensors"
@@ -167,13 +167,15 @@ def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tmp_pat
     assert not (two / "data/synthetic").exists() and not (two / CHECKPOINT).exists()
 
     # `dvc status` before training: the stores are current (no embed stage is named); the
-    # stages named are those downstream of them, and upstream only synthesize and decode for
-    # the videos left on clone 1, which is the change `--allow-missing` skips.
+    # stages named are those downstream of them, and upstream only synthesize, import and decode
+    # for the videos left on clone 1, which is the change `--allow-missing` skips.
     status = json.loads(run([dvc(), "status", "--json"], two))
     assert set(status) - UPSTREAM == DOWNSTREAM, status
     assert status["synthesize"] == [{"changed outs": {"data/synthetic": "not in cache"}}], status["synthesize"]
+    assert status["import"] == [{"changed deps": {"data/synthetic": "deleted", "data/synthetic/index.csv": "deleted"}},
+                                {"changed outs": {"data/imported": "not in cache"}}], status["import"]
     assert status["decode"] == [{"changed deps": {"data/synthetic": "deleted",
-                                                  "data/synthetic/manifest.csv": "deleted"}}], status["decode"]
+                                                  "data/imported": "deleted"}}], status["decode"]
     assert not set(status) & {"embed_text", "embed_video@efficientnet_lite0_clip"}
 
     log = run([dvc(), "repro", "--allow-missing", "train"], two)

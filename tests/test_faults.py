@@ -833,13 +833,16 @@ def test_evaluate_reads_every_input_before_it_writes(tiny_run, tmp_path, capsys)
     for path, data in outs.items():
         path.write_bytes(data)
     # the video of a test event is unreadable: only the figure reads it
-    with open(synth / "manifest.csv", newline="") as f:
+    from conftest import import_synthetic
+
+    manifest = import_synthetic(synth, tmp_path / "imported")
+    with open(manifest, newline="") as f:
         test_video = next(r["video"] for r in csv_.DictReader(f) if r["split"] == "test")
-    (synth / test_video).write_bytes(b"not a video")
+    (manifest.parent / test_video).write_bytes(b"not a video")
     from affordtissue.cli import main
 
     assert main(["evaluate", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(stores),
-                 "--manifest", str(synth / "manifest.csv"), "--checkpoint", str(tiny_run.checkpoint),
+                 "--manifest", str(manifest), "--checkpoint", str(tiny_run.checkpoint),
                  "--out", str(d / "full.json"), "--frames-out", str(d / "frames.csv"), "--curve-out",
                  str(d / "curve.csv"), "--predictions", str(d / "pred.npz"), "--figure", str(d / "fig.png")]) == 2
     err = capsys.readouterr().err

@@ -286,16 +286,13 @@ def test_3_re_decoded_pixels_change_the_fingerprint_and_rebuild_the_store(tiny_r
 
     from conftest import tiny_params
 
-    from affordtissue.config import Params, apply_overrides
-    from affordtissue.pipeline.ingest import import_source
+    from conftest import import_synthetic
 
     synth = tmp_path / "synthetic"
     shutil.copytree(tiny_run.synth_dir, synth)
     params = tiny_params()
     first, second = tmp_path / "a.h5", tmp_path / "b.h5"
-    manifest = tmp_path / "imported" / "manifest.csv"
-    import_source(Params(apply_overrides(params, {"data.input": str(synth / "index.csv"), "data.root": str(synth)})),
-                  manifest.parent)
+    manifest = import_synthetic(synth, tmp_path / "imported", params)
     decode_manifest(manifest, first, params, root=synth, own_files=True)
     for video in sorted((synth / "videos").glob("*.mp4")):  # same names, frame counts, fps, size
         cap = cv2.VideoCapture(str(video))
