@@ -268,6 +268,32 @@ def test_a_command_runs_on_the_usable_cores_unless_told_otherwise(tmp_path):
         assert f"threads {want}" in out, (extra, out)
 
 
+def test_openmp_threads_sleep_when_they_wait_unless_the_user_says_otherwise():
+    """The package sets OMP_WAIT_POLICY=PASSIVE on import, before torch loads OpenMP: libgomp
+    (OMP_DISPLAY_ENV=VERBOSE prints what it read) then spins 0 times at a barrier instead of
+    300,000, in every process that imports affordtissue before torch (the CLI, the stages); a
+    wait policy or spin count the user set is kept."""
+    import os
+    import subprocess
+    import sys
+
+    from affordtissue import passive_openmp
+
+    env = {}
+    assert passive_openmp(env) and env == {"OMP_WAIT_POLICY": "PASSIVE"}
+    for given in ({"OMP_WAIT_POLICY": "ACTIVE"}, {"GOMP_SPINCOUNT": "1000"}):
+        env = dict(given)
+        assert not passive_openmp(env) and env == given
+    base = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    base["OMP_DISPLAY_ENV"] = "VERBOSE"
+    for code, extra, spins in (("import affordtissue, torch", {}, "0"), ("import torch", {}, "300000"),
+                               ("import affordtissue.cli, torch", {"GOMP_SPINCOUNT": "1000"}, "1000"),
+                               ("import affordtissue, torch", {"OMP_WAIT_POLICY": "ACTIVE"}, "30000000000")):
+        err = subprocess.run([sys.executable, "-c", code], env={**base, **extra}, capture_output=True, text=True,
+                             timeout=120, check=True).stderr
+        assert f"GOMP_SPINCOUNT = '{spins}'" in err, (code, extra, err[-2000:])
+
+
 def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
     """Bit for bit at the workers' thread count; at another thread count (the serial stage's
     default) oneDNN may sum in another order on some CPUs, so equal to float rounding there."""

@@ -1,9 +1,27 @@
 """AffordTissue: where on the tissue will a tool act, before the action starts."""
 
 import hashlib
+import os
 from pathlib import Path
 
 __version__ = "0.1.0"
+# What OpenMP (libgomp, torch's) reads for how a thread waits at a barrier; a user's setting wins.
+OPENMP_WAIT_ENV = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
+
+
+def passive_openmp(env=None) -> bool:
+    """Set OMP_WAIT_POLICY=PASSIVE in `env` (os.environ) unless a variable of OPENMP_WAIT_ENV is
+    set; whether it set it. A thread spinning at a barrier for one that shares its core with
+    another process holds its own core; a sleeping one gives it back (docs/benchmarks.md,
+    "Threads beside a busy core"). OpenMP reads it when torch loads it: hence here, on import."""
+    env = os.environ if env is None else env
+    if any(env.get(k) for k in OPENMP_WAIT_ENV):
+        return False
+    env["OMP_WAIT_POLICY"] = "PASSIVE"
+    return True
+
+
+passive_openmp()
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
 

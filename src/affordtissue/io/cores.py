@@ -1,6 +1,8 @@
 """How many CPU threads a process of this package should use: the cores it may run on (its
 affinity mask, capped by a cgroup CPU quota, as containers and batch schedulers set), split
-between the processes that share them; $AFFORDTISSUE_THREADS overrides."""
+between the processes that share them; $AFFORDTISSUE_THREADS overrides. How OpenMP's idle
+threads wait (they sleep) is set on the package's import, before torch loads OpenMP
+(`affordtissue.passive_openmp`)."""
 
 from __future__ import annotations
 
