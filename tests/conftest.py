@@ -156,3 +156,44 @@ def build_tiny_run(root: Path) -> TinyRun:
 def tiny_run(tmp_path_factory) -> TinyRun:
     """A tiny trained run (module docstring), built once per session under a temporary folder."""
     return build_tiny_run(tmp_path_factory.mktemp("tiny_run"))
+
+
+@dataclass
+class TinyProject:
+    """The tiny DVC project of tests/test_pipeline.py (its `tiny_params()`), built once per session
+    with real `dvc repro` in three commits: the stores (`dvc repro embed_text embed_video`, with
+    the default DVC remote `shared` at ../remote, a folder beside the project), the decoder (`dvc
+    repro train`), then every other stage (`dvc repro`). Read-only: a test works on a copy
+    (`copy_to`)."""
+
+    root: Path                 # the git + DVC project, its caches built and committed
+    logs: dict                 # dvc's output per step: "stores", "train", "rest"
+    commits: dict              # the commit after each step: "stores", "trained", "baseline"
+    seconds: dict = field(default_factory=dict)  # build time per step
+
+    def copy_to(self, dst: Path) -> Path:
+        """A copy of the whole project (git history, DVC cache and run cache included) at `dst`."""
+        import shutil
+
+        shutil.copytree(self.root, dst, symlinks=True)
+        return dst
+
+
+@pytest.fixture(scope="session")
+def tiny_project(tmp_path_factory) -> TinyProject:
+    """The tiny DVC project (TinyProject), built once per session under a temporary folder."""
+    from test_pipeline import dvc, make_project, run, tiny_params
+
+    proj = make_project(tmp_path_factory.mktemp("tiny_project"), tiny_params())
+    # The default remote is the folder `remote` beside the project: each copy pushes beside itself.
+    run([dvc(), "remote", "add", "-d", "shared", "../remote"], proj)
+    logs, commits, secs = {}, {}, {}
+    for step, args, commit in (("stores", ["embed_text", "embed_video"], "stores"), ("train", ["train"], "trained"),
+                               ("rest", [], "baseline")):
+        t = time.perf_counter()
+        logs[step] = run([dvc(), "repro", *args], proj)
+        run(["git", "add", "-A"], proj)
+        run(["git", "commit", "-qm", f"tiny project: {commit}"], proj)
+        commits[commit] = run(["git", "rev-parse", "HEAD"], proj).strip()
+        secs[step] = round(time.perf_counter() - t, 2)
+    return TinyProject(root=proj, logs=logs, commits=commits, seconds=secs)

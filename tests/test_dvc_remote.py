@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import pytest
 import yaml
-from test_pipeline import SUBPROCESS_TIMEOUT_S, dvc, make_project, ran_stages, run, tiny_params
+from test_pipeline import SUBPROCESS_TIMEOUT_S, dvc, ran_stages, run
 
 VIDEO_STORE = "data/embeddings/video_efficientnet_lite0_clip.zarr"
 # What the train stage reads that a stage writes (dvc.yaml, train's deps), for the tiny params.
@@ -139,23 +139,21 @@ def test_the_leak_scan_finds_folders_absolute_paths_users_and_hosts(tmp_path):
 
 
 @pytest.mark.slow
-def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tmp_path):
+def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tiny_project, tmp_path):
     remote = tmp_path / "remote"
-    one = make_project(tmp_path, tiny_params())   # tmp_path/proj: the machine with the videos
-
-    # Clone 1: the stores, recorded and pushed; then train (the reference checkpoint), pushed, tagged.
-    run([dvc(), "remote", "add", "-d", "shared", str(remote)], one)
-    built = run([dvc(), "repro", "embed_text", "embed_video"], one)
-    assert ran_stages(built) == UPSTREAM, built[-2000:]
-    _git(["add", "-A"], one)
-    _git(["commit", "-qm", "stores"], one)
-    stores_commit = _git(["rev-parse", "HEAD"], one)
+    # Clone 1 (the machine with the videos): a copy of conftest's tiny project, which set the
+    # default remote (../remote: tmp_path/remote here), built the stores (`dvc repro embed_text
+    # embed_video`) and committed them, then trained (`dvc repro train`, the reference
+    # checkpoint) and committed, then ran the rest and committed.
+    one = tiny_project.copy_to(tmp_path / "proj")
+    assert ran_stages(tiny_project.logs["stores"]) == UPSTREAM, tiny_project.logs["stores"][-2000:]
+    assert ran_stages(tiny_project.logs["train"]) == {"train"}
+    stores_commit = tiny_project.commits["stores"]
+    assert _git(["rev-parse", "HEAD~2"], one) == stores_commit
+    # Pushed and tagged.
+    _git(["tag", "-a", "decoder@v1.0.0", "-m", "the tiny decoder", tiny_project.commits["trained"]], one)
     run([dvc(), "push"], one)
-    assert ran_stages(run([dvc(), "repro", "train"], one)) == {"train"}
-    _git(["add", "-A"], one)
-    _git(["commit", "-qm", "trained"], one)
-    _git(["tag", "-a", "decoder@v1.0.0", "-m", "the tiny decoder"], one)
-    run([dvc(), "push"], one)
+    assert (remote / "files").is_dir()
 
     # Clone 2, at the stores commit: pull exactly what train reads, nothing else.
     two = tmp_path / "clone2"
@@ -188,7 +186,7 @@ def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tmp_pat
     assert ckpt_two == ckpt_one and len(ckpt_one) == 1
 
     # Nothing the stores, dvc.lock or the checkpoint record ties them to the machine or folders.
-    marks = machine_marks(tmp_path, one, two, remote)
+    marks = machine_marks(tmp_path, one, two, remote, tiny_project.root.parent)  # and where it was built
     assert not list((one / "data/embeddings").rglob("*.partial*")), "a store's build records were left"
     found = store_leaks(one, marks) + store_leaks(two, marks)
     assert not found, "\n".join(found)

@@ -78,10 +78,13 @@ def ran_stages(log: str) -> set[str]:
 
 
 @pytest.mark.slow
-def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evaluate(tmp_path):
-    proj = make_project(tmp_path, tiny_params())
-    first = run([dvc(), "repro"], proj)
+def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evaluate(tiny_project, tmp_path):
+    # conftest's tiny_project ran `dvc repro` on make_project(tiny_params()) in three steps and
+    # committed each ("baseline run" is its last commit)
+    proj = tiny_project.copy_to(tmp_path / "proj")
+    first = "".join(tiny_project.logs.values())
     assert {"synthesize", "decode", "train", "evaluate", "report", "ablate@full"} <= ran_stages(first)
+    assert "Data and pipelines are up to date" in run([dvc(), "status"], proj)
     full = json.loads((proj / "metrics/full.json").read_text())
     assert 0 <= full["overall"]["pck@0.1"] <= 1 and full["overall"]["n"] > 0
     assert set(json.loads((proj / "metrics/baselines.json").read_text())) == {"pair_prior", "centre_prior"}
@@ -92,7 +95,7 @@ def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evalu
     plots = run([dvc(), "plots", "show", "--json"], proj)
     assert "pck_by_time.csv" in plots and "ablations.csv" in plots and "index.html" not in plots
     run(["git", "add", "-A"], proj)
-    run(["git", "commit", "-qm", "baseline run"], proj)
+    run(["git", "commit", "-qm", "plots shown"], proj)
 
     second = run([dvc(), "exp", "run", "-S", "decoder=cross_attn"], proj)
     assert ran_stages(second) == {"train", "evaluate", "report"}, second[-2000:]
@@ -135,10 +138,10 @@ def test_every_checked_in_preset_names_only_params_keys(name):
 
 
 @pytest.mark.slow
-def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tmp_path):
+def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_project, tmp_path):
     """`affordtissue exp-preset paper`, the command a user runs with the real weights, here with a
     tiny local SigLIP 2 checkpoint and local Kinetics-shaped state dicts in their place (and the
-    tiny clip, model and schedule), offline."""
+    tiny clip, model and schedule), offline; on a copy of the tiny project's committed run."""
     import torch
     from torchvision.models.video import r3d_18, swin3d_t
 
@@ -146,7 +149,7 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tmp_path):
     from test_encoders import _tiny_siglip2_folder
 
     p = tiny_params()
-    proj = make_project(tmp_path, p)
+    proj = tiny_project.copy_to(tmp_path / "proj")
     weights = tmp_path / "weights"
     weights.mkdir()
     torch.manual_seed(0)

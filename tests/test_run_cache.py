@@ -12,7 +12,7 @@ from pathlib import Path
 import h5py
 import pytest
 import yaml
-from test_pipeline import ROOT, make_project, tiny_params
+from test_pipeline import ROOT, tiny_params
 
 RUN_CACHE_IGNORED = {"size", "nfiles"}
 
@@ -50,13 +50,13 @@ def _dvc(args, cwd, timeout=900) -> str:
 
 
 @pytest.mark.slow
-def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tmp_path):
-    """Also the README's way back after a failed `dvc repro` (a diverging train stage)."""
+def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tiny_project, tmp_path):
+    """Also the README's way back after a failed `dvc repro` (a diverging train stage). On a copy
+    of the tiny project (tiny_params(), every stage run and committed)."""
     params = tiny_params()
-    proj = make_project(tmp_path, params)
-    _dvc(["repro", "evaluate"], proj)
-    subprocess.run(["git", "add", "-A"], cwd=proj, check=True, timeout=60)
-    subprocess.run(["git", "commit", "-qm", "first run"], cwd=proj, check=True, timeout=60)
+    proj = tiny_project.copy_to(tmp_path / "proj")
+    assert yaml.safe_load((proj / "params.yaml").read_text()) == params
+    assert "Data and pipelines are up to date" in _dvc(["status", "evaluate"], proj)
     kept = {f: (proj / f).read_bytes() for f in ("models/full/model.safetensors", "dvclive/train/metrics.json")}
 
     # A failed repro: DVC removes train's outputs first; the README's commands bring them back.
