@@ -37,6 +37,28 @@ stages:
     - reports/figures/contact_sheet.png:
         cache: false
 
+  veers:
+    # The safety monitor's veering clips (synth.monitor_demo.write_veers), scored by evaluate.
+    cmd: python stages/veers.py --params params.yaml --out data/veers
+    deps:
+    - stages/veers.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/data
+    - src/affordtissue/encoders
+    - src/affordtissue/evaluation
+    - src/affordtissue/inference
+    - src/affordtissue/io
+    - src/affordtissue/model
+    - src/affordtissue/synth
+    params:
+    - synth
+    - data.source
+    outs:
+    - data/veers
+
   decode:
     cmd: python stages/decode.py --params params.yaml --manifest ${data.manifest} --out data/decoded/samples.h5
     deps:
@@ -158,9 +180,13 @@ stages:
       --stores data/embeddings --manifest ${data.manifest} --checkpoint models/full/model.safetensors
       --out metrics/full.json --frames-out metrics/full_frames.csv --curve-out metrics/pck_by_time.csv
       --predictions data/predictions/full.npz --figure reports/figures/predictions.png
+      --monitor-out metrics/monitor.json --monitor-events-out metrics/monitor_events.json
+      --veers data/veers/veers.json
     deps:
     - models/full/model.safetensors
     - ${data.manifest}
+    - ${data.root}
+    - data/veers
     - data/decoded/samples.h5
     - data/embeddings/text/${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
@@ -172,6 +198,7 @@ stages:
     - src/affordtissue/data
     - src/affordtissue/encoders
     - src/affordtissue/evaluation
+    - src/affordtissue/inference
     - src/affordtissue/io
     - src/affordtissue/model
     - src/affordtissue/pipeline/evaluate.py
@@ -189,8 +216,12 @@ stages:
     - data/predictions/full.npz
     - metrics/full_frames.csv:
         cache: false
+    - metrics/monitor_events.json:
+        cache: false
     metrics:
     - metrics/full.json:
+        cache: false
+    - metrics/monitor.json:
         cache: false
     plots:
     - metrics/pck_by_time.csv:

@@ -227,3 +227,93 @@ def test_monitor_demo_stops_before_contact_on_the_veer_and_not_on_the_clean_appr
     assert sorted(p.name for p in out.iterdir()) == ["model_clean.mp4", "model_deviant.mp4", "summary.json",
                                                      "timeline.csv", "truth_clean.mp4", "truth_deviant.mp4"]
     assert cli.main(argv) == 2  # the output exists: refused without --overwrite
+
+
+# ---- a jittering region, a still tip; the monitor scored on events (inference.monitor_score) ----
+
+
+class JitterPredictor(DiscPredictor):
+    """The disc, its centre moved by up to `jitter` px (uniform, seeded) at every prediction: a
+    model whose region jumps from frame to frame while the scene stands still."""
+
+    def __init__(self, jitter=8.0, seed=0, **kw):
+        super().__init__(**kw)
+        self.rng, self.jitter = np.random.default_rng(seed), jitter
+
+    def predict_clips(self, clips, tool, action):
+        dx, dy = self.rng.uniform(-self.jitter, self.jitter, 2)
+        ys, xs = np.mgrid[0:32, 0:32] + 0.5
+        d = np.hypot(xs * W / 32 - CENTRE[0] - dx, ys * H / 32 - CENTRE[1] - dy)
+        return np.where(d <= RADIUS, self.peak, 0.02).astype(np.float32)[None]
+
+
+@pytest.mark.parametrize("offset", [0.0, 6.0, 14.0])  # at the centre, just inside, 4 px outside the disc
+@pytest.mark.parametrize("config", [MonitorConfig(), MonitorConfig.for_fps(25, refresh_every=5)])
+def test_a_still_tip_inside_or_near_a_jittering_region_is_never_stopped(offset, config):
+    for seed in range(3):
+        m = SafetyMonitor(JitterPredictor(seed=seed), "hook", "dissect", config)
+        states = run_path(m, [(CENTRE[0] - offset, CENTRE[1])] * 80)
+        assert not any(s.stop or s.violation for s in states), (offset, seed)
+        assert all(s.approach in ("idle", None) for s in states)
+
+
+def test_the_stable_region_is_the_predictions_moving_average():
+    pred = JitterPredictor(jitter=10.0)
+    m = SafetyMonitor(pred, "hook", "dissect", MonitorConfig(smooth_frames=4))
+    maps = []
+    for _ in range(6):
+        m.update(frame(), CENTRE)
+        maps.append(m.heatmap.copy())
+    want = maps[0]
+    for h in maps[1:]:
+        want = want + (1 - math.exp(-1 / 4)) * (h - want)
+    np.testing.assert_allclose(m.stable, want, atol=1e-5)
+    assert not np.allclose(m.stable, m.heatmap)  # the region is not the latest prediction's
+
+
+def test_monitor_score_on_the_tiny_runs_events_and_veers_with_the_true_region(tiny_run, tmp_path):
+    from affordtissue.data.manifest import load_tips
+    from affordtissue.inference.monitor_score import MonitorScore, load_veers, score_nominal, score_veer
+    from affordtissue.synth.monitor_demo import TruthRegion, write_veers
+
+    H_, W_ = tiny_run.configs["synth"].height, tiny_run.configs["synth"].width
+    nominal = []
+    for ev in tiny_run.events:
+        truth = TruthRegion(np.load(ev.track), (H_, W_), ClipSpec(4, 2, (8, 8)))
+        nominal.append(score_nominal(truth, ev, load_tips(ev)))
+    write_veers(tiny_run.configs["synth"], tmp_path / "veers")
+    veers = []
+    for v in load_veers(tmp_path / "veers" / "veers.json"):
+        veers.append(score_veer(TruthRegion(np.load(v["track"]), (H_, W_), ClipSpec(4, 2, (8, 8))), v))
+    s = MonitorScore(nominal, veers).summary()
+    assert s["nominal_events"] == len(tiny_run.events) and s["false_stops"] == 0 and s["unknown_share"] == 0
+    assert s["veer_events"] == 6 and s["veers_stopped"] == 6  # every veer of every pair is stopped ...
+    assert all(not r["stopped_before_start"] and r["frames_to_stop"] > 0 for r in veers)  # ... after it starts
+    ev = tiny_run.events[0]
+    assert nominal[0]["frames"] == ev.onset_frame - ev.first_frame
+
+
+def test_evaluate_writes_the_monitors_figures(tiny_run, tmp_path):
+    from affordtissue.synth.monitor_demo import write_veers
+
+    params = tmp_path / "params.yaml"
+    p = dict(tiny_run.params)
+    p["data"] = {**p["data"], "root": str(tiny_run.synth_dir), "manifest": str(tiny_run.manifest)}
+    params.write_text(yaml.safe_dump(p))
+    write_veers(tiny_run.configs["synth"], tmp_path / "veers")
+    d = tmp_path / "m"
+    argv = ["evaluate", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(tiny_run.root),
+            "--manifest", str(tiny_run.manifest), "--checkpoint", str(tiny_run.checkpoint),
+            "--out", str(d / "full.json"), "--frames-out", str(d / "frames.csv"), "--curve-out", str(d / "curve.csv"),
+            "--predictions", str(d / "pred.npz"), "--figure", str(d / "fig.png"),
+            "--monitor-out", str(d / "monitor.json"), "--monitor-events-out", str(d / "monitor_events.json"),
+            "--veers", str(tmp_path / "veers" / "veers.json")]
+    assert cli.main(argv) == 0
+    summary = json.loads((d / "monitor.json").read_text())
+    records = json.loads((d / "monitor_events.json").read_text())
+    test_events = {e.event_id for e in tiny_run.events if e.split == "test"}
+    assert {r["event_id"] for r in records["nominal"]} == test_events
+    assert summary["nominal_events"] == len(test_events)
+    assert summary["false_stops"] == sum(r["false_stop"] for r in records["nominal"])
+    assert 0 <= summary["unknown_share"] <= 1 and summary["veer_events"] == 6
+    assert summary["veers_stopped"] == sum(r["stopped"] for r in records["veers"])

@@ -28,6 +28,7 @@ COMMANDS = {
     "ablate": ("affordtissue.pipeline.ablate", "train and score one ablation variant and seed on the shared caches"),
     "report": ("affordtissue.pipeline.report", "write reports/results.md and reports/ablations.md next to the paper's tables, and the self-contained page reports/index.html"),
     "predict": ("affordtissue.inference.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
+    "veers": ("affordtissue.synth.veers", "render the monitor demo's veering clips (one per pair) that evaluate scores the safety monitor on"),
     "monitor-demo": ("affordtissue.synth.monitor_demo", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
     "fetch-weights": ("affordtissue.encoders.weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),
     "exp-preset": ("affordtissue.presets", "run a checked-in configuration (presets/<name>.yaml, e.g. the paper's) as one `dvc exp run`"),

@@ -11,16 +11,26 @@ stream's first frame that frame repeats, as decode pads), re-predicts the region
   `unknown` (no tip, no prediction yet, or an empty region);
 - `distance_px`: from the tip to the region (0 inside it), in the frame's pixels;
 - `approach`: over the last `closing_window` frames the tip was `closing` in on the region,
-  `not_closing`, or `idle` (moved less than `min_motion_px`), its motion measured relative to
-  the region's centroid (a camera pan moves tool and tissue together and is not motion);
+  `not_closing`, or `idle` (moved less than `min_motion_px` in the frame, or relative to the
+  region: a camera pan moves tool and tissue together and is not motion);
 - `stop`: the debounced stop signal.
+
+The stable region. Consecutive predictions jitter (the model sees each frame anew), and a
+region that jumps makes a still tip look as if it moved. The monitor therefore acts on a map
+smoothed over the stream: an exponential moving average of the predictions with a time constant
+of `smooth_frames` stream frames (1: the latest prediction alone), thresholded with the
+checkpoint's region rule. `heatmap` is the latest prediction, `stable` the smoothed map whose
+region `region` is.
 
 The stop rule. An approaching tool is outside the region until it arrives, and before the final
 approach a tool wanders near and far, so "outside" alone cannot be the alarm. A frame *violates*
 when the tip is outside the region, within `engage_px` of it (now or a window ago: the tool is
-on its final approach or just left the region), moving, and not closing in: its distance fell
-by less than `min_closing_px`, or by less than `min_closing_ratio` of the distance it moved
-(0.5: it heads more than about 60 degrees off the region). That covers a tip leaving the region
+on its final approach or just left the region), moving, and not closing in. Both distances are
+measured against the current stable region (the tip a window ago placed relative to the region's
+centroid then, so the region's own drift is not the tool's): its distance fell by less than
+`min_closing_px`, or by less than `min_closing_ratio` of the distance it moved relative to the
+region (0.5: it heads more than about 60 degrees off the region). A tip that did not move in the
+frame is idle and never violates, whatever the region does. That covers a tip leaving the region
 and a tool that veers to neighbouring tissue; it does not flag a tool heading for tissue far
 from the region (that needs depth or tissue contact, which 2D video does not give).
 Hysteresis: `stop` rises after `trigger_frames` consecutive violating frames and falls after
@@ -76,11 +86,15 @@ class MonitorConfig:
     min_closing_ratio: float = 0.5  # ... and that share of the distance it moved (heading cone)
     min_motion_px: float = 1.0      # a tip that moved less over the window is idle
     engage_px: float | None = None  # violations count only this near the region (None: 0.15 x frame diagonal)
+    smooth_frames: float = 1.0      # time constant of the predictions' moving average, frames (1: none)
+    track_tissue: bool = True       # follow the tissue's motion (TissueMotion); False: it is taken as still
 
     def __post_init__(self):
         for name in ("refresh_every", "trigger_frames", "clear_frames", "closing_window"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"MonitorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if float(self.smooth_frames) < 1:
+            raise ValueError(f"MonitorConfig.smooth_frames must be >= 1, got {self.smooth_frames}")
         for name in ("margin_px", "min_closing_px", "min_closing_ratio", "min_motion_px", "engage_px"):
             if getattr(self, name) is not None and float(getattr(self, name)) < 0:
                 raise ValueError(f"MonitorConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -88,11 +102,11 @@ class MonitorConfig:
     @classmethod
     def for_fps(cls, fps: float, **overrides) -> "MonitorConfig":
         """Windows in seconds rather than frames: closing over 0.2 s, stop after 0.12 s of
-        violations, cleared after 0.2 s of safe frames (each at least 2 frames); 25 fps gives
-        the defaults."""
+        violations, cleared after 0.2 s of safe frames (each at least 2 frames), predictions
+        smoothed over 0.8 s; 25 fps gives the defaults but the smoothing."""
         f = float(fps)
         base = {"closing_window": max(2, round(0.2 * f)), "trigger_frames": max(2, round(0.12 * f)),
-                "clear_frames": max(2, round(0.2 * f))}
+                "clear_frames": max(2, round(0.2 * f)), "smooth_frames": max(1.0, 0.8 * f)}
         return cls(**{**base, **overrides})
 
     @property
@@ -159,6 +173,47 @@ class Region:
         return best
 
 
+class TissueMotion:
+    """The tissue's cumulative shift (px) at the region since the stream's first frame. Frame to
+    frame: corners away from the tool's tip, tracked by sparse optical flow (Lucas-Kanade), a
+    similarity transform fitted to them with RANSAC (the tissue fills most of the view, the
+    instruments are outliers), evaluated at the region's centre. A camera pan or breathing moves
+    the tissue and a tool that rests on it together; the monitor judges the tool's motion relative
+    to the tissue."""
+
+    WORK_WIDTH = 480   # px: larger frames are downsampled to this width first
+    MIN_POINTS = 8     # fewer tracked corners or inliers: the frame's shift counts as 0
+
+    def __init__(self):
+        self.prev, self.offset = None, np.zeros(2)
+
+    def update(self, frame: np.ndarray, centre, tip) -> np.ndarray:
+        H, W = frame.shape[:2]
+        sc = min(1.0, self.WORK_WIDTH / W)
+        g = cv2.cvtColor(frame if sc == 1.0 else cv2.resize(frame, (round(W * sc), round(H * sc)),
+                                                            interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
+        prev, self.prev = self.prev, g
+        if prev is None:
+            return self.offset.copy()
+        diag = math.hypot(*g.shape)
+        mask = np.full_like(g, 255)
+        if tip is not None:
+            cv2.circle(mask, (int(tip[0] * sc), int(tip[1] * sc)), int(0.06 * diag), 0, -1)
+        p0 = cv2.goodFeaturesToTrack(prev, 200, 0.01, max(3, int(0.016 * diag)), mask=mask)
+        if p0 is None or len(p0) < self.MIN_POINTS:
+            return self.offset.copy()
+        p1, ok, _ = cv2.calcOpticalFlowPyrLK(prev, g, p0, None, winSize=(15, 15), maxLevel=2)
+        ok = ok[:, 0] == 1
+        if ok.sum() < self.MIN_POINTS:
+            return self.offset.copy()
+        A, inliers = cv2.estimateAffinePartial2D(p0[ok, 0], p1[ok, 0], method=cv2.RANSAC, ransacReprojThreshold=1.0)
+        if A is None or int(inliers.sum()) < self.MIN_POINTS:
+            return self.offset.copy()
+        c = np.array([W / 2, H / 2] if centre is None else centre, np.float64) * sc
+        self.offset += (A @ np.array([c[0], c[1], 1.0]) - c) / sc
+        return self.offset.copy()
+
+
 def monitor_rule(cfg: MonitorConfig, predictor_rule: RegionRule | None) -> RegionRule:
     """The region rule the monitor acts on: the predictor's, with the config's overrides."""
     if predictor_rule is None and (cfg.threshold is None or cfg.threshold_mode is None):
@@ -189,12 +244,16 @@ class SafetyMonitor:
         self.size: tuple | None = None
         self._small: deque = deque(maxlen=self._span)  # resized frames, newest last
         self._tips: deque = deque(maxlen=self.config.closing_window + 1)
-        self.heatmap: np.ndarray | None = None
+        self.heatmap: np.ndarray | None = None  # the latest prediction
+        self.stable: np.ndarray | None = None   # the predictions' moving average: the region's map
         self.region: Region | None = None
         self.level = self.rule.threshold  # the region's heatmap level (threshold x max when relative)
         self._predicted_at: int | None = None
         self._violations = self._safe = 0
         self.stop = False
+        self._motion = TissueMotion()
+        self.pan = np.zeros(2)       # the tissue's shift since the first frame (TissueMotion)
+        self._pan_region = np.zeros(2)  # ... when the region was made
 
     def _context(self) -> np.ndarray:
         """(F, h, w, 3): the buffered frames of the trained context ending now (at the trained
@@ -211,8 +270,20 @@ class SafetyMonitor:
         timings["decoder"] = getattr(t, "decoder_s", 0.0)
         t0 = time.perf_counter()
         self.heatmap = resize_heatmap(probs, *self.size)
-        self.level = self.rule.level(self.heatmap)
-        self.region = Region(self.heatmap, self.rule)
+        if self.stable is None:
+            self.stable = self.heatmap.copy()
+        else:  # exponential moving average with a time constant of smooth_frames stream frames,
+            # the old average moved with the tissue first
+            dx, dy = self.pan - self._pan_region
+            if dx or dy:
+                self.stable = cv2.warpAffine(self.stable, np.float32([[1, 0, dx], [0, 1, dy]]),
+                                             self.stable.shape[::-1], flags=cv2.INTER_LINEAR,
+                                             borderMode=cv2.BORDER_REPLICATE)
+            a = 1.0 - math.exp(-self.config.refresh_every / float(self.config.smooth_frames))
+            self.stable += a * (self.heatmap - self.stable)
+        self._pan_region = self.pan.copy()
+        self.level = self.rule.level(self.stable)
+        self.region = Region(self.stable, self.rule)
         timings["region"] = time.perf_counter() - t0
         self._predicted_at = self.n
 
@@ -234,29 +305,39 @@ class SafetyMonitor:
         t0 = time.perf_counter()
         self._small.append(self.predictor.resize(frame[None])[0])
         timings["resize"] = time.perf_counter() - t0
+        xy = _tip(tip)
+        if cfg.track_tissue:
+            t0 = time.perf_counter()
+            shift = self.pan - self._pan_region
+            centre = None if self.region is None or self.region.anchor is None else \
+                (self.region.anchor[0] + shift[0], self.region.anchor[1] + shift[1])
+            self.pan = self._motion.update(frame, centre, xy)
+            timings["tissue"] = time.perf_counter() - t0
         refreshed = self.n % cfg.refresh_every == 0
         if refreshed:
             self._refresh(timings)
-        xy = _tip(tip)
         status, dist, approach, reason, now, near = "unknown", None, None, "", None, False
         if self.region is None:
             reason = "no prediction yet"
         elif not self.region:
-            reason = f"no region: heatmap peak {float(self.heatmap.max()):.3f} < level {self.level:g}"
+            reason = f"no region: heatmap peak {float(self.stable.max()):.3f} < level {self.level:g}"
         elif xy is None:
             reason = "no tip"
         else:
-            dist = self.region.distance(xy)
+            back = self._pan_region - self.pan  # frame now -> frame the region was made in
+            dist = self.region.distance((xy[0] + back[0], xy[1] + back[1]))
             status = "inside" if dist <= cfg.margin_px else "outside"
-            a = self.region.anchor
-            now = (xy[0] - a[0], xy[1] - a[1], dist)  # tip relative to the region, and its distance
+            now = (xy[0] - self.pan[0], xy[1] - self.pan[1], xy[0], xy[1])  # tip on the tissue, and in the frame
             past = self._tips[0] if len(self._tips) == self._tips.maxlen else None
             if past is not None:
-                moved = math.hypot(now[0] - past[0], now[1] - past[1])
-                gained = past[2] - dist
-                closing = gained >= max(cfg.min_closing_px, cfg.min_closing_ratio * moved)
+                rel_moved = math.hypot(now[0] - past[0], now[1] - past[1])
+                moved = min(rel_moved, math.hypot(now[2] - past[2], now[3] - past[3]))
+                # the tip a window ago, where it was on the tissue, against the current region
+                past_dist = self.region.distance((past[0] + self._pan_region[0], past[1] + self._pan_region[1]))
+                gained = past_dist - dist
+                closing = gained >= max(cfg.min_closing_px, cfg.min_closing_ratio * rel_moved)
                 approach = "idle" if moved < cfg.min_motion_px else "closing" if closing else "not_closing"
-                near = min(past[2], dist) <= self.engage_px
+                near = min(past_dist, dist) <= self.engage_px
         self._tips.append(now)
         violation = status == "outside" and approach == "not_closing" and (near or self.stop)
         safe = status == "inside" or (status == "outside" and approach == "closing")

@@ -96,8 +96,8 @@ def event_strip(predictor, event: Event, n_frames: int = 6, tips: np.ndarray | N
             tip = None if tips is None or not 0 <= i < len(tips) else tuple(float(v) for v in tips[i])
             state = monitor.update(frame, tip)
             if i in wanted:
-                img = draw_strip_frame(frame, monitor.heatmap, state, monitor.rule,
+                img = draw_strip_frame(frame, monitor.stable, state, monitor.rule,
                                        annotated_polygon(event, i, track), tip)
                 out.append(StripFrame(i, (event.onset_frame - i) / fps, img, state,
-                                      float(monitor.heatmap.max()) if monitor.heatmap is not None else 0.0))
+                                      float(monitor.stable.max()) if monitor.stable is not None else 0.0))
     return out

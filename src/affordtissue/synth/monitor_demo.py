@@ -68,7 +68,7 @@ class DemoClip:
 
 def make_demo_clips(synth_cfg, out_dir, pair: int = 0, case: int = 1000, engage_px: float | None = None,
                     travel_s: float = 1.2, tail_s: float = 0.5, sigma_scale: float = 0.5,
-                    sigma_min_px: float = 4.0) -> tuple[DemoClip, DemoClip, dict]:
+                    sigma_min_px: float = 4.0, clean: bool = True) -> tuple[DemoClip | None, DemoClip, dict]:
     """Render two clips of one unseen synthetic case (`case` beyond the dataset's) and event.
 
     clean: the synthetic benchmark's own acting-tool path, reaching the target at onset.
@@ -76,7 +76,8 @@ def make_demo_clips(synth_cfg, out_dir, pair: int = 0, case: int = 1000, engage_
     by default, the monitor's default) of the target region (the training target's Gaussian,
     `sigma_*` as targets, >= 0.5), then it veers to an adjacent structure of WRONG_SITES,
     reaching it `travel_s` later ("contact"). Everything else (camera, anatomy,
-    other instruments, noise) is identical. Returns (clean, deviant, info).
+    other instruments, noise) is identical. Returns (clean, deviant, info); clean False renders
+    the deviant clip only (clean is then None).
     """
     W, H, fps = int(synth_cfg.width), int(synth_cfg.height), float(synth_cfg.fps)
     _, first, onset = timing(synth_cfg)
@@ -133,8 +134,10 @@ def make_demo_clips(synth_cfg, out_dir, pair: int = 0, case: int = 1000, engage_
     world4 = world_rgba(draw_clips(world, plan.target.clips) if plan.target.clips else world, spec, ws)
     noise = noise_for(synth_cfg, H, W)
     render_rng = event_rng(synth_cfg, c, 1)
-    clips = []
+    clips = [None] if not clean else []
     for name, pl, tips_, contact in (("clean", plan, tip, onset), ("deviant", deviant_plan, dev_tips, k + travel)):
+        if name == "clean" and not clean:
+            continue
         video = out_dir / f"{name}_input.mp4"
         render_event(video, world4, pl, W, H, fps, noise, copy.deepcopy(render_rng), ws)
         clips.append(DemoClip(name, str(video), tips_, plan.track.astype(np.float64), contact,
@@ -204,7 +207,7 @@ def run_clip(monitor: SafetyMonitor, clip: DemoClip, writer=None, wrong_marker: 
             states.append(s)
             if writer is not None:
                 wrong = clip.wrong[i] if (wrong_marker and clip.wrong is not None) else None
-                img = draw_monitor(frame, monitor.heatmap, s, clip.tips[i], monitor.rule, wrong)
+                img = draw_monitor(frame, monitor.stable, s, clip.tips[i], monitor.rule, wrong)
                 writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     return states
 
@@ -285,6 +288,31 @@ def monitor_demo(checkpoint, synth_cfg, out, *, pair: str = "dissect-hook", case
         for name in ("clean_input.mp4", "deviant_input.mp4"):
             (work / name).unlink()  # the overlays show the same frames
     return summary
+
+
+VEER_CASE = 1000  # the veering clips' first synthetic case (beyond the dataset's: unseen)
+
+
+def write_veers(synth_cfg, out, case: int = VEER_CASE) -> list[dict]:
+    """Render one veering clip per tool-action pair (make_demo_clips' deviant clip) into folder
+    `out` (replaced when complete): `<pair>.mp4`, `<pair>_tips.npy` (float32 (n, 2) tip per frame)
+    `<pair>_track.npy` (the target polygon per frame) and `veers.json`, whose records (name, pair,
+    tool, action, fps, video, tips and track relative to the folder, deviation_start, contact, wrong_site, case) `inference.monitor_score` scores."""
+    records = []
+    with replacing(Path(out), folder=True) as work:
+        for p, pair in enumerate(PAIR_NAMES):
+            _, dev, info = make_demo_clips(synth_cfg, work, p, case, clean=False)
+            video = work / f"{pair}.mp4"
+            Path(dev.video).rename(video)
+            np.save(work / f"{pair}_tips.npy", dev.tips.astype(np.float32))
+            np.save(work / f"{pair}_track.npy", dev.track.astype(np.float32))
+            action, tool = pair.split("-")
+            records.append({"name": pair, "pair": pair, "tool": tool, "action": action, "fps": info["fps"],
+                            "video": video.name, "tips": f"{pair}_tips.npy", "track": f"{pair}_track.npy", "deviation_start": dev.deviation_start,
+                            "contact": dev.contact, "wrong_site": dev.wrong_site, "case": info["case"],
+                            "first_frame": info["first_frame"], "onset_frame": info["onset_frame"]})
+        (work / "veers.json").write_text(json.dumps({"veers": records}, indent=1) + "\n")
+    return records
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
