@@ -15,7 +15,8 @@ from affordtissue.data.samples import read_clips
 from affordtissue.data.targets import resize_heatmap
 from affordtissue.evaluation.regions import RegionRule, region_polygon
 from affordtissue.evaluation.scoring import evaluate_model
-from affordtissue.inference.predictor import AffordancePredictor, PredictError
+from affordtissue.inference.predictor import AffordancePredictor, FramePrediction, PredictError
+from affordtissue.inference.writers import read_heatmaps, write_prediction
 from affordtissue.io.video import FrameSource, VideoReadError
 from affordtissue.model.checkpoint import CheckpointMismatch, save_checkpoint, trained_settings
 
@@ -104,8 +105,10 @@ def test_cli_writes_heatmaps_regions_and_overlay(tiny_run, predictor, tmp_path):
     assert predict_cli(tiny_run, tmp_path, "--frames", *map(str, frames)) == 0
     out = tmp_path / "out"
     assert sorted(p.name for p in out.iterdir()) == ["heatmaps.npy", "overlay.mp4", "regions.json"]
-    heat = np.load(out / "heatmaps.npy")
-    assert heat.shape == (3, ev.height, ev.width) and heat.dtype == np.float16
+    low = np.load(out / "heatmaps.npy")  # at the decoder's resolution; read_heatmaps resizes
+    assert low.shape == (3, *tiny_run.configs["targets"].px) and low.dtype == np.float16
+    heat = read_heatmaps(out)
+    assert heat.shape == (3, ev.height, ev.width)
     doc = json.loads((out / "regions.json").read_text())
     assert [r["frame"] for r in doc["frames"]] == frames and doc["tool"] == ev.tool
     assert {"polygon", "area_px", "peak", "peak_prob", "time_s"} <= set(doc["frames"][0])
@@ -124,7 +127,8 @@ def test_cli_writes_heatmaps_regions_and_overlay(tiny_run, predictor, tmp_path):
 
     with h5py.File(tmp_path / "h5" / "heatmaps.h5") as f:
         assert list(f["frames"][:]) == [0, 8, 16, 24]
-        assert f["heatmaps"].shape == (4, ev.height, ev.width)
+        assert f["heatmaps"].shape == (4, *low.shape[1:]) and list(f.attrs["frame_size"]) == [ev.height, ev.width]
+    assert read_heatmaps(tmp_path / "h5").shape == (4, ev.height, ev.width)
     assert sorted(p.name for p in (tmp_path / "h5" / "overlay").iterdir())[0] == "000000.png"
 
 
@@ -352,10 +356,61 @@ def test_predicts_region_is_the_region_evaluate_scored(tiny_run, tmp_path):
     doc = json.loads((tmp_path / "out" / "regions.json").read_text())
     (rec,) = doc["frames"]
     assert doc["threshold_mode"] == scored.mode and doc["threshold"] == scored.threshold
-    live = np.load(tmp_path / "out" / "heatmaps.npy")[0].astype(np.float32)
-    assert np.array_equal(scored.mask(live), scored.mask(pred.astype(np.float16).astype(np.float32)))
-    assert rec["area_px"] == int(scored.mask(live).sum()) > 0
+    live = read_heatmaps(tmp_path / "out")[0]
+    want = resize_heatmap(probs[0].astype(np.float16).astype(np.float32), ev.height, ev.width)
+    assert np.array_equal(scored.mask(live), scored.mask(want))
+    assert rec["region_area_px"] == int(scored.mask(live).sum()) > 0
     # and it is the region HD/ASSD were computed on
     target = gaussian_heatmap(idx.centroids[r], float(idx.sigmas[r]), ev.height, ev.width)
     again = score_frame(pred, target, idx.centroids[r], e.threshold, relative=scored.relative)
     assert again["hd"] == pytest.approx(records[0]["hd"]) and again["empty"] == 0.0
+
+
+def _fragmented(rng, n_blobs, h=56, w=56):
+    """A decoder-size map of n_blobs Gaussian blobs of random heights: a fragmented region."""
+    ys, xs = np.mgrid[0:h, 0:w] + 0.5
+    m = np.zeros((h, w), np.float32)
+    for _ in range(n_blobs):
+        cx, cy, s, a = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(1.5, 6), rng.uniform(0.3, 1)
+        m = np.maximum(m, a * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * s * s)))
+    return m
+
+
+def test_regions_json_is_one_record_and_its_peak_lies_in_its_polygon(tmp_path):
+    """Fragmented maps (2-6 blobs): the polygon is the component that holds the peak, its area
+    that component's, and the peak lies inside the polygon on every frame."""
+    rng = np.random.default_rng(0)
+    H, W = 944, 1536
+    frame = np.zeros((H, W, 3), np.uint8)
+    preds = []
+    for t in range(40):
+        low = _fragmented(rng, int(rng.integers(2, 7)))
+        preds.append(FramePrediction(t, frame, low))
+    for rule in (RegionRule(0.5, "relative"), RegionRule(0.2, "relative"), RegionRule(0.3, "absolute")):
+        doc = write_prediction(iter(preds), tmp_path / rule.mode / str(rule.threshold), rule, overlay="none", fps=15)
+        assert sum(r["components"] > 1 for r in doc["frames"]) >= 10  # the maps are fragmented
+        full = read_heatmaps(tmp_path / rule.mode / str(rule.threshold))
+        for rec, hm in zip(doc["frames"], full):
+            if rec["polygon"] is None:
+                assert rec["area_px"] == 0 and not rule.mask(hm).any()
+                continue
+            poly = np.array(rec["polygon"], np.float32).reshape(-1, 1, 2)
+            assert cv2.pointPolygonTest(poly, tuple(rec["peak"]), False) >= 0, rec
+            assert rec["area_px"] <= rec["region_area_px"] == int(rule.mask(hm).sum())
+            assert (rec["area_px"] == rec["region_area_px"]) == (rec["components"] == 1)
+
+
+def test_heatmaps_are_stored_at_the_decoders_resolution(tmp_path):
+    """A 10 s 1536x944 clip at 15 fps: under 20 MB of heatmaps (150 frames of 56x56 float16)."""
+    H, W = 944, 1536
+    frame = np.zeros((H, W, 3), np.uint8)
+    rng = np.random.default_rng(1)
+    lows = [_fragmented(rng, 3) for _ in range(10)]
+    preds = (FramePrediction(t, frame, lows[t % 10]) for t in range(150))
+    doc = write_prediction(preds, tmp_path / "out", RegionRule(0.5, "relative"), overlay="none", fps=15)
+    size = (tmp_path / "out" / "heatmaps.npy").stat().st_size
+    assert size < 20e6 and size / 150 < 56 * 56 * 2 + 200
+    assert doc["frame_size"] == [H, W] and doc["heatmap_size"] == [56, 56]
+    back = read_heatmaps(tmp_path / "out")
+    assert back.shape == (150, H, W)
+    np.testing.assert_allclose(back[3], resize_heatmap(lows[3], H, W), atol=2e-3)

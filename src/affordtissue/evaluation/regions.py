@@ -88,12 +88,28 @@ def region_polygon(heatmap: np.ndarray, rule: RegionRule) -> np.ndarray | None:
 
 
 def region_record(heatmap: np.ndarray, rule: RegionRule) -> dict:
-    """JSON-ready summary of one heatmap: region polygon and area, peak point and value."""
+    """JSON-ready summary of one heatmap, one consistent record: the peak point and value, and
+    the region component that holds the peak (its polygon, which contains the peak, and its area
+    in px), with the whole region's area and component count beside it."""
     i, j = np.unravel_index(int(np.argmax(heatmap)), heatmap.shape)
-    poly = region_polygon(heatmap, rule)
+    mask = rule.mask(heatmap).astype(np.uint8)
+    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    polygon, area = None, 0
+    if mask[i, j]:
+        own = (labels == labels[i, j]).astype(np.uint8)
+        area = int(own.sum())
+        contours, _ = cv2.findContours(own, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contour = max(contours, key=len)
+        poly = contour_polygon(contour)
+        peak = (float(j) + 0.5, float(i) + 0.5)
+        if cv2.pointPolygonTest(poly.reshape(-1, 1, 2), peak, False) < 0:
+            poly = contour.reshape(-1, 2).astype(np.float32) + 0.5  # the simplification cut the peak off
+        polygon = [[round(float(x), 2), round(float(y), 2)] for x, y in poly]
     return {
-        "polygon": None if poly is None else [[round(float(x), 2), round(float(y), 2)] for x, y in poly],
-        "area_px": int(rule.mask(heatmap).sum()),
+        "polygon": polygon,
+        "area_px": area,
+        "region_area_px": int(mask.sum()),
+        "components": int(n - 1),
         "peak": [float(j) + 0.5, float(i) + 0.5],
         "peak_prob": round(float(heatmap[i, j]), 6),
     }

@@ -60,14 +60,16 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
         try:
             lowres, frames_idx, records, size = [], [], [], None
             for p in predictions:
-                hm = p.heatmap
+                # regions from the map as stored (float16) and read back: one consistent record
+                low = p.probs.astype(np.float16)
+                hm = resize_heatmap(low.astype(np.float32), *p.frame.shape[:2])
                 if size is None:
                     size = hm.shape
                 rec = {"frame": int(p.t0), **region_record(hm, rule)}
                 if fps:
                     rec["time_s"] = round(p.t0 / fps, 4)
                 records.append(rec)
-                lowres.append(p.probs.astype(np.float32))
+                lowres.append(low)
                 frames_idx.append(int(p.t0))
                 if overlay != "none":
                     img = caption(draw_overlay(p.frame, hm, rule), peak_caption(hm))
@@ -85,27 +87,44 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
                 writer.release()
         if not records:
             raise PredictError("no frames were predicted")
-        # Full-size heatmaps from the kept decoder-size maps: memory holds one frame at a time.
-        n, (height, width) = len(lowres), size
+        # The decoder-size maps (read_heatmaps resizes them to the frame).
+        (height, width), low = size, np.stack(lowres).astype(np.float16)
         if heatmap_format == "npy":
-            arr = np.lib.format.open_memmap(work / "heatmaps.npy", mode="w+", dtype=np.float16, shape=(n, height, width))
-            for k, lr in enumerate(lowres):
-                arr[k] = resize_heatmap(lr, height, width)
-            arr.flush()
-            del arr
+            np.save(work / "heatmaps.npy", low)
         else:
             import h5py
 
             with h5py.File(work / "heatmaps.h5", "w") as f:
-                d = f.create_dataset("heatmaps", shape=(n, height, width), dtype=np.float16,
-                                     chunks=(1, height, width), compression="gzip", compression_opts=4)
-                for k, lr in enumerate(lowres):
-                    d[k] = resize_heatmap(lr, height, width)
+                f.create_dataset("heatmaps", data=low, chunks=(1, *low.shape[1:]), compression="gzip",
+                                 compression_opts=4)
                 f.create_dataset("frames", data=np.array(frames_idx, np.int64))
                 f.attrs["threshold"] = rule.threshold
                 f.attrs["threshold_mode"] = rule.mode
+                f.attrs["frame_size"] = [int(height), int(width)]
                 f.attrs["meta"] = json.dumps(meta or {})
         doc = {**(meta or {}), **rule.as_dict(), "frame_size": [int(height), int(width)],
-               "heatmaps": f"heatmaps.{heatmap_format}", "frames": records}
+               "heatmap_size": [int(v) for v in low.shape[1:]], "heatmaps": f"heatmaps.{heatmap_format}",
+               "frames": records}
         (work / "regions.json").write_text(_frames_json(doc))
     return doc
+
+
+def read_heatmaps(folder, full_size: bool = True) -> np.ndarray:
+    """The heatmaps a `write_prediction` folder holds, (T, H, W) float32 at the frame size
+    (`targets.resize_heatmap`, as the predictor resizes), or (T, h, w) as stored with
+    full_size False."""
+    folder = Path(folder)
+    doc = json.loads((folder / "regions.json").read_text())
+    path = folder / doc["heatmaps"]
+    if path.suffix == ".h5":
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            low = f["heatmaps"][:]
+    else:
+        low = np.load(path)
+    low = low.astype(np.float32)
+    if not full_size:
+        return low
+    H, W = doc["frame_size"]
+    return np.stack([resize_heatmap(m, H, W) for m in low]) if len(low) else np.zeros((0, H, W), np.float32)
