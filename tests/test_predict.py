@@ -414,3 +414,26 @@ def test_heatmaps_are_stored_at_the_decoders_resolution(tmp_path):
     back = read_heatmaps(tmp_path / "out")
     assert back.shape == (150, H, W)
     np.testing.assert_allclose(back[3], resize_heatmap(lows[3], H, W), atol=2e-3)
+
+
+def test_predict_warns_in_one_line_on_a_video_unlike_the_training_data(tiny_run, tmp_path, capsys):
+    td = tiny_run.meta["training_data"]
+    assert td["sources"] == ["synthetic"] and td["fps"] == [10.0] and td["frame_sizes"] == [[96, 160]]
+    assert td["cases"] == len({e.case_id for e in tiny_run.events if e.split == "train"})
+    ev = tiny_run.events[0]
+    assert predict_cli(tiny_run, tmp_path, "--frames", "5", "--overlay", "none") == 0
+    assert "warning" not in capsys.readouterr().err  # a video like the training data
+    # the same clip at another size and rate
+    frames = read_all(ev.video, 12)
+    video = tmp_path / "other.mp4"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 15.0, (200, 120))
+    for i in range(13):
+        w.write(cv2.cvtColor(cv2.resize(frames[i], (200, 120)), cv2.COLOR_RGB2BGR))
+    w.release()
+    assert predict_cli(tiny_run, tmp_path, "--frames", "5", "--overlay", "none", out="b", video=video) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "warning" in ln]
+    assert len(lines) == 1, lines
+    assert "200x120 (WxH) vs trained 160x96" in lines[0] and "15 fps vs trained 10" in lines[0]
+    assert "synthetic benchmark only" in lines[0]
+    doc = json.loads((tmp_path / "b" / "regions.json").read_text())
+    assert doc["data_warning"] == lines[0] and doc["training_data"] == td

@@ -16,7 +16,7 @@ from affordtissue.evaluation.regions import MODES, RegionRule
 from affordtissue.inference.predictor import AffordancePredictor, PredictError, check_pair
 from affordtissue.inference.writers import check_output, write_prediction
 from affordtissue.io.video import FrameSource, VideoReadError
-from affordtissue.model.checkpoint import expectations_from_params, read_metadata
+from affordtissue.model.checkpoint import data_warning, expectations_from_params, read_metadata
 
 log = logging.getLogger(__name__)
 
@@ -85,13 +85,18 @@ def run(args) -> int:
                           args.threshold_mode or predictor.region.mode)
         context = predictor.describe_context(fps)
         print(context, file=sys.stderr)
+        first = src.read([src.first_index])[src.first_index]
+        warning = data_warning(predictor.meta, *first.shape[:2], fps)
+        if warning:
+            print(warning, file=sys.stderr)
         stream = predictor.predict_source(src, args.tool, args.action, times, args.batch_size,
                                           every=args.every or 1, fps=fps)
         meta = {"checkpoint": str(args.checkpoint), "video": str(args.video), "tool": args.tool,
                 "action": args.action, "fps": fps,
                 "clip": {"frames": predictor.clip.frames, "stride": predictor.clip.stride,
                          "size": list(predictor.clip.size), "context": predictor.clip.context,
-                         "trained_fps": predictor.clip.fps}, "context_frames": context}
+                         "trained_fps": predictor.clip.fps}, "context_frames": context,
+                "training_data": predictor.meta.get("training_data"), "data_warning": warning}
         t0 = time.perf_counter()
         doc = write_prediction(stream, out, rule, heatmap_format=args.heatmap_format,
                                overlay=args.overlay, fps=fps, meta=meta, overwrite=args.overwrite)

@@ -96,7 +96,41 @@ def checkpoint_meta(data, prompt_drop, history, train_cfg, region) -> dict:
         "samples_fingerprint": data.index.attrs.get("fingerprint"),
         "best_epoch": best["epoch"], "best": {k: v for k, v in best.items() if k.startswith("val_")},
         "train": asdict(train_cfg), "region": region.as_dict(), "fps": training_fps(data),
+        "training_data": training_data(data),
     }
+
+
+def training_data(data) -> dict:
+    """What the decoder was trained on (its training split, original views): the data sources,
+    the number of cases and events, the frame rates and the frame sizes (height, width)."""
+    rows = data.index.select("train", views=False)
+    col = data.index.columns
+    per_event = json.loads(data.index.attrs.get("event_fps") or "{}")
+    events = sorted(set(col["event_id"][rows]))
+    return {"sources": sorted(set(map(str, col["source"][rows]))), "cases": len(set(col["case_id"][rows])),
+            "events": len(events), "fps": sorted({float(per_event[e]) for e in events if e in per_event}),
+            "frame_sizes": sorted({(int(h), int(w)) for h, w in data.index.frame_size[rows]})}
+
+
+def data_warning(meta: dict, height: int, width: int, fps: float | None) -> str | None:
+    """One line when a video is unlike the checkpoint's training data (another frame size or
+    rate; the line says when that data was the synthetic benchmark only), else None."""
+    td = meta.get("training_data")
+    if not td:
+        return "warning: the checkpoint does not record its training data; its predictions on this video are unvalidated"
+    unlike = []
+    sizes = [tuple(s) for s in td.get("frame_sizes") or []]
+    if sizes and (int(height), int(width)) not in sizes:
+        unlike.append(f"frame size {width}x{height} (WxH) vs trained " + ", ".join(f"{w}x{h}" for h, w in sizes[:3]))
+    rates = td.get("fps") or []
+    if fps and rates and float(fps) not in rates:
+        unlike.append(f"{float(fps):g} fps vs trained " + ", ".join(f"{r:g}" for r in rates))
+    if not unlike:
+        return None
+    if td.get("sources") == ["synthetic"]:
+        unlike.append("it was trained on the synthetic benchmark only, never on real tissue")
+    return ("warning: this video is unlike the checkpoint's training data (" + "; ".join(unlike) +
+            f"; {td.get('cases')} cases of {', '.join(td.get('sources') or ['?'])}): treat its heatmaps as unvalidated")
 
 
 def training_fps(data) -> float | list | None:
