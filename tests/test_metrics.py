@@ -336,9 +336,38 @@ def test_results_table_has_saliency_columns_with_dashes_for_the_paper():
     rows = {line.split(" | ")[0][2:] + " / " + line.split(" | ")[1]: line for line in table[1:]}
     assert all(line.count("|") == 11 for line in table)
     assert rows["full model / paper"].endswith("| – | – | – |")
-    assert rows["full model (seed of `train.seed`) / this run"].endswith("| 0.400 | 1.25 | 2.50 |")
-    assert rows["full model, 2 seeds mean ± sd / this run"].endswith("| 0.500 ± 0.010 | 1.25 ± 0.00 | 2.50 ± 0.00 |")
+    main = "main model (`fusion` decoder, `minilm` + `None`; seed of `train.seed`) / this run"
+    base = "ablation base (`None` decoder, `minilm` + `pixels`; `ablations.base`), 2 seeds mean ± sd / this run"
+    assert rows[main].endswith("| 0.400 | 1.25 | 2.50 |")
+    assert rows[base].endswith("| 0.500 ± 0.010 | 1.25 ± 0.00 | 2.50 ± 0.00 |")
     assert rows["pair prior baseline / this run"].endswith("| 0.300 | 1.25 | 2.50 |")
     assert rows["centre prior baseline / this run"].endswith("| – | – | – |")  # no saliency keys: dashes
     # The ablation tables keep the paper's five columns.
     assert "SIM" not in ablations_md(ablations)
+
+
+def test_results_name_a_cross_attention_main_model_and_the_ablation_base_apart():
+    """After `dvc exp run -S decoder=cross_attn`: the single-seed row is the cross-attention main
+    model, the seeds row the adaLN ablation base, and the report says they differ."""
+    from affordtissue.evaluation.report import results_md
+
+    def block(pck):
+        return {**dict.fromkeys(METRIC_KEYS, 0.5), "pck@0.1": pck, "n": 4}
+
+    model = {"text_encoder": "minilm", "text_weights": "w", "vision_encoder": "efficientnet_lite0",
+             "vision_weights": "imagenet", "decoder": "cross_attn"}
+    full = {"overall": block(0.715), "per_pair": {}, "model": model}
+    base_run = {**model, "decoder": "adaln"}
+    ablations = {"full": {"seeds": [0, 1, 2], "mean": block(0.751), "std": dict.fromkeys(METRIC_KEYS, 0.014),
+                          "runs": {"0": {"run": base_run}}}}
+    md = results_md(full, None, ablations, {}, "figures")
+    rows = [line for line in md.splitlines() if "| this run " in line]
+    main = next(r for r in rows if "0.715" in r)
+    base = next(r for r in rows if "0.751" in r)
+    assert main.startswith("| main model (`cross_attn` decoder") and "adaln" not in main
+    assert base.startswith("| ablation base (`adaln` decoder") and "3 seeds mean ± sd" in base
+    assert not any(r.startswith("| full model") for r in rows)
+    assert "is not the ablation matrix's base" in md and "decoder `cross_attn`" in md
+    # the same decoder: no such note
+    ablations["full"]["runs"]["0"]["run"] = model
+    assert "is not the ablation matrix's base" not in results_md(full, None, ablations, {}, "figures")

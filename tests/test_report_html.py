@@ -56,8 +56,8 @@ def test_the_page_is_self_contained_and_holds_tables_figures_and_strips(report):
         img = cv2.imdecode(np.frombuffer(base64.b64decode(s.split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size
     # The tables of results.md and ablations.md, the predictions figure, and the strips.
-    assert "<table>" in text and "full model (seed of <code>train.seed</code>)" in text
-    assert "Per tool-action pair (full model)" in text and "No <code>full</code> variant was run." in text
+    assert "<table>" in text and "main model (<code>adaln</code> decoder" in text and "seed of <code>train.seed</code>" in text
+    assert "Per tool-action pair (main model)" in text and "No <code>full</code> variant was run." in text
     assert 'alt="predictions"' in text and "predictions.png not found" not in text
     assert "contact_sheet.png not found" in text  # the tiny run draws no contact sheet: said, not a broken <img>
     from affordtissue.pipeline.report import pick_events

@@ -108,6 +108,37 @@ def describe_run(doc: dict) -> str:
             f"decoder `{m.get('decoder')}`")
 
 
+RUN_KEYS = ("decoder", "text_encoder", "vision_encoder", "vision_weights")
+
+
+def _base_run(ablation_full: dict) -> dict:
+    runs = ablation_full.get("runs") or {}
+    return {"run": next(iter(runs.values())).get("run", {})} if runs else {}
+
+
+def _short(doc: dict) -> str:
+    m = doc.get("model") or doc.get("run") or {}
+    return f"`{m.get('decoder')}` decoder, `{m.get('text_encoder')}` + `{m.get('vision_encoder')}`"
+
+
+def differs_from_base(full: dict, ablation_full: dict) -> bool:
+    """Whether the main model's decoder or encoders differ from the ablation base's runs."""
+    main, base = full.get("model") or {}, _base_run(ablation_full).get("run") or {}
+    return bool(base) and any(k in main and k in base and main[k] != base[k] for k in RUN_KEYS)
+
+
+def main_label(full: dict) -> str:
+    """The main model's row: what it is, from its own metrics file (evaluate's `model`)."""
+    return f"main model ({_short(full)}; seed of `train.seed`)"
+
+
+def base_label(ablation_full: dict) -> str:
+    """The ablation base's row: what it is, from its own runs (ablate's `run`)."""
+    base = _base_run(ablation_full)
+    what = _short(base) + "; " if base else ""
+    return f"ablation base ({what}`ablations.base`), {len(ablation_full['seeds'])} seeds mean ± sd"
+
+
 def results_md(full: dict, baselines: dict | None, ablations: dict, externals: dict, figures: str) -> str:
     o = full["overall"]
     lines = ["# Results", "",
@@ -119,21 +150,24 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
     cols = METRICS + SALIENCY
     for row in ("full model", "SAM3 baseline", "Molmo-VLM baseline", "Qwen-VLM 8B baseline"):
         lines.append(f"| {row} | paper " + row_cells(paper_values(row), metrics=cols))
-    lines.append("| full model (seed of `train.seed`) | this run " + row_cells(o, metrics=cols))
+    lines.append(f"| {main_label(full)} | this run " + row_cells(o, metrics=cols))
     if "full" in ablations:
         a = ablations["full"]
-        lines.append(f"| full model, {len(a['seeds'])} seeds mean ± sd | this run "
-                     + row_cells(a["mean"], std=a["std"], metrics=cols))
+        lines.append(f"| {base_label(a)} | this run " + row_cells(a["mean"], std=a["std"], metrics=cols))
     for name, doc in (baselines or {}).items():
         lines.append(f"| {name.replace('_', ' ')} baseline | this run " + row_cells(doc["overall"], metrics=cols))
     for name, doc in externals.items():
         lines.append(f"| external: {name} | this run " + row_cells(doc["overall"], metrics=cols))
+    if "full" in ablations and differs_from_base(full, ablations["full"]):
+        lines += ["", f"The main model ({describe_run(full)}) is not the ablation matrix's base "
+                  f"({describe_run(_base_run(ablations['full']))}, `ablations.base` in params.yaml): "
+                  "the two rows are different models."]
     lines += ["", "SIM (histogram intersection, higher is better), NSS (higher) and KLD (lower) are the",
               "saliency metrics of the affordance-hotspot literature (docs/metrics.md); the paper reports",
               "none of them (–).", "", f"Test frames: {o['n']}; empty predicted regions: {o.get('empty', 0):.3f} of frames "
               "(each scored the image diagonal). Normalised by the image diagonal: "
               f"HD {o.get('hd_norm', float('nan')):.4f}, ASSD {o.get('assd_norm', float('nan')):.4f}.", "",
-              "## Per tool-action pair (full model)", "",
+              "## Per tool-action pair (main model)", "",
               "| pair | n " + HEADER + " HD / diag | ASSD / diag |", "|---|---|---|---|---|---|---|---|---|"]
     for pair in PAIR_NAMES:
         p = full["per_pair"].get(pair)
