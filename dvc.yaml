@@ -226,7 +226,7 @@ stages:
     plots:
     - metrics/pck_by_time.csv:
         x: s_before_onset
-        y: pck@0.1
+        y: pck_0_1
         template: linear
         cache: false
     - reports/figures/predictions.png:
@@ -345,7 +345,7 @@ stages:
         cache: false
     plots:
     - reports/ablations.csv:
-        x: pck@0.1
+        x: pck_0_1
         y: variant
         template: bar_horizontal
         cache: false

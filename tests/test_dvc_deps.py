@@ -135,3 +135,24 @@ def test_the_gitignore_dvc_writes_is_outside_every_directory_dep():
         assert "data/embeddings" in dirs  # the case this guards
         exposed = sorted(d for d in dirs if not repo.dvcignore.is_ignored_file(str(ROOT / d / ".gitignore")))
     assert not exposed, f"add '/<dir>/.gitignore' to .dvcignore for: {exposed}"
+
+
+def test_plot_fields_have_no_characters_dvcs_vega_templates_read_as_syntax():
+    """`pck@0.1` in a plot field breaks the templates' transforms ('@', '.' are Vega syntax); the
+    plot files name it pck_0_1, and the fields dvc.yaml plots exist in what writes them."""
+    from affordtissue.evaluation.report import ablation_chart
+    from affordtissue.pipeline.evaluate import pck_by_time
+
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    fields = {}
+    for st in stages.values():
+        for entry in st.get("plots", []):
+            if isinstance(entry, dict):
+                for path, spec in entry.items():
+                    fields[path] = [spec[k] for k in ("x", "y") if k in (spec or {})]
+    assert fields["metrics/pck_by_time.csv"] == ["s_before_onset", "pck_0_1"]
+    assert all(re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", f) for fs in fields.values() for f in fs), fields
+    curve = pck_by_time([{"s_before_onset": 0.3, "pck@0.1": 1.0, "pck@0.05": 0.0}])
+    assert {"s_before_onset", "pck_0_1", "pck_0_05"} <= set(curve[0])
+    chart = ablation_chart({"full": {"mean": {"pck@0.1": 0.5, "dice": 0.2, "assd": 9.0}, "std": {"pck@0.1": 0.01}}})
+    assert set(fields["reports/ablations.csv"]) <= set(chart.splitlines()[0].split(","))

@@ -230,8 +230,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def ablation_chart(ablations: dict) -> str:
-    """CSV of each variant's mean and sd PCK@0.1 (a bar chart in `dvc plots`)."""
-    lines = ["variant,pck@0.1,pck@0.1_sd,dice,assd"]
+    """CSV of each variant's mean and sd PCK@0.1 (a bar chart in `dvc plots`; field names
+    without '@' or '.', which DVC's Vega templates read as syntax)."""
+    lines = ["variant,pck_0_1,pck_0_1_sd,dice,assd"]
     for v, doc in ablations.items():
         m, sd = doc["mean"], doc["std"]
         lines.append(f"{v},{m['pck@0.1']:.6f},{sd['pck@0.1']:.6f},{m['dice']:.6f},{m['assd']:.6f}")

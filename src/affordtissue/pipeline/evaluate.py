@@ -76,12 +76,13 @@ def figure_rows(records, probs, data: CachedData | StreamedData, rows, events: d
 
 def pck_by_time(records, bin_s: float = 0.25) -> list[dict]:
     """PCK@0.05/0.1 over the frames in each `bin_s`-wide bin of time before onset (a curve for
-    `dvc plots`: the per-frame hits are 0/1)."""
+    `dvc plots`: the per-frame hits are 0/1; fields pck_0_1 and pck_0_05, as DVC's Vega templates
+    read '@' and '.' in a field name as syntax)."""
     bins: dict[float, list[dict]] = {}
     for r in records:
         bins.setdefault(round(math.floor(r["s_before_onset"] / bin_s) * bin_s + bin_s / 2, 4), []).append(r)
-    return [{"s_before_onset": b, "pck@0.1": round(float(np.mean([r["pck@0.1"] for r in rs])), 6),
-             "pck@0.05": round(float(np.mean([r["pck@0.05"] for r in rs])), 6), "n": len(rs)}
+    return [{"s_before_onset": b, "pck_0_1": round(float(np.mean([r["pck@0.1"] for r in rs])), 6),
+             "pck_0_05": round(float(np.mean([r["pck@0.05"] for r in rs])), 6), "n": len(rs)}
             for b, rs in sorted(bins.items())]
 
 
