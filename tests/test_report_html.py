@@ -96,6 +96,27 @@ def test_the_page_renders_in_headless_chromium(report, tmp_path):
     assert got.errors == [], got.errors
     assert got.images and all(complete and w > 0 and h > 0 for _, complete, w, h in got.images), got.images
     assert got.value[0] >= 2 and got.value[1] >= 2
+    # no horizontal overflow at 1280 px, and strip thumbnails wide enough to read the tip
+    for width in (1280, 1920):
+        with chromium.Browser() as b:
+            fit = b.load(report.as_uri(), width=width, height=900, expression=(
+                "[document.documentElement.scrollWidth, window.innerWidth, "
+                "Math.min(...Array.from(document.querySelectorAll('.cell img')).map(i => i.getBoundingClientRect().width))]"))
+        scroll, inner, thumb = fit.value
+        assert scroll <= inner, (width, scroll, inner)
+        assert thumb >= 300, (width, thumb)
     shot = cv2.imdecode(np.frombuffer(got.screenshot, np.uint8), cv2.IMREAD_COLOR)
     assert shot.shape[:2] == (900, 1280)
     assert len(np.unique(shot.reshape(-1, 3), axis=0)) > 50  # not blank: text, tables, images
+
+
+def test_wide_page_images_are_downscaled_and_narrow_ones_kept():
+    from affordtissue.evaluation.figures import encode_png
+    from affordtissue.pipeline.report import PAGE_IMAGE_WIDTH, page_png
+
+    wide = encode_png(np.random.default_rng(0).integers(0, 255, (600, 4000, 3), dtype=np.uint8))
+    small = page_png(wide)
+    img = cv2.imdecode(np.frombuffer(small, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape[1] == PAGE_IMAGE_WIDTH and img.shape[0] == 240 and len(small) < len(wide) / 4
+    narrow = encode_png(np.zeros((50, 80, 3), np.uint8))
+    assert page_png(narrow) == narrow

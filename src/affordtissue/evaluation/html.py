@@ -31,9 +31,10 @@ code { background: #eef1f4; padding: 0 3px; border-radius: 3px; font-size: 12px;
 img { max-width: 100%; height: auto; }
 figure { margin: 10px 0; }
 figcaption { color: #555; font-size: 13px; }
-.strip { display: flex; gap: 6px; overflow-x: auto; padding-bottom: 4px; }
-.cell { flex: 0 0 auto; background: #fff; border: 1px solid #ccd; padding: 4px; font-size: 12px; }
-.cell img { display: block; }
+.strip { display: grid; grid-template-columns: repeat(auto-fill, minmax(360px, 1fr)); gap: 6px; padding-bottom: 4px; }
+.cell { min-width: 0; background: #fff; border: 1px solid #ccd; padding: 4px; font-size: 13px; overflow-wrap: anywhere; }
+.cell img { display: block; width: 100%; height: auto; }
+.wide { overflow-x: auto; max-width: 100%; }
 .inside { color: #17803a; } .outside { color: #a86400; } .unknown { color: #777; }
 .stop { color: #fff; background: #c0262d; padding: 0 4px; border-radius: 3px; font-weight: bold; }
 .note { color: #555; }
@@ -106,10 +107,10 @@ def markdown_html(md: str, image: Callable[[str], str | None] = lambda src: None
             while i < len(lines) and lines[i].strip().startswith("|"):
                 rows.append(_cells(lines[i]))
                 i += 1
-            out.append("<table><thead><tr>" + "".join(f"<th>{_inline(c, image)}</th>" for c in head)
+            out.append('<div class="wide"><table><thead><tr>' + "".join(f"<th>{_inline(c, image)}</th>" for c in head)
                        + "</tr></thead><tbody>" + "".join(
                            "<tr>" + "".join(f"<td>{_inline(c, image)}</td>" for c in r) + "</tr>" for r in rows)
-                       + "</tbody></table>")
+                       + "</tbody></table></div>")
         elif s.startswith("- "):
             flush()
             items = []
@@ -147,7 +148,9 @@ class Strip:
     note: str = ""
 
 
-def strip_html(strip: Strip, width: int = 190) -> str:
+def strip_html(strip: Strip, width: int | None = None) -> str:
+    """An event strip: its frames in a grid of columns at least 360 px wide, wrapping onto new
+    rows, so the page never scrolls sideways (each image fills its column)."""
     cells = []
     for c in strip.cells:
         verdict = c.status if c.distance_px is None else f"{c.status}, {c.distance_px:.0f} px"

@@ -96,13 +96,30 @@ def build_strips(params, args) -> tuple[list, str]:
     return strips, note
 
 
+PAGE_IMAGE_WIDTH = 1600  # px: wider PNGs (the contact sheet) are downscaled for the page
+
+
+def page_png(png: bytes, max_width: int = PAGE_IMAGE_WIDTH) -> bytes:
+    """PNG bytes no wider than max_width (INTER_AREA downscale; narrower images unchanged)."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    if img is None or img.shape[1] <= max_width:
+        return png
+    h = round(img.shape[0] * max_width / img.shape[1])
+    ok, buf = cv2.imencode(".png", cv2.resize(img, (max_width, h), interpolation=cv2.INTER_AREA),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return buf.tobytes() if ok else png
+
+
 def image_resolver(base: Path):
-    """image(src) for evaluation.html.markdown_html: the data URI of a PNG relative to `base`."""
+    """image(src) for evaluation.html.markdown_html: the data URI of a PNG relative to `base`
+    (at most PAGE_IMAGE_WIDTH px wide)."""
     def image(src: str) -> str | None:
         p = base / src
         if p.suffix.lower() != ".png" or not p.is_file():
             return None
-        return page_html.data_uri(p.read_bytes())
+        return page_html.data_uri(page_png(p.read_bytes()))
     return image
 
 
