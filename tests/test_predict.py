@@ -437,3 +437,26 @@ def test_predict_warns_in_one_line_on_a_video_unlike_the_training_data(tiny_run,
     assert "synthetic benchmark only" in lines[0]
     doc = json.loads((tmp_path / "b" / "regions.json").read_text())
     assert doc["data_warning"] == lines[0] and doc["training_data"] == td
+
+
+def test_predict_help_is_fast_it_imports_no_torch():
+    import subprocess
+    import sys
+
+    from affordtissue.evaluation.regions import MODES
+    from affordtissue.inference import predict
+
+    assert predict.MODES == MODES
+    code = ("import sys; from affordtissue.cli import main\n"
+            "try:\n    main(['predict', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ}).stdout
+    assert "--overlay" in out and out.strip().endswith("False"), out[-300:]
+
+
+def test_overlay_plays_at_the_rate_of_the_predicted_frames(tiny_run, tmp_path):
+    assert predict_cli(tiny_run, tmp_path, "--every", "4") == 0
+    cap = cv2.VideoCapture(str(tmp_path / "out" / "overlay.mp4"))
+    assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(tiny_run.events[0].fps / 4, rel=1e-3)
+    cap.release()

@@ -10,13 +10,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from affordtissue.config import load_params, resolve_device
 from affordtissue.constants import ACTIONS, TOOLS
-from affordtissue.evaluation.regions import MODES, RegionRule
-from affordtissue.inference.predictor import AffordancePredictor, PredictError, check_pair
-from affordtissue.inference.writers import check_output, write_prediction
-from affordtissue.io.video import FrameSource, VideoReadError
-from affordtissue.model.checkpoint import data_warning, expectations_from_params, read_metadata
+MODES = ("relative", "absolute")  # evaluation.regions.MODES; the modules that need torch load in run(), so --help is fast
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +19,8 @@ log = logging.getLogger(__name__)
 def parse_times(frames: Sequence[int] | None, seconds: Sequence[float] | None,
                 fps: float | None) -> list[int] | None:
     """Target frame indices from --frames and --seconds (None when neither: every frame)."""
+    from affordtissue.inference.predictor import PredictError
+
     out: list[int] = list(frames or [])
     if seconds:
         if not fps:
@@ -42,8 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, help="predict every N-th frame")
     p.add_argument("--fps", type=float, help="frame rate of a frame folder (for --seconds and the overlay video)")
     p.add_argument("--out", required=True, help="output folder (heatmaps, regions.json, overlay)")
-    p.add_argument("--heatmap-format", choices=("npy", "h5"), default="npy")
-    p.add_argument("--overlay", choices=("mp4", "png", "none"), default="mp4")
+    p.add_argument("--heatmap-format", choices=("npy", "h5"), default="npy",
+                   help="heatmaps at the decoder's resolution: heatmaps.npy or heatmaps.h5 (gzip); "
+                        "writers.read_heatmaps resizes them to the frame")
+    p.add_argument("--overlay", choices=("mp4", "png", "none"), default="mp4",
+                   help="the frames with the heatmap and region drawn: overlay.mp4 (at the predicted frames' "
+                        "own rate), overlay/<frame>.png, or none (fastest)")
     p.add_argument("--threshold", type=float, default=None,
                    help="region threshold (default: the one the checkpoint's metrics were scored with)")
     p.add_argument("--threshold-mode", choices=MODES, default=None,
@@ -51,8 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", help="a params.yaml the checkpoint must match (clip, encoders, prompt)")
     p.add_argument("--vision-weights", help="local path of the vision weights, when moved since training")
     p.add_argument("--siglip2-model", help="local folder of the SigLIP 2 text model, when moved")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--device", default="auto", help="auto (CUDA when present, else CPU) | cpu | cuda | cuda:N")
+    p.add_argument("--batch-size", type=int, default=8, help="clips per encoder batch")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.add_argument("--missing-frames", choices=("error", "hold"), default=None,
                    help="gaps in a numbered frame folder: hold (the last earlier frame stands in) or error "
@@ -60,6 +61,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    from affordtissue.config import load_params, resolve_device
+    from affordtissue.evaluation.regions import RegionRule
+    from affordtissue.inference.predictor import AffordancePredictor, PredictError, check_pair
+    from affordtissue.inference.writers import check_output, write_prediction
+    from affordtissue.io.video import FrameSource, VideoReadError
+    from affordtissue.model.checkpoint import data_warning, expectations_from_params, read_metadata
+
     # Cheap checks first: a bad pair, output or video fails before any encoder loads.
     check_pair(args.tool, args.action)
     if args.every is not None and args.every < 1:
@@ -99,7 +107,8 @@ def run(args) -> int:
                 "training_data": predictor.meta.get("training_data"), "data_warning": warning}
         t0 = time.perf_counter()
         doc = write_prediction(stream, out, rule, heatmap_format=args.heatmap_format,
-                               overlay=args.overlay, fps=fps, meta=meta, overwrite=args.overwrite)
+                               overlay=args.overlay, fps=fps, meta=meta, overwrite=args.overwrite,
+                               overlay_fps=fps / args.every if fps and args.every else None)
     n = len(doc["frames"])
     log.info("predicted %d frames in %.1f s -> %s (%d with a region, rule %s %g)", n, time.perf_counter() - t0,
              out, sum(r["polygon"] is not None for r in doc["frames"]), rule.mode, rule.threshold)

@@ -39,12 +39,14 @@ def check_output(out, overwrite: bool) -> Path:
 
 def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRule, *,
                      heatmap_format: str = "npy", overlay: str = "mp4", fps: float | None = None,
-                     meta: dict | None = None, overwrite: bool = False) -> dict:
+                     meta: dict | None = None, overwrite: bool = False, overlay_fps: float | None = None) -> dict:
     """Write heatmaps, regions.json (regions under `rule`) and an overlay for a stream of
     predictions into folder `out`; returns the regions record.
 
     Everything is built in a temporary folder beside `out` and renamed into place at the end,
-    so an error (a bad video, an interrupt) leaves no partial output.
+    so an error (a bad video, an interrupt) leaves no partial output. The overlay video plays at
+    `overlay_fps` (the rate of the predicted frames: fps / N for every N-th frame; default fps),
+    each frame captioned with the pair, its time and the peak.
     """
     from affordtissue.evaluation.figures import caption, peak_caption
     from affordtissue.evaluation.figures import overlay as draw_overlay
@@ -72,13 +74,15 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
                 lowres.append(low)
                 frames_idx.append(int(p.t0))
                 if overlay != "none":
-                    img = caption(draw_overlay(p.frame, hm, rule), peak_caption(hm))
+                    pair = f"{meta['action']}-{meta['tool']} " if meta and "tool" in meta else ""
+                    when = f"t {p.t0 / fps:.2f} s" if fps else f"frame {p.t0}"
+                    img = caption(draw_overlay(p.frame, hm, rule), f"{pair}{when}, {peak_caption(hm)}")
                     if overlay == "png":
                         write_png(work / "overlay" / f"{p.t0:06d}.png", img)
                     else:
                         if writer is None:
                             writer = cv2.VideoWriter(str(work / "overlay.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
-                                                     float(fps or 25.0), (size[1], size[0]))
+                                                     float(overlay_fps or fps or 25.0), (size[1], size[0]))
                             if not writer.isOpened():
                                 raise RuntimeError(f"cannot open an mp4 writer in {work}")
                         writer.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
