@@ -272,21 +272,27 @@ def test_the_stable_region_is_the_predictions_moving_average():
 
 
 def test_monitor_score_on_the_tiny_runs_events_and_veers_with_the_true_region(tiny_run, tmp_path):
-    from affordtissue.data.manifest import load_tips
+    from affordtissue.data.manifest import labelled_frames, load_tips, load_track
     from affordtissue.inference.monitor_score import MonitorScore, load_veers, score_nominal, score_veer
     from affordtissue.synth.monitor_demo import TruthRegion, write_veers
 
     H_, W_ = tiny_run.configs["synth"].height, tiny_run.configs["synth"].width
     nominal = []
     for ev in tiny_run.events:
-        truth = TruthRegion(np.load(ev.track), (H_, W_), ClipSpec(4, 2, (8, 8)))
+        track = load_track(ev)  # annotated on [first_frame, onset]: other frames hold the nearest annotation
+        annotated = np.flatnonzero(labelled_frames(track))
+        nearest = annotated[np.abs(np.arange(len(track))[:, None] - annotated[None]).argmin(axis=1)]
+        truth = TruthRegion(track[nearest], (H_, W_), ClipSpec(4, 2, (8, 8)))
         nominal.append(score_nominal(truth, ev, load_tips(ev)))
     write_veers(tiny_run.configs["synth"], tmp_path / "veers")
     veers = []
     for v in load_veers(tmp_path / "veers" / "veers.json"):
         veers.append(score_veer(TruthRegion(np.load(v["track"]), (H_, W_), ClipSpec(4, 2, (8, 8))), v))
     s = MonitorScore(nominal, veers).summary()
-    assert s["nominal_events"] == len(tiny_run.events) and s["false_stops"] == 0 and s["unknown_share"] == 0
+    # unknown: the frames where the acting tool's tip is out of view (the contract records no tip there)
+    hidden = [~np.isfinite(load_tips(e)[e.first_frame:e.onset_frame]).all(axis=1) for e in tiny_run.events]
+    assert s["nominal_events"] == len(tiny_run.events) and s["false_stops"] == 0
+    assert s["unknown_share"] == pytest.approx(np.concatenate(hidden).mean(), abs=1e-3)
     assert s["veer_events"] == 6 and s["veers_stopped"] == 6  # every veer of every pair is stopped ...
     assert all(not r["stopped_before_start"] and r["frames_to_stop"] > 0 for r in veers)  # ... after it starts
     ev = tiny_run.events[0]
@@ -298,7 +304,7 @@ def test_evaluate_writes_the_monitors_figures(tiny_run, tmp_path):
 
     params = tmp_path / "params.yaml"
     p = dict(tiny_run.params)
-    p["data"] = {**p["data"], "root": str(tiny_run.synth_dir), "manifest": str(tiny_run.manifest)}
+    p["data"] = {**p["data"], "root": str(tiny_run.synth_dir), "input": str(tiny_run.synth_dir / "index.csv")}
     params.write_text(yaml.safe_dump(p))
     write_veers(tiny_run.configs["synth"], tmp_path / "veers")
     d = tmp_path / "m"
