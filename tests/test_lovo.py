@@ -9,7 +9,7 @@ seconds on the tiny clip and decoder.
 from __future__ import annotations
 
 import json
-import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -31,7 +31,8 @@ TINY = ["clip.px=[32,32]", "clip.frames=4", "targets.px=[16,16]", "model.dim=32"
 
 
 def _few_frames(dst: Path) -> tuple[Path, Path]:
-    """(labels, videos) of the dev videos cut to their first frames (frames linked, not copied)."""
+    """(labels, videos) of the dev videos cut to their first frames (copied: a frame linked from
+    outside data.root is refused)."""
     labels, videos = dst / "labels", dst / "videos"
     labels.mkdir(parents=True)
     for vid, last in CUT.items():
@@ -41,7 +42,7 @@ def _few_frames(dst: Path) -> tuple[Path, Path]:
         (videos / vid).mkdir(parents=True)
         for png in sorted((DEV / "videos" / vid).glob("*.png")):
             if int(png.stem) <= last:
-                os.symlink(png, videos / vid / png.name)
+                shutil.copy(png, videos / vid / png.name)
     return labels, videos
 
 
@@ -159,3 +160,24 @@ def test_a_fold_reruns_after_an_edit_to_any_module_it_runs_or_new_frames(tmp_pat
     monkeypatch.setattr(type(manifest), "read_bytes", real)
     (frames / "000002.png").write_bytes(b"b")
     assert lovo.fold_key(params, seeds, manifest, [frames]) != key
+
+
+def test_lovo_reads_the_affordtissue_contract_with_the_import_stages_params(tmp_path):
+    """Any source the import stage reads: the contract fixture (tests/contract_data.py), its
+    cases as the held-out videos, tracks and tips carried into the roles manifest."""
+    from contract_data import write_contract
+
+    index = write_contract(tmp_path / "contract")
+    args = ["lovo", "--input", str(index), "--root", str(tmp_path / "contract"), "--params", str(REPO / "params.yaml"),
+            "--preset", "", "-S", "data.source=affordtissue", "-S", "sampling.min_pre_action=1",
+            "-S", "clip.stride=2", "--seeds", "0", "--videos", "heichole_1", "--work", str(tmp_path / "work"),
+            "--out", str(tmp_path / "out")]
+    for s in TINY:
+        args += ["-S", s]
+    assert cli_main(args) == 0
+    doc = json.loads((tmp_path / "out" / "lovo.json").read_text())
+    assert doc["source"] == "affordtissue" and doc["videos"] == ["heichole_1"]
+    fold = doc["folds"]["heichole_1"]
+    assert fold["test_video"] == ["heichole_1"] and "heichole_1" not in fold["train_videos"]
+    assert fold["samples"]["test"] == 1  # the one clip of that case, annotated on one frame
+    assert (tmp_path / "work" / "import" / "tracks.npz").exists()

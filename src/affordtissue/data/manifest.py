@@ -208,18 +208,15 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
     video = _contained(path, i, raw, "video", root)
     if not video.exists():
         raise _err(path, i, "video", f"not found: {video}")
-    track = ""
-    if raw.get("track"):
-        t = _contained(path, i, raw, "track", root)
-        if not t.exists():
-            raise _err(path, i, "track", f"not found: {t}")
-        track = str(t)
-    tips = ""
-    if raw.get("tips"):
-        t = _contained(path, i, raw, "tips", root)
-        if not t.exists():
-            raise _err(path, i, "tips", f"not found: {t}")
-        tips = str(t)
+    def optional_file(name: str) -> str:
+        if not raw.get(name):
+            return ""
+        f = _contained(path, i, raw, name, root)
+        if not f.exists():
+            raise _err(path, i, name, f"not found: {f}")
+        return str(f)
+
+    track, tips = optional_file("track"), optional_file("tips")
     split = str(raw.get("split") or "")
     if split and split not in SPLITS:
         raise _err(path, i, "split", f"unknown split {split!r}; valid: {', '.join(SPLITS)}")

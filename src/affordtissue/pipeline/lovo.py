@@ -101,14 +101,32 @@ def lovo_params(params_path, preset: str | None, sets, source_input=None, root=N
     return params
 
 
-def roles_manifest(events, path) -> None:
+def roles_manifest(events, path) -> list[Path]:
     """Write every event twice: as a training event (its ids) and as a test event (event and
-    case id + TEST_ROLE)."""
-    from affordtissue.data.manifest import write_manifest
+    case id + TEST_ROLE). The events' tracks and tips go into `roles_tracks.npz` and
+    `roles_tips.npz` beside it, keyed by the roles' event ids (an .npz member is named by its
+    event's id); returns those files."""
+    from affordtissue.data.manifest import load_tips, load_track, write_manifest
+    from affordtissue.io.atomic import save_npz
 
+    path = Path(path)
+    train = [dataclasses.replace(e, split="train") for e in events]
     test = [dataclasses.replace(e, split="test", event_id=e.event_id + TEST_ROLE, case_id=e.case_id + TEST_ROLE)
             for e in events]
-    write_manifest([dataclasses.replace(e, split="train") for e in events] + test, path)
+    side = []
+    for name, load in (("track", load_track), ("tips", load_tips)):
+        arrays = {}
+        for e in events:
+            if getattr(e, name):
+                a = load(e)
+                arrays[e.event_id] = arrays[e.event_id + TEST_ROLE] = a
+        if arrays:
+            side.append(path.parent / f"roles_{'tracks' if name == 'track' else 'tips'}.npz")
+            save_npz(side[-1], arrays)
+            train = [dataclasses.replace(r, **{name: str(side[-1])}) if getattr(r, name) else r for r in train]
+            test = [dataclasses.replace(r, **{name: str(side[-1])}) if getattr(r, name) else r for r in test]
+    write_manifest(train + test, path)
+    return side
 
 
 def own_cases(index) -> np.ndarray:
@@ -404,15 +422,14 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
     if len(cases) < 2:
         raise ValueError(f"{manifest}: LOVO needs at least two videos with events, got {cases}")
     device = device_of(params)
-    roles = manifest.parent / "roles.csv"  # beside the import's tracks.npz and tips.npz, which it names
-    roles_manifest(events, roles)
+    roles = manifest.parent / "roles.csv"  # the roles' tracks and tips beside it: the decode of its folder reads them
+    side = roles_manifest(events, roles)
     fold_docs, fold_records, timings = {}, [], {"import_s": round(time.perf_counter() - t_all, 2), "folds": {}}
     roles_data = None
     for k, v in enumerate(folds):
         log.info("lovo: fold %d/%d, holding out %s", k + 1, len(folds), v)
         t = time.perf_counter()
         fdir = work / v
-        side = sorted({f for e in events for f in (e.track, e.tips) if f})
         key = fold_key(params, seeds, [roles, *side], {e.video for e in events}, held_out=v)
         done = _read_fold(fdir / "fold.json", key)
         if done is not None:
