@@ -1,7 +1,7 @@
 # CholecT50 (real surgery): frame folders at 1 fps with triplet labels, read by the import stage
 # (importer.cholect50 in params.yaml holds its settings). One experiment:
 #   affordtissue exp-preset cholect50 -S data.input=<labels> -S data.root=<videos> \
-#       -S 'importer.cholect50.splits={VID68: train, VID70: val, VID73: test}'
+#       -S '++importer.cholect50.splits={VID68: train, VID70: val, VID73: test}'
 # (without splits, the split params assign the videos).
 # The public snapshot keeps only labelled frames: gaps in the folders are held (the last earlier
 # frame stands in; the count is recorded per sample). At 1 fps the stride counts seconds.

@@ -281,7 +281,7 @@ def test_the_cli_under_torchrun_equals_one_process(tmp_path, capsys):
 
     samples = write_decoded(tmp_path / "samples.h5", n=130)
     params = apply_overrides(repo_params(), {
-        "device": "auto", "clip.frames": 4, "clip.stride": 2, "clip.px": [32, 32], "vision_encoder.amp": "none",
+        "device": "auto", "clip.frames": 4, "clip.stride": 2, "clip.px": [32, 32], "targets.px": [16, 16], "vision_encoder.amp": "none",
         "embed.launcher": "torchrun --standalone --nproc-per-node 2"})
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
     args = ["--params", tmp_path / "params.yaml", "--samples", samples, "--encoder", "pixels", "--context", "clip"]

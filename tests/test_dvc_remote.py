@@ -168,7 +168,8 @@ def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tiny_pr
     # stages named are those downstream of them, and upstream only synthesize, import and decode
     # for the videos left on clone 1, which is the change `--allow-missing` skips.
     status = json.loads(run([dvc(), "status", "--json"], two))
-    assert set(status) - UPSTREAM == DOWNSTREAM, status
+    # veers (the monitor's veering clips, which evaluate reads) had not run at the stores commit
+    assert set(status) - UPSTREAM - {"veers"} == DOWNSTREAM, status
     assert status["synthesize"] == [{"changed outs": {"data/synthetic": "not in cache"}}], status["synthesize"]
     assert status["import"] == [{"changed deps": {"data/synthetic": "deleted", "data/synthetic/index.csv": "deleted"}},
                                 {"changed outs": {"data/imported": "not in cache"}}], status["import"]

@@ -231,8 +231,11 @@ def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
     proj = make_project(tmp_path, tiny_params())
     bin_ = Path(sys.executable).parent
     tiny = ["clip.px=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
-            f"data.input={DEV / 'labels'}", "importer.cholect50.splits={VID68: train, VID70: val, VID73: test}",
-            "ablations.seeds=[0]", "ablations.variants={full:{}}", "vision_encoder.stages.efficientnet_lite0=[2,3]"]
+            f"data.input={DEV / 'labels'}", "++importer.cholect50.splits={VID68: train, VID70: val, VID73: test}",
+            "ablations.seeds=[0]", "ablations.variants={full:{}}", "vision_encoder.stages.efficientnet_lite0=[2,3]",
+            # DVC merges a mapping given to -S into the one it replaces: the preset's pixels control
+            # (model.patch 4 for 224 px) stays, at the tiny clip's patch
+            "ablations.variants.pixels_control={vision_encoder.name: pixels, model.patch: 8}"]
     cmd = [str(bin_ / "affordtissue"), "exp-preset", "cholect50"]
     for s in tiny:
         cmd += ["-S", s]

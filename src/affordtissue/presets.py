@@ -21,7 +21,7 @@ from pathlib import Path
 
 import yaml
 
-from affordtissue.config import ConfigError, apply_overrides, load_params
+from affordtissue.config import ConfigError, apply_overrides, load_params, thaw
 
 log = logging.getLogger(__name__)
 
@@ -62,17 +62,36 @@ def hydra_value(v) -> str:
     raise ConfigError(f"preset value {v!r}: not a YAML scalar, list or mapping")
 
 
+def with_keys(params, dotted) -> dict:
+    """A plain copy of params where each dotted key's last part exists: a key that `-S ++key=...`
+    adds to a mapping (a new ablation variant, a case split) is added here as None, so the
+    overrides can be checked as DVC will apply them."""
+    out = thaw(params)
+    for key in dotted:
+        *head, last = key.split(".")
+        node = out
+        for k in head:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict) and last not in node:
+            node[last] = None
+    return out
+
+
 def preset_command(name: str, params_path="params.yaml", extra_sets=(), dvc_args=(), dvc: str = "dvc") -> list[str]:
     """The `dvc exp run` command of a preset, checked against params (ConfigError naming the key)."""
     path, overrides = load_preset(name, Path(params_path).parent)
     sets = dict(overrides)
+    added = set(overrides)  # the command below sets the preset's keys with `++`
     for item in extra_sets:
         key, sep, value = item.partition("=")
         if not sep:
             raise ConfigError(f"-S {item!r}: expected key=value")
+        if key.startswith("++"):
+            key = key[2:]
+            added.add(key)
         sets[key] = yaml.safe_load(value)
     try:
-        apply_overrides(load_params(params_path), sets)
+        apply_overrides(with_keys(load_params(params_path), added), sets)
     except ConfigError as e:
         raise ConfigError(f"preset {path}: {e}") from None
     cmd = [dvc, "exp", "run", "-n", Path(name).stem, *dvc_args]
