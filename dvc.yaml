@@ -26,9 +26,23 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/io
-    - src/affordtissue/synth
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/importers/__init__.py
+    - src/affordtissue/data/importers/contract.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/pipeline/__init__.py
+    - src/affordtissue/pipeline/synthesize.py
+    - src/affordtissue/synth/__init__.py
+    - src/affordtissue/synth/anatomy.py
+    - src/affordtissue/synth/dataset.py
+    - src/affordtissue/synth/render.py
+    - src/affordtissue/synth/scene.py
+    - src/affordtissue/synth/tools.py
     params:
     - synth
     - data.source
@@ -46,9 +60,18 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/evaluation
-    - src/affordtissue/io
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/importers/__init__.py
+    - src/affordtissue/data/importers/cholect50.py
+    - src/affordtissue/data/importers/contract.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/evaluation/__init__.py
+    - src/affordtissue/evaluation/contact.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/ingest.py
     params:
     - data
@@ -70,13 +93,45 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/encoders
-    - src/affordtissue/evaluation
-    - src/affordtissue/inference
-    - src/affordtissue/io
-    - src/affordtissue/model
-    - src/affordtissue/synth
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/compat.py
+    - src/affordtissue/data/importers/__init__.py
+    - src/affordtissue/data/importers/contract.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/data/prompts.py
+    - src/affordtissue/data/regions.py
+    - src/affordtissue/data/sampling.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/encoders/__init__.py
+    - src/affordtissue/encoders/common.py
+    - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/pixels.py
+    - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/torchvideo.py
+    - src/affordtissue/encoders/video.py
+    - src/affordtissue/encoders/weights.py
+    - src/affordtissue/evaluation/__init__.py
+    - src/affordtissue/evaluation/figures.py
+    - src/affordtissue/inference/__init__.py
+    - src/affordtissue/inference/predictor.py
+    - src/affordtissue/inference/safety.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/amp.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/model/__init__.py
+    - src/affordtissue/model/checkpoint.py
+    - src/affordtissue/model/decoders.py
+    - src/affordtissue/pipeline/__init__.py
+    - src/affordtissue/pipeline/veers.py
+    - src/affordtissue/synth/__init__.py
+    - src/affordtissue/synth/anatomy.py
+    - src/affordtissue/synth/dataset.py
+    - src/affordtissue/synth/monitor_demo.py
+    - src/affordtissue/synth/render.py
+    - src/affordtissue/synth/scene.py
+    - src/affordtissue/synth/tools.py
     params:
     - synth
     - data.source
@@ -93,8 +148,18 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/io
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/augment.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/data/samples.py
+    - src/affordtissue/data/sampling.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/prefetch.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/decode.py
     params:
     - data.root
@@ -117,9 +182,29 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/encoders
-    - src/affordtissue/io
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/augment.py
+    - src/affordtissue/data/compat.py
+    - src/affordtissue/data/prompts.py
+    - src/affordtissue/data/samples.py
+    - src/affordtissue/data/store_build.py
+    - src/affordtissue/data/stores.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/encoders/__init__.py
+    - src/affordtissue/encoders/common.py
+    - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/pixels.py
+    - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/torchvideo.py
+    - src/affordtissue/encoders/video.py
+    - src/affordtissue/encoders/weights.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/amp.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/distributed.py
+    - src/affordtissue/io/heap.py
+    - src/affordtissue/io/lock.py
+    - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/embed.py
     params:
     - text_encoder
@@ -141,9 +226,29 @@ stages:
       - src/affordtissue/cli.py
       - src/affordtissue/config.py
       - src/affordtissue/constants.py
-      - src/affordtissue/data
-      - src/affordtissue/encoders
-      - src/affordtissue/io
+      - src/affordtissue/data/__init__.py
+      - src/affordtissue/data/augment.py
+      - src/affordtissue/data/compat.py
+      - src/affordtissue/data/prompts.py
+      - src/affordtissue/data/samples.py
+      - src/affordtissue/data/store_build.py
+      - src/affordtissue/data/stores.py
+      - src/affordtissue/data/targets.py
+      - src/affordtissue/encoders/__init__.py
+      - src/affordtissue/encoders/common.py
+      - src/affordtissue/encoders/frame.py
+      - src/affordtissue/encoders/pixels.py
+      - src/affordtissue/encoders/text.py
+      - src/affordtissue/encoders/torchvideo.py
+      - src/affordtissue/encoders/video.py
+      - src/affordtissue/encoders/weights.py
+      - src/affordtissue/io/__init__.py
+      - src/affordtissue/io/amp.py
+      - src/affordtissue/io/cores.py
+      - src/affordtissue/io/distributed.py
+      - src/affordtissue/io/heap.py
+      - src/affordtissue/io/lock.py
+      - src/affordtissue/pipeline/__init__.py
       - src/affordtissue/pipeline/embed.py
       params:
       - clip
@@ -168,11 +273,27 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/encoders
-    - src/affordtissue/evaluation
-    - src/affordtissue/io
-    - src/affordtissue/model
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/augment.py
+    - src/affordtissue/data/cache.py
+    - src/affordtissue/data/compat.py
+    - src/affordtissue/data/prompts.py
+    - src/affordtissue/data/regions.py
+    - src/affordtissue/data/samples.py
+    - src/affordtissue/data/stores.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/encoders/__init__.py
+    - src/affordtissue/encoders/weights.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/amp.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/heap.py
+    - src/affordtissue/io/prefetch.py
+    - src/affordtissue/model/__init__.py
+    - src/affordtissue/model/checkpoint.py
+    - src/affordtissue/model/decoders.py
+    - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/train.py
     params:
     - decoder
@@ -203,13 +324,10 @@ stages:
       --stores data/embeddings --manifest data/imported/manifest.csv --checkpoint models/full/model.safetensors
       --out metrics/full.json --frames-out metrics/full_frames.csv --curve-out metrics/pck_by_time.csv
       --predictions data/predictions/full.npz --figure reports/figures/predictions.png
-      --monitor-out metrics/monitor.json --monitor-events-out metrics/monitor_events.json
-      --veers data/veers/veers.json
     deps:
     - models/full/model.safetensors
     - data/imported
     - ${data.root}
-    - data/veers
     - data/decoded/samples.h5
     - data/embeddings/text/${text_encoder.name}.zarr
     - data/embeddings/video_${vision_encoder.name}_${vision_encoder.context}.zarr
@@ -218,12 +336,32 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/encoders
-    - src/affordtissue/evaluation
-    - src/affordtissue/inference
-    - src/affordtissue/io
-    - src/affordtissue/model
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/augment.py
+    - src/affordtissue/data/cache.py
+    - src/affordtissue/data/compat.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/data/prompts.py
+    - src/affordtissue/data/regions.py
+    - src/affordtissue/data/samples.py
+    - src/affordtissue/data/stores.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/encoders/__init__.py
+    - src/affordtissue/encoders/weights.py
+    - src/affordtissue/evaluation/__init__.py
+    - src/affordtissue/evaluation/figures.py
+    - src/affordtissue/evaluation/metrics.py
+    - src/affordtissue/evaluation/scoring.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/heap.py
+    - src/affordtissue/io/prefetch.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/model/__init__.py
+    - src/affordtissue/model/checkpoint.py
+    - src/affordtissue/model/decoders.py
+    - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/evaluate.py
     params:
     - data.root
@@ -242,12 +380,8 @@ stages:
     - data/predictions/full.npz
     - metrics/full_frames.csv:
         cache: false
-    - metrics/monitor_events.json:
-        cache: false
     metrics:
     - metrics/full.json:
-        cache: false
-    - metrics/monitor.json:
         cache: false
     plots:
     - metrics/pck_by_time.csv:
@@ -256,6 +390,74 @@ stages:
         template: linear
         cache: false
     - reports/figures/predictions.png:
+        cache: false
+
+
+  monitor:
+    # The safety monitor scored on evaluate's test events and the veering clips, the checkpoint's
+    # predictor run live on the videos (the encoders' code is this stage's, not evaluate's).
+    cmd: >-
+      python stages/monitor.py --params params.yaml --manifest data/imported/manifest.csv
+      --checkpoint models/full/model.safetensors --frames metrics/full_frames.csv --veers data/veers/veers.json
+      --out metrics/monitor.json --events-out metrics/monitor_events.json
+    deps:
+    - models/full/model.safetensors
+    - metrics/full_frames.csv
+    - data/imported
+    - ${data.root}
+    - data/veers
+    - stages/monitor.py
+    - src/affordtissue/__init__.py
+    - src/affordtissue/cli.py
+    - src/affordtissue/config.py
+    - src/affordtissue/constants.py
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/compat.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/data/prompts.py
+    - src/affordtissue/data/regions.py
+    - src/affordtissue/data/sampling.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/encoders/__init__.py
+    - src/affordtissue/encoders/common.py
+    - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/pixels.py
+    - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/torchvideo.py
+    - src/affordtissue/encoders/video.py
+    - src/affordtissue/encoders/weights.py
+    - src/affordtissue/inference/__init__.py
+    - src/affordtissue/inference/monitor_score.py
+    - src/affordtissue/inference/predictor.py
+    - src/affordtissue/inference/safety.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/amp.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/model/__init__.py
+    - src/affordtissue/model/checkpoint.py
+    - src/affordtissue/model/decoders.py
+    - src/affordtissue/pipeline/__init__.py
+    - src/affordtissue/pipeline/monitor.py
+    params:
+    - data.root
+    - decode.missing_frames
+    - decoder
+    - clip
+    - text_encoder.name
+    - vision_encoder
+    - prompt
+    - targets
+    - model
+    - train
+    - eval
+    - cache
+    outs:
+    - metrics/monitor_events.json:
+        cache: false
+    metrics:
+    - metrics/monitor.json:
         cache: false
 
   baselines:
@@ -267,9 +469,19 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/evaluation
-    - src/affordtissue/io
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/augment.py
+    - src/affordtissue/data/regions.py
+    - src/affordtissue/data/samples.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/evaluation/__init__.py
+    - src/affordtissue/evaluation/baselines.py
+    - src/affordtissue/evaluation/metrics.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/pipeline/__init__.py
+    - src/affordtissue/pipeline/baselines.py
     params:
     - targets
     - eval
@@ -291,11 +503,30 @@ stages:
       - src/affordtissue/cli.py
       - src/affordtissue/config.py
       - src/affordtissue/constants.py
-      - src/affordtissue/data
-      - src/affordtissue/encoders
-      - src/affordtissue/evaluation
-      - src/affordtissue/io
-      - src/affordtissue/model
+      - src/affordtissue/data/__init__.py
+      - src/affordtissue/data/augment.py
+      - src/affordtissue/data/cache.py
+      - src/affordtissue/data/compat.py
+      - src/affordtissue/data/prompts.py
+      - src/affordtissue/data/regions.py
+      - src/affordtissue/data/samples.py
+      - src/affordtissue/data/stores.py
+      - src/affordtissue/data/targets.py
+      - src/affordtissue/encoders/__init__.py
+      - src/affordtissue/encoders/weights.py
+      - src/affordtissue/evaluation/__init__.py
+      - src/affordtissue/evaluation/metrics.py
+      - src/affordtissue/evaluation/scoring.py
+      - src/affordtissue/io/__init__.py
+      - src/affordtissue/io/amp.py
+      - src/affordtissue/io/atomic.py
+      - src/affordtissue/io/cores.py
+      - src/affordtissue/io/distributed.py
+      - src/affordtissue/io/heap.py
+      - src/affordtissue/io/prefetch.py
+      - src/affordtissue/model/__init__.py
+      - src/affordtissue/model/checkpoint.py
+      - src/affordtissue/model/decoders.py
       - src/affordtissue/pipeline/__init__.py
       - src/affordtissue/pipeline/ablate.py
       - src/affordtissue/pipeline/train.py
@@ -351,12 +582,38 @@ stages:
     - src/affordtissue/cli.py
     - src/affordtissue/config.py
     - src/affordtissue/constants.py
-    - src/affordtissue/data
-    - src/affordtissue/encoders
-    - src/affordtissue/evaluation
-    - src/affordtissue/inference
-    - src/affordtissue/io
-    - src/affordtissue/model
+    - src/affordtissue/data/__init__.py
+    - src/affordtissue/data/compat.py
+    - src/affordtissue/data/manifest.py
+    - src/affordtissue/data/prompts.py
+    - src/affordtissue/data/regions.py
+    - src/affordtissue/data/sampling.py
+    - src/affordtissue/data/targets.py
+    - src/affordtissue/encoders/__init__.py
+    - src/affordtissue/encoders/common.py
+    - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/pixels.py
+    - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/torchvideo.py
+    - src/affordtissue/encoders/video.py
+    - src/affordtissue/encoders/weights.py
+    - src/affordtissue/evaluation/__init__.py
+    - src/affordtissue/evaluation/figures.py
+    - src/affordtissue/evaluation/html.py
+    - src/affordtissue/evaluation/report.py
+    - src/affordtissue/inference/__init__.py
+    - src/affordtissue/inference/predictor.py
+    - src/affordtissue/inference/safety.py
+    - src/affordtissue/inference/strips.py
+    - src/affordtissue/io/__init__.py
+    - src/affordtissue/io/amp.py
+    - src/affordtissue/io/atomic.py
+    - src/affordtissue/io/cores.py
+    - src/affordtissue/io/video.py
+    - src/affordtissue/model/__init__.py
+    - src/affordtissue/model/checkpoint.py
+    - src/affordtissue/model/decoders.py
+    - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/report.py
     params:
     - ablations

@@ -23,7 +23,8 @@ sys.path.insert(0, str(ROOT / "src"))
 from affordtissue.config import load_params, section  # noqa: E402
 from affordtissue.data.cache import load_for_params
 from affordtissue.data.samples import read_clips
-from affordtissue.encoders.text import build_prompt, load_text_encoder  # noqa: E402
+from affordtissue.data.prompts import build_prompt
+from affordtissue.encoders.text import load_text_encoder  # noqa: E402
 from affordtissue.encoders.video import load_video_encoder  # noqa: E402
 from affordtissue.pipeline.train import train_decoder, train_rows
 

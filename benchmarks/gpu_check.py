@@ -7,14 +7,14 @@
 1. Builds `--clips` synthetic clips of `--frames` x `--size` x `--size` uint8 RGB on the device (a
    moving bright disc over drifting sinusoidal texture; the disc's last position is the target).
 2. Embeds them with `--encoder` (default swin3d_t: KINETICS400_V1 if it is in the torch hub cache,
-   else the seeded random init; efficientnet_lite*: the installed imagenet weights; --weights to choose) at `--amp` (default auto: encoders.resolve_amp), timed:
+   else the seeded random init; efficientnet_lite*: the installed imagenet weights; --weights to choose) at `--amp` (default auto: io.amp.resolve_amp), timed:
    clips/s and peak GPU memory (torch.cuda.max_memory_allocated).
 3. Parity: the first `--cpu-clips` clips again on the CPU in fp32, compared stage by stage with
    the device's fp32 features (TF32 off; tolerance --tol-fp32, relative L2) and its `--amp`
    features (tolerance --tol-amp: bf16/fp16 rounding).
 4. Trains the paper's adaLN decoder (affordtissue.model.decoders.build_decoder, heatmap_loss; model args
    as train.train_decoder builds them from the `model` section of `--params`, the loss weights
-   from its `loss` section) for `--steps` steps on the device features under encoders.autocast,
+   from its `loss` section) for `--steps` steps on the device features under io.amp.autocast,
    timed: steps/s, peak memory, first and last loss.
 
 Without a CUDA device (and no --device) it prints one line and exits 0. Exit 1 when a parity
@@ -128,8 +128,9 @@ def main(argv=None) -> int:
         device = torch.device("cuda", torch.cuda.current_device())
 
     from affordtissue.config import load_params, section
-    from affordtissue.encoders import autocast, resolve_amp
-    from affordtissue.encoders.video import load_video_encoder, torchvision_weights_path
+    from affordtissue.io.amp import autocast, resolve_amp
+    from affordtissue.encoders.torchvideo import torchvision_weights_path
+    from affordtissue.encoders.video import load_video_encoder
     from affordtissue.model.decoders import (
         build_decoder,
         count_parameters,

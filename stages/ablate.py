@@ -1,8 +1,9 @@
-"""DVC stage `ablate`: a thin entry point; the work is in the library (`affordtissue ablate --help`)."""
+"""DVC stage `ablate`: `affordtissue ablate` (its code: src/affordtissue/pipeline/ablate.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import ablate
 
 if __name__ == "__main__":
-    sys.exit(main(["ablate", *sys.argv[1:]]))
+    sys.exit(run_command("ablate", ablate, sys.argv[1:]))

@@ -1,8 +1,9 @@
-"""DVC stage `baselines`: a thin entry point; the work is in the library (`affordtissue baselines --help`)."""
+"""DVC stage `baselines`: `affordtissue baselines` (its code: src/affordtissue/pipeline/baselines.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import baselines
 
 if __name__ == "__main__":
-    sys.exit(main(["baselines", *sys.argv[1:]]))
+    sys.exit(run_command("baselines", baselines, sys.argv[1:]))

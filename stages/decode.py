@@ -1,8 +1,9 @@
-"""DVC stage `decode`: a thin entry point; the work is in the library (`affordtissue decode --help`)."""
+"""DVC stage `decode`: `affordtissue decode` (its code: src/affordtissue/pipeline/decode.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import decode
 
 if __name__ == "__main__":
-    sys.exit(main(["decode", *sys.argv[1:]]))
+    sys.exit(run_command("decode", decode, sys.argv[1:]))

@@ -1,8 +1,9 @@
-"""DVC stage `embed_video`: a thin entry point; the work is in the library (`affordtissue embed-video --help`)."""
+"""DVC stage `embed_video`: `affordtissue embed-video` (its code: src/affordtissue/pipeline/embed.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import embed
 
 if __name__ == "__main__":
-    sys.exit(main(["embed-video", *sys.argv[1:]]))
+    sys.exit(run_command("embed-video", embed, sys.argv[1:]))

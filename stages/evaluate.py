@@ -1,8 +1,9 @@
-"""DVC stage `evaluate`: a thin entry point; the work is in the library (`affordtissue evaluate --help`)."""
+"""DVC stage `evaluate`: `affordtissue evaluate` (its code: src/affordtissue/pipeline/evaluate.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import evaluate
 
 if __name__ == "__main__":
-    sys.exit(main(["evaluate", *sys.argv[1:]]))
+    sys.exit(run_command("evaluate", evaluate, sys.argv[1:]))

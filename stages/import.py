@@ -1,8 +1,9 @@
-"""DVC stage `import`: a thin entry point; the work is in the library (`affordtissue import --help`)."""
+"""DVC stage `import`: `affordtissue import` (its code: src/affordtissue/pipeline/ingest.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import ingest
 
 if __name__ == "__main__":
-    sys.exit(main(["import", *sys.argv[1:]]))
+    sys.exit(run_command("import", ingest, sys.argv[1:]))

@@ -1,8 +1,9 @@
-"""DVC stage `report`: a thin entry point; the work is in the library (`affordtissue report --help`)."""
+"""DVC stage `report`: `affordtissue report` (its code: src/affordtissue/pipeline/report.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import report
 
 if __name__ == "__main__":
-    sys.exit(main(["report", *sys.argv[1:]]))
+    sys.exit(run_command("report", report, sys.argv[1:]))

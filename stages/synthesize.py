@@ -1,8 +1,9 @@
-"""DVC stage `synthesize`: a thin entry point; the work is in the library (`affordtissue synthesize --help`)."""
+"""DVC stage `synthesize`: `affordtissue synthesize` (its code: src/affordtissue/pipeline/synthesize.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import synthesize
 
 if __name__ == "__main__":
-    sys.exit(main(["synthesize", *sys.argv[1:]]))
+    sys.exit(run_command("synthesize", synthesize, sys.argv[1:]))

@@ -1,8 +1,9 @@
-"""DVC stage `train`: a thin entry point; the work is in the library (`affordtissue train --help`)."""
+"""DVC stage `train`: `affordtissue train` (its code: src/affordtissue/pipeline/train.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import train
 
 if __name__ == "__main__":
-    sys.exit(main(["train", *sys.argv[1:]]))
+    sys.exit(run_command("train", train, sys.argv[1:]))

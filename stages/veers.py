@@ -1,8 +1,9 @@
-"""DVC stage `veers`: a thin entry point; the work is in the library (`affordtissue veers --help`)."""
+"""DVC stage `veers`: `affordtissue veers` (its code: src/affordtissue/pipeline/veers.py)."""
 
 import sys
 
-from affordtissue.cli import main
+from affordtissue.cli import run_command
+from affordtissue.pipeline import veers
 
 if __name__ == "__main__":
-    sys.exit(main(["veers", *sys.argv[1:]]))
+    sys.exit(run_command("veers", veers, sys.argv[1:]))

@@ -120,7 +120,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     from affordtissue.config import section
     from affordtissue.data.cache import load_for_params
     from affordtissue.data.manifest import load_manifest
-    from affordtissue.evaluation.regions import RegionRule
+    from affordtissue.data.regions import RegionRule
     from affordtissue.model.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
     from affordtissue.pipeline import train as tr
     from affordtissue.pipeline.decode import decode_events

@@ -22,7 +22,7 @@ from affordtissue.evaluation.external import (
     score_external,
 )
 from affordtissue.evaluation.figures import caption, figure_grid, overlay, peak_caption
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 
 from conftest import repo_params
 

@@ -1,5 +1,6 @@
-"""dvc.yaml lists, for every stage, all the package code the stage runs: a stage whose code
-changed must rerun (an edit to targets.py reruns train and evaluate)."""
+"""dvc.yaml lists, for every stage, exactly the package code the stage runs: a stage whose code
+changed must rerun (an edit to targets.py reruns train and evaluate), and one whose code did not
+change must not (an edit to the report's HTML reruns no training)."""
 
 from __future__ import annotations
 
@@ -68,33 +69,59 @@ def closure(start: set[Path]) -> set[Path]:
 
 
 def stage_modules(cmd: str) -> set[Path]:
-    """The package modules a stage's command runs: stages/<x>.py -> the cli command's module."""
-    from affordtissue.cli import COMMANDS
-
+    """The files a stage's command runs: its stages/<x>.py script and that script's import
+    closure in the package (the script imports its pipeline/ module and cli.run_command)."""
     script = re.search(r"stages/(\w+)\.py", cmd)
     assert script, f"stage command does not run a stages/ script: {cmd}"
-    text = (ROOT / "stages" / f"{script.group(1)}.py").read_text()
-    command = re.search(r'main\(\["([\w-]+)"', text).group(1)
     script = ROOT / "stages" / f"{script.group(1)}.py"
-    start = {module_file("affordtissue.cli"), module_file(COMMANDS[command][0])}
-    return {script} | closure(start | imports_of(script))
+    return {script} | closure(imports_of(script))
 
 
-def covered(path: Path, deps: list[str]) -> bool:
-    rel = path.relative_to(ROOT).as_posix()
-    return any(rel == d or rel.startswith(d.rstrip("/") + "/") for d in deps)
+def listed_files(deps: list[str]) -> set[Path]:
+    """The code files a stage's deps name: stages/ scripts and package files, folders expanded."""
+    out = set()
+    for d in deps:
+        path = ROOT / d
+        if not (d.startswith("src/") or d.startswith("stages/")):
+            continue
+        out |= set(path.rglob("*.py")) if path.is_dir() else {path}
+    return out
 
 
-def test_every_stage_lists_the_package_code_it_runs():
-    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
-    missing = {}
+def code_deps_mismatch(dvc_yaml: Path = ROOT / "dvc.yaml") -> dict:
+    """{stage: {"missing": [...], "extra": [...]}} for every stage whose code deps differ from the
+    files its command imports."""
+    stages = yaml.safe_load(dvc_yaml.read_text())["stages"]
+    out = {}
     for name, st in stages.items():
         body = st.get("do", st)
-        deps = [str(d) for d in body.get("deps", [])]
-        lost = sorted(p.relative_to(ROOT).as_posix() for p in stage_modules(body["cmd"]) if not covered(p, deps))
-        if lost:
-            missing[name] = lost
-    assert not missing, "dvc.yaml stages miss code deps:\n" + "\n".join(f"  {k}: {v}" for k, v in missing.items())
+        runs = stage_modules(body["cmd"])
+        listed = listed_files([str(d) for d in body.get("deps", [])])
+        missing = sorted(p.relative_to(ROOT).as_posix() for p in runs - listed)
+        extra = sorted(p.relative_to(ROOT).as_posix() for p in listed - runs)
+        if missing or extra:
+            out[name] = {"missing": missing, "extra": extra}
+    return out
+
+
+def test_every_stage_lists_exactly_the_code_it_runs():
+    """No module listed that the stage does not import (an edit to it would rerun the stage for
+    nothing), and none it imports missing (an edit to it would leave a stale output)."""
+    bad = code_deps_mismatch()
+    assert not bad, "dvc.yaml code deps differ from the stages' imports:\n" + "\n".join(
+        f"  {k}: missing {v['missing']}, not imported {v['extra']}" for k, v in bad.items())
+
+
+def test_the_deps_check_fails_on_a_missing_and_on_an_extra_dep(tmp_path):
+    doc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    deps = doc["stages"]["train"]["deps"]
+    deps.remove("src/affordtissue/model/decoders.py")
+    deps.append("src/affordtissue/evaluation/html.py")
+    broken = tmp_path / "dvc.yaml"
+    broken.write_text(yaml.safe_dump(doc))
+    bad = code_deps_mismatch(broken)
+    assert bad["train"] == {"missing": ["src/affordtissue/model/decoders.py"],
+                            "extra": ["src/affordtissue/evaluation/html.py"]}
 
 
 def test_the_import_walk_sees_function_level_imports():
@@ -103,9 +130,14 @@ def test_the_import_walk_sees_function_level_imports():
     assert {"figures.py", "targets.py", "samples.py", "regions.py", "checkpoint.py", "decoders.py"} <= mods
 
 
-def test_stage_scripts_only_call_the_cli():
+def test_stage_scripts_run_their_own_pipeline_module():
+    from affordtissue.cli import COMMANDS
+
     for script in sorted((ROOT / "stages").glob("*.py")):
-        assert re.search(r'main\(\["[\w-]+"', script.read_text()), script
+        text = script.read_text()
+        m = re.search(r'run_command\("([\w-]+)", (\w+), ', text)
+        assert m, script
+        assert f"from affordtissue.pipeline import {m.group(2)}" in text and COMMANDS[m.group(1)][0] == m.group(2), script
 
 
 def test_the_trained_decoder_is_a_dvc_artifact_labelled_with_its_encoders():

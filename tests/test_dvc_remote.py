@@ -32,7 +32,7 @@ VIDEO_STORE = "data/embeddings/video_efficientnet_lite0_clip.zarr"
 TRAIN_INPUTS = ("data/decoded/samples.h5", "data/embeddings/text/minilm.zarr", VIDEO_STORE)
 UPSTREAM = {"synthesize", "import", "decode", "embed_text", "embed_video@efficientnet_lite0_clip"}
 # Every stage downstream of the stores in the tiny project (one video store, two ablation variants).
-DOWNSTREAM = {"train", "evaluate", "baselines", "ablate@full", "ablate@no_tool", "report"}
+DOWNSTREAM = {"train", "evaluate", "monitor", "baselines", "ablate@full", "ablate@no_tool", "report"}
 CHECKPOINT = "models/full/model.safetensors"
 
 
@@ -168,7 +168,7 @@ def test_stores_pushed_once_train_on_another_clone_and_fetch_the_decoder(tiny_pr
     # stages named are those downstream of them, and upstream only synthesize, import and decode
     # for the videos left on clone 1, which is the change `--allow-missing` skips.
     status = json.loads(run([dvc(), "status", "--json"], two))
-    # veers (the monitor's veering clips, which evaluate reads) had not run at the stores commit
+    # veers (the monitor's veering clips, which the monitor stage reads) had not run at the stores commit
     assert set(status) - UPSTREAM - {"veers"} == DOWNSTREAM, status
     assert status["synthesize"] == [{"changed outs": {"data/synthetic": "not in cache"}}], status["synthesize"]
     assert status["import"] == [{"changed deps": {"data/synthetic": "deleted", "data/synthetic/index.csv": "deleted"}},

@@ -22,7 +22,7 @@ from affordtissue.data.stores import (
     open_video_store,
     partial_path,
 )
-from affordtissue.encoders.text import PROMPT_VARIANTS, prompt_row
+from affordtissue.data.prompts import PROMPT_VARIANTS, prompt_row
 from affordtissue.encoders.video import VideoEncoder, load_video_encoder
 from affordtissue.pipeline import embed
 
@@ -86,7 +86,7 @@ def clean(samples, tmp_path_factory):
 
 def test_video_store_layout_and_attrs(clean, samples):
     feats, attrs = open_video_store(clean, {"encoder": "swin3d_t", "context": "clip"})
-    # 2C channels: the mean over time and the last step (encoders.video.pool_time)
+    # 2C channels: the mean over time and the last step (encoders.common.pool_time)
     assert [f.shape for f in feats] == [(N, 2 * 96, 8, 8), (N, 2 * 192, 4, 4)]
     assert all(f.dtype == np.float16 and np.isfinite(f).all() and np.abs(f).sum(axis=(1, 2, 3)).all() for f in feats)
     with h5py.File(samples) as f:

@@ -9,13 +9,12 @@ import pytest
 import torch
 
 from affordtissue.constants import PAIRS
-from affordtissue.encoders import file_sha256
-from affordtissue.encoders.text import (
-    PROMPT_VARIANTS, EncoderWeightsMissing, all_prompts, build_prompt, load_text_encoder, prompt_row,
-)
-from affordtissue.encoders.video import (
-    KINETICS_MEAN, KINETICS_STD, context_clip, load_video_encoder, preprocess,
-)
+from affordtissue.encoders.weights import file_sha256
+from affordtissue.data.prompts import PROMPT_VARIANTS, all_prompts, build_prompt, prompt_row
+from affordtissue.encoders.text import load_text_encoder
+from affordtissue.encoders.weights import EncoderWeightsMissing
+from affordtissue.encoders.common import KINETICS_MEAN, KINETICS_STD, context_clip, preprocess
+from affordtissue.encoders.video import load_video_encoder
 
 torch.set_num_threads(1)
 TEMPLATE = "{surgery}: the {tool} will {action} tissue. predict where the {tool} will {action} on the tissue."
@@ -289,7 +288,7 @@ def test_fused_window_attention_matches_torchvision():
 
     from torchvision.models.video import swin3d_t
 
-    from affordtissue.encoders.video import SwinStages
+    from affordtissue.encoders.torchvideo import SwinStages
 
     torch.manual_seed(0)
     net = swin3d_t().eval()

@@ -202,7 +202,7 @@ def test_1_a_refused_dvc_exp_run_during_repro_train_records_no_wrong_params(tiny
 
 
 def _lite_weights(tmp_path: Path, perturb: float = 0.0) -> Path:
-    from affordtissue.encoders.frame import wheel_weights_path
+    from affordtissue.encoders.weights import wheel_weights_path
 
     sd = torch.load(wheel_weights_path("efficientnet_lite0"), map_location="cpu", weights_only=True)
     if perturb:
@@ -220,7 +220,7 @@ def test_2_a_changed_weights_file_makes_the_store_stale(tiny_run, tmp_path, caps
     from affordtissue.config import load_params
     from affordtissue.data.cache import load_for_params
     from affordtissue.data.stores import read_attrs
-    from affordtissue.encoders import file_sha256
+    from affordtissue.encoders.weights import file_sha256
 
     weights = _lite_weights(tmp_path)
     over = {"vision_encoder.name": "efficientnet_lite0",
@@ -244,7 +244,8 @@ def test_2_a_changed_weights_file_makes_the_store_stale(tiny_run, tmp_path, caps
 
 
 def test_2_and_9_the_wheel_file_is_checked_by_its_name_and_a_missing_one_is_named(tmp_path, monkeypatch):
-    from affordtissue.encoders import EncoderWeightsMissing, frame
+    from affordtissue.encoders import frame
+    from affordtissue.encoders.weights import EncoderWeightsMissing
 
     real = frame.wheel_weights_path("efficientnet_lite0")
     copy = tmp_path / real.name
@@ -263,7 +264,7 @@ def test_9_a_safetensors_copy_of_the_wheel_weights_loads_by_key_names(tmp_path):
     from safetensors.torch import save_file
 
     from affordtissue.encoders import frame
-    from affordtissue.encoders.video import state_sha256
+    from affordtissue.encoders.common import state_sha256
 
     sd = torch.load(frame.wheel_weights_path("efficientnet_lite0"), map_location="cpu", weights_only=True)
     path = tmp_path / "lite0.safetensors"

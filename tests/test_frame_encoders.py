@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from affordtissue.encoders import EncoderWeightsMissing, file_sha256
-from affordtissue.encoders.frame import LITE, build_lite, map_by_position, wheel_weights_path
-from affordtissue.encoders.video import load_video_encoder, pool_time, preprocess
+from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
+from affordtissue.encoders.frame import LITE, build_lite, map_by_position
+from affordtissue.encoders.weights import wheel_weights_path
+from affordtissue.encoders.common import pool_time, preprocess
+from affordtissue.encoders.video import load_video_encoder
 
 skimage_data = pytest.importorskip("skimage.data", reason="scikit-image (a test requirement) ships the photos")
 
@@ -39,7 +41,7 @@ def test_imagenet_weights_recognise_the_bundled_photos(name):
 
 def test_imagenet_normalisation_matters():
     # mean = std = 0.5 is what these weights were trained with; Kinetics' statistics shift the input.
-    from affordtissue.encoders.video import KINETICS_MEAN, KINETICS_STD
+    from affordtissue.encoders.common import KINETICS_MEAN, KINETICS_STD
 
     net, _, (mean, std) = build_lite("efficientnet_lite0", "imagenet", seed=0)
     assert (mean, std) == ((0.5,) * 3, (0.5,) * 3)

@@ -98,7 +98,7 @@ def test_tiny_pipeline_end_to_end_and_decoder_change_reruns_only_train_and_evalu
     run(["git", "commit", "-qm", "plots shown"], proj)
 
     second = run([dvc(), "exp", "run", "-S", "decoder=cross_attn"], proj)
-    assert ran_stages(second) == {"train", "evaluate", "report"}, second[-2000:]
+    assert ran_stages(second) == {"train", "evaluate", "monitor", "report"}, second[-2000:]
 
 
 @pytest.mark.slow
@@ -169,7 +169,7 @@ def test_own_manifest_from_a_cholect50_video_runs_end_to_end(tmp_path):
 
 @pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "presets").glob("*.yaml")))
 def test_every_checked_in_preset_names_only_params_keys(name):
-    from affordtissue.presets import preset_command
+    from affordtissue.pipeline.exp_preset import preset_command
 
     cmd = preset_command(name, params_path=ROOT / "params.yaml", dvc_args=(), dvc="dvc")
     assert cmd[:3] == ["dvc", "exp", "run"] and "-S" in cmd
@@ -183,7 +183,7 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_projec
     import torch
     from torchvision.models.video import r3d_18, swin3d_t
 
-    from affordtissue.encoders.text import all_prompts
+    from affordtissue.data.prompts import all_prompts
     from test_encoders import _tiny_siglip2_folder
 
     p = tiny_params()
@@ -247,3 +247,34 @@ def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
     full = json.loads((proj / "metrics/full.json").read_text())
     assert full["overall"]["n"] > 0
     assert "centre prior baseline" in (proj / "reports/results.md").read_text()
+
+
+@pytest.mark.slow
+def test_an_edit_reruns_only_the_stages_that_run_the_edited_file(tiny_project, tmp_path):
+    """dvc.yaml's code deps are each stage's import closure: a comment added to the CholecT50
+    importer, the report's HTML or the swin3d_t builder is no reason to retrain; one added to the
+    decoders is, for the main model and every ablation."""
+    proj = tiny_project.copy_to(tmp_path / "proj")
+    pkg = proj / "src" / "affordtissue"
+    ablates = {s for s in ran_stages("".join(tiny_project.logs.values())) if s.startswith("ablate@")}
+    assert ablates
+
+    def status_after_edit(rel: str) -> set[str]:
+        path = pkg / rel
+        before = path.read_text()
+        path.write_text(before + "\n# a one-line comment\n")
+        try:
+            env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+            out = subprocess.run([dvc(), "status", "--json"], cwd=proj, env=env, capture_output=True, text=True,
+                                 timeout=SUBPROCESS_TIMEOUT_S)
+            assert out.returncode == 0, out.stderr
+            return set(json.loads(out.stdout or "{}"))
+        finally:
+            path.write_text(before)
+
+    for rel in ("data/importers/cholect50.py", "evaluation/html.py", "encoders/torchvideo.py"):
+        listed = status_after_edit(rel)
+        assert listed, f"{rel}: no stage lists it"
+        assert not {s for s in listed if s in ("train", "evaluate") or s.startswith("ablate@")}, (rel, listed)
+    listed = status_after_edit("model/decoders.py")
+    assert {"train", "evaluate"} | ablates <= listed, listed

@@ -13,7 +13,7 @@ import yaml
 from affordtissue import cli
 from affordtissue.data.samples import read_clips
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.evaluation.regions import RegionRule, region_polygon
+from affordtissue.data.regions import RegionRule, region_polygon
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.inference.predictor import AffordancePredictor, FramePrediction, PredictError
 from affordtissue.inference.writers import read_heatmaps, write_prediction
@@ -70,7 +70,7 @@ def test_prompt_and_settings_come_from_the_checkpoint(tiny_run, predictor):
     assert trained_settings(tiny_run.meta)["vision_encoder.name"] == "swin3d_t"
     # the live text embedding is the stored row
     from affordtissue.constants import PAIRS
-    from affordtissue.encoders.text import prompt_row
+    from affordtissue.data.prompts import prompt_row
 
     row = prompt_row(PAIRS.index(("dissect", "hook")))
     np.testing.assert_allclose(predictor.text_embedding("hook", "dissect")[0].numpy(),
@@ -444,8 +444,8 @@ def test_predict_help_is_fast_it_imports_no_torch():
     import subprocess
     import sys
 
-    from affordtissue.evaluation.regions import MODES
-    from affordtissue.inference import predict
+    from affordtissue.data.regions import MODES
+    from affordtissue.pipeline import predict
 
     assert predict.MODES == MODES
     code = ("import sys; from affordtissue.cli import main\n"

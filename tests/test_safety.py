@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from affordtissue import cli
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 from affordtissue.inference.predictor import ClipSpec, PredictError
 from affordtissue.inference.safety import MonitorConfig, SafetyMonitor
 from affordtissue.io.video import FrameSource, preprocess_frames
@@ -299,7 +299,7 @@ def test_monitor_score_on_the_tiny_runs_events_and_veers_with_the_true_region(ti
     assert nominal[0]["frames"] == ev.onset_frame - ev.first_frame
 
 
-def test_evaluate_writes_the_monitors_figures(tiny_run, tmp_path):
+def test_the_monitor_stage_writes_the_monitors_figures(tiny_run, tmp_path):
     from affordtissue.synth.monitor_demo import write_veers
 
     params = tmp_path / "params.yaml"
@@ -311,9 +311,11 @@ def test_evaluate_writes_the_monitors_figures(tiny_run, tmp_path):
     argv = ["evaluate", "--params", str(params), "--samples", str(tiny_run.samples), "--stores", str(tiny_run.root),
             "--manifest", str(tiny_run.manifest), "--checkpoint", str(tiny_run.checkpoint),
             "--out", str(d / "full.json"), "--frames-out", str(d / "frames.csv"), "--curve-out", str(d / "curve.csv"),
-            "--predictions", str(d / "pred.npz"), "--figure", str(d / "fig.png"),
-            "--monitor-out", str(d / "monitor.json"), "--monitor-events-out", str(d / "monitor_events.json"),
-            "--veers", str(tmp_path / "veers" / "veers.json")]
+            "--predictions", str(d / "pred.npz"), "--figure", str(d / "fig.png")]
+    assert cli.main(argv) == 0
+    argv = ["monitor", "--params", str(params), "--manifest", str(tiny_run.manifest), "--checkpoint",
+            str(tiny_run.checkpoint), "--frames", str(d / "frames.csv"), "--veers", str(tmp_path / "veers" / "veers.json"),
+            "--out", str(d / "monitor.json"), "--events-out", str(d / "monitor_events.json")]
     assert cli.main(argv) == 0
     summary = json.loads((d / "monitor.json").read_text())
     records = json.loads((d / "monitor_events.json").read_text())

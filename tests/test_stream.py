@@ -91,7 +91,7 @@ def test_streamed_batches_and_targets_are_the_in_memory_ones(tiny_run, sharded):
 def test_streamed_evaluation_gives_the_in_memory_metrics(tiny_run, sharded):
     from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.config import section
-    from affordtissue.evaluation.regions import RegionRule
+    from affordtissue.data.regions import RegionRule
 
     rule = RegionRule.from_config(section(tiny_run.params, "eval"))
     mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)

@@ -14,7 +14,8 @@ import yaml
 
 from affordtissue.constants import PAIRS
 from affordtissue.data.importers.contract import import_contract
-from affordtissue.synth import anatomy, cli, dataset
+from affordtissue.pipeline import synthesize as cli
+from affordtissue.synth import anatomy, dataset
 from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, timing
 
 from conftest import cfg_of, repo_params

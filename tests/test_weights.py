@@ -24,9 +24,11 @@ import torch
 import yaml
 from test_encoders import SURGERY, TEMPLATE, _tiny_siglip2_folder
 
-from affordtissue import encoders
-from affordtissue.encoders import EncoderWeightsMissing, autocast, file_sha256, resolve_amp
-from affordtissue.encoders.text import all_prompts, load_text_encoder
+from affordtissue.io import amp
+from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
+from affordtissue.io.amp import autocast, resolve_amp
+from affordtissue.data.prompts import all_prompts
+from affordtissue.encoders.text import load_text_encoder
 from affordtissue.encoders.video import load_video_encoder
 
 torch.set_num_threads(1)
@@ -313,7 +315,7 @@ def test_minilm_loads_from_its_package_without_network(monkeypatch, no_network):
 
 def test_wanted_reads_plain_params():
     from affordtissue.config import apply_overrides
-    from affordtissue.encoders.weights import wanted
+    from affordtissue.pipeline.fetch_weights import wanted
 
     from conftest import repo_params
 
@@ -348,7 +350,7 @@ def test_wanted_reads_plain_params():
 def test_fetch_weights_names_the_installed_efficientnet_file(tmp_path, capsys, no_network):
     from affordtissue.cli import main
     from affordtissue.config import apply_overrides
-    from affordtissue.encoders.frame import wheel_weights_path
+    from affordtissue.encoders.weights import wheel_weights_path
 
     from conftest import repo_params
 
@@ -409,9 +411,9 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
 # ---- autocast ----
 
 def test_resolve_amp_follows_the_hardware(monkeypatch):
-    monkeypatch.setattr(encoders, "cpu_has_native_bf16", lambda: False)
+    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: False)
     assert resolve_amp("auto", "cpu") == "none"  # emulated bf16 ran swin3d_t at 0.49x fp32
-    monkeypatch.setattr(encoders, "cpu_has_native_bf16", lambda: True)
+    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: True)
     assert resolve_amp("auto", "cpu") == "bf16"
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
     assert resolve_amp("auto", "cuda") == "bf16"
@@ -425,25 +427,25 @@ def test_resolve_amp_follows_the_hardware(monkeypatch):
 
 
 def test_native_bf16_probe_uses_torch_then_cpuinfo(monkeypatch):
-    encoders.cpu_has_native_bf16.cache_clear()
+    amp.cpu_has_native_bf16.cache_clear()
     try:
         for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
             monkeypatch.setattr(torch.cpu, probe, lambda: False, raising=False)
-        monkeypatch.setattr(encoders, "_cpuinfo_flags", lambda: {"avx512f", "avx2"})
-        assert encoders.cpu_has_native_bf16() is False  # AVX-512 without BF16: emulated
-        encoders.cpu_has_native_bf16.cache_clear()
-        monkeypatch.setattr(encoders, "_cpuinfo_flags", lambda: {"avx512f", "amx_bf16", "amx_tile"})
-        assert encoders.cpu_has_native_bf16() is True
-        encoders.cpu_has_native_bf16.cache_clear()
+        monkeypatch.setattr(amp, "_cpuinfo_flags", lambda: {"avx512f", "avx2"})
+        assert amp.cpu_has_native_bf16() is False  # AVX-512 without BF16: emulated
+        amp.cpu_has_native_bf16.cache_clear()
+        monkeypatch.setattr(amp, "_cpuinfo_flags", lambda: {"avx512f", "amx_bf16", "amx_tile"})
+        assert amp.cpu_has_native_bf16() is True
+        amp.cpu_has_native_bf16.cache_clear()
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
-        monkeypatch.setattr(encoders, "_cpuinfo_flags", lambda: set())
-        assert encoders.cpu_has_native_bf16() is True
+        monkeypatch.setattr(amp, "_cpuinfo_flags", lambda: set())
+        assert amp.cpu_has_native_bf16() is True
     finally:
-        encoders.cpu_has_native_bf16.cache_clear()
+        amp.cpu_has_native_bf16.cache_clear()
     monkeypatch.undo()
-    flags = encoders._cpuinfo_flags()
+    flags = amp._cpuinfo_flags()
     if flags & {"amx_bf16", "avx512_bf16"}:  # this machine's own answer agrees with its cpuinfo
-        assert encoders.cpu_has_native_bf16()
+        assert amp.cpu_has_native_bf16()
 
 
 def test_autocast_context_and_the_recorded_amp(monkeypatch):
@@ -451,10 +453,10 @@ def test_autocast_context_and_the_recorded_amp(monkeypatch):
         assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
     with autocast("none", "cpu"):
         assert not torch.is_autocast_enabled("cpu")
-    monkeypatch.setattr(encoders, "cpu_has_native_bf16", lambda: False)
+    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: False)
     enc = load_video_encoder("r3d_18", "none", [1], amp="auto")
     assert enc.info["amp"] == "none" and enc.info["amp_requested"] == "auto" and enc.amp == "none"
-    monkeypatch.setattr(encoders, "cpu_has_native_bf16", lambda: True)
+    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: True)
     enc = load_video_encoder("pixels", "none", [0], amp="auto")
     assert enc.info["amp"] == "bf16" and enc.info["amp_requested"] == "auto"
     with pytest.raises(ValueError, match="amp"):

@@ -1,7 +1,9 @@
-"""`affordtissue` console command: one subcommand per DVC stage, plus prediction and importers.
+"""`affordtissue` console command: a table over the command layer, pipeline/.
 
-Each command lives in a library module that exposes `add_arguments(parser)` and `run(args)`;
-modules are imported only when their command runs, so `--help` stays fast.
+Each command is a module of pipeline/ exposing `add_arguments(parser)` and `run(args)` (or
+`add_<command>_arguments` / `run_<command>` where one module holds two commands); modules are
+imported only when their command runs, so `--help` stays fast. A DVC stage's script imports its
+module itself and calls `run_command` (stages/<stage>.py).
 """
 
 from __future__ import annotations
@@ -15,26 +17,27 @@ from pathlib import Path
 
 from affordtissue.io.cores import process_threads
 
-# name -> (module, one-line help)
+# name -> (module of pipeline/, one-line help)
 COMMANDS = {
-    "synthesize": ("affordtissue.synth.cli", "render the seeded synthetic cholecystectomy benchmark as the AffordTissue annotation contract (index, clip JSONs, mp4 videos)"),
-    "import": ("affordtissue.pipeline.ingest", "read the data source params name (the AffordTissue contract, CholecT50 labels or a manifest) into the manifest decode reads, and its contact sheet"),
-    "decode": ("affordtissue.pipeline.decode", "decode a manifest's clips into model-ready samples, targets and augmented views (one HDF5 store)"),
-    "embed-text": ("affordtissue.pipeline.embed", "run a frozen text encoder once over every prompt into a Zarr store"),
-    "embed-video": ("affordtissue.pipeline.embed", "run a frozen video encoder once over every decoded sample into a sharded Zarr store"),
-    "train": ("affordtissue.pipeline.train", "train the decoder on the cached embeddings; the checkpoint as safetensors"),
-    "evaluate": ("affordtissue.pipeline.evaluate", "score a checkpoint on the test split: metrics JSON, per-frame results, figure grid"),
-    "baselines": ("affordtissue.evaluation.baselines", "score the per-pair prior and the centre prior with the same metrics"),
-    "score-external": ("affordtissue.evaluation.external", "score an external model's polygons, masks or points (paper protocol for Molmo/Qwen/SAM3)"),
-    "ablate": ("affordtissue.pipeline.ablate", "train and score one ablation variant and seed on the shared caches"),
-    "report": ("affordtissue.pipeline.report", "write reports/results.md and reports/ablations.md next to the paper's tables, and the self-contained page reports/index.html"),
-    "predict": ("affordtissue.inference.predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
-    "veers": ("affordtissue.synth.veers", "render the monitor demo's veering clips (one per pair) that evaluate scores the safety monitor on"),
-    "monitor-demo": ("affordtissue.synth.monitor_demo", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
-    "fetch-weights": ("affordtissue.encoders.weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),
-    "exp-preset": ("affordtissue.presets", "run a checked-in configuration (presets/<name>.yaml, e.g. the paper's) as one `dvc exp run`"),
-    "import-cholect50": ("affordtissue.data.importers.cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
-    "lovo": ("affordtissue.pipeline.lovo", "leave-one-video-out on CholecT50: per held-out video train on the others, score it and the priors"),
+    "synthesize": ("synthesize", "render the seeded synthetic cholecystectomy benchmark as the AffordTissue annotation contract (index, clip JSONs, mp4 videos)"),
+    "import": ("ingest", "read the data source params name (the AffordTissue contract, CholecT50 labels or a manifest) into the manifest decode reads, and its contact sheet"),
+    "decode": ("decode", "decode a manifest's clips into model-ready samples, targets and augmented views (one HDF5 store)"),
+    "embed-text": ("embed", "run a frozen text encoder once over every prompt into a Zarr store"),
+    "embed-video": ("embed", "run a frozen video encoder once over every decoded sample into a sharded Zarr store"),
+    "train": ("train", "train the decoder on the cached embeddings; the checkpoint as safetensors"),
+    "evaluate": ("evaluate", "score a checkpoint on the test split: metrics JSON, per-frame results, figure grid"),
+    "monitor": ("monitor", "score the safety monitor on the test events and the veering clips, the predictor run live"),
+    "baselines": ("baselines", "score the per-pair prior and the centre prior with the same metrics"),
+    "score-external": ("score_external", "score an external model's polygons, masks or points (paper protocol for Molmo/Qwen/SAM3)"),
+    "ablate": ("ablate", "train and score one ablation variant and seed on the shared caches"),
+    "report": ("report", "write reports/results.md and reports/ablations.md next to the paper's tables, and the self-contained page reports/index.html"),
+    "predict": ("predict", "heatmaps, region polygons and an overlay for a video + tool + action from a checkpoint"),
+    "veers": ("veers", "render the monitor demo's veering clips (one per pair) that the monitor stage scores the safety monitor on"),
+    "monitor-demo": ("monitor_demo", "run the safety monitor on a synthetic clip where the tool heads for the wrong tissue"),
+    "fetch-weights": ("fetch_weights", "download the pretrained encoder weights the params name (torchvision Kinetics, SigLIP 2) into their caches"),
+    "exp-preset": ("exp_preset", "run a checked-in configuration (presets/<name>.yaml, e.g. the paper's) as one `dvc exp run`"),
+    "import-cholect50": ("import_cholect50", "turn CholecT50 label JSON files and frame folders into a manifest"),
+    "lovo": ("lovo", "leave-one-video-out on CholecT50: per held-out video train on the others, score it and the priors"),
 }
 
 
@@ -70,18 +73,23 @@ def is_user_error(e: BaseException) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
     # Parse the command name first, then let the command's module define its own arguments.
-    known, rest = parser.parse_known_args(argv)
-    module_name, help_ = COMMANDS[known.command]
-    module = importlib.import_module(module_name)
-    sub = argparse.ArgumentParser(prog=f"affordtissue {known.command}", description=help_)
-    adder = getattr(module, f"add_{known.command.replace('-', '_')}_arguments", None) or module.add_arguments
-    runner = getattr(module, f"run_{known.command.replace('-', '_')}", None) or module.run
+    known, rest = build_parser().parse_known_args(argv)
+    module = importlib.import_module(f"affordtissue.pipeline.{COMMANDS[known.command][0]}")
+    return run_command(known.command, module, rest, verbose=known.verbose)
+
+
+def run_command(command: str, module, argv: list[str], verbose: bool = False) -> int:
+    """Parse `argv` with the command's arguments and run it: an input error is one line on
+    stderr and exit status 2 (`verbose` adds the traceback)."""
+    help_ = COMMANDS[command][1]
+    sub = argparse.ArgumentParser(prog=f"affordtissue {command}", description=help_)
+    adder = getattr(module, f"add_{command.replace('-', '_')}_arguments", None) or module.add_arguments
+    runner = getattr(module, f"run_{command.replace('-', '_')}", None) or module.run
     adder(sub)
-    args = sub.parse_args(rest)
+    args = sub.parse_args(argv)
     logging.basicConfig(
-        level=logging.DEBUG if known.verbose else logging.INFO,
+        level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     torch = sys.modules.get("torch")  # commands that compute import it with their module
@@ -92,9 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:
         if not is_user_error(e):
             raise
-        if known.verbose:
+        if verbose:
             traceback.print_exc()
-        print(f"affordtissue {known.command}: error: {e}", file=sys.stderr)
+        print(f"affordtissue {command}: error: {e}", file=sys.stderr)
         return 2
 
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import yaml
 
-from affordtissue.constants import (ACTIONS, AMP_CHOICES, SPLITS, TOOLS, VISION_ENCODERS, VISION_STAGES, feature_grid,
+from affordtissue.constants import (ACTIONS, AMP_CHOICES, SPLITS, TOOLS, VISION_ENCODERS, VISION_STAGES, VISION_TABLE, feature_grid,
                                     video_store_key)
 
 
@@ -541,9 +541,13 @@ def _check_cross(params: dict) -> None:
             raise ConfigError(f"vision_encoder.stages has no entry for {enc!r}, which stores.video embeds "
                               f"(has {sorted(v['stages'])})")
     weighted = sorted(set(VISION_ENCODERS) - {"pixels"})
-    for enc in v["weights"]:
+    named = {w for spec in VISION_TABLE.values() for w in spec.weights}
+    for enc, w in v["weights"].items():
         if enc not in weighted:
             raise ConfigError(f"vision_encoder.weights.{enc}: unknown encoder; known: {weighted}")
+        if w in named and w not in VISION_TABLE[enc].weights:  # another encoder's weights name
+            raise ConfigError(f"vision_encoder.weights.{enc} = {w!r}: {enc} takes "
+                              f"{', '.join([*VISION_TABLE[enc].weights, 'none'])} or a state-dict file")
     if not params["stores"]["video"]:
         raise ConfigError("stores.video is empty: name at least the store the main model reads, "
                           "<encoder>_<context>: {encoder: ..., context: ...}")

@@ -1,6 +1,7 @@
 """The tool-action vocabulary of the AffordTissue paper (Table 1), the vision encoders, and where
 the stores live."""
 
+from dataclasses import dataclass
 from pathlib import Path
 
 TOOLS = ("hook", "grasper", "scissors", "clipper")
@@ -19,15 +20,28 @@ PAPER_PAIR_COUNTS = (10425, 932, 671, 2771, 496, 342)
 PAIR_NAMES = tuple(f"{a}-{t}" for a, t in PAIRS)
 SPLITS = ("train", "val", "test")
 
-# Vision encoders (encoders/video.py implements each): video networks, per-frame image networks,
-# and the pixels control.
-VISION_ENCODERS = ("swin3d_t", "r3d_18", "pixels", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
-# Stage numbers each vision encoder can return, finest first, and their spatial stride (the
-# encoders' own; config.py derives the token grid from them before any work).
+# The vision encoder table: name -> the module of encoders/ that builds it, the stage numbers it
+# can return (finest first) with their spatial stride, the named weights it takes besides `none`
+# and a state-dict file, and the frames of its first temporal patch. config validates params
+# against it before any work; encoders.video.load_video_encoder builds from it.
+@dataclass(frozen=True)
+class VisionSpec:
+    module: str
+    strides: dict
+    weights: tuple = ()
+    t0_patch: int = 1
+
+
 _LITE_STRIDES = {1: 4, 2: 8, 3: 16, 4: 32}
-VISION_STRIDES = {"swin3d_t": {1: 4, 2: 8, 3: 16, 4: 32}, "r3d_18": {1: 2, 2: 4, 3: 8, 4: 16}, "pixels": {0: 8, 1: 16},
-                  **{f"efficientnet_lite{k}": _LITE_STRIDES for k in (0, 1, 2)}}
-VISION_STAGES = {name: tuple(strides) for name, strides in VISION_STRIDES.items()}
+VISION_TABLE = {
+    "swin3d_t": VisionSpec("torchvideo", {1: 4, 2: 8, 3: 16, 4: 32}, ("KINETICS400_V1",), t0_patch=2),
+    "r3d_18": VisionSpec("torchvideo", {1: 2, 2: 4, 3: 8, 4: 16}, ("KINETICS400_V1",)),
+    "pixels": VisionSpec("pixels", {0: 8, 1: 16}),
+    **{f"efficientnet_lite{k}": VisionSpec("frame", _LITE_STRIDES, ("imagenet",)) for k in (0, 1, 2)},
+}
+VISION_ENCODERS = tuple(VISION_TABLE)
+VISION_STRIDES = {name: spec.strides for name, spec in VISION_TABLE.items()}
+VISION_STAGES = {name: tuple(spec.strides) for name, spec in VISION_TABLE.items()}
 
 
 def feature_grid(encoder: str, stage: int, px) -> tuple[int, int]:

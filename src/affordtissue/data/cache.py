@@ -240,7 +240,7 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
     decoded store's fingerprint is always expected of the video store). In memory when the
     float32 cache fits `cache_cfg.memory_budget_mb` (a config.CacheConfig), else streamed."""
     from affordtissue.data.stores import open_text_store, open_video_arrays, read_video_arrays
-    from affordtissue.encoders.text import prompt_row
+    from affordtissue.data.prompts import prompt_row
 
     fix = "re-run the embed stages with the current params"
     video_store = Path(video_store)

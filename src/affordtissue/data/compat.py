@@ -61,7 +61,7 @@ def video_expectation(params: dict, encoder: str, context: str) -> dict:
            "clip_size": list(clip.px), "stages": v.stages_for(encoder), "amp_requested": v.amp}
     if encoder != "pixels":
         out.update(weights=v.weights_for(encoder), seed=v.seed)
-        from affordtissue.encoders import live_weights_sha256
+        from affordtissue.encoders.weights import live_weights_sha256
 
         # The weights file's bytes as they are now: a file overwritten since the store was built
         # is a mismatch (re-run the embed stage), not features of other weights.

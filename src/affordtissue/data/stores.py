@@ -8,7 +8,7 @@ Video store (`<name>.zarr`, N decoded samples; one group):
 | written | (N,) bool | one chunk per shard block: True once that row's features are stored | `written/c.<b>` |
 
 Text store: `embeddings` (P, D) float32, one chunk (`embeddings/c.0.0`); attrs `prompts` and
-`keys` ("<action>-<tool>|<variant>", row order of encoders.text.prompt_row).
+`keys` ("<action>-<tool>|<variant>", row order of data.prompts.prompt_row).
 
 Both record in their attributes the encoder, weights (+ sha256), revision, preprocessing, dtype,
 code_version and `complete` (true only after every row is written); video stores add stages,

@@ -10,18 +10,15 @@ External models (Molmo, Qwen, SAM3 in the paper) are scored by `external`.
 
 from __future__ import annotations
 
-import argparse
 import logging
 
 import numpy as np
 
-from affordtissue.config import load_params, section
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.data.samples import SampleIndex, load_index
+from affordtissue.data.samples import SampleIndex
 from affordtissue.data.targets import resize_heatmap
 from affordtissue.evaluation.metrics import score_frames, summarize
-from affordtissue.evaluation.regions import RegionRule
-from affordtissue.io.atomic import write_json
+from affordtissue.data.regions import RegionRule
 
 log = logging.getLogger(__name__)
 
@@ -114,24 +111,3 @@ def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test"
         "pair_prior": _score(index, test, prior[pairs], rule),
         "centre_prior": _score(index, test, np.broadcast_to(centre, (len(test), h, w)), rule),
     }
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", default="params.yaml")
-    p.add_argument("--samples", default="data/decoded/samples.h5")
-    p.add_argument("--out", default="metrics/baselines.json")
-
-
-def run(args) -> int:
-    params = load_params(args.params)
-    targets = section(params, "targets")
-    eval_cfg = section(params, "eval")
-    index = load_index(args.samples, targets)
-    rule = RegionRule.from_config(eval_cfg)
-    result = score_priors(index, targets.px, rule, eval_cfg.split)
-    write_json(args.out, result)
-    for name, s in result.items():
-        o = s["overall"]
-        log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f empty %.3f", name, o["n"],
-                 o["dice"], o["pck@0.05"], o["pck@0.1"], o["hd"], o["assd"], o["empty"])
-    return 0

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 from affordtissue.io.atomic import write_bytes
 
 GT_COLOR = (40, 220, 40)        # ground truth: polygon outline and target-region contour

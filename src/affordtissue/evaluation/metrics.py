@@ -60,7 +60,7 @@ from scipy import ndimage
 
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.data.targets import gaussian_heatmap, polygon_centroid, resize_heatmap
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 
 log = logging.getLogger(__name__)
 

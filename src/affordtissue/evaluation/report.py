@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
 from pathlib import Path
 
-from affordtissue.config import check_unchanged, load_params, section
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.io.atomic import write_text
 
 METRICS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd")
 HEADER = "| Dice | PCK@0.05 | PCK@0.1 | HD px | ASSD px |"
@@ -57,7 +53,7 @@ TABLES = (
 )
 
 
-def _read(path):
+def read_metrics(path):
     p = Path(path)
     return json.loads(p.read_text()) if p.exists() else None
 
@@ -220,15 +216,6 @@ def ablations_md(ablations: dict) -> str:
     return "\n".join(lines)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", default="params.yaml")
-    p.add_argument("--metrics", default="metrics")
-    p.add_argument("--figures", default="reports/figures")
-    p.add_argument("--results", default="reports/results.md")
-    p.add_argument("--ablations", default="reports/ablations.md")
-    p.add_argument("--chart", default="reports/ablations.csv", help="per-variant PCK@0.1 for `dvc plots`")
-
-
 def ablation_chart(ablations: dict) -> str:
     """CSV of each variant's mean and sd PCK@0.1 (a bar chart in `dvc plots`; field names
     without '@' or '.', which DVC's Vega templates read as syntax)."""
@@ -237,30 +224,3 @@ def ablation_chart(ablations: dict) -> str:
         m, sd = doc["mean"], doc["std"]
         lines.append(f"{v},{m['pck@0.1']:.6f},{sd['pck@0.1']:.6f},{m['dice']:.6f},{m['assd']:.6f}")
     return "\n".join(lines) + "\n"
-
-
-def run(args) -> int:
-    write_reports(args)
-    return 0
-
-
-def write_reports(args) -> dict:
-    """Write the Markdown reports and the ablation chart; returns {"results": md, "ablations": md}."""
-    params = load_params(args.params)
-    m = Path(args.metrics)
-    full = _read(m / "full.json")
-    if full is None:
-        raise FileNotFoundError(f"{m / 'full.json'} not found: run the evaluate stage first")
-    names = list(section(params, "ablations").variants)
-    # The per-seed documents (ablate --runs-out); the metrics files hold their mean and sd only.
-    ablations = {v: d for v in names if (d := _read(m / "ablation_runs" / f"{v}.json")) is not None}
-    externals = {p.stem: _read(p) for p in sorted((m / "external").glob("*.json"))}
-    externals = {k: next(iter(v.values())) if len(v) == 1 and "overall" not in v else v for k, v in externals.items()}
-    figures = os.path.relpath(args.figures, Path(args.results).parent)
-    docs = {"results": results_md(full, _read(m / "baselines.json"), ablations, externals, figures),
-            "ablations": ablations_md(ablations)}
-    check_unchanged(params, "reports")
-    write_text(args.results, docs["results"])
-    write_text(args.ablations, docs["ablations"])
-    write_text(args.chart, ablation_chart(ablations))
-    return docs

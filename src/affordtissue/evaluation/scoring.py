@@ -8,7 +8,7 @@ import torch
 
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.data.cache import CachedData, StreamedData, predict_logits
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 
 
 def score_rows(probs: np.ndarray, data: CachedData | StreamedData, rows, rule: RegionRule, fps: dict | None = None):

@@ -7,14 +7,14 @@ and not a copy: `video_io.preprocess_frames` (the decode stage's resize), `sampl
 (the decode stage's context frames, start-padded with the first frame),
 `encoders.video.VideoEncoder.embed` (the embed stage's context selection, normalisation and
 autocast), features rounded to float16 as the video store holds them, and the text prompt from
-`encoders.text.build_prompt`. The decoder's (h, w) logits become probabilities (sigmoid) and are
+`data.prompts.build_prompt`. The decoder's (h, w) logits become probabilities (sigmoid) and are
 resized to the frame with `targets.resize_heatmap`, as `metrics.score_frames` does.
 `predictor.region` is the region rule the checkpoint was scored with (`regions.RegionRule`).
 
 Python API::
 
     from affordtissue.inference.predictor import AffordancePredictor
-    from affordtissue.evaluation.regions import region_polygon
+    from affordtissue.data.regions import region_polygon
     predictor = AffordancePredictor.from_checkpoint("models/full/model.safetensors")
     heatmap = predictor.predict(frames, "hook", "dissect")  # frames (N, H, W, 3) uint8 RGB up to t0
     polygon = region_polygon(heatmap, predictor.region)      # (K, 2) x, y px, or None
@@ -36,7 +36,7 @@ from affordtissue.constants import ACTIONS, PAIRS, TOOLS
 from affordtissue.data.compat import differences
 from affordtissue.data.sampling import context_indices, context_indices_at
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 from affordtissue.io.video import FrameSource, VideoReadError, preprocess_frames
 from affordtissue.model.checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
 from affordtissue.model.decoders import output_size
@@ -218,8 +218,8 @@ class AffordancePredictor:
     # -- the pieces ---------------------------------------------------------------------------
 
     def prompt(self, tool: str, action: str) -> str:
-        """The prompt the text store holds for this pair (encoders.text.build_prompt)."""
-        from affordtissue.encoders.text import build_prompt, prompt_row
+        """The prompt the text store holds for this pair (data.prompts.build_prompt)."""
+        from affordtissue.data.prompts import build_prompt, prompt_row
 
         pair = check_pair(tool, action)
         ts = self.meta["text_store"]

@@ -62,7 +62,7 @@ import cv2
 import numpy as np
 
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.evaluation.regions import RegionRule, region_contours
+from affordtissue.data.regions import RegionRule, region_contours
 from affordtissue.inference.predictor import PredictError, check_pair
 
 log = logging.getLogger(__name__)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.evaluation.regions import RegionRule, region_record
+from affordtissue.data.regions import RegionRule, region_record
 from affordtissue.inference.predictor import FramePrediction, PredictError
 from affordtissue.io.atomic import replacing
 

@@ -22,7 +22,7 @@ from multiprocessing import get_context
 from affordtissue.config import check_unchanged, device_of, load_params, section, top, variant_params
 from affordtissue.constants import STORES_DIR
 from affordtissue.data.cache import load_for_params
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import write_json
 from affordtissue.io.cores import threads_per_process

@@ -42,7 +42,7 @@ from affordtissue.data.compat import differences
 from affordtissue.data.store_build import finish_build, plan_build, write_failed
 from affordtissue.data.stores import DEFAULT_SHARD_ROWS, partial_path, read_attrs, record_block, write_text_store
 from affordtissue.encoders import code_version
-from affordtissue.encoders.video import MIN_FRAMES
+from affordtissue.encoders.common import MIN_FRAMES
 from affordtissue.io.distributed import RankFailed, Ranks, process_group, rank_device, rank_threads
 from affordtissue.io.lock import OutputLock
 
@@ -60,7 +60,8 @@ def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: 
 
     Keyword names are TextEncoderConfig's fields: `embed_text_store(out, **asdict(cfg), device=d)`.
     """
-    from affordtissue.encoders.text import PROMPT_VARIANTS, all_prompts, load_text_encoder
+    from affordtissue.data.prompts import PROMPT_VARIANTS, all_prompts
+    from affordtissue.encoders.text import load_text_encoder
 
     prompts, keys = all_prompts(template, surgery)
     enc = load_text_encoder(name, siglip2_model, device, batch_size, revision=siglip2_revision)

@@ -4,12 +4,8 @@ Writes a DVC metrics file (overall and per tool-action pair), the per-frame resu
 PCK-vs-time-before-onset curve for `dvc plots`, the test predictions, and a Fig. 2-style grid of
 ground truth and prediction per pair (regions drawn with the rule the metrics scored).
 
-With `--monitor-out`, the safety monitor is scored too (`inference.monitor_score`): streamed
-through every scored test event that has a tip track (the manifest's `tips`), false stops
-before onset and the share of `unknown` frames; with `--veers`, also the monitor demo's veering
-clips (`synth.monitor_demo.write_veers`, rendered by the synthesize stage), frames from the
-veer-off to the stop. The headline figures go to the `--monitor-out` metrics file, the per-event
-records to `--monitor-events-out` (not a DVC metric).
+It reads only the cached features: the safety monitor, which runs the encoders live, is scored
+by the `monitor` stage (pipeline/monitor.py).
 """
 
 from __future__ import annotations
@@ -29,7 +25,7 @@ from affordtissue.data.cache import CachedData, StreamedData, load_for_params, r
 from affordtissue.data.manifest import load_manifest
 from affordtissue.data.samples import read_clips
 from affordtissue.data.targets import gaussian_heatmap, resize_heatmap
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import replacing, write_json, write_text
 from affordtissue.io.video import FrameSource
@@ -108,25 +104,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--curve-out", default="metrics/pck_by_time.csv", help="binned PCK vs time before onset")
     p.add_argument("--predictions", default="data/predictions/full.npz")
     p.add_argument("--figure", default="reports/figures/predictions.png")
-    p.add_argument("--monitor-out", default=None, help="score the safety monitor: its headline figures (JSON)")
-    p.add_argument("--monitor-events-out", default=None, help="the monitor's per-event records (JSON)")
-    p.add_argument("--veers", default=None, help="veers.json of the monitor demo's veering clips (synthesize writes it)")
-
-
-def score_monitor(checkpoint, device, events: dict, event_ids, veers_path, missing_frames: str):
-    """The safety monitor on the scored test events with a tip track, and on the veering clips."""
-    from affordtissue.data.manifest import load_tips
-    from affordtissue.inference.monitor_score import MonitorScore, load_veers, score_nominal, score_veer
-    from affordtissue.inference.predictor import AffordancePredictor
-
-    predictor = AffordancePredictor.from_checkpoint(checkpoint, device)
-    nominal = []
-    for eid in event_ids:
-        tips = load_tips(events[eid]) if eid in events else None
-        if tips is not None:
-            nominal.append(score_nominal(predictor, events[eid], tips, missing_frames=missing_frames))
-    veers = [score_veer(predictor, v) for v in load_veers(veers_path)] if veers_path else []
-    return MonitorScore(nominal, veers)
 
 
 def run(args) -> int:
@@ -159,21 +136,12 @@ def run(args) -> int:
     curve = pck_by_time(records)
     missing = section(params, "decode").missing_frames
     grid = figure_rows(records, probs, data, rows, events, missing_frames=missing)
-    monitor = None
-    if args.monitor_out:
-        ids = list(dict.fromkeys(r["event_id"] for r in records))
-        monitor = score_monitor(args.checkpoint, device, events, ids, args.veers, missing)
     check_unchanged(params, "metrics, predictions and figure")
     figure_grid(grid, args.figure, rule)
     with replacing(args.predictions) as tmp:
         np.savez_compressed(tmp, sample_id=data.index.columns["sample_id"][rows], probs=probs.astype(np.float16))
     write_csv(args.curve_out, curve)
     write_csv(args.frames_out, records, list(FRAME_COLUMNS) + [k for k in records[0] if k not in FRAME_COLUMNS])
-    if monitor is not None:
-        if args.monitor_events_out:
-            write_json(args.monitor_events_out, monitor.records())
-        write_json(args.monitor_out, monitor.summary())
-        log.info("safety monitor: %s", monitor.summary())
     write_json(args.out, summary)
     o = summary["overall"]
     log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f", eval_cfg.split, o["n"], o["dice"],

@@ -78,7 +78,7 @@ TEST_ROLE = "#test"  # suffix of an event's and a case's id in the test role (ro
 def lovo_params(params_path, preset: str | None, sets, source_input=None, root=None) -> dict:
     """params.yaml, then the preset's overrides, then `-S` items, then data.input = source_input
     and data.root = root where given."""
-    from affordtissue.presets import load_preset
+    from affordtissue.pipeline.exp_preset import load_preset
 
     params = load_params(params_path)
     over: dict = {}
@@ -257,7 +257,7 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
 
     Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
     from affordtissue.evaluation.metrics import summarize
-    from affordtissue.evaluation.regions import RegionRule
+    from affordtissue.data.regions import RegionRule
     from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.pipeline.train import train_decoder
 

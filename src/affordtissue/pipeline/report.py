@@ -12,9 +12,9 @@ live, through the monitor). The monitor needs the acting tool's tip per frame: t
 from __future__ import annotations
 
 import argparse
+import os
 import csv
 import html
-import json
 import logging
 from pathlib import Path
 
@@ -30,8 +30,17 @@ from affordtissue.io.atomic import write_text
 log = logging.getLogger(__name__)
 
 
+def _report_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default="params.yaml")
+    p.add_argument("--metrics", default="metrics")
+    p.add_argument("--figures", default="reports/figures")
+    p.add_argument("--results", default="reports/results.md")
+    p.add_argument("--ablations", default="reports/ablations.md")
+    p.add_argument("--chart", default="reports/ablations.csv", help="per-variant PCK@0.1 for `dvc plots`")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    md_report.add_arguments(p)
+    _report_arguments(p)
     p.add_argument("--html", default=None, help="also write the self-contained page here (reports/index.html)")
     p.add_argument("--checkpoint", default="models/full/model.safetensors", help="the model the strips run")
     p.add_argument("--manifest", default="data/imported/manifest.csv", help="the import stage's manifest: the events' videos and tips")
@@ -141,7 +150,7 @@ def html_page(docs: dict, strips: list, note: str, base: Path, title: str = "Aff
 
 
 def run(args) -> int:
-    docs = md_report.write_reports(args)
+    docs = write_reports(args)
     if args.html:
         params = load_params(args.params)
         strips, note = build_strips(params, args)
@@ -150,3 +159,25 @@ def run(args) -> int:
         write_text(args.html, html_page(docs, strips, note, Path(args.results).parent))
         log.info("wrote %s (%d strips)", args.html, len(strips))
     return 0
+
+
+def write_reports(args) -> dict:
+    """Write the Markdown reports and the ablation chart; returns {"results": md, "ablations": md}."""
+    params = load_params(args.params)
+    m = Path(args.metrics)
+    full = md_report.read_metrics(m / "full.json")
+    if full is None:
+        raise FileNotFoundError(f"{m / 'full.json'} not found: run the evaluate stage first")
+    names = list(section(params, "ablations").variants)
+    # The per-seed documents (ablate --runs-out); the metrics files hold their mean and sd only.
+    ablations = {v: d for v in names if (d := md_report.read_metrics(m / "ablation_runs" / f"{v}.json")) is not None}
+    externals = {p.stem: md_report.read_metrics(p) for p in sorted((m / "external").glob("*.json"))}
+    externals = {k: next(iter(v.values())) if len(v) == 1 and "overall" not in v else v for k, v in externals.items()}
+    figures = os.path.relpath(args.figures, Path(args.results).parent)
+    docs = {"results": md_report.results_md(full, md_report.read_metrics(m / "baselines.json"), ablations, externals, figures),
+            "ablations": md_report.ablations_md(ablations)}
+    check_unchanged(params, "reports")
+    write_text(args.results, docs["results"])
+    write_text(args.ablations, docs["ablations"])
+    write_text(args.chart, md_report.ablation_chart(ablations))
+    return docs

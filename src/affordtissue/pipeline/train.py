@@ -28,8 +28,8 @@ from affordtissue.config import (LossConfig, ModelConfig, TrainConfig, check_unc
 from affordtissue.constants import STORES_DIR
 from affordtissue.data.cache import CachedData, StreamedData, load_for_params, predict_logits
 from affordtissue.data.samples import SampleIndex
-from affordtissue.encoders import autocast, resolve_amp
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.io.amp import autocast, resolve_amp
+from affordtissue.data.regions import RegionRule
 from affordtissue.io.atomic import replacing
 from affordtissue.model.checkpoint import checkpoint_meta, save_checkpoint
 from affordtissue.model.decoders import build_decoder, count_parameters, heatmap_loss, output_size, token_grid

@@ -4,7 +4,6 @@ on the model's predicted region and on the true one."""
 
 from __future__ import annotations
 
-import argparse
 import copy
 import csv
 import json
@@ -18,7 +17,7 @@ import numpy as np
 
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.data.targets import polygon_heatmap
-from affordtissue.evaluation.regions import RegionRule
+from affordtissue.data.regions import RegionRule
 from affordtissue.inference.predictor import AffordancePredictor, ClipSpec, PredictError, iter_source
 from affordtissue.inference.safety import (
     ENGAGE_FRAC,
@@ -313,38 +312,3 @@ def write_veers(synth_cfg, out, case: int = VEER_CASE) -> list[dict]:
                             "first_frame": info["first_frame"], "onset_frame": info["onset_frame"]})
         (work / "veers.json").write_text(json.dumps({"veers": records}, indent=1) + "\n")
     return records
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default="models/full/model.safetensors", help="trained decoder")
-    p.add_argument("--params", default="params.yaml", help="params file (reads synth: frame size, fps, timing)")
-    p.add_argument("--out", default="reports/monitor_demo", help="output folder")
-    p.add_argument("--pair", default="dissect-hook", help="tool-action pair as action-tool")
-    p.add_argument("--case", type=int, default=1000, help="synthetic case number (beyond the dataset's: unseen)")
-    p.add_argument("--region", choices=("model", "truth", "both"), default="both",
-                   help="the model's predicted region, the ground-truth target region, or both")
-    p.add_argument("--threshold", type=float, help="region threshold (default: the checkpoint's region rule)")
-    p.add_argument("--threshold-mode", choices=("relative", "absolute"),
-                   help="default: the checkpoint's region rule")
-    p.add_argument("--refresh-every", type=int, default=1, help="frames between predictions")
-    p.add_argument("--trigger-frames", type=int, help="default: 0.12 s of frames (>= 2)")
-    p.add_argument("--clear-frames", type=int, help="default: 0.2 s of frames (>= 2)")
-    p.add_argument("--engage-px", type=float, help="default: 0.15 x the frame diagonal")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--overwrite", action="store_true")
-
-
-def run(args) -> int:
-    from affordtissue.config import load_params, resolve_device, section
-
-    synth_cfg = section(load_params(args.params), "synth")
-    over = {k: v for k, v in {"threshold": args.threshold, "threshold_mode": args.threshold_mode,
-                              "refresh_every": args.refresh_every, "trigger_frames": args.trigger_frames,
-                              "clear_frames": args.clear_frames, "engage_px": args.engage_px}.items()
-            if v is not None}
-    regions = ("model", "truth") if args.region == "both" else (args.region,)
-    summary = monitor_demo(args.checkpoint, synth_cfg, args.out, pair=args.pair, case=args.case, regions=regions,
-                           config=MonitorConfig.for_fps(synth_cfg.fps, **over),
-                           device=resolve_device(args.device), overwrite=args.overwrite)
-    print(json.dumps(summary["results"], indent=1))
-    return 0

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Sequence
 
 from affordtissue.constants import ACTIONS, TOOLS
-MODES = ("relative", "absolute")  # evaluation.regions.MODES; the modules that need torch load in run(), so --help is fast
+MODES = ("relative", "absolute")  # data.regions.MODES; the modules that need torch load in run(), so --help is fast
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from affordtissue.config import load_params, resolve_device
-    from affordtissue.evaluation.regions import RegionRule
+    from affordtissue.data.regions import RegionRule
     from affordtissue.inference.predictor import AffordancePredictor, PredictError, check_pair
     from affordtissue.inference.writers import check_output, write_prediction
     from affordtissue.io.video import FrameSource, VideoReadError

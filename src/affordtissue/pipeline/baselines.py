@@ -1,0 +1,31 @@
+"""The `baselines` stage: the per-pair prior and the centre prior scored with the model's metrics
+(`evaluation.baselines`)."""
+
+from __future__ import annotations
+import argparse
+from affordtissue.config import load_params, section
+from affordtissue.data.samples import load_index
+from affordtissue.data.regions import RegionRule
+from affordtissue.io.atomic import write_json
+from affordtissue.evaluation.baselines import log, score_priors
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default="params.yaml")
+    p.add_argument("--samples", default="data/decoded/samples.h5")
+    p.add_argument("--out", default="metrics/baselines.json")
+
+
+def run(args) -> int:
+    params = load_params(args.params)
+    targets = section(params, "targets")
+    eval_cfg = section(params, "eval")
+    index = load_index(args.samples, targets)
+    rule = RegionRule.from_config(eval_cfg)
+    result = score_priors(index, targets.px, rule, eval_cfg.split)
+    write_json(args.out, result)
+    for name, s in result.items():
+        o = s["overall"]
+        log.info("%s: n=%d dice %.3f pck@0.05 %.3f pck@0.1 %.3f hd %.1f assd %.1f empty %.3f", name, o["n"],
+                 o["dice"], o["pck@0.05"], o["pck@0.1"], o["hd"], o["assd"], o["empty"])
+    return 0
