@@ -26,7 +26,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from affordtissue.config import load_params, section
-from affordtissue.encoders.video import STAGES, load_video_encoder
+from affordtissue.constants import VISION_STAGES as STAGES
+from affordtissue.encoders.video import load_video_encoder
 
 # The memory layouts timed side by side per encoder (the first is the one the encoder uses).
 LAYOUTS = {"r3d_18": ["channels_last_3d", "contiguous_format"]}

@@ -519,7 +519,9 @@ def test_resize_threads_change_no_byte(four_sources, tmp_path, monkeypatch):
         decode_manifest(manifest, tmp_path / f"t{n}.h5", tiny_params())
     assert (tmp_path / "t1.h5").read_bytes() == (tmp_path / "t3.h5").read_bytes()
     # A filtered `frames` (FRAMES_FILTER measured not to pay, docs/benchmarks.md) reads the same.
-    monkeypatch.setattr(decode_mod, "FRAMES_FILTER", "lzf")
+    from affordtissue.data import samples as samples_mod
+
+    monkeypatch.setattr(samples_mod, "FRAMES_FILTER", "lzf")
     decode_manifest(manifest, tmp_path / "lzf.h5", tiny_params())
     with h5py.File(tmp_path / "lzf.h5") as f:
         assert f["frames"].compression == "lzf"

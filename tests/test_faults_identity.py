@@ -123,6 +123,7 @@ def test_1_ablate_whose_params_change_while_it_runs_writes_nothing(tmp_path, mon
 def test_1_report_whose_params_change_while_it_runs_writes_nothing(tmp_path, monkeypatch):
     from affordtissue.config import ParamsChanged
     from affordtissue.evaluation import report
+    from affordtissue.pipeline import report as report_stage
 
     params = _params_with(tmp_path, lambda p: None)
     (tmp_path / "metrics").mkdir()
@@ -133,7 +134,7 @@ def test_1_report_whose_params_change_while_it_runs_writes_nothing(tmp_path, mon
                            results=str(tmp_path / "results.md"), ablations=str(tmp_path / "ablations.md"),
                            chart=str(tmp_path / "chart.csv"))
     with pytest.raises(ParamsChanged, match=r"ablations.seeds: was \[0, 1, 2\], now \[0\]"):
-        report.write_reports(args)
+        report_stage.write_reports(args)
     assert not (tmp_path / "results.md").exists() and not (tmp_path / "ablations.md").exists()
 
 
@@ -471,7 +472,7 @@ def test_9_a_full_disk_in_decode_names_the_file_and_keeps_the_previous_store(tin
     params.write_text(yaml.safe_dump({**tiny_params(), "data": {**tiny_params()["data"], "root": str(tiny_run.synth_dir)}}))
     out = tmp_path / "samples.h5"
     out.write_bytes(b"the previous store")
-    monkeypatch.setattr(decode._FrameWriter, "add", _full_disk)
+    monkeypatch.setattr(decode.FrameWriter, "add", _full_disk)
     assert main(["decode", "--params", str(params), "--manifest", str(tiny_run.manifest), "--out", str(out)]) == 2
     err = _one_line(capsys.readouterr().err)
     assert f"{out}: writing it failed (No space left on device); the previous samples.h5 is kept" in err

@@ -24,7 +24,7 @@ import torch
 import yaml
 from test_encoders import SURGERY, TEMPLATE, _tiny_siglip2_folder
 
-from affordtissue.io import amp
+from affordtissue.io import amp as amp_module
 from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
 from affordtissue.io.amp import autocast, resolve_amp
 from affordtissue.data.prompts import all_prompts
@@ -411,9 +411,9 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
 # ---- autocast ----
 
 def test_resolve_amp_follows_the_hardware(monkeypatch):
-    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: False)
+    monkeypatch.setattr(amp_module, "cpu_has_native_bf16", lambda: False)
     assert resolve_amp("auto", "cpu") == "none"  # emulated bf16 ran swin3d_t at 0.49x fp32
-    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: True)
+    monkeypatch.setattr(amp_module, "cpu_has_native_bf16", lambda: True)
     assert resolve_amp("auto", "cpu") == "bf16"
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda including_emulation=True: True)
     assert resolve_amp("auto", "cuda") == "bf16"
@@ -427,25 +427,25 @@ def test_resolve_amp_follows_the_hardware(monkeypatch):
 
 
 def test_native_bf16_probe_uses_torch_then_cpuinfo(monkeypatch):
-    amp.cpu_has_native_bf16.cache_clear()
+    amp_module.cpu_has_native_bf16.cache_clear()
     try:
         for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
             monkeypatch.setattr(torch.cpu, probe, lambda: False, raising=False)
-        monkeypatch.setattr(amp, "_cpuinfo_flags", lambda: {"avx512f", "avx2"})
-        assert amp.cpu_has_native_bf16() is False  # AVX-512 without BF16: emulated
-        amp.cpu_has_native_bf16.cache_clear()
-        monkeypatch.setattr(amp, "_cpuinfo_flags", lambda: {"avx512f", "amx_bf16", "amx_tile"})
-        assert amp.cpu_has_native_bf16() is True
-        amp.cpu_has_native_bf16.cache_clear()
+        monkeypatch.setattr(amp_module, "_cpuinfo_flags", lambda: {"avx512f", "avx2"})
+        assert amp_module.cpu_has_native_bf16() is False  # AVX-512 without BF16: emulated
+        amp_module.cpu_has_native_bf16.cache_clear()
+        monkeypatch.setattr(amp_module, "_cpuinfo_flags", lambda: {"avx512f", "amx_bf16", "amx_tile"})
+        assert amp_module.cpu_has_native_bf16() is True
+        amp_module.cpu_has_native_bf16.cache_clear()
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
-        monkeypatch.setattr(amp, "_cpuinfo_flags", lambda: set())
-        assert amp.cpu_has_native_bf16() is True
+        monkeypatch.setattr(amp_module, "_cpuinfo_flags", lambda: set())
+        assert amp_module.cpu_has_native_bf16() is True
     finally:
-        amp.cpu_has_native_bf16.cache_clear()
+        amp_module.cpu_has_native_bf16.cache_clear()
     monkeypatch.undo()
-    flags = amp._cpuinfo_flags()
+    flags = amp_module._cpuinfo_flags()
     if flags & {"amx_bf16", "avx512_bf16"}:  # this machine's own answer agrees with its cpuinfo
-        assert amp.cpu_has_native_bf16()
+        assert amp_module.cpu_has_native_bf16()
 
 
 def test_autocast_context_and_the_recorded_amp(monkeypatch):
@@ -453,10 +453,10 @@ def test_autocast_context_and_the_recorded_amp(monkeypatch):
         assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
     with autocast("none", "cpu"):
         assert not torch.is_autocast_enabled("cpu")
-    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: False)
+    monkeypatch.setattr(amp_module, "cpu_has_native_bf16", lambda: False)
     enc = load_video_encoder("r3d_18", "none", [1], amp="auto")
     assert enc.info["amp"] == "none" and enc.info["amp_requested"] == "auto" and enc.amp == "none"
-    monkeypatch.setattr(amp, "cpu_has_native_bf16", lambda: True)
+    monkeypatch.setattr(amp_module, "cpu_has_native_bf16", lambda: True)
     enc = load_video_encoder("pixels", "none", [0], amp="auto")
     assert enc.info["amp"] == "bf16" and enc.info["amp_requested"] == "auto"
     with pytest.raises(ValueError, match="amp"):

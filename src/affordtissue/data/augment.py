@@ -5,7 +5,7 @@ translation about the frame centre) applied to every context frame and to the ta
 then a brightness/contrast jitter shared by the clip.
 
 The affine is defined, recorded and applied to the polygon in original-frame pixels. The frames
-are warped after `video_io.preprocess_frames` has area-resized them to the encoder input, with
+are warped after `io.video.preprocess_frames` has area-resized them to the encoder input, with
 the same map expressed in that grid (S M S^-1, S the resize scaling): geometrically identical,
 and it reuses the resized frames of view 0 instead of warping and area-resizing full frames
 again (3-10x the cost of decoding them). Resampling differs from warp-then-resize only by

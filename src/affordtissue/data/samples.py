@@ -4,7 +4,7 @@ Layout "frames/2" (N samples; F stored frames; T = clip.frames; (H, W) = clip.px
 
 | dataset | shape, dtype | meaning |
 |---|---|---|
-| frames | (F, H, W, 3) uint8 | every source frame some sample needs, once per video, RGB, resized to the encoder input by `video_io.preprocess_frames`; one chunk per frame (filter: `FRAMES_FILTER`) |
+| frames | (F, H, W, 3) uint8 | every source frame some sample needs, once per video, RGB, resized to the encoder input by `io.video.preprocess_frames`; one chunk per frame (filter: `FRAMES_FILTER`) |
 | clip_frames | (N, T) int32 | row of `frames` for each context frame of each sample, oldest first, t0 last |
 | polygons | (N, 4, 2) float32 | target polygon in pixels of the (augmented) original frame |
 | centroids | (N, 2) float32 | polygon centroid (x, y), same pixels |
@@ -28,6 +28,9 @@ call to re-run decode), `params` (JSON of the sections decode read), `code_versi
 video then over the videos), `fingerprint` (sha256 over sample ids, params and `frames_sha256`:
 embedding stores copy it so a stale cache, re-decoded pixels included, is detected).
 
+This module owns the layout both ways: the decode stage writes the store through
+`SampleBuffer`, `FrameWriter`, `write_index` and `write_attrs` below.
+
 The store holds target *geometry* only. `load_index(path, targets)` makes the heatmaps (at
 `targets.px`) and sigmas from the polygons with the `targets` params, so the Gaussian's size is
 a training choice: changing it retrains the decoder and re-embeds nothing.
@@ -45,6 +48,9 @@ import numpy as np
 
 STR_COLUMNS = ("sample_id", "event_id", "case_id", "source", "tool", "action", "split", "aug")
 INT_COLUMNS = ("pair", "view", "t0", "onset", "first_frame")
+# Index columns decode writes beyond INT_COLUMNS: `held`, how many of a sample's context frames
+# (the target frame included) are held-over stand-ins for missing frames.
+EXTRA_INT_COLUMNS = ("held",)
 OBJECT_COLUMNS = ("aug",)  # str columns held as object arrays (load_index)
 # The store layout this code reads and decode writes (the `layout` attribute).
 LAYOUT = "frames/2"
@@ -219,3 +225,115 @@ def read_clips(path: str | Path, start: int, stop: int) -> np.ndarray:
                 size = (int(sizes[j][0]), int(sizes[j][1]))
                 out[j] = augment.apply_view(out[j], np.zeros((1, 2)), rec, frame_size=size)[0]
         return out
+
+
+# ---- the writer (the decode stage fills the store through these) ----
+
+
+class SampleBuffer:
+    """The temporary HDF5 file being filled: frames on disk, small per-row arrays in memory."""
+
+    def __init__(self, path: Path, n: int, clip_frames: int, clip_size: tuple):
+        self.path = path
+        self.f = h5py.File(path, "w", track_order=True)
+        h, w = clip_size
+        self.frames = self.f.create_dataset(
+            "frames", shape=(0, h, w, 3), maxshape=(None, h, w, 3), dtype=np.uint8,
+            chunks=(1, h, w, 3), compression=FRAMES_FILTER)
+        self.n_frames = 0                   # rows of `frames` written (the dataset's length)
+        self.clip_frames = np.full((n, clip_frames), -1, np.int32)
+        self.polygons = np.zeros((n, 4, 2), np.float32)
+        self.centroids = np.zeros((n, 2), np.float32)
+        self.frame_size = np.zeros((n, 2), np.int32)
+        self.aug = [""] * n
+        self.held = np.zeros(n, np.int64)   # held-over stand-ins among each sample's frames
+        self.padded = np.zeros(n, np.int64)  # start-padded frames of each sample (Row.padded)
+        self.written = np.zeros(n, bool)
+        self.rolled_back = False            # a video failed after writing frames (see compact_frames)
+        self.last_sha256 = ""               # sha256 of the frames the last decoded video wrote
+
+    def truncate(self, n_frames: int) -> None:
+        """Drop the frames written after the first `n_frames` (a video that failed mid-pass)."""
+        if self.n_frames != n_frames:
+            self.frames.resize(n_frames, axis=0)
+            self.n_frames = n_frames
+            self.rolled_back = True
+
+
+class FrameWriter:
+    """Writes consecutive rows of `frames`, one chunk each: raw chunks go to the file as they
+    are (H5Dwrite_chunk: no selection, no copy; the same file bytes as a dataset write)."""
+
+    def __init__(self, ds, start: int):
+        self.ds, self.row = ds, start
+        self.raw = ds.compression is None and ds.chunks == (1, *ds.shape[1:])
+        self.sha256 = hashlib.sha256()  # the bytes written, in order (samples' frames_sha256)
+
+    def add(self, frame: np.ndarray) -> None:
+        frame = np.ascontiguousarray(frame, np.uint8)
+        self.sha256.update(frame.data)
+        if self.raw:
+            self.ds.id.write_direct_chunk((self.row, 0, 0, 0), frame)
+        else:
+            self.ds[self.row] = frame
+        self.row += 1
+
+
+def write_index(f: h5py.File, rows: list, keep: np.ndarray, store: SampleBuffer) -> None:
+    """The index columns and per-sample arrays of the kept `rows` (decode's planned rows)."""
+    kept = [r for r, k in zip(rows, keep) if k]
+    cols = {
+        "sample_id": [r.sample_id for r in kept], "event_id": [r.event.event_id for r in kept],
+        "case_id": [r.event.case_id for r in kept], "source": [r.event.source for r in kept],
+        "tool": [r.event.tool for r in kept], "action": [r.event.action for r in kept],
+        "split": [r.split for r in kept], "aug": [a for a, k in zip(store.aug, keep) if k],
+        "pair": [r.event.pair for r in kept], "view": [r.view for r in kept],
+        "t0": [r.t0 for r in kept], "onset": [r.event.onset_frame for r in kept],
+        "first_frame": [r.event.first_frame for r in kept],
+        "held": store.held[keep],
+    }
+    g = f.create_group("index")
+    for c in STR_COLUMNS:
+        g.create_dataset(c, data=np.array(cols[c], dtype=object), dtype=h5py.string_dtype())
+    for c in (*INT_COLUMNS, *(c for c in EXTRA_INT_COLUMNS if c not in INT_COLUMNS)):
+        g.create_dataset(c, data=np.array(cols[c], dtype=np.int64))
+    f.create_dataset("polygons", data=store.polygons[keep])
+    f.create_dataset("centroids", data=store.centroids[keep])
+    f.create_dataset("frame_size", data=store.frame_size[keep])
+    f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
+    f.create_dataset("clip_frames", data=store.clip_frames[keep])
+
+
+def compact_frames(store: SampleBuffer, path: Path) -> h5py.File:
+    """A new file at `path` holding the store's frames (a video that failed mid-pass had its
+    frames dropped from `frames`; the copy leaves behind the file space they took)."""
+    dst = h5py.File(path, "w", track_order=True)
+    store.f.copy(store.frames, dst, name="frames")
+    return dst
+
+
+def write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
+                skipped: list, bad_videos: dict, videos: dict, event_fps: dict, frames_sha256: str,
+                code_version: str) -> None:
+    import cv2
+
+    f.attrs["layout"] = LAYOUT
+    f.attrs["params"] = json.dumps(params, sort_keys=True)
+    f.attrs["code_version"] = code_version
+    f.attrs["frames_sha256"] = frames_sha256
+    f.attrs["fingerprint"] = fingerprint(sample_ids, params, frames_sha256)
+    f.attrs["manifest"] = manifest
+    f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: "
+                                "io.video.preprocess_frames (cv2.INTER_AREA) to clip.px; a sample is its "
+                                "clip_frames rows, an augmented view rebuilt from them by augment.apply_view "
+                                "at read time; targets are geometry only (polygon, centroid, frame size): "
+                                "heatmaps are made from them at load time with the targets params")
+    f.attrs["opencv"] = cv2.__version__
+    f.attrs["counts"] = json.dumps(counts, sort_keys=True)
+    f.attrs["skipped"] = json.dumps(skipped + [
+        {"video": v, "reason": "bad_video", "detail": b["detail"], "events": b["events"]}
+        for v, b in bad_videos.items()], sort_keys=True)
+    # Per decoded video (its path as the manifest writes it): the real frames, decoded once.
+    f.attrs["videos"] = json.dumps(videos, sort_keys=True)
+    # The time base of the context (clip.stride counts frames at this rate): per event.
+    f.attrs["event_fps"] = json.dumps(event_fps, sort_keys=True)

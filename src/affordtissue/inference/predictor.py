@@ -3,7 +3,7 @@
 `AffordancePredictor.from_checkpoint(path)` rebuilds the decoder and the frozen encoders the
 checkpoint's caches were made with, and refuses to run when the live encoders or clip settings
 differ from those (naming each mismatch, `compat`). The live path is the cache path, shared code
-and not a copy: `video_io.preprocess_frames` (the decode stage's resize), `sampling.context_indices`
+and not a copy: `io.video.preprocess_frames` (the decode stage's resize), `sampling.context_indices`
 (the decode stage's context frames, start-padded with the first frame),
 `encoders.video.VideoEncoder.embed` (the embed stage's context selection, normalisation and
 autocast), features rounded to float16 as the video store holds them, and the text prompt from
@@ -300,7 +300,7 @@ class AffordancePredictor:
                        batch_size: int = 8, every: int = 1, fps: float | None = None) -> Iterator[FramePrediction]:
         """Predictions for frames `times` (default: every `every`-th frame from the first) of a
         video file or frame folder, in order, decoding the source once; `source` is a path or an
-        open video_io.FrameSource (a path opens with the checkpoint's decode.missing_frames
+        open io.video.FrameSource (a path opens with the checkpoint's decode.missing_frames
         policy). fps: the source's frame rate when it records none (a frame folder); a rate
         other than the trained one takes the frames that cover the trained time span. Errors
         are raised before the first prediction is yielded where they can be."""

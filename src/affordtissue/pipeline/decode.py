@@ -5,7 +5,7 @@ The store layout is `samples.py`'s. Per event (docs/design.md 3):
   random draws for train events (the cache turns "random target frames" into K draws), and
   deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
 - the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
-  frame, resized by `video_io.preprocess_frames` (the predictor's resize). A video whose samples
+  frame, resized by `io.video.preprocess_frames` (the predictor's resize). A video whose samples
   were padded gets one warning naming it, the padded frames and samples, and, when the whole
   video is shorter than one clip's span, its frames against the span; the counts
   `padded_frames` and `padded_samples` total them;
@@ -31,7 +31,7 @@ only when complete; a run first removes such files that a killed run left behind
 Every video and track must lie under `data.root` (manifest.load_manifest's `root`).
 
 Why one module: planning the rows, decoding each video once and writing the store share one
-pass's state (`_Store`); the frame sources and sampling rules already live in io/ and data/.
+pass's state (`SampleBuffer`); the frame sources and sampling rules already live in io/ and data/.
 """
 
 from __future__ import annotations
@@ -47,7 +47,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from affordtissue import code_version
@@ -63,7 +62,7 @@ from affordtissue.config import (
 from affordtissue.constants import SPLITS
 from affordtissue.data import augment as aug
 from affordtissue.data.manifest import Event, ManifestError, _read_rows, labelled_frames, load_manifest, load_track
-from affordtissue.data.samples import FRAMES_FILTER, INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
+from affordtissue.data.samples import FrameWriter, SampleBuffer, compact_frames, write_attrs, write_index
 
 # The sampling rules live in sampling.py; these names stay importable from decode.
 from affordtissue.data.sampling import context_indices, eval_target_frames, event_rng, train_target_frames
@@ -77,9 +76,6 @@ log = logging.getLogger(__name__)
 
 # params.yaml sections this stage reads (dvc.yaml lists the same keys).
 READS = ("clip", "sampling", "augment", "decode", "split")
-# Index columns this stage writes beyond samples.INT_COLUMNS: `held`, how many of a sample's
-# context frames (the target frame included) are held-over stand-ins for missing frames.
-EXTRA_INT_COLUMNS = ("held",)
 
 
 # Threads that area-resize decoded frames (cv2 releases the GIL) beside the one decoding: the
@@ -91,8 +87,6 @@ PREFETCH_FRAMES = 32  # decoded frames the prefetch thread may run ahead of the 
 
 class DecodeError(ValueError):
     """An event cannot be sampled as the manifest says; the message names the manifest row."""
-
-
 
 
 # ---------------------------------------------------------------------------------------------
@@ -205,56 +199,7 @@ def target_polygon(ev: Event, t0: int, track: np.ndarray | None) -> np.ndarray:
 # Decoding
 
 
-class _Store:
-    """The temporary HDF5 file being filled: frames on disk, small per-row arrays in memory."""
-
-    def __init__(self, path: Path, n: int, clip_frames: int, clip_size: tuple):
-        self.path = path
-        self.f = h5py.File(path, "w", track_order=True)
-        h, w = clip_size
-        self.frames = self.f.create_dataset(
-            "frames", shape=(0, h, w, 3), maxshape=(None, h, w, 3), dtype=np.uint8,
-            chunks=(1, h, w, 3), compression=FRAMES_FILTER)
-        self.n_frames = 0                   # rows of `frames` written (the dataset's length)
-        self.clip_frames = np.full((n, clip_frames), -1, np.int32)
-        self.polygons = np.zeros((n, 4, 2), np.float32)
-        self.centroids = np.zeros((n, 2), np.float32)
-        self.frame_size = np.zeros((n, 2), np.int32)
-        self.aug = [""] * n
-        self.held = np.zeros(n, np.int64)   # held-over stand-ins among each sample's frames
-        self.padded = np.zeros(n, np.int64)  # start-padded frames of each sample (Row.padded)
-        self.written = np.zeros(n, bool)
-        self.rolled_back = False            # a video failed after writing frames (see _compact)
-        self.last_sha256 = ""               # sha256 of the frames the last decoded video wrote
-
-    def truncate(self, n_frames: int) -> None:
-        """Drop the frames written after the first `n_frames` (a video that failed mid-pass)."""
-        if self.n_frames != n_frames:
-            self.frames.resize(n_frames, axis=0)
-            self.n_frames = n_frames
-            self.rolled_back = True
-
-
-class _FrameWriter:
-    """Writes consecutive rows of `frames`, one chunk each: raw chunks go to the file as they
-    are (H5Dwrite_chunk: no selection, no copy; the same file bytes as a dataset write)."""
-
-    def __init__(self, ds, start: int):
-        self.ds, self.row = ds, start
-        self.raw = ds.compression is None and ds.chunks == (1, *ds.shape[1:])
-        self.sha256 = hashlib.sha256()  # the bytes written, in order (samples' frames_sha256)
-
-    def add(self, frame: np.ndarray) -> None:
-        frame = np.ascontiguousarray(frame, np.uint8)
-        self.sha256.update(frame.data)
-        if self.raw:
-            self.ds.id.write_direct_chunk((self.row, 0, 0, 0), frame)
-        else:
-            self.ds[self.row] = frame
-        self.row += 1
-
-
-def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *, clip_size,
+def _decode_video(src: FrameSource, items: list, store: SampleBuffer, tracks: dict, *, clip_size,
                   augment: AugmentConfig) -> int:
     """Decode one video's rows (`items`: (store row, Row)) in one forward pass; frames decoded.
 
@@ -270,7 +215,7 @@ def _decode_video(src: FrameSource, items: list, store: _Store, tracks: dict, *,
     row_of = {f: base + k for k, f in enumerate(needed)}
     store.frames.resize(base + len(needed), axis=0)
     store.n_frames = base + len(needed)
-    writer = _FrameWriter(store.frames, base)
+    writer = FrameWriter(store.frames, base)
     expect = iter(needed)
 
     def decoded(pool):  # on the prefetch thread: decode; with a pool, start each frame's resize
@@ -353,30 +298,6 @@ def _code_version() -> str:
     return code_version([mod.__file__ for mod in (video_io, aug, targets, samples, sampling)] + [__file__])
 
 
-def _write_index(f: h5py.File, rows: list[Row], keep: np.ndarray, store: _Store) -> None:
-    kept = [r for r, k in zip(rows, keep) if k]
-    cols = {
-        "sample_id": [r.sample_id for r in kept], "event_id": [r.event.event_id for r in kept],
-        "case_id": [r.event.case_id for r in kept], "source": [r.event.source for r in kept],
-        "tool": [r.event.tool for r in kept], "action": [r.event.action for r in kept],
-        "split": [r.split for r in kept], "aug": [a for a, k in zip(store.aug, keep) if k],
-        "pair": [r.event.pair for r in kept], "view": [r.view for r in kept],
-        "t0": [r.t0 for r in kept], "onset": [r.event.onset_frame for r in kept],
-        "first_frame": [r.event.first_frame for r in kept],
-        "held": store.held[keep],
-    }
-    g = f.create_group("index")
-    for c in STR_COLUMNS:
-        g.create_dataset(c, data=np.array(cols[c], dtype=object), dtype=h5py.string_dtype())
-    for c in (*INT_COLUMNS, *(c for c in EXTRA_INT_COLUMNS if c not in INT_COLUMNS)):
-        g.create_dataset(c, data=np.array(cols[c], dtype=np.int64))
-    f.create_dataset("polygons", data=store.polygons[keep])
-    f.create_dataset("centroids", data=store.centroids[keep])
-    f.create_dataset("frame_size", data=store.frame_size[keep])
-    f.create_dataset("frame_indices", data=np.array([r.frames for r in kept], np.int32))
-    f.create_dataset("clip_frames", data=store.clip_frames[keep])
-
-
 def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_bad: bool,
                   missing_frames: str = "error"):
     """Per video (first-appearance order): its events agree, and its first frame on disk.
@@ -405,40 +326,6 @@ def _check_videos(events: list[Event], manifest: str, row_numbers: dict, skip_ba
             bad[video] = _bad_video(e, evs, manifest, row_numbers, skip_bad)
             first_of[video] = 0
     return first_of, bad
-
-
-def _compact(store: _Store, path: Path) -> h5py.File:
-    """A new file at `path` holding the store's frames (a video that failed mid-pass had its
-    frames dropped from `frames`; the copy leaves behind the file space they took)."""
-    dst = h5py.File(path, "w", track_order=True)
-    store.f.copy(store.frames, dst, name="frames")
-    return dst
-
-
-def _write_attrs(f: h5py.File, params: dict, sample_ids: list, manifest: str, counts: dict,
-                 skipped: list, bad_videos: dict, videos: dict, event_fps: dict, frames_sha256: str) -> None:
-    import cv2
-
-    f.attrs["layout"] = LAYOUT
-    f.attrs["params"] = json.dumps(params, sort_keys=True)
-    f.attrs["code_version"] = _code_version()
-    f.attrs["frames_sha256"] = frames_sha256
-    f.attrs["fingerprint"] = fingerprint(sample_ids, params, frames_sha256)
-    f.attrs["manifest"] = manifest
-    f.attrs["preprocessing"] = ("RGB uint8 frames, each needed source frame once: "
-                                "video_io.preprocess_frames (cv2.INTER_AREA) to clip.px; a sample is its "
-                                "clip_frames rows, an augmented view rebuilt from them by augment.apply_view "
-                                "at read time; targets are geometry only (polygon, centroid, frame size): "
-                                "heatmaps are made from them at load time with the targets params")
-    f.attrs["opencv"] = cv2.__version__
-    f.attrs["counts"] = json.dumps(counts, sort_keys=True)
-    f.attrs["skipped"] = json.dumps(skipped + [
-        {"video": v, "reason": "bad_video", "detail": b["detail"], "events": b["events"]}
-        for v, b in bad_videos.items()], sort_keys=True)
-    # Per decoded video (its path as the manifest writes it): the real frames, decoded once.
-    f.attrs["videos"] = json.dumps(videos, sort_keys=True)
-    # The time base of the context (clip.stride counts frames at this rate): per event.
-    f.attrs["event_fps"] = json.dumps(event_fps, sort_keys=True)
 
 
 def decode_events(events: list[Event], out: str | Path, *, clip: ClipConfig,
@@ -483,7 +370,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
     scratch = final.with_name(final.name + ".scratch")
     store = dst = None
     try:
-        store = _Store(scratch, len(rows), clip.frames, tuple(clip.px))
+        store = SampleBuffer(scratch, len(rows), clip.frames, tuple(clip.px))
         items_of = defaultdict(list)
         for i, r in enumerate(rows):
             items_of[r.event.video].append((i, r))
@@ -522,7 +409,7 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
         if not store.rolled_back:
             f = store.f
         else:
-            f = dst = _compact(store, final)
+            f = dst = compact_frames(store, final)
             store.f.close()
         kept_rows = [r for r, k in zip(rows, keep) if k]
         counts = _counts(events, kept_rows, skipped, bad_videos, source_frames)
@@ -530,10 +417,11 @@ def _decode_into(final: Path, rows, tracks, events, skipped, bad_videos, params,
         counts["held_samples"] = int((store.held[keep] > 0).sum())
         counts["padded_frames"] = int(store.padded[keep].sum())
         counts["padded_samples"] = int((store.padded[keep] > 0).sum())
-        _write_index(f, rows, keep, store)
+        write_index(f, rows, keep, store)
         frames_sha256 = hashlib.sha256("\n".join(digests).encode()).hexdigest()
-        _write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
-                     videos, {r.event.event_id: float(r.event.fps) for r in kept_rows}, frames_sha256)
+        write_attrs(f, params, [r.sample_id for r in kept_rows], manifest, counts, skipped, bad_videos,
+                    videos, {r.event.event_id: float(r.event.fps) for r in kept_rows}, frames_sha256,
+                    _code_version())
         f.close()
         if dst is None:
             os.replace(scratch, final)
