@@ -22,8 +22,14 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from affordtissue.config import load_params, section, top, variant_params  # noqa: E402
-from affordtissue.data.cache import load_for_params  # noqa: E402
+from affordtissue.config import (  # noqa: E402
+    cache_sections,
+    load_params,
+    section,
+    top,
+    variant_params,
+)
+from affordtissue.data.cache import load_cache  # noqa: E402
 from affordtissue.io.cores import process_threads  # noqa: E402
 from affordtissue.model.decoders import build_decoder, heatmap_loss  # noqa: E402
 from affordtissue.pipeline.train import train_rows  # noqa: E402
@@ -64,7 +70,7 @@ def main() -> int:
     process_threads()
     params = load_params(args.params)
     p = variant_params(params, "full", 0)
-    data = load_for_params(p, args.samples, args.stores)
+    data = load_cache(args.samples, args.stores, **cache_sections(p))
     bs = section(p, "train").batch_size
     rows = train_rows(data.index, section(p, "train").use_views)[:bs * args.batches]
     batches = list(data.batches(rows, bs, "cpu"))

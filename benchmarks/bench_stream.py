@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from affordtissue.config import cache_sections
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
@@ -113,7 +115,7 @@ def build(work: Path, n: int) -> tuple[Path, Path]:
     t0 = time.perf_counter()
     fp = write_index(samples, n)
     params = params_for(MEMORY_MB, 1)
-    attrs = {**video_expectation(params, "swin3d_t", "clip"), "fingerprint": fp, "amp": "none",
+    attrs = {**video_expectation(params.vision_encoder, params.clip, "swin3d_t", "clip"), "fingerprint": fp, "amp": "none",
              "code_version": "bench"}
     write_video_store(stores / "video_swin3d_t_clip.zarr", n, attrs)
     embed_text_store(stores / "text" / "none.zarr", **{**asdict(section(params, "text_encoder")), "name": "none"})
@@ -126,12 +128,12 @@ def train_once(samples, stores, budget_mb: float, epochs: int) -> dict:
     import torch
 
     from affordtissue.config import section
-    from affordtissue.data.cache import load_for_params
+    from affordtissue.data.cache import load_cache
     from affordtissue.pipeline.train import train_decoder
 
     params = params_for(budget_mb, epochs)
     t0 = time.perf_counter()
-    data = load_for_params(params, samples, stores)
+    data = load_cache(samples, stores, **cache_sections(params))
     load_s = time.perf_counter() - t0
     _, _, hist = train_decoder(data, params["decoder"], section(params, "model"), section(params, "loss"),
                                section(params, "train"), torch.device("cpu"))

@@ -42,6 +42,8 @@ import sys
 import time
 from pathlib import Path
 
+from affordtissue.config import cache_sections
+
 ROOT = Path(__file__).resolve().parents[1]
 # lever: (environment it adds, whether the package is imported before torch)
 LEVERS = {
@@ -121,12 +123,12 @@ def worker(args) -> None:
     omp = {k: os.environ[k] for k in OMP_VARS if os.environ.get(k)}
 
     from affordtissue.config import load_params
-    from affordtissue.data.cache import load_for_params
+    from affordtissue.data.cache import load_cache
     from affordtissue.io.cores import process_threads
 
     threads = threads or process_threads()
     params = load_params(args.params)
-    data = load_for_params(params, args.samples, args.stores)
+    data = load_cache(args.samples, args.stores, **cache_sections(params))
     epoch_seconds(params, data, threads, 1)  # warm-up: oneDNN primitives, page cache
     s, losses = epoch_seconds(params, data, threads, args.epochs)
     digest = hashlib.sha256(json.dumps(losses, sort_keys=True).encode()).hexdigest()[:12]

@@ -20,10 +20,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from affordtissue.config import load_params, section  # noqa: E402
-from affordtissue.data.cache import load_for_params
-from affordtissue.data.samples import read_clips
+from affordtissue.config import cache_sections, load_params, section  # noqa: E402
+from affordtissue.data.cache import load_cache
 from affordtissue.data.prompts import build_prompt
+from affordtissue.data.samples import read_clips
 from affordtissue.encoders.text import load_text_encoder  # noqa: E402
 from affordtissue.encoders.video import load_video_encoder  # noqa: E402
 from affordtissue.pipeline.train import train_decoder, train_rows
@@ -40,7 +40,7 @@ def main() -> None:
     params = load_params(args.params)
     t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
     model_cfg, loss_cfg, train_cfg = section(params, "model"), section(params, "loss"), section(params, "train")
-    data = load_for_params(params, args.samples, args.stores)
+    data = load_cache(args.samples, args.stores, **cache_sections(params))
     rows = train_rows(data.index, train_cfg.use_views)
     bs = train_cfg.batch_size
     print(f"default data: {len(rows)} training samples, batch {bs}, {v_cfg.name} ({v_cfg.weights_for(v_cfg.name)}) + "

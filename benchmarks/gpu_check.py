@@ -128,9 +128,9 @@ def main(argv=None) -> int:
         device = torch.device("cuda", torch.cuda.current_device())
 
     from affordtissue.config import load_params, section
-    from affordtissue.io.amp import autocast, resolve_amp
     from affordtissue.encoders.torchvideo import torchvision_weights_path
     from affordtissue.encoders.video import load_video_encoder
+    from affordtissue.io.amp import autocast, resolve_amp
     from affordtissue.model.decoders import (
         build_decoder,
         count_parameters,

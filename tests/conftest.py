@@ -28,6 +28,8 @@ from pathlib import Path
 
 import pytest
 
+from affordtissue.config import cache_sections
+
 TINY_SYNTH = dict(seed=0, cases=6, events_per_case=2, width=160, height=96, fps=10,
                   pre_action_s=2.0, lead_in_s=1.0, post_action_s=0.2)
 TINY_CLIP = dict(frames=4, stride=2, px=(32, 32))
@@ -118,10 +120,14 @@ class TinyRun:
 def build_tiny_run(root: Path) -> TinyRun:
     """Build the tiny run under `root` (see the module docstring)."""
     from affordtissue.config import section
-    from affordtissue.data.cache import load_for_params
+    from affordtissue.data.cache import load_cache
     from affordtissue.data.manifest import load_manifest
     from affordtissue.data.regions import RegionRule
-    from affordtissue.model.checkpoint import checkpoint_meta, load_checkpoint, save_checkpoint
+    from affordtissue.model.checkpoint import (
+        checkpoint_meta,
+        load_checkpoint,
+        save_checkpoint,
+    )
     from affordtissue.pipeline import train as tr
     from affordtissue.pipeline.decode import decode_events
     from affordtissue.pipeline.embed import embed_text_store, embed_video_store
@@ -153,7 +159,7 @@ def build_tiny_run(root: Path) -> TinyRun:
     embed_video_store(samples, video_store, name=v["name"], weights=v["weights"], stages=v["stages"],
                       seed=v["seed"], context=v["context"], amp=v["amp"], batch_size=16, clip_cfg=cfg["clip"])
     lap("embed")
-    data = load_for_params(params, samples, root)
+    data = load_cache(samples, root, **cache_sections(params))
     model, model_args, history = tr.train_decoder(data, "adaln", cfg["model"], cfg["loss"], cfg["train"], "cpu")
     checkpoint = root / "model.safetensors"
     save_checkpoint(checkpoint, model, model_args, checkpoint_meta(data, (), history, cfg["train"], RegionRule.from_config(section(params, "eval"))))

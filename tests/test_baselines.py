@@ -8,10 +8,12 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import repo_params
 
 from affordtissue import cli
 from affordtissue.config import TargetConfig, apply_overrides
 from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import STR_COLUMNS, SampleIndex, load_index, write_frames
 from affordtissue.data.targets import gaussian_heatmap, polygon_heatmap, resize_heatmap
 from affordtissue.evaluation.baselines import centre_prior, pair_prior
@@ -22,9 +24,6 @@ from affordtissue.evaluation.external import (
     score_external,
 )
 from affordtissue.evaluation.figures import caption, figure_grid, overlay, peak_caption
-from affordtissue.data.regions import RegionRule
-
-from conftest import repo_params
 
 RULE = RegionRule(0.5, "relative")
 

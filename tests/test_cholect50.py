@@ -10,15 +10,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import repo_params
 
 from affordtissue.cli import main as cli_main
 from affordtissue.config import apply_overrides, section
-from affordtissue.data.importers.cholect50 import action_onsets, import_cholect50, read_label_file
+from affordtissue.data.importers.cholect50 import (
+    action_onsets,
+    import_cholect50,
+    read_label_file,
+)
 from affordtissue.data.manifest import load_manifest
 from affordtissue.data.samples import load_index, read_clips
 from affordtissue.pipeline.decode import decode_manifest
-
-from conftest import repo_params
 
 
 def settings(**over) -> dict:

@@ -11,14 +11,23 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from contract_data import (
+    AUTHORS,
+    default_clips,
+    read_index,
+    write_contract,
+    write_index,
+)
 
 from affordtissue.config import Params, apply_overrides, load_params
-from affordtissue.data.importers.contract import ContractError, import_contract, ordered_polygon
+from affordtissue.data.importers.contract import (
+    ContractError,
+    import_contract,
+    ordered_polygon,
+)
 from affordtissue.data.manifest import labelled_frames, load_manifest, load_track
 from affordtissue.data.targets import polygon_centroid, polygon_mask
 from affordtissue.pipeline.ingest import import_source
-
-from contract_data import AUTHORS, Clip, default_clips, read_index, write_contract, write_index
 
 REPO = Path(__file__).resolve().parents[1]
 IMPORTER = load_params(REPO / "params.yaml").importer

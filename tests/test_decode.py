@@ -11,12 +11,19 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from conftest import repo_params
 
 from affordtissue.cli import main as cli_main
 from affordtissue.config import TargetConfig
 from affordtissue.data import augment as aug
 from affordtissue.data.manifest import Event, load_manifest, write_manifest
-from affordtissue.data.samples import LAYOUT, clip_shape, fingerprint, load_index, read_clips
+from affordtissue.data.samples import (
+    LAYOUT,
+    clip_shape,
+    fingerprint,
+    load_index,
+    read_clips,
+)
 from affordtissue.data.targets import polygon_centroid, polygon_mask
 from affordtissue.io.video import FrameSource, VideoReadError, preprocess_frames
 from affordtissue.pipeline.decode import (
@@ -26,8 +33,6 @@ from affordtissue.pipeline.decode import (
     eval_target_frames,
     train_target_frames,
 )
-
-from conftest import repo_params
 
 W, H, FPS = 160, 120, 25.0
 KP = ((50.0, 30.0), (100.0, 40.0), (95.0, 85.0), (45.0, 75.0))

@@ -22,10 +22,17 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import repo_params
 from test_embed import _files, write_decoded
 
 import affordtissue
-from affordtissue.config import ClipConfig, ConfigError, apply_overrides, section, validate
+from affordtissue.config import (
+    ClipConfig,
+    ConfigError,
+    apply_overrides,
+    section,
+    validate,
+)
 from affordtissue.data.stores import (
     StoreIncomplete,
     StoreWriteFailed,
@@ -38,8 +45,6 @@ from affordtissue.data.stores import (
 from affordtissue.encoders.video import VideoEncoder
 from affordtissue.io import distributed
 from affordtissue.pipeline import embed
-
-from conftest import repo_params
 
 torch.set_num_threads(1)
 CLIP = ClipConfig(frames=4, stride=2, px=(32, 32))

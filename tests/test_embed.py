@@ -11,10 +11,18 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import repo_params, text_args
 
 from affordtissue.config import ClipConfig, apply_overrides
 from affordtissue.constants import PAIRS
-from affordtissue.data.samples import INT_COLUMNS, STR_COLUMNS, fingerprint, read_clips, write_frames
+from affordtissue.data.prompts import PROMPT_VARIANTS, prompt_row
+from affordtissue.data.samples import (
+    INT_COLUMNS,
+    STR_COLUMNS,
+    fingerprint,
+    read_clips,
+    write_frames,
+)
 from affordtissue.data.stores import (
     StoreIncomplete,
     StoreMismatch,
@@ -22,11 +30,8 @@ from affordtissue.data.stores import (
     open_video_store,
     partial_path,
 )
-from affordtissue.data.prompts import PROMPT_VARIANTS, prompt_row
 from affordtissue.encoders.video import VideoEncoder, load_video_encoder
 from affordtissue.pipeline import embed
-
-from conftest import repo_params, text_args
 
 torch.set_num_threads(1)
 CLIP = ClipConfig(frames=4, stride=2, px=(32, 32))

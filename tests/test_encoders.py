@@ -9,12 +9,21 @@ import pytest
 import torch
 
 from affordtissue.constants import PAIRS
-from affordtissue.encoders.weights import file_sha256
-from affordtissue.data.prompts import PROMPT_VARIANTS, all_prompts, build_prompt, prompt_row
+from affordtissue.data.prompts import (
+    PROMPT_VARIANTS,
+    all_prompts,
+    build_prompt,
+    prompt_row,
+)
+from affordtissue.encoders.common import (
+    KINETICS_MEAN,
+    KINETICS_STD,
+    context_clip,
+    preprocess,
+)
 from affordtissue.encoders.text import load_text_encoder
-from affordtissue.encoders.weights import EncoderWeightsMissing
-from affordtissue.encoders.common import KINETICS_MEAN, KINETICS_STD, context_clip, preprocess
 from affordtissue.encoders.video import load_video_encoder
+from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
 
 torch.set_num_threads(1)
 TEMPLATE = "{surgery}: the {tool} will {action} tissue. predict where the {tool} will {action} on the tissue."

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import text_args
 from test_embed import SWIN, _files, write_decoded
 
 from affordtissue.data.stores import (
@@ -23,8 +24,6 @@ from affordtissue.data.stores import (
 )
 from affordtissue.encoders.video import VideoEncoder
 from affordtissue.pipeline import embed
-
-from conftest import text_args
 
 torch.set_num_threads(1)
 
@@ -391,10 +390,9 @@ def test_a_torchrun_embed_holds_the_lock_on_rank_0(fault_samples, tmp_path):
 def _project(tiny_run, tmp_path, **overrides):
     """A copy of the tiny run's caches and a params file naming them (`overrides` dotted)."""
     import yaml
+    from conftest import tiny_params
 
     from affordtissue.config import apply_overrides
-
-    from conftest import tiny_params
 
     stores = tmp_path / "embeddings"
     shutil.copytree(tiny_run.text_store, stores / "text" / tiny_run.text_store.name)
@@ -514,7 +512,6 @@ def test_a_matching_pixels_checkpoint_is_accepted_with_params(tiny_run, tmp_path
 
 def _params_with(tmp_path, edit):
     import yaml
-
     from conftest import repo_params
 
     p = repo_params()
@@ -531,7 +528,14 @@ def test_loaded_params_are_typed_and_read_only():
     import yaml
     from conftest import REPO
 
-    from affordtissue.config import Params, apply_overrides, load_params, section, variant_params
+    from affordtissue.config import (
+        Params,
+        apply_overrides,
+        load_params,
+        section,
+        thaw,
+        variant_params,
+    )
 
     p = load_params(REPO / "params.yaml")
     assert isinstance(p, Params) and p == yaml.safe_load((REPO / "params.yaml").read_text())
@@ -542,9 +546,11 @@ def test_loaded_params_are_typed_and_read_only():
                  lambda: p["ablations"]["seeds"].append(9), lambda: p["stores"]["video"].pop("pixels_clip")):
         with pytest.raises(TypeError, match="read-only: apply_overrides"):
             edit()
-    edited = apply_overrides(p, {"train.lr": 0.5})  # an edited copy, a plain mapping
-    edited["train"]["epochs"] = 1
-    assert p["train"]["lr"] != 0.5 and type(edited) is dict and type(copy.deepcopy(p)["train"]) is dict
+    edited = apply_overrides(p, {"train.lr": 0.5})  # an edited copy: validated, typed, read-only too
+    assert isinstance(edited, Params) and edited.train.lr == 0.5 and p["train"]["lr"] != 0.5
+    with pytest.raises(TypeError, match="read-only"):
+        edited["train"]["epochs"] = 1
+    assert type(copy.deepcopy(p)["train"]) is dict and type(thaw(edited)) is dict
     assert variant_params(p, "no_tool", 2)["train"]["seed"] == 2
     assert json.dumps(p, sort_keys=True) == json.dumps(copy.deepcopy(p), sort_keys=True)
     assert yaml.safe_load(yaml.safe_dump(p)) == p
@@ -694,9 +700,9 @@ def test_a_non_finite_loss_stops_train_in_one_line_and_keeps_the_checkpoint(tiny
 
 
 def test_nan_features_stop_training_naming_the_step_and_the_sample(tiny_run):
-    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
-
     from conftest import TINY_MODEL, cfg_of
+
+    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
 
     data, sid = _poisoned(tiny_run, "train")
     with pytest.raises(TrainingDiverged, match=r"epoch 1, step \d+/\d+: loss nan; lr .*non-finite features") as e:
@@ -707,9 +713,9 @@ def test_nan_features_stop_training_naming_the_step_and_the_sample(tiny_run):
 def test_a_nan_validation_loss_is_one_error_not_a_type_error(tiny_run):
     import dataclasses
 
-    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
-
     from conftest import TINY_MODEL, cfg_of
+
+    from affordtissue.pipeline.train import TrainingDiverged, train_decoder
 
     data, _ = _poisoned(tiny_run, "val")
     cfg = dataclasses.replace(tiny_run.configs["train"], select_metric="loss", epochs=1)

@@ -31,9 +31,10 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import REPO
 from test_faults import _evaluate, _params_with, _project, _train
 
-from conftest import REPO
+from affordtissue.config import cache_sections
 
 torch.set_num_threads(1)
 
@@ -157,9 +158,9 @@ def test_1_a_refused_dvc_exp_run_during_repro_train_records_no_wrong_params(tiny
     """The issue's race, with the train stage alone over the tiny run's caches: `dvc exp run -S
     train.epochs=3` fails (the repro holds DVC's lock) but rewrites params.yaml; train then fails
     naming the key, and dvc.lock records nothing."""
+    from conftest import tiny_params
     from test_pipeline import dvc, make_project
 
-    from conftest import tiny_params
     from affordtissue.config import apply_overrides
 
     params = apply_overrides(tiny_params(), {"vision_encoder.batch_size": 16, "train.epochs": 400})
@@ -219,7 +220,7 @@ def test_2_a_changed_weights_file_makes_the_store_stale(tiny_run, tmp_path, caps
 
     from affordtissue.cli import main
     from affordtissue.config import load_params
-    from affordtissue.data.cache import load_for_params
+    from affordtissue.data.cache import load_cache
     from affordtissue.data.stores import read_attrs
     from affordtissue.encoders.weights import file_sha256
 
@@ -231,7 +232,7 @@ def test_2_a_changed_weights_file_makes_the_store_stale(tiny_run, tmp_path, caps
     store = stores / "video_efficientnet_lite0_clip.zarr"
     argv = ["embed-video", "--params", str(params), "--samples", str(samples), "--out", str(store)]
     assert main(argv) == 0
-    load_for_params(load_params(params), samples, stores)  # current: accepted
+    load_cache(samples, stores, **cache_sections(load_params(params)))  # current: accepted
     before = read_attrs(store)["weights_sha256"]
     torch.save(torch.load(_lite_weights(tmp_path / "other", perturb=0.01), weights_only=True), weights)
     ckpt = tmp_path / "model.safetensors"
@@ -241,7 +242,7 @@ def test_2_a_changed_weights_file_makes_the_store_stale(tiny_run, tmp_path, caps
     assert f"video store {store}" in err and f"weights_sha256: stored {before!r}" in err and not ckpt.exists()
     assert main(argv) == 0  # the embed stage rebuilds it for the new file
     assert read_attrs(store)["weights_sha256"] == file_sha256(weights) != before
-    load_for_params(load_params(params), samples, stores)
+    load_cache(samples, stores, **cache_sections(load_params(params)))
 
 
 def test_2_and_9_the_wheel_file_is_checked_by_its_name_and_a_missing_one_is_named(tmp_path, monkeypatch):
@@ -281,14 +282,11 @@ def test_9_a_safetensors_copy_of_the_wheel_weights_loads_by_key_names(tmp_path):
 def test_3_re_decoded_pixels_change_the_fingerprint_and_rebuild_the_store(tiny_run, tmp_path):
     import cv2
     import h5py
+    from conftest import import_synthetic, tiny_params
 
     from affordtissue.data.stores import read_attrs
     from affordtissue.pipeline import embed
     from affordtissue.pipeline.decode import decode_manifest
-
-    from conftest import tiny_params
-
-    from conftest import import_synthetic
 
     synth = tmp_path / "synthetic"
     shutil.copytree(tiny_run.synth_dir, synth)
@@ -463,10 +461,10 @@ def _full_disk(*args, **kwargs):
 
 
 def test_9_a_full_disk_in_decode_names_the_file_and_keeps_the_previous_store(tiny_run, tmp_path, capsys, monkeypatch):
+    from conftest import tiny_params
+
     from affordtissue.cli import main
     from affordtissue.pipeline import decode
-
-    from conftest import tiny_params
 
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump({**tiny_params(), "data": {**tiny_params()["data"], "root": str(tiny_run.synth_dir)}}))

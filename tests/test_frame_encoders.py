@@ -11,11 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
-from affordtissue.encoders.frame import LITE, build_lite, map_by_position
-from affordtissue.encoders.weights import wheel_weights_path
 from affordtissue.encoders.common import pool_time, preprocess
+from affordtissue.encoders.frame import LITE, build_lite, map_by_position
 from affordtissue.encoders.video import load_video_encoder
+from affordtissue.encoders.weights import (
+    EncoderWeightsMissing,
+    file_sha256,
+    wheel_weights_path,
+)
 
 skimage_data = pytest.importorskip("skimage.data", reason="scikit-image (a test requirement) ships the photos")
 

@@ -13,11 +13,10 @@ import shutil
 from pathlib import Path
 
 import pytest
+from conftest import REPO
 
 from affordtissue.cli import main as cli_main
 from affordtissue.data.samples import load_index
-
-from conftest import REPO
 
 DEV = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "cholect50-dev"  # beside the checkout
 needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID68.json").exists(),
@@ -137,9 +136,9 @@ def test_a_fold_reruns_after_an_edit_to_any_module_it_runs_or_new_frames(tmp_pat
     """The fold cache's key covers the fold's whole import closure (as tests/test_dvc_deps.py walks
     it) and its frames: a kept fold.json can never hold results of other code or other frames
     (once, a fold made under an inverted region mask outlived the fix)."""
-    from affordtissue.pipeline import lovo
-
     from test_dvc_deps import PKG, closure, module_file
+
+    from affordtissue.pipeline import lovo
 
     manifest = tmp_path / "manifest.csv"
     manifest.write_text("x\n")

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import cfg_of, repo_params
 
 from affordtissue.config import LossConfig
 from affordtissue.data.cache import CachedData, predict_logits
@@ -23,8 +24,6 @@ from affordtissue.model.decoders import (
     token_grid,
 )
 from affordtissue.pipeline.train import train_decoder
-
-from conftest import cfg_of, repo_params
 
 PAPER_LOSS = LossConfig(bce=1.0, soft_iou=1.0, spatial_ce=0.0)
 

@@ -181,10 +181,10 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_projec
     tiny local SigLIP 2 checkpoint and local Kinetics-shaped state dicts in their place (and the
     tiny clip, model and schedule), offline; on a copy of the tiny project's committed run."""
     import torch
+    from test_encoders import _tiny_siglip2_folder
     from torchvision.models.video import r3d_18, swin3d_t
 
     from affordtissue.data.prompts import all_prompts
-    from test_encoders import _tiny_siglip2_folder
 
     p = tiny_params()
     proj = tiny_project.copy_to(tmp_path / "proj")

@@ -11,14 +11,22 @@ import pytest
 import yaml
 
 from affordtissue import cli
+from affordtissue.data.regions import RegionRule, region_polygon
 from affordtissue.data.samples import read_clips
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.data.regions import RegionRule, region_polygon
 from affordtissue.evaluation.scoring import evaluate_model
-from affordtissue.inference.predictor import AffordancePredictor, FramePrediction, PredictError
+from affordtissue.inference.predictor import (
+    AffordancePredictor,
+    FramePrediction,
+    PredictError,
+)
 from affordtissue.inference.writers import read_heatmaps, write_prediction
 from affordtissue.io.video import FrameSource, VideoReadError
-from affordtissue.model.checkpoint import CheckpointMismatch, save_checkpoint, trained_settings
+from affordtissue.model.checkpoint import (
+    CheckpointMismatch,
+    save_checkpoint,
+    trained_settings,
+)
 
 # float16 feature cache vs live float32 features rounded the same way: equal up to float noise.
 ATOL = 1e-4

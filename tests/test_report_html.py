@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import re
 
+import chromium
 import cv2
 import numpy as np
 import pytest
 import yaml
-
-import chromium
 from conftest import repo_params, tiny_params
 
 N_EVENTS, N_FRAMES = 4, 5
@@ -71,10 +70,10 @@ def test_the_page_is_self_contained_and_holds_tables_figures_and_strips(report):
 
 
 def test_strip_frames_are_prediction_frames_before_the_onset(tiny_run):
+    from affordtissue.data.manifest import load_tips
     from affordtissue.inference.predictor import AffordancePredictor
     from affordtissue.inference.safety import MonitorConfig
     from affordtissue.inference.strips import event_strip
-    from affordtissue.data.manifest import load_tips
 
     predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
     ev = next(e for e in tiny_run.events if e.split == "test")

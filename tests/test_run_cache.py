@@ -90,7 +90,7 @@ def test_changing_clip_px_reruns_its_stages_instead_of_restoring_them(tiny_proje
 def test_samples_and_checkpoints_recorded_with_clip_size_are_refused():
     from types import SimpleNamespace
 
-    from affordtissue.config import load_params
+    from affordtissue.config import cache_sections, load_params
     from affordtissue.data.cache import check_samples_params
     from affordtissue.data.stores import StoreMismatch
     from affordtissue.model.checkpoint import CheckpointMismatch, clip_of_meta
@@ -100,4 +100,4 @@ def test_samples_and_checkpoints_recorded_with_clip_size_are_refused():
         clip_of_meta({"samples": {"clip": old_clip}})
     index = SimpleNamespace(path="samples.h5", attrs={"params": {"clip": old_clip}})
     with pytest.raises(StoreMismatch, match=r"re-run the decode stage.*\n  clip\.px: not stored, expected \[112, 112\]"):
-        check_samples_params(index, load_params(ROOT / "params.yaml"))
+        check_samples_params(index, cache_sections(load_params(ROOT / "params.yaml"))["decoded"])

@@ -273,7 +273,12 @@ def test_the_stable_region_is_the_predictions_moving_average():
 
 def test_monitor_score_on_the_tiny_runs_events_and_veers_with_the_true_region(tiny_run, tmp_path):
     from affordtissue.data.manifest import labelled_frames, load_tips, load_track
-    from affordtissue.inference.monitor_score import MonitorScore, load_veers, score_nominal, score_veer
+    from affordtissue.inference.monitor_score import (
+        MonitorScore,
+        load_veers,
+        score_nominal,
+        score_veer,
+    )
     from affordtissue.synth.monitor_demo import TruthRegion, write_veers
 
     H_, W_ = tiny_run.configs["synth"].height, tiny_run.configs["synth"].width

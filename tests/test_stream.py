@@ -15,7 +15,14 @@ import numpy as np
 import pytest
 import torch
 
-from affordtissue.data.cache import CachedData, StreamedData, cache_bytes, load_for_params, predict_logits
+from affordtissue.config import cache_sections
+from affordtissue.data.cache import (
+    CachedData,
+    StreamedData,
+    cache_bytes,
+    load_cache,
+    predict_logits,
+)
 from affordtissue.data.stores import StoreDamaged
 
 SHARD_ROWS = 8
@@ -36,9 +43,9 @@ def sharded(tiny_run, tmp_path_factory):
 
 
 def params_with(budget_mb: float, window: int = 2, prefetch: int = 1, **over) -> dict:
-    from affordtissue.config import apply_overrides
-
     from conftest import tiny_params
+
+    from affordtissue.config import apply_overrides
 
     return apply_overrides(tiny_params(), {"cache.memory_budget_mb": budget_mb, "cache.window_shards": window,
                                            "cache.prefetch_shards": prefetch, **over})
@@ -49,7 +56,7 @@ MEMORY = 1e6
 
 
 def load(tiny_run, stores, budget_mb, **kw):
-    return load_for_params(params_with(budget_mb, **kw), tiny_run.samples, stores)
+    return load_cache(tiny_run.samples, stores, **cache_sections(params_with(budget_mb, **kw)))
 
 
 def readers() -> list:
@@ -69,9 +76,9 @@ def test_the_budget_picks_memory_or_streaming_at_the_cache_size(tiny_run, sharde
     assert st.target_size == mem.target_size
     np.testing.assert_array_equal(st.index.sigmas, mem.index.sigmas)
     # the repository's default budget holds the default benchmark's cache in memory
-    from affordtissue.config import section
-
     from conftest import repo_params
+
+    from affordtissue.config import section
 
     default = cache_bytes(1248, [(384, 14, 14), (768, 7, 7)], (56, 56))
     assert default <= section(repo_params(), "cache").memory_budget_mb * 2**20
@@ -89,9 +96,9 @@ def test_streamed_batches_and_targets_are_the_in_memory_ones(tiny_run, sharded):
 
 
 def test_streamed_evaluation_gives_the_in_memory_metrics(tiny_run, sharded):
-    from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.config import section
     from affordtissue.data.regions import RegionRule
+    from affordtissue.evaluation.scoring import evaluate_model
 
     rule = RegionRule.from_config(section(tiny_run.params, "eval"))
     mem, st = load(tiny_run, sharded, MEMORY), load(tiny_run, sharded, STREAM)
@@ -259,7 +266,8 @@ def test_a_command_runs_on_the_usable_cores_unless_told_otherwise(tmp_path):
     (tmp_path / "probe_cmd.py").write_text(
         "import torch\n\ndef add_arguments(p):\n    pass\n\n"
         "def run(args):\n    print('threads', torch.get_num_threads())\n")
-    script = "import affordtissue.cli as c; c.COMMANDS['probe'] = ('probe_cmd', ''); c.main(['probe'])"
+    script = ("import sys, probe_cmd, affordtissue.cli as c; sys.modules['affordtissue.pipeline.probe_cmd'] = probe_cmd; "
+              "c.COMMANDS['probe'] = ('probe_cmd', ''); c.main(['probe'])")
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "AFFORDTISSUE_THREADS")}
     env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), env.get("PYTHONPATH", "")])
     for extra, want in (({"AFFORDTISSUE_THREADS": "1"}, 1), ({"OMP_NUM_THREADS": "1"}, 1), ({}, usable_cores())):

@@ -11,14 +11,13 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import cfg_of, repo_params
 
 from affordtissue.constants import PAIRS
 from affordtissue.data.importers.contract import import_contract
 from affordtissue.pipeline import synthesize as cli
 from affordtissue.synth import anatomy, dataset
 from affordtissue.synth.dataset import assign_pairs, pair_counts, synthesize, timing
-
-from conftest import cfg_of, repo_params
 
 # Six events (one per pair at floor 1/6), 18 frames each at 96x64: a dataset in about a second.
 TINY = dict(seed=0, cases=2, events_per_case=3, width=96, height=64, fps=10, pre_action_s=1.0,
@@ -279,7 +278,12 @@ def test_the_duct_is_clipped_in_every_event_but_the_clippers():
 
 
 def test_camera_stands_still_through_a_smokeout():
-    from affordtissue.synth.scene import SMOKEOUT_FALL_S, SMOKEOUT_PRE_HOLD_S, SMOKEOUT_RISE_S, plan_event
+    from affordtissue.synth.scene import (
+        SMOKEOUT_FALL_S,
+        SMOKEOUT_PRE_HOLD_S,
+        SMOKEOUT_RISE_S,
+        plan_event,
+    )
 
     cfg = cfg_of("synth")
     n, first, onset = timing(cfg)

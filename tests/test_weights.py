@@ -24,12 +24,12 @@ import torch
 import yaml
 from test_encoders import SURGERY, TEMPLATE, _tiny_siglip2_folder
 
-from affordtissue.io import amp as amp_module
-from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
-from affordtissue.io.amp import autocast, resolve_amp
 from affordtissue.data.prompts import all_prompts
 from affordtissue.encoders.text import load_text_encoder
 from affordtissue.encoders.video import load_video_encoder
+from affordtissue.encoders.weights import EncoderWeightsMissing, file_sha256
+from affordtissue.io import amp as amp_module
+from affordtissue.io.amp import autocast, resolve_amp
 
 torch.set_num_threads(1)
 REPO = "test-org/tiny-siglip2"
@@ -314,10 +314,10 @@ def test_minilm_loads_from_its_package_without_network(monkeypatch, no_network):
 # ---- the fetch-weights command ----
 
 def test_wanted_reads_plain_params():
+    from conftest import repo_params
+
     from affordtissue.config import apply_overrides
     from affordtissue.pipeline.fetch_weights import wanted
-
-    from conftest import repo_params
 
     wheel = {"kind": "wheel", "encoder": "efficientnet_lite0", "weights": "imagenet"}
     weights = repo_params()["vision_encoder"]["weights"]
@@ -348,11 +348,11 @@ def test_wanted_reads_plain_params():
 
 
 def test_fetch_weights_names_the_installed_efficientnet_file(tmp_path, capsys, no_network):
+    from conftest import repo_params
+
     from affordtissue.cli import main
     from affordtissue.config import apply_overrides
     from affordtissue.encoders.weights import wheel_weights_path
-
-    from conftest import repo_params
 
     params = tmp_path / "params.yaml"
     params.write_text(yaml.safe_dump(apply_overrides(repo_params(), {
@@ -377,9 +377,9 @@ def test_fetch_weights_command_downloads_what_the_params_name(tmp_path, monkeypa
     cache = _use_hub(monkeypatch, server, tmp_path)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     params = tmp_path / "params.yaml"
-    from affordtissue.config import apply_overrides
-
     from conftest import repo_params
+
+    from affordtissue.config import apply_overrides
 
     params.write_text(yaml.safe_dump(apply_overrides(repo_params(), {
         "stores.video": {"swin3d_t_clip": {"encoder": "swin3d_t", "context": "clip"}},

@@ -29,8 +29,17 @@ from typing import Any
 
 import yaml
 
-from affordtissue.constants import (ACTIONS, AMP_CHOICES, SPLITS, TOOLS, VISION_ENCODERS, VISION_STAGES, VISION_TABLE, feature_grid,
-                                    video_store_key)
+from affordtissue.constants import (
+    ACTIONS,
+    AMP_CHOICES,
+    SPLITS,
+    TOOLS,
+    VISION_ENCODERS,
+    VISION_STAGES,
+    VISION_TABLE,
+    feature_grid,
+    video_store_key,
+)
 
 
 class ConfigError(ValueError):
@@ -782,6 +791,11 @@ yaml.SafeDumper.add_multi_representer(FrozenDict, yaml.representer.SafeRepresent
 yaml.SafeDumper.add_multi_representer(FrozenList, yaml.representer.SafeRepresenter.represent_list)
 
 
+def as_params(params: dict) -> "Params":
+    """`Params` as they are, or a plain params mapping validated whole into `Params`."""
+    return params if isinstance(params, Params) else Params(validate(thaw(params)))
+
+
 def section(params: dict, name: str):
     """The typed, frozen config of section `name` of a loaded params mapping."""
     if name not in SECTIONS:
@@ -812,7 +826,7 @@ def apply_overrides(params: dict, overrides: dict, validate_result: bool = True)
             raise ConfigError(f"override {dotted!r}: unknown key {keys[-1]!r}")
         node[keys[-1]] = copy.deepcopy(value)
     if validate_result:
-        validate(out, cross=False)
+        return Params(validate(out, cross=False))
     return out
 
 
@@ -823,7 +837,7 @@ def variant_params(params: dict, variant: str, seed: int) -> dict:
         raise ConfigError(f"unknown ablation variant {variant!r}; params.yaml has {sorted(ab.variants)}")
     out = apply_overrides(params, dict(ab.base))
     out = apply_overrides(out, dict(ab.variants[variant] or {}))
-    return apply_overrides(out, {"train.seed": int(seed)})
+    return apply_overrides(out, {"train.seed": int(seed)})  # Params
 
 
 def text_encoders_needed(params: dict) -> list[str]:
@@ -833,6 +847,23 @@ def text_encoders_needed(params: dict) -> list[str]:
     for v in section(params, "ablations").variants:
         names.add(section(variant_params(params, v, 0), "text_encoder").name)
     return sorted(names)
+
+
+# The sections the decode stage reads and records in samples.h5 (dvc.yaml's decode params).
+DECODE_SECTIONS = ("clip", "sampling", "augment", "decode", "split")
+
+
+def cache_sections(params: "Params") -> dict:
+    """The typed sections `data.cache.load_cache` takes: what names the stores and what the
+    decoded samples must have been made with."""
+    return {"text_encoder": params.text_encoder, "vision_encoder": params.vision_encoder, "clip": params.clip,
+            "prompt": params.prompt, "targets": params.targets, "cache": params.cache,
+            "decoded": {name: getattr(params, name) for name in DECODE_SECTIONS}}
+
+
+def expected_training(params: "Params") -> dict:
+    """The sections `model.checkpoint.expectations` takes, by its argument names."""
+    return {"clip": params.clip, "v": params.vision_encoder, "t": params.text_encoder, "prompt": params.prompt}
 
 
 def resolve_device(name: str):

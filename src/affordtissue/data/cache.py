@@ -32,7 +32,12 @@ import numpy as np
 import torch
 
 from affordtissue.constants import store_path
-from affordtissue.data.compat import TEXT_FEATURE_KEYS, VIDEO_FEATURE_KEYS, check, video_expectation
+from affordtissue.data.compat import (
+    TEXT_FEATURE_KEYS,
+    VIDEO_FEATURE_KEYS,
+    check,
+    video_expectation,
+)
 from affordtissue.data.samples import SampleIndex, batch_heatmaps, load_index
 from affordtissue.data.stores import StoreMismatch
 from affordtissue.io.heap import release_freed
@@ -129,7 +134,13 @@ class StreamedData(_Cache):
 
     def _check_file(self, k: int, block: int) -> None:
         """StoreDamaged when shard `block` of array `k` changed since the store was verified."""
-        from affordtissue.data.stores import CHECKSUMS, Damage, _damaged, file_digest, file_problem
+        from affordtissue.data.stores import (
+            CHECKSUMS,
+            Damage,
+            _damaged,
+            file_digest,
+            file_problem,
+        )
 
         rel, seen = self.files[k][block]
         try:
@@ -239,8 +250,12 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
     table; refuse stores whose attributes differ from `expect_video` / `expect_text` (the
     decoded store's fingerprint is always expected of the video store). In memory when the
     float32 cache fits `cache_cfg.memory_budget_mb` (a config.CacheConfig), else streamed."""
-    from affordtissue.data.stores import open_text_store, open_video_arrays, read_video_arrays
     from affordtissue.data.prompts import prompt_row
+    from affordtissue.data.stores import (
+        open_text_store,
+        open_video_arrays,
+        read_video_arrays,
+    )
 
     fix = "re-run the embed stages with the current params"
     video_store = Path(video_store)
@@ -280,39 +295,39 @@ def load_cached(samples_path, text_store, video_store, prompt_drop, targets, exp
                         prefetch_shards=cache_cfg.prefetch_shards)
 
 
-def load_for_params(params: dict, samples, stores, expect_video: dict | None = None,
-                    expect_text: dict | None = None) -> CachedData:
-    """The cache a params mapping names (text_encoder.name, vision_encoder.name/context, prompt,
-    targets), checked against what params say the stores hold, and against `expect_*` (for
-    example a checkpoint's record of the stores it was trained on)."""
-    from affordtissue.config import section
-
-    t_cfg, v_cfg = section(params, "text_encoder"), section(params, "vision_encoder")
-    from_params = video_expectation(params, v_cfg.name, v_cfg.context)
+def load_cache(samples, stores, *, text_encoder, vision_encoder, clip, prompt, targets, cache, decoded: dict,
+               expect_video: dict | None = None, expect_text: dict | None = None) -> CachedData:
+    """The cache the params sections name (text_encoder.name, vision_encoder.name/context,
+    prompt, targets; `config.cache_sections(params)` picks them), checked against what they say
+    the stores hold, against `expect_*` (for example a checkpoint's record of the stores it was
+    trained on), and the decoded samples against `decoded` (the sections decode reads, by name)."""
+    from_params = video_expectation(vision_encoder, clip, vision_encoder.name, vision_encoder.context)
     want_video = {**from_params, **(expect_video or {})}
-    want_text = {"encoder": t_cfg.name, **(expect_text or {})}
-    video = store_path(stores, "video", v_cfg.name, v_cfg.context)
-    data = load_cached(samples, store_path(stores, "text", t_cfg.name), video, section(params, "prompt").drop,
-                       section(params, "targets"), want_video, want_text, section(params, "cache"))
+    want_text = {"encoder": text_encoder.name, **(expect_text or {})}
+    video = store_path(stores, "video", vision_encoder.name, vision_encoder.context)
+    data = load_cached(samples, store_path(stores, "text", text_encoder.name), video, prompt.drop,
+                       targets, want_video, want_text, cache)
     if "weights_sha256" in from_params:  # also when a checkpoint's record set the expectation
         check(f"video store {video}", data.video_attrs, {"weights_sha256": from_params["weights_sha256"]},
-              fix=f"the weights file of vision_encoder.weights.{v_cfg.name} changed since the store was built: "
-                  f"re-run the embed_video stage", error=StoreMismatch)
-    check_samples_params(data.index, params)
+              fix=f"the weights file of vision_encoder.weights.{vision_encoder.name} changed since the store was "
+                  f"built: re-run the embed_video stage", error=StoreMismatch)
+    check_samples_params(data.index, decoded)
     return data
 
 
-def check_samples_params(index: SampleIndex, params: dict) -> None:
+def check_samples_params(index: SampleIndex, decoded: dict) -> None:
     """StoreMismatch naming every dotted params key the decoded samples were made with
-    otherwise (the sections the decode stage records in the store's `params` attribute)."""
+    otherwise (the sections the decode stage records in the store's `params` attribute, compared
+    with `decoded`: {section name: typed section})."""
     from dataclasses import asdict
-
-    from affordtissue.config import section
 
     recorded = index.attrs.get("params") or {}
     stored, expected = {}, {}
     for name in sorted(recorded):
-        for key, value in asdict(section(params, name)).items():
+        if name not in decoded:
+            raise StoreMismatch(f"decoded samples {index.path} record params section {name!r}, which this run "
+                                f"does not compare (re-run the decode stage)")
+        for key, value in asdict(decoded[name]).items():
             expected[f"{name}.{key}"] = value
         for key, value in recorded[name].items():
             stored[f"{name}.{key}"] = value

@@ -52,11 +52,9 @@ def check(what: str, stored: dict, expected: dict, keys=None, fix: str = "", err
                     + "\n  ".join(bad))
 
 
-def video_expectation(params: dict, encoder: str, context: str) -> dict:
-    """What params say a video store for `encoder`/`context` must record."""
-    from affordtissue.config import section
-
-    v, clip = section(params, "vision_encoder"), section(params, "clip")
+def video_expectation(v, clip, encoder: str, context: str) -> dict:
+    """What the vision_encoder (`v`) and clip sections say a video store for `encoder`/`context`
+    must record."""
     out = {"encoder": encoder, "context": context, "clip_frames": clip.frames, "clip_stride": clip.stride,
            "clip_size": list(clip.px), "stages": v.stages_for(encoder), "amp_requested": v.amp}
     if encoder != "pixels":

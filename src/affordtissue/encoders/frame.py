@@ -19,7 +19,13 @@ import torch
 import torch.nn as nn
 
 from affordtissue.encoders.common import pool_time, read_state_dict, state_sha256
-from affordtissue.encoders.weights import IMAGENET, WHEELS, EncoderWeightsMissing, file_sha256, wheel_weights_path
+from affordtissue.encoders.weights import (
+    IMAGENET,
+    WHEELS,
+    EncoderWeightsMissing,
+    file_sha256,
+    wheel_weights_path,
+)
 
 # Encoder name -> (timm architecture, wheel module, wheel class).
 LITE = {name: (f"tf_{name}", *wheel) for name, wheel in WHEELS.items()}

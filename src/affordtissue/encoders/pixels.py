@@ -9,7 +9,6 @@ from affordtissue.constants import VISION_STRIDES
 from affordtissue.encoders.common import KINETICS_MEAN, KINETICS_STD
 
 
-
 class PixelStages(nn.Module):
     """Control: the normalised frames, frames stacked as channels, area-downsampled 8x (stage 0)
     and 16x (stage 1): the encoders' 14x14 and 7x7 grids at 112 px."""

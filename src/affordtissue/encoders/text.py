@@ -17,7 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-from affordtissue.encoders.weights import FETCH_COMMAND, EncoderWeightsMissing, file_sha256, offline, offline_reason
+from affordtissue.encoders.weights import (
+    FETCH_COMMAND,
+    EncoderWeightsMissing,
+    file_sha256,
+    offline,
+    offline_reason,
+)
 
 log = logging.getLogger(__name__)
 

@@ -19,8 +19,20 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from affordtissue.encoders.common import KINETICS_MEAN, KINETICS_STD, pool_time, read_state_dict, state_sha256
-from affordtissue.encoders.weights import FETCH_COMMAND, EncoderWeightsMissing, file_sha256, offline, offline_reason
+from affordtissue.encoders.common import (
+    KINETICS_MEAN,
+    KINETICS_STD,
+    pool_time,
+    read_state_dict,
+    state_sha256,
+)
+from affordtissue.encoders.weights import (
+    FETCH_COMMAND,
+    EncoderWeightsMissing,
+    file_sha256,
+    offline,
+    offline_reason,
+)
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +142,12 @@ class ResNetStages(nn.Module):
 
 
 def _torchvision(name):
-    from torchvision.models.video import R3D_18_Weights, Swin3D_T_Weights, r3d_18, swin3d_t
+    from torchvision.models.video import (
+        R3D_18_Weights,
+        Swin3D_T_Weights,
+        r3d_18,
+        swin3d_t,
+    )
 
     return {"swin3d_t": (swin3d_t, Swin3D_T_Weights), "r3d_18": (r3d_18, R3D_18_Weights)}[name]
 

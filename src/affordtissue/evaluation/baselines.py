@@ -15,10 +15,10 @@ import logging
 import numpy as np
 
 from affordtissue.constants import PAIR_NAMES
+from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import SampleIndex
 from affordtissue.data.targets import resize_heatmap
 from affordtissue.evaluation.metrics import score_frames, summarize
-from affordtissue.data.regions import RegionRule
 
 log = logging.getLogger(__name__)
 

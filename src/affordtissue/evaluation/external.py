@@ -16,10 +16,10 @@ import cv2
 import numpy as np
 
 from affordtissue.config import TargetConfig
+from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import SampleIndex
 from affordtissue.data.targets import gaussian_heatmap, polygon_centroid, polygon_sigma
 from affordtissue.evaluation.metrics import score_frames, summarize
-from affordtissue.data.regions import RegionRule
 
 log = logging.getLogger(__name__)
 

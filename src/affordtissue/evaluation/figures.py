@@ -9,8 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from affordtissue.data.targets import resize_heatmap
 from affordtissue.data.regions import RegionRule
+from affordtissue.data.targets import resize_heatmap
 from affordtissue.io.atomic import write_bytes
 
 GT_COLOR = (40, 220, 40)        # ground truth: polygon outline and target-region contour

@@ -59,8 +59,8 @@ import numpy as np
 from scipy import ndimage
 
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.data.targets import gaussian_heatmap, polygon_centroid, resize_heatmap
 from affordtissue.data.regions import RegionRule
+from affordtissue.data.targets import gaussian_heatmap, polygon_centroid, resize_heatmap
 
 log = logging.getLogger(__name__)
 

@@ -34,11 +34,15 @@ import torch
 
 from affordtissue.constants import ACTIONS, PAIRS, TOOLS
 from affordtissue.data.compat import differences
+from affordtissue.data.regions import RegionRule
 from affordtissue.data.sampling import context_indices, context_indices_at
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.data.regions import RegionRule
 from affordtissue.io.video import FrameSource, VideoReadError, preprocess_frames
-from affordtissue.model.checkpoint import CheckpointMismatch, check_expectations, clip_of_meta
+from affordtissue.model.checkpoint import (
+    CheckpointMismatch,
+    check_expectations,
+    clip_of_meta,
+)
 from affordtissue.model.decoders import output_size
 
 log = logging.getLogger(__name__)
@@ -162,7 +166,7 @@ class AffordancePredictor:
         vision_weights / siglip2_model: where the encoder weights are on this machine when not
         where the checkpoint's stores recorded them (their sha256 must still match).
         expect: dotted settings the checkpoint must have been trained with (see
-        `expectations_from_params`), e.g. {"clip.frames": 8}. Raises FileNotFoundError for a
+        `model.checkpoint.expectations`), e.g. {"clip.frames": 8}. Raises FileNotFoundError for a
         missing checkpoint, CheckpointMismatch when the checkpoint and the live encoders differ.
         """
         from affordtissue.encoders.text import load_text_encoder

@@ -61,8 +61,8 @@ from dataclasses import asdict, dataclass, field
 import cv2
 import numpy as np
 
-from affordtissue.data.targets import resize_heatmap
 from affordtissue.data.regions import RegionRule, region_contours
+from affordtissue.data.targets import resize_heatmap
 from affordtissue.inference.predictor import PredictError, check_pair
 
 log = logging.getLogger(__name__)

@@ -16,8 +16,8 @@ from typing import Iterable
 import cv2
 import numpy as np
 
-from affordtissue.data.targets import resize_heatmap
 from affordtissue.data.regions import RegionRule, region_record
+from affordtissue.data.targets import resize_heatmap
 from affordtissue.inference.predictor import FramePrediction, PredictError
 from affordtissue.io.atomic import replacing
 
@@ -48,9 +48,8 @@ def write_prediction(predictions: Iterable[FramePrediction], out, rule: RegionRu
     `overlay_fps` (the rate of the predicted frames: fps / N for every N-th frame; default fps),
     each frame captioned with the pair, its time and the peak.
     """
-    from affordtissue.evaluation.figures import caption, peak_caption
+    from affordtissue.evaluation.figures import caption, peak_caption, write_png
     from affordtissue.evaluation.figures import overlay as draw_overlay
-    from affordtissue.evaluation.figures import write_png
 
     if heatmap_format not in ("npy", "h5"):
         raise ValueError(f"heatmap format {heatmap_format!r}; choose npy or h5")

@@ -162,20 +162,18 @@ def clip_of_meta(meta: dict) -> dict:
     return {"frames": int(clip["frames"]), "stride": int(clip["stride"]), "px": [int(v) for v in clip["px"]]}
 
 
-def expectations_from_params(params: dict) -> dict:
-    """The settings of a params.yaml a checkpoint must have been trained with, as dotted keys."""
-    from affordtissue.config import section
-
-    clip, v, t = section(params, "clip"), section(params, "vision_encoder"), section(params, "text_encoder")
+def expectations(clip, v, t, prompt) -> dict:
+    """The settings a checkpoint must have been trained with, as dotted keys, from the clip,
+    vision_encoder (`v`), text_encoder (`t`) and prompt sections."""
     return {"clip.frames": clip.frames, "clip.stride": clip.stride, "clip.px": list(clip.px),
             "vision_encoder.name": v.name, "vision_encoder.context": v.context,
             "vision_encoder.weights": v.weights_for(v.name),
             "vision_encoder.seed": None if v.name == "pixels" else v.seed, "text_encoder.name": t.name,
-            "prompt.drop": list(section(params, "prompt").drop)}
+            "prompt.drop": list(prompt.drop)}
 
 
 def trained_settings(meta: dict) -> dict:
-    """The checkpoint's settings under the same dotted keys as expectations_from_params."""
+    """The checkpoint's settings under the same dotted keys as `expectations`."""
     clip, vs, ts = clip_of_meta(meta), meta.get("video_store") or {}, meta.get("text_store") or {}
     # The pixels control has no weights to name (its store says so in words).
     weights = "none" if vs.get("encoder") == "pixels" else vs.get("weights")
@@ -188,15 +186,14 @@ def trained_settings(meta: dict) -> dict:
             "prompt.drop": list(meta.get("prompt_drop", []))}
 
 
-def check_trained_with(meta: dict, model_args: dict, params: dict) -> None:
-    """CheckpointMismatch naming every key of params' `decoder`, `model` and `train` the checkpoint
-    records other values for (a checkpoint params.yaml no longer describes: re-run train)."""
-    from affordtissue.config import section, top
-
-    have = {"decoder": model_args.get("decoder"), **{f"model.{k}": model_args.get(k) for k in asdict(section(params, "model"))},
+def check_trained_with(meta: dict, model_args: dict, decoder: str, model, train) -> None:
+    """CheckpointMismatch naming every key of `decoder` and the `model` and `train` sections the
+    checkpoint records other values for (a checkpoint params.yaml no longer describes: re-run
+    train)."""
+    have = {"decoder": model_args.get("decoder"), **{f"model.{k}": model_args.get(k) for k in asdict(model)},
             **{f"train.{k}": v for k, v in (meta.get("train") or {}).items()}}
-    want = {"decoder": top(params, "decoder"), **{f"model.{k}": v for k, v in asdict(section(params, "model")).items()},
-            **{f"train.{k}": v for k, v in asdict(section(params, "train")).items()}}
+    want = {"decoder": decoder, **{f"model.{k}": v for k, v in asdict(model).items()},
+            **{f"train.{k}": v for k, v in asdict(train).items()}}
     bad = differences(have, want, labels=("checkpoint", "params"))
     if bad:
         raise CheckpointMismatch("checkpoint was trained with other params than params.yaml has (re-run the train "

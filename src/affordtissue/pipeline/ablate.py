@@ -19,9 +19,15 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
-from affordtissue.config import check_unchanged, device_of, load_params, section, top, variant_params
+from affordtissue.config import (
+    cache_sections,
+    check_unchanged,
+    device_of,
+    load_params,
+    variant_params,
+)
 from affordtissue.constants import STORES_DIR
-from affordtissue.data.cache import load_for_params
+from affordtissue.data.cache import load_cache
 from affordtissue.data.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import write_json
@@ -37,23 +43,23 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
                 with_records: bool = False, data=None):
     """Train and score one variant; returns the metrics document written for it (and, with
     `with_records`, the per-frame records as a second value). `data`: the variant's cache, already
-    loaded (`load_for_params`; the seed does not change what it holds), else it is loaded here."""
+    loaded (`load_cache`; the seed does not change what it holds), else it is loaded here."""
     p = variant_params(params, variant, seed)
-    t_cfg, v_cfg, prompt = section(p, "text_encoder"), section(p, "vision_encoder"), section(p, "prompt")
-    train_cfg = section(p, "train")
+    t_cfg, v_cfg, prompt = p.text_encoder, p.vision_encoder, p.prompt
+    train_cfg = p.train
     device = device or device_of(p)
-    data = data if data is not None else load_for_params(p, samples, stores)
+    data = data if data is not None else load_cache(samples, stores, **cache_sections(p))
     t0 = time.perf_counter()
-    model, model_args, history = train_decoder(data, top(p, "decoder"), section(p, "model"),
-                                               section(p, "loss"), train_cfg, device)
+    model, model_args, history = train_decoder(data, p.decoder, p.model,
+                                               p.loss, train_cfg, device)
     train_s = time.perf_counter() - t0
-    eval_cfg = section(p, "eval")
+    eval_cfg = p.eval
     summary, records, _, _ = evaluate_model(model, data, device, RegionRule.from_config(eval_cfg), eval_cfg.batch_size,
                                             split=eval_cfg.split)
     best = next(h for h in reversed(history) if h.get("best"))
     summary["run"] = {
         "variant": variant, "seed": int(seed),
-        "overrides": section(params, "ablations").variants[variant] or {},
+        "overrides": params.ablations.variants[variant] or {},
         "decoder": model_args["decoder"], "parameters": count_parameters(model),
         "text_encoder": t_cfg.name, "text_weights": data.text_attrs.get("weights"),
         "vision_encoder": v_cfg.name, "vision_weights": data.video_attrs.get("weights"),
@@ -86,7 +92,7 @@ def run_seeds(params: dict, variant: str, seeds, samples: str, stores: str, work
     if workers <= 1 or len(seeds) <= 1:
         # One load (verification, decompression) for every seed: training reads the cache, never
         # writes it, so each seed computes what a fresh load would give it (the workers' path).
-        data = load_for_params(variant_params(params, variant, seeds[0]), samples, stores)
+        data = load_cache(samples, stores, **cache_sections(variant_params(params, variant, seeds[0])))
         per_seed = {}
         for k, s in enumerate(seeds):
             log.info("%s: seed %d (%d of %d)", variant, s, k + 1, len(seeds))
@@ -126,7 +132,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     params = load_params(args.params)
-    ab = section(params, "ablations")
+    ab = params.ablations
     seeds = args.seeds if args.seeds else [int(s) for s in ab.seeds]
     per_seed = run_seeds(params, args.variant, seeds, args.samples, args.stores, ab.workers)
     first = next(iter(per_seed.values()))

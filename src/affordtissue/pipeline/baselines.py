@@ -2,12 +2,14 @@
 (`evaluation.baselines`)."""
 
 from __future__ import annotations
+
 import argparse
-from affordtissue.config import load_params, section
-from affordtissue.data.samples import load_index
+
+from affordtissue.config import load_params
 from affordtissue.data.regions import RegionRule
-from affordtissue.io.atomic import write_json
+from affordtissue.data.samples import load_index
 from affordtissue.evaluation.baselines import log, score_priors
+from affordtissue.io.atomic import write_json
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -18,8 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     params = load_params(args.params)
-    targets = section(params, "targets")
-    eval_cfg = section(params, "eval")
+    targets = params.targets
+    eval_cfg = params.eval
     index = load_index(args.samples, targets)
     rule = RegionRule.from_config(eval_cfg)
     result = score_priors(index, targets.px, rule, eval_cfg.split)

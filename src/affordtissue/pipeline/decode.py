@@ -51,31 +51,56 @@ import numpy as np
 
 from affordtissue import code_version
 from affordtissue.config import (
+    DECODE_SECTIONS,
+    as_params,
     AugmentConfig,
     ClipConfig,
     DecodeConfig,
     SamplingConfig,
     SplitConfig,
     load_params,
-    section,
 )
 from affordtissue.constants import SPLITS
 from affordtissue.data import augment as aug
-from affordtissue.data.manifest import Event, ManifestError, _read_rows, labelled_frames, load_manifest, load_track
-from affordtissue.data.samples import FrameWriter, SampleBuffer, compact_frames, write_attrs, write_index
+from affordtissue.data.manifest import (
+    Event,
+    ManifestError,
+    _read_rows,
+    labelled_frames,
+    load_manifest,
+    load_track,
+)
+from affordtissue.data.samples import (
+    FrameWriter,
+    SampleBuffer,
+    compact_frames,
+    write_attrs,
+    write_index,
+)
 
 # The sampling rules live in sampling.py; these names stay importable from decode.
-from affordtissue.data.sampling import context_indices, eval_target_frames, event_rng, train_target_frames
+from affordtissue.data.sampling import (
+    context_indices,
+    eval_target_frames,
+    event_rng,
+    train_target_frames,
+)
 from affordtissue.data.targets import polygon_centroid
 from affordtissue.io.atomic import replacing
 from affordtissue.io.cores import usable_cores
 from affordtissue.io.prefetch import Prefetch
-from affordtissue.io.video import FrameSource, VideoReadError, first_index, links_outside, preprocess_frames
+from affordtissue.io.video import (
+    FrameSource,
+    VideoReadError,
+    first_index,
+    links_outside,
+    preprocess_frames,
+)
 
 log = logging.getLogger(__name__)
 
 # params.yaml sections this stage reads (dvc.yaml lists the same keys).
-READS = ("clip", "sampling", "augment", "decode", "split")
+READS = DECODE_SECTIONS
 
 
 # Threads that area-resize decoded frames (cv2 releases the GIL) beside the one decoding: the
@@ -490,7 +515,8 @@ def decode_manifest(manifest: str | Path, out: str | Path, params: dict,
     takes the manifest's folder. `own_files`: tracks may also lie in the manifest's folder (the
     import stage's output; the CLI passes True).
     """
-    cfg = {name: section(params, name) for name in READS}
+    params = as_params(params)
+    cfg = {name: getattr(params, name) for name in READS}
     events = load_manifest(manifest, cfg["split"].seed, dict(cfg["split"].fractions), root=root,
                            own_files=own_files)
     check_frames_inside(events, root if root is not None else Path(manifest).parent,

@@ -36,14 +36,26 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from affordtissue.config import choices, device_of, load_params, section
+from affordtissue.config import choices, device_of, load_params
 from affordtissue.constants import PAIRS, STORES_DIR, store_path, text_store_path
 from affordtissue.data.compat import differences
 from affordtissue.data.store_build import finish_build, plan_build, write_failed
-from affordtissue.data.stores import DEFAULT_SHARD_ROWS, partial_path, read_attrs, record_block, write_text_store
+from affordtissue.data.stores import (
+    DEFAULT_SHARD_ROWS,
+    partial_path,
+    read_attrs,
+    record_block,
+    write_text_store,
+)
 from affordtissue.encoders import code_version
 from affordtissue.encoders.common import MIN_FRAMES
-from affordtissue.io.distributed import RankFailed, Ranks, process_group, rank_device, rank_threads
+from affordtissue.io.distributed import (
+    RankFailed,
+    Ranks,
+    process_group,
+    rank_device,
+    rank_threads,
+)
 from affordtissue.io.lock import OutputLock
 
 log = logging.getLogger(__name__)
@@ -273,7 +285,7 @@ def embed_text_stores(params: dict, out_dir) -> list[Path]:
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cfg = section(params, "text_encoder")
+    cfg = params.text_encoder
     names = text_encoders_needed(params)
     paths = []
     for name in names:
@@ -298,7 +310,7 @@ def run_embed_text(args) -> int:
         return 0
     if not (args.encoder and args.out):
         raise ValueError("give --out-dir, or --encoder and --out")
-    cfg = replace(section(params, "text_encoder"), name=args.encoder)
+    cfg = replace(params.text_encoder, name=args.encoder)
     embed_text_store(args.out, **asdict(cfg), device=device_of(params))
     return 0
 
@@ -317,7 +329,7 @@ def run_embed_video(args) -> int:
     if not Ranks.from_env().leader:
         logging.getLogger("affordtissue").setLevel(logging.WARNING)
     params = load_params(args.params)
-    cfg, clip = section(params, "vision_encoder"), section(params, "clip")
+    cfg, clip = params.vision_encoder, params.clip
     name, context = args.encoder or cfg.name, args.context or cfg.context
     embed_video_store(
         args.samples, args.out or store_path(STORES_DIR, "video", name, context), name=name,

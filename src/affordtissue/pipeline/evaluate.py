@@ -19,17 +19,33 @@ import math
 import cv2
 import numpy as np
 
-from affordtissue.config import check_unchanged, device_of, load_params, section
+from affordtissue.config import (
+    cache_sections,
+    check_unchanged,
+    device_of,
+    expected_training,
+    load_params,
+)
 from affordtissue.constants import PAIR_NAMES, STORES_DIR
-from affordtissue.data.cache import CachedData, StreamedData, load_for_params, recorded_stores
+from affordtissue.data.cache import (
+    CachedData,
+    StreamedData,
+    load_cache,
+    recorded_stores,
+)
 from affordtissue.data.manifest import load_manifest
+from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import read_clips
 from affordtissue.data.targets import gaussian_heatmap, resize_heatmap
-from affordtissue.data.regions import RegionRule
 from affordtissue.evaluation.scoring import evaluate_model
 from affordtissue.io.atomic import replacing, write_json, write_text
 from affordtissue.io.video import FrameSource
-from affordtissue.model.checkpoint import check_expectations, check_trained_with, expectations_from_params, load_checkpoint
+from affordtissue.model.checkpoint import (
+    check_expectations,
+    check_trained_with,
+    expectations,
+    load_checkpoint,
+)
 
 log = logging.getLogger(__name__)
 
@@ -110,17 +126,17 @@ def run(args) -> int:
     from affordtissue.evaluation.figures import figure_grid
 
     params = load_params(args.params)
-    eval_cfg = section(params, "eval")
+    eval_cfg = params.eval
     device = device_of(params)
     model, model_args, meta = load_checkpoint(args.checkpoint, device)
     # Refuse a checkpoint trained with other settings than params name (each differing key), then
     # one whose recorded stores differ from the stores on disk in any feature attribute.
-    check_expectations(meta, expectations_from_params(params))
-    check_trained_with(meta, model_args, params)
+    check_expectations(meta, expectations(**expected_training(params)))
+    check_trained_with(meta, model_args, params.decoder, params.model, params.train)
     video, text = recorded_stores(meta)
-    data = load_for_params(params, args.samples, args.stores, expect_video=video, expect_text=text)
+    data = load_cache(args.samples, args.stores, **cache_sections(params), expect_video=video, expect_text=text)
     rule = RegionRule.from_config(eval_cfg)
-    events = ({e.event_id: e for e in load_manifest(args.manifest, root=section(params, "data").root,
+    events = ({e.event_id: e for e in load_manifest(args.manifest, root=params.data.root,
                                                                     own_files=True)}
               if args.manifest else {})
     fps = {k: e.fps for k, e in events.items()} or None
@@ -134,7 +150,7 @@ def run(args) -> int:
     # Every input is read (the figure's video frames included) before any output is written; the
     # metrics files go last, so a failed run leaves the previous ones.
     curve = pck_by_time(records)
-    missing = section(params, "decode").missing_frames
+    missing = params.decode.missing_frames
     grid = figure_rows(records, probs, data, rows, events, missing_frames=missing)
     check_unchanged(params, "metrics, predictions and figure")
     figure_grid(grid, args.figure, rule)

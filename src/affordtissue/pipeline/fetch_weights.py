@@ -29,17 +29,18 @@ def wanted(params: dict) -> list[dict]:
     duplicates. Video: the Kinetics or ImageNet weights of every encoder the main model or a video
     store uses; text: SigLIP 2 when the main model or an ablation variant uses it
     (config.text_encoders_needed)."""
-    from affordtissue.config import section, text_encoders_needed
+    from affordtissue.config import as_params, text_encoders_needed
     from affordtissue.constants import VISION_TABLE
 
-    ve = section(params, "vision_encoder")
-    used = {ve.name} | {s["encoder"] for s in section(params, "stores").video.values()}
+    params = as_params(params)
+    ve = params.vision_encoder
+    used = {ve.name} | {s["encoder"] for s in params.stores.video.values()}
     named = [(enc, spec.module, ve.weights_for(enc)) for enc, spec in VISION_TABLE.items()
              if enc in used and ve.weights_for(enc) in spec.weights]
     out = [{"kind": "torchvision", "encoder": e, "weights": w} for e, m, w in named if m == "torchvideo"]
     out += [{"kind": "wheel", "encoder": e, "weights": w} for e, m, w in named if m == "frame"]
     if "siglip2" in text_encoders_needed(params):
-        te = section(params, "text_encoder")
+        te = params.text_encoder
         out.append({"kind": "siglip2", "model": te.siglip2_model, "revision": te.siglip2_revision})
     return out
 

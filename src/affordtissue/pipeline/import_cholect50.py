@@ -2,6 +2,7 @@
 (`data.importers.cholect50`)."""
 
 from __future__ import annotations
+
 from affordtissue.data.importers.cholect50 import format_summary, import_cholect50
 
 

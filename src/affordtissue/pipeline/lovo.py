@@ -59,7 +59,14 @@ import numpy as np
 import yaml
 
 from affordtissue import package_sources, sources_digest
-from affordtissue.config import ConfigError, LossConfig, apply_overrides, device_of, load_params, section, top
+from affordtissue.config import (
+    ConfigError,
+    LossConfig,
+    apply_overrides,
+    cache_sections,
+    device_of,
+    load_params,
+)
 from affordtissue.constants import SPLITS, TEXT_STORES, store_path
 from affordtissue.io.atomic import write_json, write_text
 from affordtissue.pipeline.ablate import aggregate
@@ -95,7 +102,7 @@ def lovo_params(params_path, preset: str | None, sets, source_input=None, root=N
     if root is not None:
         over["data.root"] = str(root)
     params = apply_overrides(params, over)
-    sel = section(params, "train").select_metric
+    sel = params.train.select_metric
     if sel not in ("last", "loss"):
         raise ConfigError(f"train.select_metric {sel!r}: LOVO folds have no validation split; use last or loss")
     return params
@@ -193,7 +200,11 @@ def _read_fold(path: Path, key: str):
 
 def _priors(index, rule, size):
     """(name -> per-frame records) of the two priors on the test rows, built from the train rows."""
-    from affordtissue.evaluation.baselines import centre_prior, mean_sigma_frac, pair_prior
+    from affordtissue.evaluation.baselines import (
+        centre_prior,
+        mean_sigma_frac,
+        pair_prior,
+    )
     from affordtissue.evaluation.metrics import score_frames
 
     train = index.select("train", views=False)
@@ -218,23 +229,23 @@ def _priors(index, rule, size):
 def embed_roles(params: dict, manifest, work: Path, device):
     """Decode the roles manifest into `<work>/samples.h5` and embed it into `<work>/embeddings`,
     once for every fold; (the loaded cache, timings)."""
-    from affordtissue.data.cache import load_for_params
+    from affordtissue.data.cache import load_cache
     from affordtissue.pipeline.decode import decode_manifest
     from affordtissue.pipeline.embed import embed_text_stores, embed_video_store
 
     timings = {}
     samples, stores = work / "samples.h5", work / "embeddings"
     t = time.perf_counter()
-    decode_manifest(manifest, samples, params, root=section(params, "data").root, own_files=True)
+    decode_manifest(manifest, samples, params, root=params.data.root, own_files=True)
     timings["decode_s"] = round(time.perf_counter() - t, 2)
     t = time.perf_counter()
     embed_text_stores(params, stores / TEXT_STORES)
-    v, clip = section(params, "vision_encoder"), section(params, "clip")
+    v, clip = params.vision_encoder, params.clip
     embed_video_store(samples, store_path(stores, "video", v.name, v.context), name=v.name,
                       weights=v.weights_for(v.name), stages=v.stages_for(v.name), seed=v.seed,
                       context=v.context, batch_size=v.batch_size, amp=v.amp, clip_cfg=clip, device=device)
     timings["embed_s"] = round(time.perf_counter() - t, 2)
-    return load_for_params(params, samples, stores), timings
+    return load_cache(samples, stores, **cache_sections(params)), timings
 
 
 def _counts(index) -> dict:
@@ -256,14 +267,14 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
     """Train every seed and score one fold on its rows of the roles cache (`fold_view`).
 
     Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
-    from affordtissue.evaluation.metrics import summarize
     from affordtissue.data.regions import RegionRule
+    from affordtissue.evaluation.metrics import summarize
     from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.pipeline.train import train_decoder
 
     timings = {}
     data = fold_view(roles_data, held_out)
-    index, rule = data.index, RegionRule.from_config(section(params, "eval"))
+    index, rule = data.index, RegionRule.from_config(params.eval)
     counts = _counts(index)
     # The split is the video: no held-out video's row may be a training row (checked, not assumed).
     train_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("train")]))
@@ -271,13 +282,13 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
     if set(train_cases) & set(test_cases) or test_cases != [held_out] or not train_cases:
         raise RuntimeError(f"{index.path}: fold {held_out} split leaks (train {train_cases}, test {test_cases})")
 
-    eval_cfg = section(params, "eval")
+    eval_cfg = params.eval
     records, per_seed, timings["train_s"] = {"model": {}}, {}, {}
     for s in seeds:
         p = apply_overrides(params, {"train.seed": int(s)})
         t = time.perf_counter()
-        model, model_args, history = train_decoder(data, top(p, "decoder"), section(p, "model"), section(p, "loss"),
-                                                   section(p, "train"), device)
+        model, model_args, history = train_decoder(data, p.decoder, p.model, p.loss,
+                                                   p.train, device)
         timings["train_s"][str(s)] = round(time.perf_counter() - t, 2)
         summary, recs, _, _ = evaluate_model(model, data, device, rule, eval_cfg.batch_size, split="test")
         per_seed[str(s)] = summary
@@ -286,7 +297,7 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
         log.info("fold %s seed %d: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f (%.1f s)",
                  ",".join(test_cases), s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
                  timings["train_s"][str(s)])
-    prior_recs = {name: _own_ids(r) for name, r in _priors(index, rule, section(params, "targets").px).items()}
+    prior_recs = {name: _own_ids(r) for name, r in _priors(index, rule, params.targets.px).items()}
     records.update(prior_recs)
     for name, r in prior_recs.items():
         o = summarize(r, [x["pair"] for x in r])["overall"]
@@ -444,18 +455,18 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
             write_json(fdir / "fold.json", {"key": key, "doc": doc, "records": recs, "timings": tim})
         fold_docs[v], timings["folds"][v] = doc, tim
         fold_records.append(recs)
-    vcfg, tcfg = section(params, "vision_encoder"), section(params, "train")
+    vcfg, tcfg = params.vision_encoder, params.train
     doc = {
         "videos": folds, "seeds": [int(s) for s in seeds], "source": params.data.source,
         "importer": dataclasses.asdict(params.importer.cholect50) if params.data.source == "cholect50"
         else dataclasses.asdict(params.importer.affordtissue) if params.data.source in ("synthetic", "affordtissue") else {},
-        "config": {"decoder": top(params, "decoder"), "vision_encoder": vcfg.name,
+        "config": {"decoder": params.decoder, "vision_encoder": vcfg.name,
                    "vision_weights": vcfg.weights_for(vcfg.name) if vcfg.name != "pixels" else "none",
-                   "context": vcfg.context, "text_encoder": section(params, "text_encoder").name,
-                   "clip": dataclasses.asdict(section(params, "clip")),
-                   "sampling": dataclasses.asdict(section(params, "sampling")),
-                   "model": dataclasses.asdict(section(params, "model")),
-                   "loss": dataclasses.asdict(section(params, "loss")),
+                   "context": vcfg.context, "text_encoder": params.text_encoder.name,
+                   "clip": dataclasses.asdict(params.clip),
+                   "sampling": dataclasses.asdict(params.sampling),
+                   "model": dataclasses.asdict(params.model),
+                   "loss": dataclasses.asdict(params.loss),
                    "epochs": tcfg.epochs, "select_metric": tcfg.select_metric},
         "pooled": pooled(fold_records, seeds),
         "folds": fold_docs,
@@ -489,7 +500,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     params = lovo_params(args.params, args.preset or None, args.sets, args.input, args.root)
-    seeds = args.seeds if args.seeds else [int(s) for s in section(params, "ablations").seeds]
+    seeds = args.seeds if args.seeds else [int(s) for s in params.ablations.seeds]
     doc = evaluate_lovo(args.work, args.out, params, seeds, args.videos)
     print("\n".join(["pooled:"] + verdict(doc["pooled"])))
     return 0

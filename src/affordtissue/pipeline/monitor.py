@@ -14,12 +14,22 @@ import argparse
 import csv
 import logging
 
-from affordtissue.config import check_unchanged, device_of, load_params, section
+from affordtissue.config import (
+    check_unchanged,
+    device_of,
+    expected_training,
+    load_params,
+)
 from affordtissue.data.manifest import load_manifest, load_tips
-from affordtissue.inference.monitor_score import MonitorScore, load_veers, score_nominal, score_veer
+from affordtissue.inference.monitor_score import (
+    MonitorScore,
+    load_veers,
+    score_nominal,
+    score_veer,
+)
 from affordtissue.inference.predictor import AffordancePredictor
 from affordtissue.io.atomic import write_json
-from affordtissue.model.checkpoint import expectations_from_params
+from affordtissue.model.checkpoint import expectations
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +64,10 @@ def score_monitor(predictor, events: dict, event_ids, veers_path, missing_frames
 def run(args) -> int:
     params = load_params(args.params)
     predictor = AffordancePredictor.from_checkpoint(args.checkpoint, device_of(params),
-                                                    expect=expectations_from_params(params))
-    events = {e.event_id: e for e in load_manifest(args.manifest, root=section(params, "data").root, own_files=True)}
+                                                    expect=expectations(**expected_training(params)))
+    events = {e.event_id: e for e in load_manifest(args.manifest, root=params.data.root, own_files=True)}
     monitor = score_monitor(predictor, events, scored_events(args.frames), args.veers,
-                            section(params, "decode").missing_frames)
+                            params.decode.missing_frames)
     check_unchanged(params, "the monitor's metrics")
     write_json(args.events_out, monitor.records())
     write_json(args.out, monitor.summary())

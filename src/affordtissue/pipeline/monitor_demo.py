@@ -2,8 +2,10 @@
 (`synth.monitor_demo`)."""
 
 from __future__ import annotations
+
 import argparse
 import json
+
 from affordtissue.inference.safety import (
     MonitorConfig,
 )
@@ -30,9 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from affordtissue.config import load_params, resolve_device, section
+    from affordtissue.config import load_params, resolve_device
 
-    synth_cfg = section(load_params(args.params), "synth")
+    synth_cfg = load_params(args.params).synth
     over = {k: v for k, v in {"threshold": args.threshold, "threshold_mode": args.threshold_mode,
                               "refresh_every": args.refresh_every, "trigger_frames": args.trigger_frames,
                               "clear_frames": args.clear_frames, "engage_px": args.engage_px}.items()

@@ -10,7 +10,9 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from affordtissue.config import expected_training
 from affordtissue.constants import ACTIONS, TOOLS
+
 MODES = ("relative", "absolute")  # data.regions.MODES; the modules that need torch load in run(), so --help is fast
 
 log = logging.getLogger(__name__)
@@ -76,10 +78,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from affordtissue.config import load_params, resolve_device
     from affordtissue.data.regions import RegionRule
-    from affordtissue.inference.predictor import AffordancePredictor, PredictError, check_pair
+    from affordtissue.inference.predictor import (
+        AffordancePredictor,
+        PredictError,
+        check_pair,
+    )
     from affordtissue.inference.writers import check_output, write_prediction
     from affordtissue.io.video import FrameSource, VideoReadError
-    from affordtissue.model.checkpoint import data_warning, expectations_from_params, read_metadata
+    from affordtissue.model.checkpoint import data_warning, expectations, read_metadata
 
     # Cheap checks first: a bad pair, output or video fails before any encoder loads.
     check_pair(args.tool, args.action)
@@ -98,7 +104,7 @@ def run(args) -> int:
         times = parse_times(args.frames, args.seconds, fps)
         if times is not None and args.every:
             raise PredictError("--every cannot be combined with --frames/--seconds")
-        expect = expectations_from_params(load_params(args.params)) if args.params else None
+        expect = expectations(**expected_training(load_params(args.params))) if args.params else None
         predictor = AffordancePredictor.from_checkpoint(
             args.checkpoint, resolve_device(args.device), vision_weights=args.vision_weights,
             siglip2_model=args.siglip2_model, expect=expect)

@@ -12,15 +12,15 @@ live, through the monitor). The monitor needs the acting tool's tip per frame: t
 from __future__ import annotations
 
 import argparse
-import os
 import csv
 import html
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
 
-from affordtissue.config import check_unchanged, device_of, load_params, section
+from affordtissue.config import check_unchanged, device_of, load_params
 from affordtissue.constants import PAIR_NAMES
 from affordtissue.evaluation import html as page_html
 from affordtissue.evaluation import report as md_report
@@ -76,7 +76,7 @@ def build_strips(params, args) -> tuple[list, str]:
         return [], "No strips asked for (--strip-events 0)."
     if not Path(args.frames).exists():
         return [], f"No strips: {args.frames} (evaluate's per-frame results) not found."
-    data = section(params, "data")
+    data = params.data
     events = {e.event_id: e for e in load_manifest(args.manifest, root=data.root, own_files=True)}
     chosen = [e for e in pick_events(args.frames, args.strip_events) if e in events]
     tips = {eid: t for eid, t in ((eid, load_tips(events[eid])) for eid in chosen) if t is not None}
@@ -168,7 +168,7 @@ def write_reports(args) -> dict:
     full = md_report.read_metrics(m / "full.json")
     if full is None:
         raise FileNotFoundError(f"{m / 'full.json'} not found: run the evaluate stage first")
-    names = list(section(params, "ablations").variants)
+    names = list(params.ablations.variants)
     # The per-seed documents (ablate --runs-out); the metrics files hold their mean and sd only.
     ablations = {v: d for v in names if (d := md_report.read_metrics(m / "ablation_runs" / f"{v}.json")) is not None}
     externals = {p.stem: md_report.read_metrics(p) for p in sorted((m / "external").glob("*.json"))}

@@ -2,13 +2,15 @@
 protocol (`evaluation.external`)."""
 
 from __future__ import annotations
+
 import argparse
 from pathlib import Path
-from affordtissue.config import load_params, section
-from affordtissue.data.samples import load_index
+
+from affordtissue.config import load_params
 from affordtissue.data.regions import RegionRule
-from affordtissue.io.atomic import write_json
+from affordtissue.data.samples import load_index
 from affordtissue.evaluation.external import log, score_external
+from affordtissue.io.atomic import write_json
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,8 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     params = load_params(args.params)
-    targets = section(params, "targets")
-    eval_cfg = section(params, "eval")
+    targets = params.targets
+    eval_cfg = params.eval
     name = args.name or Path(args.predictions).stem
     out = args.out or f"metrics/external/{name}.json"
     index = load_index(args.samples, targets)

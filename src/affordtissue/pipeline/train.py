@@ -1,6 +1,6 @@
 """Train only the decoder, on the cached embeddings (the paper's recipe, docs/design.md section 1).
 
-The cache (`cache.load_for_params`) is held in memory, or streamed from the store when it does not
+The cache (`cache.load_cache`) is held in memory, or streamed from the store when it does not
 fit `cache.memory_budget_mb` (another, shard-shuffled sample order: docs/training.md); the
 checkpoint (`checkpoint`) records the caches it was trained on and the region rule of `eval`, so
 every consumer draws the region the metrics scored.
@@ -23,16 +23,29 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from affordtissue.config import (LossConfig, ModelConfig, TrainConfig, check_unchanged, device_of, load_params, section,
-                                 top)
+from affordtissue.config import (
+    LossConfig,
+    ModelConfig,
+    TrainConfig,
+    cache_sections,
+    check_unchanged,
+    device_of,
+    load_params,
+)
 from affordtissue.constants import STORES_DIR
-from affordtissue.data.cache import CachedData, StreamedData, load_for_params, predict_logits
+from affordtissue.data.cache import CachedData, StreamedData, load_cache, predict_logits
+from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import SampleIndex
 from affordtissue.io.amp import autocast, resolve_amp
-from affordtissue.data.regions import RegionRule
 from affordtissue.io.atomic import replacing
 from affordtissue.model.checkpoint import checkpoint_meta, save_checkpoint
-from affordtissue.model.decoders import build_decoder, count_parameters, heatmap_loss, output_size, token_grid
+from affordtissue.model.decoders import (
+    build_decoder,
+    count_parameters,
+    heatmap_loss,
+    output_size,
+    token_grid,
+)
 
 log = logging.getLogger(__name__)
 
@@ -211,20 +224,20 @@ def live_logger(folder: str):
 
 def run(args) -> int:
     params = load_params(args.params)
-    prompt, train_cfg = section(params, "prompt"), section(params, "train")
+    prompt, train_cfg = params.prompt, params.train
     device = device_of(params)
-    data = load_for_params(params, args.samples, args.stores)
+    data = load_cache(args.samples, args.stores, **cache_sections(params))
     with live_logger(args.live) as live:  # moved into place after the checkpoint is written
         t0 = time.perf_counter()
         model, model_args, history = train_decoder(
-            data, top(params, "decoder"), section(params, "model"), section(params, "loss"), train_cfg, device,
+            data, params.decoder, params.model, params.loss, train_cfg, device,
             live=live)
         log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
         if live is not None:
             live.end()
-        meta = checkpoint_meta(data, prompt.drop, history, train_cfg, RegionRule.from_config(section(params, "eval")))
+        meta = checkpoint_meta(data, prompt.drop, history, train_cfg, RegionRule.from_config(params.eval))
         if data.streamed:  # the sample order the weights came from (in memory: a permutation per epoch)
-            c = section(params, "cache")
+            c = params.cache
             meta["streamed"] = {"window_shards": c.window_shards, "shard_rows": data.shard_rows}
         # params.yaml edited (a `dvc exp run -S` in this workspace) while this ran: DVC would
         # record the new values for weights trained with the old ones.

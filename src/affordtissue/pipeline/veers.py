@@ -9,7 +9,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from affordtissue.config import load_params, section
+from affordtissue.config import load_params
 
 log = logging.getLogger(__name__)
 
@@ -24,10 +24,10 @@ def run(args: argparse.Namespace) -> int:
     from affordtissue.synth.monitor_demo import write_veers
 
     params = load_params(args.params)
-    if section(params, "data").source != "synthetic":
+    if params.data.source != "synthetic":
         with replacing(Path(args.out), folder=True) as work:
             write_json(work / "veers.json", {"veers": [], "note": "data.source is not synthetic: no synthetic veering clips"})
         log.info("data.source is not synthetic: no veering clips")
         return 0
-    log.info("veering clips: %d in %s", len(write_veers(section(params, "synth"), args.out)), args.out)
+    log.info("veering clips: %d in %s", len(write_veers(params.synth, args.out)), args.out)
     return 0

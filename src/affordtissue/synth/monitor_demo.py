@@ -16,9 +16,14 @@ import cv2
 import numpy as np
 
 from affordtissue.constants import PAIR_NAMES
-from affordtissue.data.targets import polygon_heatmap
 from affordtissue.data.regions import RegionRule
-from affordtissue.inference.predictor import AffordancePredictor, ClipSpec, PredictError, iter_source
+from affordtissue.data.targets import polygon_heatmap
+from affordtissue.inference.predictor import (
+    AffordancePredictor,
+    ClipSpec,
+    PredictError,
+    iter_source,
+)
 from affordtissue.inference.safety import (
     ENGAGE_FRAC,
     STATUSES,
@@ -29,7 +34,12 @@ from affordtissue.inference.safety import (
 )
 from affordtissue.io.atomic import replacing
 from affordtissue.io.video import FrameSource
-from affordtissue.synth.anatomy import draw_clips, make_anatomy, render_world, site_point
+from affordtissue.synth.anatomy import (
+    draw_clips,
+    make_anatomy,
+    render_world,
+    site_point,
+)
 from affordtissue.synth.dataset import case_rng, event_rng, noise_for, timing
 from affordtissue.synth.render import render_event, world_rgba, world_scale
 from affordtissue.synth.scene import apply, inside_view, plan_event, smoothstep
