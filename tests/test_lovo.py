@@ -149,7 +149,7 @@ def test_a_fold_reruns_after_an_edit_to_any_module_it_runs_or_new_frames(tmp_pat
     key = lovo.fold_key(params, seeds, manifest, [frames])
     assert lovo.fold_key(params, seeds, manifest, [frames]) == key
     ran = closure({module_file("affordtissue.pipeline.lovo")})
-    assert {PKG / "evaluation" / "regions.py", PKG / "data" / "sampling.py", PKG / "data" / "cache.py",
+    assert {PKG / "data" / "regions.py", PKG / "data" / "sampling.py", PKG / "data" / "cache.py",
             PKG / "data" / "stores.py", PKG / "config.py", PKG / "encoders" / "video.py"} <= ran
     real = type(manifest).read_bytes
     for edited in sorted(ran):

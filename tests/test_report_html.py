@@ -19,11 +19,11 @@ N_EVENTS, N_FRAMES = 4, 5
 def report(tiny_run, tmp_path_factory):
     """evaluate and report (with --html) of the tiny run into a temporary project folder."""
     from affordtissue.cli import main
-    from affordtissue.config import apply_overrides
+    from affordtissue.config import apply_overrides, thaw
 
     d = tmp_path_factory.mktemp("report")
-    params = apply_overrides(tiny_params(), {"data.input": str(tiny_run.synth_dir / "index.csv"),
-                                             "data.root": str(tiny_run.synth_dir)})
+    params = thaw(apply_overrides(tiny_params(), {"data.input": str(tiny_run.synth_dir / "index.csv"),
+                                                  "data.root": str(tiny_run.synth_dir)}))
     # conftest.tiny_params' stages name only swin3d_t, r3d_18 and pixels; params need every encoder's
     params["vision_encoder"]["stages"] = {**repo_params()["vision_encoder"]["stages"],
                                           **params["vision_encoder"]["stages"]}
