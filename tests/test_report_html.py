@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import re
 
+import chromium
 import cv2
 import numpy as np
 import pytest
 import yaml
-
-import chromium
 from conftest import repo_params, tiny_params
 
 N_EVENTS, N_FRAMES = 4, 5
@@ -20,11 +19,11 @@ N_EVENTS, N_FRAMES = 4, 5
 def report(tiny_run, tmp_path_factory):
     """evaluate and report (with --html) of the tiny run into a temporary project folder."""
     from affordtissue.cli import main
-    from affordtissue.config import apply_overrides
+    from affordtissue.config import apply_overrides, thaw
 
     d = tmp_path_factory.mktemp("report")
-    params = apply_overrides(tiny_params(), {"data.input": str(tiny_run.synth_dir / "index.csv"),
-                                             "data.root": str(tiny_run.synth_dir)})
+    params = thaw(apply_overrides(tiny_params(), {"data.input": str(tiny_run.synth_dir / "index.csv"),
+                                                  "data.root": str(tiny_run.synth_dir)}))
     # conftest.tiny_params' stages name only swin3d_t, r3d_18 and pixels; params need every encoder's
     params["vision_encoder"]["stages"] = {**repo_params()["vision_encoder"]["stages"],
                                           **params["vision_encoder"]["stages"]}
@@ -71,10 +70,10 @@ def test_the_page_is_self_contained_and_holds_tables_figures_and_strips(report):
 
 
 def test_strip_frames_are_prediction_frames_before_the_onset(tiny_run):
+    from affordtissue.data.manifest import load_tips
     from affordtissue.inference.predictor import AffordancePredictor
     from affordtissue.inference.safety import MonitorConfig
     from affordtissue.inference.strips import event_strip
-    from affordtissue.data.manifest import load_tips
 
     predictor = AffordancePredictor.from_checkpoint(tiny_run.checkpoint)
     ev = next(e for e in tiny_run.events if e.split == "test")
