@@ -163,9 +163,10 @@ def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
     a, b = torch.randn(1, 4, TINY["dim"]), torch.randn(1, 4, TINY["dim"])
     with torch.no_grad():
         sa, sb = readout(x, a), readout(x, b)
-        assert sa.shape == (1, 49, 64)
+        pp = model.block ** 2  # the output pixels of a token's block (a patch; two for blend)
+        assert sa.shape == (1, 49, pp)
         # the associated form equals the attention score of the explicit per-pixel queries
-        q = readout.query(x).reshape(1, 49, 64, readout.width)
+        q = readout.query(x).reshape(1, 49, pp, readout.width)
         k = readout.key(readout.norm_ctx(a)).mean(1)
         assert torch.allclose(sa, torch.einsum("nlpe,ne->nlp", q, k) / readout.width ** 0.5, atol=1e-4)
         assert (sa - sb).std() > 0.1 * (sa - sb).abs().mean()  # the change differs per pixel
@@ -173,6 +174,29 @@ def test_cross_attn_readout_starts_at_zero_and_scores_the_prompt(head):
         readout.query.weight.mul_(2)
         readout.query.bias.mul_(2)
         assert torch.allclose(readout(x, a), 2 * sa, atol=1e-5)
+
+
+@pytest.mark.parametrize("decoder", sorted(DECODERS))
+def test_the_blend_head_leaves_no_token_seams(decoder):
+    """blend overlap-adds 2p-wide blocks under a tent that sums to 1: tokens that all say one logit
+    give that logit everywhere, and where each token says its own, the map jumps no more across a
+    token boundary than inside a token; the linear head's side-by-side blocks jump only there."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from seams import seam_ratio
+
+    torch.manual_seed(0)
+    kw = dict(feat_channels=[16, 32], feat_grids=[[14, 14], [7, 7]], text_dim=8, **dict(TINY, patch=8, tokens="coarse"))
+    blend, linear = build_decoder(decoder, head="blend", **kw), build_decoder(decoder, head="linear", **kw)
+    assert torch.allclose(blend.unpatchify(torch.full((2, 49, 256), 1.5), 7, 7), torch.tensor(1.5))
+    x = torch.randn(16, 49, 1).expand(16, 49, 256)  # each token one logit over its block
+    ratio_blend = seam_ratio(torch.sigmoid(blend.unpatchify(x, 7, 7)).numpy(), 8)[2]
+    ratio_linear = seam_ratio(torch.sigmoid(linear.unpatchify(x[..., :64], 7, 7)).numpy(), 8)[2]
+    assert ratio_blend < 1.3 and ratio_linear > 2 * ratio_blend, (ratio_blend, ratio_linear)
+    with pytest.raises(ValueError, match="even patch"):
+        build_decoder(decoder, head="blend", **dict(kw, patch=7))
 
 
 def test_parameter_counts_are_comparable():

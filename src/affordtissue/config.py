@@ -289,12 +289,15 @@ class ModelConfig:
     text_hidden: int = _f(min=1)
     tokens: str = _f(choices=("fine", "coarse"))
     patch: int = _f(min=1)
-    head: str = _f(choices=("linear", "skip"))
+    head: str = _f(choices=("linear", "blend", "skip"))
 
     def __post_init__(self):
         if self.dim % self.heads:
             raise ConfigError(f"model.heads = {self.heads}: must divide model.dim = {self.dim} (each head "
                               f"attends over dim / heads channels)")
+        if self.head == "blend" and self.patch % 2:
+            raise ConfigError(f"model.patch = {self.patch}: the blend head overlaps blocks by half a patch, "
+                              f"so the patch must be even")
 
 
 @dataclass(frozen=True)

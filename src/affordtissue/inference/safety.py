@@ -7,7 +7,8 @@ at clip.stride, each resized once on arrival with the decode stage's resize; bef
 stream's first frame that frame repeats, as decode pads), re-predicts the region every
 `refresh_every` frames (the encoder is the expensive part) and reports per frame:
 
-- `status`: `inside` (the tip is within `margin_px` of the predicted region), `outside`, or
+- `status`: `inside` (the tip is within `margin_px` plus `margin_frac` x the frame diagonal of
+  the predicted region), `outside`, or
   `unknown` (no tip, no prediction yet, or an empty region);
 - `distance_px`: from the tip to the region (0 inside it), in the frame's pixels;
 - `approach`: over the last `closing_window` frames the tip was `closing` in on the region,
@@ -69,6 +70,9 @@ log = logging.getLogger(__name__)
 
 STATUSES = ("inside", "outside", "unknown")
 ENGAGE_FRAC = 0.15  # default engage_px as a fraction of the frame diagonal
+# for_fps's margin_frac: chosen on the validation events and veering clips of another unseen
+# case, never the test split (benchmarks/monitor_margin.py; docs/safety-monitor.md).
+MARGIN_FRAC = 0.04
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,7 @@ class MonitorConfig:
     threshold: float | None = None  # region threshold (None: the predictor's region rule)
     threshold_mode: str | None = None  # relative | absolute (None: the predictor's region rule)
     margin_px: float = 0.0          # tolerance band around the region that still counts as inside
+    margin_frac: float = 0.0        # ... plus this fraction of the frame diagonal
     trigger_frames: int = 3         # consecutive violating frames that raise stop
     clear_frames: int = 5           # consecutive safe frames that clear it
     closing_window: int = 5         # frames over which closing in is judged
@@ -95,7 +100,7 @@ class MonitorConfig:
                 raise ValueError(f"MonitorConfig.{name} must be >= 1, got {getattr(self, name)}")
         if float(self.smooth_frames) < 1:
             raise ValueError(f"MonitorConfig.smooth_frames must be >= 1, got {self.smooth_frames}")
-        for name in ("margin_px", "min_closing_px", "min_closing_ratio", "min_motion_px", "engage_px"):
+        for name in ("margin_px", "margin_frac", "min_closing_px", "min_closing_ratio", "min_motion_px", "engage_px"):
             if getattr(self, name) is not None and float(getattr(self, name)) < 0:
                 raise ValueError(f"MonitorConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -103,10 +108,12 @@ class MonitorConfig:
     def for_fps(cls, fps: float, **overrides) -> "MonitorConfig":
         """Windows in seconds rather than frames: closing over 0.2 s, stop after 0.12 s of
         violations, cleared after 0.2 s of safe frames (each at least 2 frames), predictions
-        smoothed over 0.8 s; 25 fps gives the defaults but the smoothing."""
+        smoothed over 0.8 s, and the MARGIN_FRAC tolerance; 25 fps gives the defaults but the
+        smoothing and the margin."""
         f = float(fps)
         base = {"closing_window": max(2, round(0.2 * f)), "trigger_frames": max(2, round(0.12 * f)),
-                "clear_frames": max(2, round(0.2 * f)), "smooth_frames": max(1.0, 0.8 * f)}
+                "clear_frames": max(2, round(0.2 * f)), "smooth_frames": max(1.0, 0.8 * f),
+                "margin_frac": MARGIN_FRAC}
         return cls(**{**base, **overrides})
 
     @property
@@ -297,6 +304,7 @@ class SafetyMonitor:
             self.size = frame.shape[:2]
             e = self.config.engage_px
             self.engage_px = float(e) if e is not None else ENGAGE_FRAC * math.hypot(*self.size)
+            self.margin_px = float(self.config.margin_px) + float(self.config.margin_frac) * math.hypot(*self.size)
         elif frame.shape[:2] != self.size:
             raise PredictError(f"frame {self.n}: size {frame.shape[1]}x{frame.shape[0]} (WxH) differs from the "
                                f"stream's first frame {self.size[1]}x{self.size[0]}; call reset() for a new stream")
@@ -326,7 +334,7 @@ class SafetyMonitor:
         else:
             back = self._pan_region - self.pan  # frame now -> frame the region was made in
             dist = self.region.distance((xy[0] + back[0], xy[1] + back[1]))
-            status = "inside" if dist <= cfg.margin_px else "outside"
+            status = "inside" if dist <= self.margin_px else "outside"
             now = (xy[0] - self.pan[0], xy[1] - self.pan[1], xy[0], xy[1])  # tip on the tissue, and in the frame
             past = self._tips[0] if len(self._tips) == self._tips.maxlen else None
             if past is not None:

@@ -5,7 +5,9 @@ embedding regresses per-block shift, scale and gate; modulation and output layer
 so every block is the identity at initialisation. `cross_attn` is the paper's ablation: video
 tokens attend to a few tokens made from the text embedding, and a cross-attention readout
 (`TextReadout`) scores each output pixel's query against the text. Both end in an output head
-(`HEADS`, chosen by `model.head`): `linear` is DiT's per-token unpatchify; `skip` upsamples the
+(`HEADS`, chosen by `model.head`): `linear` is DiT's per-token unpatchify; `blend` maps each
+token to a block twice the patch wide and overlap-adds the blocks under a tent window, so
+neighbouring tokens blend and the token grid leaves no seams in the map; `skip` upsamples the
 coarse tokens with the finest stored feature stage.
 """
 
@@ -249,11 +251,20 @@ class TextReadout(nn.Module):
         return (torch.einsum("nld,npd->nlp", x, m) + c[:, None]) / self.width ** 0.5  # (N, L, p*p)
 
 
-HEADS = ("linear", "skip")
+HEADS = ("linear", "blend", "skip")
+
+
+def tent_window(patch: int) -> torch.Tensor:
+    """(2p * 2p,) separable tent over a block two patches wide: blocks placed a patch apart sum to
+    1 at every pixel, so a map whose tokens all say the same logit is that logit everywhere."""
+    i = torch.arange(2 * patch, dtype=torch.float32)
+    w = 1 - (i + 0.5 - patch).abs() / patch
+    return (w[:, None] * w[None, :]).reshape(-1)
 
 
 class _Decoder(nn.Module):
-    """`head`: `linear` maps each token to patch x patch logits (DiT's unpatchify); `skip` is
+    """`head`: `linear` maps each token to patch x patch logits (DiT's unpatchify); `blend` to
+    2patch x 2patch logits overlap-added under `tent_window` (`blend_blocks`); `skip` is
     `SkipHead` (upsampling with the finest stored stage). Checkpoints without the argument were
     written with the linear head."""
 
@@ -262,7 +273,13 @@ class _Decoder(nn.Module):
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {list(HEADS)}")
+        if head == "blend" and patch % 2:
+            raise ValueError(f"model.patch {patch}: the blend head needs an even patch")
         self.patch, self.head_kind = patch, head
+        # logits per token side: the blend head's blocks overlap their neighbours by half
+        self.block = 2 * patch if head == "blend" else patch
+        if head == "blend":
+            self.register_buffer("window", tent_window(patch), persistent=False)
         self.embed = FeatureEmbed(list(feat_channels), dim, feat_grids, tokens)
         self.text = TextProjection(text_dim, text_hidden, dim)
         self.skip_head = None
@@ -277,9 +294,23 @@ class _Decoder(nn.Module):
         return self.skip_head(x, h, w, feats[0], c)  # (N, h*patch, w*patch)
 
     def unpatchify(self, x, h, w):
+        """(N, h*w, block^2) per-token logits -> (N, h*p, w*p): blocks side by side (linear,
+        skip) or overlap-added (blend)."""
+        if self.head_kind == "blend":
+            return self.blend_blocks(x, h, w)
         p = self.patch
         x = x.reshape(x.shape[0], h, w, p, p).permute(0, 1, 3, 2, 4)
         return x.reshape(x.shape[0], h * p, w * p)  # (N, h*p, w*p)
+
+    def blend_blocks(self, x, h, w):
+        """Each token's 2p x 2p block, weighted by the tent, added at its place a patch apart
+        (F.fold; a half patch of padding keeps the map h*p x w*p), divided by the windows' sum
+        (1 inside, less at the map's border)."""
+        p, k = self.patch, self.block
+        fold = lambda cols: F.fold(cols, (h * p, w * p), kernel_size=k, stride=p, padding=p // 2)  # noqa: E731
+        out = fold((x * self.window.to(x.dtype)).transpose(1, 2))          # (N, 1, h*p, w*p)
+        cover = fold(self.window.to(x.dtype)[None, :, None].expand(1, k * k, h * w))  # (1, 1, h*p, w*p)
+        return (out / cover)[:, 0]
 
 
 class AdaLNDecoder(_Decoder):
@@ -292,7 +323,7 @@ class AdaLNDecoder(_Decoder):
         super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
                          feat_grids, tokens, head)
         self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, mlp_ratio) for _ in range(depth))
-        self.final = AdaLNFinal(dim, patch) if head == "linear" else None
+        self.final = AdaLNFinal(dim, self.block) if head in ("linear", "blend") else None
         self.initialize_weights()
 
     def initialize_weights(self):
@@ -314,7 +345,7 @@ class AdaLNDecoder(_Decoder):
             x = block(x, c)            # (N, h*w, D)
         if self.skip_head is not None:
             return self.skip_output(x, h, w, feats, c)  # (N, h*p, w*p) logits
-        x = self.final(x, c)           # (N, h*w, p*p)
+        x = self.final(x, c)           # (N, h*w, block^2)
         return self.unpatchify(x, h, w)  # (N, h*p, w*p) logits
 
 
@@ -334,8 +365,8 @@ class CrossAttnDecoder(_Decoder):
         self.text = TextProjection(text_dim, text_hidden, dim * text_tokens)
         self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
-        self.head = nn.Linear(dim, patch * patch) if head == "linear" else None
-        self.readout = TextReadout(dim, patch, READOUT_WIDTH)
+        self.head = nn.Linear(dim, self.block * self.block) if head in ("linear", "blend") else None
+        self.readout = TextReadout(dim, self.block, READOUT_WIDTH)
         self.initialize_weights()
 
     def initialize_weights(self):

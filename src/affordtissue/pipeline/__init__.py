@@ -1,1 +1,3 @@
-"""The stages' logic: decode, embed, train, evaluate, ablate, leave-one-video-out."""
+"""The command layer: one module per `affordtissue` command, each DVC stage's code among them
+(`add_arguments(parser)` and `run(args)`, over the library layers; cli.py is the table).
+"""

@@ -4,12 +4,15 @@
 from __future__ import annotations
 
 import argparse
+import logging
 
 from affordtissue.config import load_params
 from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import load_index
-from affordtissue.evaluation.baselines import log, score_priors
+from affordtissue.evaluation.baselines import score_priors
 from affordtissue.io.atomic import write_json
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

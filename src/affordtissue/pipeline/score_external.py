@@ -4,13 +4,16 @@ protocol (`evaluation.external`)."""
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from affordtissue.config import load_params
 from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import load_index
-from affordtissue.evaluation.external import log, score_external
+from affordtissue.evaluation.external import score_external
 from affordtissue.io.atomic import write_json
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
