@@ -366,7 +366,8 @@ class CrossAttnDecoder(_Decoder):
         self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, self.block * self.block) if head in ("linear", "blend") else None
-        self.readout = TextReadout(dim, self.block, READOUT_WIDTH)
+        # the same query parameters whatever the head: a blend block has 4x the pixels, a quarter the width
+        self.readout = TextReadout(dim, self.block, READOUT_WIDTH * patch * patch // (self.block * self.block))
         self.initialize_weights()
 
     def initialize_weights(self):
