@@ -149,11 +149,13 @@ model:
   # the channels (space-to-depth); fine: tokens on the finest stored grid (docs/training.md compares them).
   tokens: coarse               # coarse | fine
   patch: 8                     # output pixels per token: 7x7 tokens -> 56x56 heatmap (targets.px)
-  # Output head: linear (unpatchify each token to patch x patch pixels) | skip (tokens upsampled
-  # with the finest stored stage through a skip connection; presets/sharp.yaml uses it). Both
-  # decoders end in it; cross_attn adds a cross-attention readout against the text
-  # (model/decoders.py). docs/localisation.md measures the heads and the readout.
-  head: linear
+  # Output head: blend (each token's block, twice the patch wide, overlap-added under a tent: no
+  # token-grid seams; needs an even patch) | linear (unpatchify each token to patch x patch
+  # pixels, side by side) | skip (tokens upsampled with the finest stored stage through a skip
+  # connection; presets/sharp.yaml uses it). Both decoders end in it; cross_attn adds a
+  # cross-attention readout against the text (model/decoders.py). docs/localisation.md measures
+  # the heads and the readout; docs/results.md, "The blend head", the seams.
+  head: blend
 
 loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the paper's) + spatial_ce x CE
   bce: 1.0

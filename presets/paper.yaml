@@ -16,6 +16,7 @@ clip.px: [224, 224]
 # At 224 px the coarse token grid is 14x14 (swin3d_t stage 3, r3d_18 layer 4): 4 output pixels per
 # token keep the 56x56 heatmap of targets.px.
 model.patch: 4
+model.head: linear               # DiT's per-token unpatchify, as the paper
 train.lr: 1.0e-4
 # The paper's loss: BCE + soft IoU, without the spatial cross-entropy this benchmark adds.
 loss.spatial_ce: 0.0
