@@ -134,6 +134,9 @@ def test_killed_run_resumes_to_the_clean_store(clean, samples, tmp_path, monkeyp
         open_video_store(work)
     assert "resume" in str(err.value)
 
+    # a process killed inside a chunk write leaves Zarr's temporary file (c.<hex>.partial)
+    leftover = work / "written" / "c.0123456789abcdef0123456789abcdef.partial"
+    leftover.write_bytes(b"")
     calls.clear()
     monkeypatch.setattr(VideoEncoder, "embed", lambda self, c, context="clip": (calls.append(len(c)), real(self, c, context))[1])
     embed.embed_video_store(samples, out, **SWIN)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -109,6 +110,7 @@ def _prepare(out: Path, attrs: dict, n: int, shapes: dict, shard_rows: int):
         why = "unreadable" if stored is None else "; ".join(_differs(stored, attrs, n, shard_rows))
         why = why or _restore_metadata(work, stored, n, shapes, shard_rows)
         if not why:
+            _remove_write_leftovers(work)
             g = zarr.open_group(str(work), mode="r+")
             _settle_blocks(out, g, work, [*shapes, "written"])
             return g, True
@@ -118,6 +120,20 @@ def _prepare(out: Path, attrs: dict, n: int, shapes: dict, shard_rows: int):
     g = create_video_store(work, n, shapes, attrs, shard_rows)
     records.mkdir(parents=True)
     return g, False
+
+
+# Zarr's local store writes a file at `<name minus its last suffix>.<32 hex>.partial` and renames
+# it into place: a process killed in between leaves that file behind.
+_ZARR_TEMP = re.compile(r".+\.[0-9a-f]{32}\.partial")
+
+
+def _remove_write_leftovers(work: Path) -> None:
+    """Delete the temporary files of writes a killed build left unfinished inside `work`, so the
+    resumed store holds exactly the files a clean build writes."""
+    for f in sorted(work.rglob("*.partial")):
+        if f.is_file() and _ZARR_TEMP.fullmatch(f.name):
+            log.info("removing %s, left by an interrupted write", f)
+            f.unlink()
 
 
 def _restore_metadata(work: Path, stored: dict, n: int, shapes: dict, shard_rows: int) -> str:
