@@ -602,6 +602,7 @@ stages:
     - src/affordtissue/evaluation/html.py
     - src/affordtissue/evaluation/report.py
     - src/affordtissue/inference/__init__.py
+    - src/affordtissue/inference/monitor_score.py
     - src/affordtissue/inference/predictor.py
     - src/affordtissue/inference/safety.py
     - src/affordtissue/inference/strips.py

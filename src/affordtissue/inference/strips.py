@@ -19,6 +19,7 @@ import numpy as np
 
 from affordtissue.data.manifest import Event, load_track
 from affordtissue.evaluation.figures import caption, overlay
+from affordtissue.inference.monitor_score import monitor_config
 from affordtissue.inference.predictor import iter_source
 from affordtissue.inference.safety import MonitorConfig, MonitorState, SafetyMonitor
 from affordtissue.io.video import FrameSource
@@ -84,7 +85,7 @@ def event_strip(predictor, event: Event, n_frames: int = 6, tips: np.ndarray | N
     MonitorConfig.for_fps of the event's rate, predicting every 0.2 s).
     """
     fps = float(event.fps)
-    cfg = config or MonitorConfig.for_fps(fps, refresh_every=max(1, round(0.2 * fps)))
+    cfg = config or monitor_config(fps)
     track = load_track(event)
     monitor = SafetyMonitor(predictor, event.tool, event.action, cfg, fps=fps)
     out = []

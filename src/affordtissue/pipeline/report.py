@@ -30,17 +30,13 @@ from affordtissue.io.atomic import write_text
 log = logging.getLogger(__name__)
 
 
-def _report_arguments(p: argparse.ArgumentParser) -> None:
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--metrics", default="metrics")
     p.add_argument("--figures", default="reports/figures")
     p.add_argument("--results", default="reports/results.md")
     p.add_argument("--ablations", default="reports/ablations.md")
     p.add_argument("--chart", default="reports/ablations.csv", help="per-variant PCK@0.1 for `dvc plots`")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    _report_arguments(p)
     p.add_argument("--html", default=None, help="also write the self-contained page here (reports/index.html)")
     p.add_argument("--checkpoint", default="models/full/model.safetensors", help="the model the strips run")
     p.add_argument("--manifest", default="data/imported/manifest.csv", help="the import stage's manifest: the events' videos and tips")
