@@ -9,6 +9,9 @@ STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 # Tests never reach a model hub: load only cached weights, and name what is missing.
 TEST_ENV := AFFORDTISSUE_OFFLINE=1 HF_HUB_OFFLINE=1
+# pytest-xdist: one worker per core, tests handed out one at a time (conftest puts the longest
+# first); `make test PYTEST_ARGS=` runs them in one process.
+PYTEST_ARGS ?= -n auto --maxschedchunk 1
 
 .PHONY: run test install install-test bench bench-scale clean-venv
 
@@ -31,7 +34,7 @@ run: $(STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
 
 test: $(TEST_STAMP)
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(TEST_ENV) $(BIN)/python -m pytest
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(TEST_ENV) $(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # bench_metrics.py compares with MONAI, a test dependency. bench_repro.py needs a second checkout
 # (--base) and takes about 40 minutes: run it by hand (docs/scale.md).

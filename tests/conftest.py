@@ -22,11 +22,15 @@ read-only: copy what a test needs to modify.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 from affordtissue.config import cache_sections
 
@@ -170,10 +174,56 @@ def build_tiny_run(root: Path) -> TinyRun:
                    model_args=model_args, meta=meta, configs=cfg, params=params, seconds=secs)
 
 
+def load_tiny_run(root: Path) -> TinyRun:
+    """The TinyRun that build_tiny_run(root) built, read back from its files (another xdist
+    worker built it): the same stores, checkpoint and weights."""
+    from affordtissue.config import section
+    from affordtissue.data.cache import load_cache
+    from affordtissue.data.manifest import load_manifest
+    from affordtissue.model.checkpoint import load_checkpoint
+
+    params = tiny_params()
+    cfg = {name: section(params, name) for name in ("synth", "clip", "targets", "sampling", "augment", "decode",
+                                                     "split", "model", "loss", "train", "text_encoder", "eval")}
+    synth_dir, manifest = root / "synthetic", root / "imported" / "manifest.csv"
+    model, model_args, meta = load_checkpoint(root / "model.safetensors")
+    return TinyRun(root=root, synth_dir=synth_dir, manifest=manifest, samples=root / "samples.h5",
+                   text_store=root / "text" / "minilm.zarr", video_store=root / "video_swin3d_t_clip.zarr",
+                   checkpoint=root / "model.safetensors",
+                   events=load_manifest(manifest, root=synth_dir, own_files=True),
+                   data=load_cache(root / "samples.h5", root, **cache_sections(params)), model=model,
+                   model_args=model_args, meta=meta, configs=cfg, params=params,
+                   seconds=json.loads((root / "seconds.json").read_text()))
+
+
+def shared_build(tmp_path_factory, name: str, build, load):
+    """`build(folder)` once per test run: alone, into a fresh temporary folder; under pytest-xdist,
+    the first worker to get here builds into a folder all workers share (under a file lock) and
+    the others `load(folder)` what it built."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return build(tmp_path_factory.mktemp(name))
+    root = tmp_path_factory.getbasetemp().parent / name
+    done = root.with_name(name + ".built")
+    with FileLock(str(root) + ".lock"):
+        if not done.exists():
+            shutil.rmtree(root, ignore_errors=True)
+            root.mkdir()
+            built = build(root)
+            done.touch()
+            return built
+    return load(root)
+
+
+def _build_tiny_run(root: Path) -> TinyRun:
+    run = build_tiny_run(root)
+    (root / "seconds.json").write_text(json.dumps(run.seconds))
+    return run
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory) -> TinyRun:
-    """A tiny trained run (module docstring), built once per session under a temporary folder."""
-    return build_tiny_run(tmp_path_factory.mktemp("tiny_run"))
+    """A tiny trained run (module docstring), built once per test run under a temporary folder."""
+    return shared_build(tmp_path_factory, "tiny_run", _build_tiny_run, load_tiny_run)
 
 
 @dataclass
@@ -197,12 +247,10 @@ class TinyProject:
         return dst
 
 
-@pytest.fixture(scope="session")
-def tiny_project(tmp_path_factory) -> TinyProject:
-    """The tiny DVC project (TinyProject), built once per session under a temporary folder."""
+def _build_tiny_project(root: Path) -> TinyProject:
     from test_pipeline import dvc, make_project, run, tiny_params
 
-    proj = make_project(tmp_path_factory.mktemp("tiny_project"), tiny_params())
+    proj = make_project(root, tiny_params())
     # The default remote is the folder `remote` beside the project: each copy pushes beside itself.
     run([dvc(), "remote", "add", "-d", "shared", "../remote"], proj)
     logs, commits, secs = {}, {}, {}
@@ -214,4 +262,33 @@ def tiny_project(tmp_path_factory) -> TinyProject:
         run(["git", "commit", "-qm", f"tiny project: {commit}"], proj)
         commits[commit] = run(["git", "rev-parse", "HEAD"], proj).strip()
         secs[step] = round(time.perf_counter() - t, 2)
-    return TinyProject(root=proj, logs=logs, commits=commits, seconds=secs)
+    built = TinyProject(root=proj, logs=logs, commits=commits, seconds=secs)
+    (root / "project.json").write_text(json.dumps(dataclasses.asdict(built), default=str))
+    return built
+
+
+def _load_tiny_project(root: Path) -> TinyProject:
+    built = json.loads((root / "project.json").read_text())
+    return TinyProject(**{**built, "root": Path(built["root"])})
+
+
+@pytest.fixture(scope="session")
+def tiny_project(tmp_path_factory) -> TinyProject:
+    """The tiny DVC project (TinyProject), built once per test run under a temporary folder."""
+    return shared_build(tmp_path_factory, "tiny_project", _build_tiny_project, _load_tiny_project)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow end-to-end tests first, so that under pytest-xdist (`make test`: two workers, tests
+    handed out one at a time) the longest start first: two that share `tiny_project` (the first
+    builds it), then two that do not (the other worker runs them meanwhile), alternating; the
+    own-project tests of test_pipeline.py (the longest) before the rest."""
+    slow = [i for i in items if i.get_closest_marker("slow")]
+    shared = sorted((i for i in slow if "tiny_project" in i.fixturenames), key=lambda i: "paper" not in i.name)
+    own = sorted((i for i in slow if "tiny_project" not in i.fixturenames), key=lambda i: (i.path.name != "test_pipeline.py", "preset" not in i.name))
+    first = []
+    while shared or own:
+        for group in (shared, own):
+            first += group[:2]
+            del group[:2]
+    items[:] = first + [i for i in items if not i.get_closest_marker("slow")]

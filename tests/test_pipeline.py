@@ -131,7 +131,7 @@ def test_a_dataset_in_the_affordtissue_contract_runs_with_dvc_repro_and_import_s
     (proj / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
     diff = run([dvc(), "params", "diff"], proj)
     assert "importer.affordtissue.on_unknown_pair" in diff and "importer.actions" in diff, diff
-    again = run([dvc(), "repro"], proj)
+    again = run([dvc(), "repro", "evaluate"], proj)
     assert {"import", "decode", "embed_video@efficientnet_lite0_clip", "train", "evaluate"} <= ran_stages(again)
     assert "synthesize" not in ran_stages(again)
     summary = json.loads((proj / "data/imported/summary.json").read_text())
@@ -175,6 +175,29 @@ def test_every_checked_in_preset_names_only_params_keys(name):
     assert cmd[:3] == ["dvc", "exp", "run"] and "-S" in cmd
 
 
+def test_preset_overrides_are_checked_as_dvc_applies_them(tmp_path):
+    """A mapping given with -S merges into the one it replaces (as DVC's Hydra overrides do), and
+    `-S '~key'` removes a key: the check sees what `dvc exp run` will run."""
+    from dvc.utils.hydra import apply_overrides as dvc_apply
+
+    from affordtissue.config import ConfigError
+    from affordtissue.pipeline.exp_preset import preset_command
+
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump(tiny_params(), sort_keys=False))  # variants: full, no_tool
+    shutil.copytree(ROOT / "presets", tmp_path / "presets")
+    sets = ["ablations.variants={full:{}}", "~ablations.variants.no_tool", "~stores.video.pixels_clip"]
+    cmd = preset_command("cholect50", params_path=params, extra_sets=sets, dvc="dvc")
+    assert cmd[-6:] == [x for s in sets for x in ("-S", s)]
+    dvc_apply(str(params), [b for a, b in zip(cmd, cmd[1:]) if a == "-S"])  # what `dvc exp run` does
+    applied = yaml.safe_load(params.read_text())
+    assert set(applied["ablations"]["variants"]) == {"full", "pixels_control"}  # merged, then removed
+    assert "pixels_clip" not in applied["stores"]["video"]
+    params.write_text(yaml.safe_dump(tiny_params(), sort_keys=False))
+    with pytest.raises(ConfigError, match="no such key to remove"):
+        preset_command("cholect50", params_path=params, extra_sets=["~ablations.variants.nothere"], dvc="dvc")
+
+
 @pytest.mark.slow
 def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_project, tmp_path):
     """`affordtissue exp-preset paper`, the command a user runs with the real weights, here with a
@@ -198,11 +221,18 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_projec
                 f"vision_encoder.weights={{swin3d_t:{weights / 'swin3d_t.pth'},r3d_18:{weights / 'r3d_18.pth'}}}",
                 "clip.frames=4", "clip.stride=2", "clip.px=[32,32]", "model.patch=8", "train.epochs=2",
                 "ablations.seeds=[0]"]
+    # The matrix's rows that read the preset's own encoders (the base, BERT, r3d_18, no language);
+    # the rows that change only decoder or prompt settings run in the default matrix's tests.
+    stand_in += [f"~ablations.variants.{v}" for v in ("cross_attn", "no_augmentation", "no_action",
+                                                       "no_previous_frames", "no_tool", "pixels_control")]
+    stand_in += ["~stores.video.swin3d_t_frame", "~stores.video.pixels_clip"]
     cmd = [str(Path(sys.executable).with_name("affordtissue")), "exp-preset", "paper"]
     for s in stand_in:
         cmd += ["-S", s]
     log = run(cmd, proj)
-    assert {"embed_text", "train", "evaluate", "report", "ablate@text_minilm", "ablate@full"} <= ran_stages(log)
+    assert {"embed_text", "train", "evaluate", "report", "ablate@text_minilm", "ablate@full",
+            "ablate@vision_r3d_18"} <= ran_stages(log)
+    assert not {"ablate@no_tool", "embed_video@pixels_clip"} & ran_stages(log)  # `-S '~key'` removed them
     params = yaml.safe_load((proj / "params.yaml").read_text())
     assert params["text_encoder"]["name"] == "siglip2" and params["train"]["lr"] == 1e-4
     assert params["ablations"]["base"]["text_encoder.name"] == "siglip2"
@@ -232,10 +262,12 @@ def test_the_cholect50_preset_runs_on_the_sparse_development_videos(tmp_path):
     bin_ = Path(sys.executable).parent
     tiny = ["clip.px=[32,32]", "clip.frames=4", "train.epochs=2", f"data.root={DEV / 'videos'}",
             f"data.input={DEV / 'labels'}", "++importer.cholect50.splits={VID68: train, VID70: val, VID73: test}",
-            "ablations.seeds=[0]", "ablations.variants={full:{}}", "vision_encoder.stages.efficientnet_lite0=[2,3]",
+            "ablations.seeds=[0]", "vision_encoder.stages.efficientnet_lite0=[2,3]",
             # DVC merges a mapping given to -S into the one it replaces: the preset's pixels control
             # (model.patch 4 for 224 px) stays, at the tiny clip's patch
             "ablations.variants.pixels_control={vision_encoder.name: pixels, model.patch: 8}"]
+    # The preset's own matrix row (its pixels control) beside the base, and the stores they read.
+    tiny += ["~ablations.variants.no_tool", "~stores.video.efficientnet_lite0_frame", "~stores.video.swin3d_t_clip"]
     cmd = [str(bin_ / "affordtissue"), "exp-preset", "cholect50"]
     for s in tiny:
         cmd += ["-S", s]

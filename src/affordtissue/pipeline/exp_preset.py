@@ -4,7 +4,8 @@ A preset (`presets/<name>.yaml` in the project, or a path) is a flat mapping of 
 to values, as `dvc exp run -S` takes them. The command checks the preset against params.yaml
 (`config.apply_overrides`: unknown keys and bad values are refused before anything runs), then
 runs `dvc exp run -n <name> -S key=value ...` with any further `-S` after the preset's (a later
-`-S` of the same key wins); `--queue` queues it instead (`dvc queue start`). `--dry-run` prints
+`-S` of the same key wins; `-S '~key'` removes a key, as Hydra's grammar does: a variant or a
+store the run should leave out); `--queue` queues it instead (`dvc queue start`). `--dry-run` prints
 the command instead.
 """
 
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import yaml
 
-from affordtissue.config import ConfigError, apply_overrides, load_params, thaw
+from affordtissue.config import ConfigError, apply_overrides, load_params, thaw, validate
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,20 @@ def hydra_value(v) -> str:
     raise ConfigError(f"preset value {v!r}: not a YAML scalar, list or mapping")
 
 
+def merged(params: dict, dotted: str, value):
+    """`value` as `dvc exp run -S` applies it at `dotted`: a mapping given for a mapping is merged
+    into it (key by key, recursively; OmegaConf's merge), anything else replaces it."""
+    node = params
+    for k in dotted.split("."):
+        node = node.get(k) if isinstance(node, dict) else None
+    if not (isinstance(value, dict) and isinstance(node, dict)):
+        return value
+    out = dict(node)
+    for k, v in value.items():
+        out[k] = merged(node, k, v) if isinstance(v, dict) and isinstance(node.get(k), dict) else v
+    return out
+
+
 def with_keys(params, dotted) -> dict:
     """A plain copy of params where each dotted key's last part exists: a key that `-S ++key=...`
     adds to a mapping (a new ablation variant, a case split) is added here as None, so the
@@ -82,7 +97,11 @@ def preset_command(name: str, params_path="params.yaml", extra_sets=(), dvc_args
     path, overrides = load_preset(name, Path(params_path).parent)
     sets = dict(overrides)
     added = set(overrides)  # the command below sets the preset's keys with `++`
+    removed = []
     for item in extra_sets:
+        if item.startswith("~"):  # Hydra's deletion: `~key` (or `~key=value`)
+            removed.append(item[1:].partition("=")[0])
+            continue
         key, sep, value = item.partition("=")
         if not sep:
             raise ConfigError(f"-S {item!r}: expected key=value")
@@ -91,7 +110,17 @@ def preset_command(name: str, params_path="params.yaml", extra_sets=(), dvc_args
             added.add(key)
         sets[key] = yaml.safe_load(value)
     try:
-        apply_overrides(with_keys(load_params(params_path), added), sets)
+        base = with_keys(load_params(params_path), added)
+        applied = apply_overrides(base, {k: merged(base, k, v) for k, v in sets.items()}, validate_result=False)
+        for key in removed:
+            *head, last = key.split(".")
+            node = applied
+            for k in head:
+                node = node.get(k) if isinstance(node, dict) else None
+            if not isinstance(node, dict) or last not in node:
+                raise ConfigError(f"-S '~{key}': no such key to remove")
+            del node[last]
+        validate(applied, cross=False)
     except ConfigError as e:
         raise ConfigError(f"preset {path}: {e}") from None
     cmd = [dvc, "exp", "run", "-n", Path(name).stem, *dvc_args]
