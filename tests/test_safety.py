@@ -330,3 +330,16 @@ def test_the_monitor_stage_writes_the_monitors_figures(tiny_run, tmp_path):
     assert summary["false_stops"] == sum(r["false_stop"] for r in records["nominal"])
     assert 0 <= summary["unknown_share"] <= 1 and summary["veer_events"] == 6
     assert summary["veers_stopped"] == sum(r["stopped"] for r in records["veers"])
+
+
+def test_a_nominal_events_stream_starts_a_warm_up_before_its_first_usable_frame():
+    """An event late in a long video is streamed from WARMUP_S before its first usable frame, not
+    from the video's first frame; an early one from the video's first frame."""
+    from types import SimpleNamespace
+
+    from affordtissue.inference.monitor_score import WARMUP_S, stream_start
+
+    late = SimpleNamespace(first_frame=9000, fps=25.0)
+    assert stream_start(late) == 9000 - round(WARMUP_S * 25) == 8800
+    assert stream_start(late, first_index=8900) == 8900
+    assert stream_start(SimpleNamespace(first_frame=30, fps=10.0), first_index=0) == 0

@@ -5,9 +5,10 @@ A *nominal* event is an annotated event of the test split: the tool reaches the 
 region at onset, so any stop between the event's first usable frame and its onset is a false
 stop. A *veering* clip (the monitor demo's, `synth.monitor_demo.write_veers`) follows the
 same approach until `deviation_start`, then heads for other tissue, reached at `contact`: the
-monitor should stop it between the two. Both stream the video from its first frame through a
-`safety.SafetyMonitor` with the acting tool's tip per frame (NaN or a missing tip: unknown),
-with `monitor_config(fps)`: the report's strips use the same settings.
+monitor should stop it between the two. Both stream the video through a `safety.SafetyMonitor`
+with the acting tool's tip per frame (NaN or a missing tip: unknown), with `monitor_config(fps)`:
+a veering clip from its first frame, a nominal event from WARMUP_S before its first usable frame
+(`stream_start`; the video's first frame where that is earlier), the report's strips the same.
 """
 
 from __future__ import annotations
@@ -23,6 +24,15 @@ from affordtissue.inference.safety import MonitorConfig, MonitorState, SafetyMon
 from affordtissue.io.video import FrameSource
 
 PREDICT_EVERY_S = 0.2  # the monitor re-predicts this often in the evaluation and the report's strips
+# A nominal event's stream starts this long before its first usable frame: ten of the monitor's
+# 0.8 s smoothing time constants (an older frame's weight is below e^-10), not the start of an
+# hour-long video.
+WARMUP_S = 8.0
+
+
+def stream_start(event, first_index: int = 0) -> int:
+    """The frame index a nominal event's monitor stream starts at (module doc)."""
+    return max(int(first_index), int(event.first_frame) - int(round(WARMUP_S * float(event.fps))))
 
 
 def monitor_config(fps: float) -> MonitorConfig:
@@ -31,13 +41,14 @@ def monitor_config(fps: float) -> MonitorConfig:
 
 
 def stream(predictor, video, tool: str, action: str, fps: float, tips, last: int,
-           config: MonitorConfig | None = None, missing_frames: str = "error") -> dict[int, MonitorState]:
-    """The monitor's state per video frame index, from the video's first frame to `last` (tips:
-    (n, 2) px per frame index, or None)."""
+           config: MonitorConfig | None = None, missing_frames: str = "error",
+           start: int | None = None) -> dict[int, MonitorState]:
+    """The monitor's state per video frame index, from `start` (default: the video's first frame)
+    to `last` (tips: (n, 2) px per frame index, or None)."""
     monitor = SafetyMonitor(predictor, tool, action, config or monitor_config(fps), fps=fps)
     out = {}
     with FrameSource.open(video, missing_frames=missing_frames) as src:
-        for i, frame in iter_source(src, last):
+        for i, frame in iter_source(src, last, start):
             tip = None if tips is None or not 0 <= i < len(tips) else tips[i]
             out[i] = monitor.update(frame, tip)
     return out
@@ -46,7 +57,8 @@ def stream(predictor, video, tool: str, action: str, fps: float, tips, last: int
 def score_nominal(predictor, event, tips, config=None, missing_frames: str = "error") -> dict:
     """One nominal event: did the monitor stop before onset (frames first_frame..onset - 1)?"""
     fps, first, onset = float(event.fps), int(event.first_frame), int(event.onset_frame)
-    states = stream(predictor, event.video, event.tool, event.action, fps, tips, onset - 1, config, missing_frames)
+    states = stream(predictor, event.video, event.tool, event.action, fps, tips, onset - 1, config, missing_frames,
+                    start=stream_start(event))
     window = {i: s for i, s in states.items() if i >= first}
     stops = [i for i, s in window.items() if s.stop]
     return {"event_id": event.event_id, "pair": f"{event.action}-{event.tool}", "frames": len(window),

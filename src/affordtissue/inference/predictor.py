@@ -390,13 +390,14 @@ def _as_frames(frames) -> np.ndarray:
     return arr
 
 
-def iter_source(src: FrameSource, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
-    """(index, frame) from the source's first frame to `stop` (inclusive; default: its end).
+def iter_source(src: FrameSource, stop: int | None = None, start: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """(index, frame) from `start` (default: the source's first frame) to `stop` (inclusive;
+    default: its end).
 
     A video file's end is where decoding ends (its frame count is not trusted): a failed read
     of the next frame ends the stream; a requested `stop` past the end is an error.
     """
-    i = src.first_index
+    i = src.first_index if start is None else max(int(start), src.first_index)
     while stop is None or i <= stop:
         if src.last_index is not None and i > src.last_index and stop is None:
             return

@@ -1,9 +1,9 @@
 """Event strips for the report page: frames before an event's onset, each with the predicted
 heatmap, its region, the annotated region and the safety monitor's verdict.
 
-`event_strip` streams the event's video from its first frame (so a context before the start is
-padded as the decode stage pads) through a `safety.SafetyMonitor`, the same code a live user
-runs. The monitor re-predicts every `refresh_every` frames; the strip frames are taken on
+`event_strip` streams the event's video through a `safety.SafetyMonitor`, the same code a live
+user runs, from where the monitor stage's stream of that event starts
+(`monitor_score.stream_start`: 8 s before the first usable frame, or the video's first frame). The monitor re-predicts every `refresh_every` frames; the strip frames are taken on
 prediction frames, so the heatmap drawn on each is the prediction made at that very frame, and
 the verdict is the monitor's state there (with the tip history and stop hysteresis of the
 stream so far). The annotated region of a frame is the event's keypoint track at that frame
@@ -19,7 +19,7 @@ import numpy as np
 
 from affordtissue.data.manifest import Event, load_track
 from affordtissue.evaluation.figures import caption, overlay
-from affordtissue.inference.monitor_score import monitor_config
+from affordtissue.inference.monitor_score import monitor_config, stream_start
 from affordtissue.inference.predictor import iter_source
 from affordtissue.inference.safety import MonitorConfig, MonitorState, SafetyMonitor
 from affordtissue.io.video import FrameSource
@@ -90,12 +90,12 @@ def event_strip(predictor, event: Event, n_frames: int = 6, tips: np.ndarray | N
     monitor = SafetyMonitor(predictor, event.tool, event.action, cfg, fps=fps)
     out = []
     with FrameSource.open(event.video, missing_frames=predictor.missing_frames) as src:
-        first = src.first_index
+        first = stream_start(event, src.first_index)  # where the monitor stage's stream starts
         times = strip_times(event, n_frames, cfg.refresh_every, first)
         if not times:
             return []
         wanted = set(times)
-        for i, frame in iter_source(src, times[-1]):
+        for i, frame in iter_source(src, times[-1], first):
             tip = None if tips is None or not 0 <= i < len(tips) or not np.isfinite(tips[i]).all() \
                 else tuple(float(v) for v in tips[i])
             state = monitor.update(frame, tip)
