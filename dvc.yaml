@@ -105,8 +105,10 @@ stages:
     - src/affordtissue/encoders/__init__.py
     - src/affordtissue/encoders/common.py
     - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/hf.py
     - src/affordtissue/encoders/pixels.py
     - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/timmnet.py
     - src/affordtissue/encoders/torchvideo.py
     - src/affordtissue/encoders/video.py
     - src/affordtissue/encoders/weights.py
@@ -193,8 +195,10 @@ stages:
     - src/affordtissue/encoders/__init__.py
     - src/affordtissue/encoders/common.py
     - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/hf.py
     - src/affordtissue/encoders/pixels.py
     - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/timmnet.py
     - src/affordtissue/encoders/torchvideo.py
     - src/affordtissue/encoders/video.py
     - src/affordtissue/encoders/weights.py
@@ -237,8 +241,10 @@ stages:
       - src/affordtissue/encoders/__init__.py
       - src/affordtissue/encoders/common.py
       - src/affordtissue/encoders/frame.py
+      - src/affordtissue/encoders/hf.py
       - src/affordtissue/encoders/pixels.py
       - src/affordtissue/encoders/text.py
+      - src/affordtissue/encoders/timmnet.py
       - src/affordtissue/encoders/torchvideo.py
       - src/affordtissue/encoders/video.py
       - src/affordtissue/encoders/weights.py
@@ -250,11 +256,12 @@ stages:
       - src/affordtissue/io/lock.py
       - src/affordtissue/pipeline/__init__.py
       - src/affordtissue/pipeline/embed.py
+      # This store's own weights and stages: adding an encoder leaves the other stores cached.
       params:
       - clip
-      - vision_encoder.weights
+      - vision_encoder.weights.${item.encoder}
       - vision_encoder.seed
-      - vision_encoder.stages
+      - vision_encoder.stages.${item.encoder}
       - vision_encoder.batch_size
       - vision_encoder.amp
       outs:
@@ -421,8 +428,10 @@ stages:
     - src/affordtissue/encoders/__init__.py
     - src/affordtissue/encoders/common.py
     - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/hf.py
     - src/affordtissue/encoders/pixels.py
     - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/timmnet.py
     - src/affordtissue/encoders/torchvideo.py
     - src/affordtissue/encoders/video.py
     - src/affordtissue/encoders/weights.py
@@ -592,8 +601,10 @@ stages:
     - src/affordtissue/encoders/__init__.py
     - src/affordtissue/encoders/common.py
     - src/affordtissue/encoders/frame.py
+    - src/affordtissue/encoders/hf.py
     - src/affordtissue/encoders/pixels.py
     - src/affordtissue/encoders/text.py
+    - src/affordtissue/encoders/timmnet.py
     - src/affordtissue/encoders/torchvideo.py
     - src/affordtissue/encoders/video.py
     - src/affordtissue/encoders/weights.py

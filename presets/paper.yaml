@@ -8,7 +8,7 @@
 text_encoder.name: siglip2
 text_encoder.siglip2_model: google/siglip2-so400m-patch14-384
 vision_encoder.name: swin3d_t
-vision_encoder.weights: {swin3d_t: KINETICS400_V1, r3d_18: KINETICS400_V1}
+vision_encoder.weights: {swin3d_t: KINETICS400_V1, r3d_18: KINETICS400_V1, pixels: none}
 vision_encoder.amp: auto
 clip.frames: 32
 clip.stride: 8

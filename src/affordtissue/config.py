@@ -34,11 +34,12 @@ from affordtissue.constants import (
     AMP_CHOICES,
     SPLITS,
     TOOLS,
-    VISION_ENCODERS,
-    VISION_STAGES,
     VISION_TABLE,
     feature_grid,
+    hf_weights,
+    model_strides,
     video_store_key,
+    vision_entry,
 )
 
 
@@ -229,17 +230,54 @@ class EmbedConfig:
                               f"'torchrun --standalone --nproc-per-node 4' (docs/pipeline.md, Distributed embedding)")
 
 
+# The built-in text encoders; hf-<org>--<repo> names any transformers text model besides.
+TEXT_NAMES = ("siglip2", "minilm", "none")
+
+
+def check_text_name(name: str, where: str = "text_encoder.name") -> str:
+    if name in TEXT_NAMES or (name.startswith("hf-") and len(name) > 3 and re.fullmatch(NAME, name)):
+        return name
+    raise ConfigError(f"{where} = {name!r}: choose one of {list(TEXT_NAMES)} or hf-<org>--<repo> "
+                      f"(a Hugging Face hub id, '/' written as '--')")
+
+
+def check_vision_name(name, where: str = "vision_encoder.name") -> str:
+    if not isinstance(name, str) or not re.fullmatch(NAME, name):
+        raise ConfigError(f"{where} = {name!r}: an encoder name matches {NAME} (it becomes a store path and "
+                          f"a DVC key; write a hub id's '/' as '--')")
+    try:
+        vision_entry(name)
+    except ValueError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    return name
+
+
 @dataclass(frozen=True)
 class TextEncoderConfig:
-    name: str = _f(choices=("siglip2", "minilm", "none"))
+    name: str = _f()
     siglip2_model: str = _f()
     siglip2_revision: str = _f()
+    weights: dict = _f()     # {hf-<org>--<repo>: hub@<revision> | a save_pretrained folder}
     surgery: str = _f()
     template: str = _f()
     batch_size: int = _f(min=1)
 
+    def weights_for(self, name: str) -> str:
+        """The weights named for hf- text encoder `name`."""
+        if name not in self.weights:
+            raise ConfigError(f"text_encoder.weights has no entry for {name!r} (has {sorted(self.weights)}): "
+                              f"hub@<revision> or a save_pretrained folder")
+        return str(self.weights[name])
+
     def __post_init__(self):
         import string
+
+        check_text_name(self.name)
+        for name, w in self.weights.items():
+            check_text_name(str(name), f"text_encoder.weights.{name}")
+            if name in TEXT_NAMES or not isinstance(w, str) or hf_weights(w)[0] == "none":
+                raise ConfigError(f"text_encoder.weights.{name} = {w!r}: an hf- text encoder's weights are "
+                                  f"hub@<revision> or a save_pretrained folder")
 
         try:
             fields = [f for _, f, _, _ in string.Formatter().parse(self.template) if f is not None]
@@ -253,13 +291,16 @@ class TextEncoderConfig:
 
 @dataclass(frozen=True)
 class VisionEncoderConfig:
-    name: str = _f(choices=VISION_ENCODERS)
+    name: str = _f()         # a VISION_TABLE name, timm-<architecture> or hf-<org>--<repo>
     context: str = _f(choices=("clip", "frame"))
-    weights: dict = _f()     # {encoder: KINETICS400_V1 | imagenet | path to a state-dict file | none}
+    weights: dict = _f()     # {encoder: KINETICS400_V1 | imagenet | hub[:tag] | hub@<revision> | a file or folder | none}
     seed: int = _f(min=0)
     stages: dict = _f()      # {encoder: [stage, ...]}
     batch_size: int = _f(min=1)
     amp: str = _f(choices=AMP_CHOICES)
+
+    def __post_init__(self):
+        check_vision_name(self.name)
 
     def weights_for(self, encoder: str) -> str:
         """The weights named for `encoder`; `pixels` has none to name."""
@@ -492,18 +533,29 @@ def build(cls: type, raw: Any, name: str):
     return cls(**{k: _value(raw[k], hints[k], f"{name}.{k}", dict(fields[k].metadata)) for k in fields})
 
 
+def encoder_stages(enc: str, weights: str = "none", where: str = "") -> dict | None:
+    """{stage: stride} encoder `enc` has (constants.model_strides), a ConfigError naming `where`
+    for an unknown name; None for an hf- model whose config is not on this machine (checked when
+    its store is embedded)."""
+    check_vision_name(enc, where or "vision encoder")
+    try:
+        return model_strides(enc, weights)
+    except ValueError as e:
+        raise ConfigError(f"{where}: {e}" if where else str(e)) from None
+
+
 def _check_stages(v: dict) -> None:
     """vision_encoder.stages: per known encoder a non-empty list of its stages, finest first."""
     for enc, stages in v["stages"].items():
         where = f"vision_encoder.stages.{enc}"
-        if enc not in VISION_STAGES:
-            raise ConfigError(f"{where}: unknown encoder; known: {list(VISION_STAGES)}")
+        have = encoder_stages(enc, str(v["weights"].get(enc, "none")), where)
         if not isinstance(stages, (list, tuple)) or not stages:
-            raise ConfigError(f"{where} = {stages!r}: expected a non-empty list of stages from {list(VISION_STAGES[enc])}")
-        bad = [s for s in stages if isinstance(s, bool) or not isinstance(s, int) or s not in VISION_STAGES[enc]]
+            raise ConfigError(f"{where} = {stages!r}: expected a non-empty list of stages"
+                              + (f" from {list(have)}" if have else ""))
+        bad = [s for s in stages if isinstance(s, bool) or not isinstance(s, int) or (have is not None and s not in have)]
         if bad:
-            raise ConfigError(f"{where} = {list(stages)!r}: {bad[0]!r} is not a stage of {enc}; "
-                              f"choose from {list(VISION_STAGES[enc])}")
+            raise ConfigError(f"{where} = {list(stages)!r}: {bad[0]!r} is not a stage of {enc}; choose from "
+                              + ", ".join(f"{k} (stride {s})" for k, s in sorted((have or {}).items())))
         if list(stages) != sorted(set(stages)):
             raise ConfigError(f"{where} = {list(stages)!r}: stages are listed finest first, each once")
 
@@ -539,6 +591,36 @@ def check_device(name: str) -> None:
                           + (" or one of them" if count else ""))
 
 
+def _check_weights(enc: str, w) -> None:
+    """vision_encoder.weights.<enc>: a kind the encoder's table entry takes."""
+    where = f"vision_encoder.weights.{enc}"
+    entry = vision_entry(enc)
+    if not isinstance(w, str) or not w:
+        raise ConfigError(f"{where} = {w!r}: expected a string")
+    if entry == "pixels":
+        if w != "none":
+            raise ConfigError(f"{where} = {w!r}: the pixels control has no weights; write none")
+        return
+    if entry == "hf-":
+        kind, rev = hf_weights(w)
+        if w == "hub" or w.startswith("hub:"):
+            raise ConfigError(f"{where} = {w!r}: an hf- encoder's hub weights name the revision: hub@<commit, "
+                              f"tag or branch> (hub@main until pinned)")
+        if kind == "none":
+            raise ConfigError(f"{where} = none: an hf- encoder needs its weights: hub@<revision> or a "
+                              f"save_pretrained folder")
+        return
+    named = {x for spec in VISION_TABLE.values() for x in spec.weights}
+    if entry == "timm-":
+        if w.startswith("hub@"):
+            raise ConfigError(f"{where} = {w!r}: a timm- encoder takes hub (its default pretrained tag), "
+                              f"hub:<tag>, a state-dict file or none")
+        return
+    if w in named and w not in VISION_TABLE[entry].weights or w == "hub" or w.startswith("hub:"):
+        raise ConfigError(f"{where} = {w!r}: {enc} takes "
+                          f"{', '.join([*VISION_TABLE[entry].weights, 'none'])} or a state-dict file")
+
+
 def _check_cross(params: dict) -> None:
     """Rules that span keys: the names one section uses must exist in another."""
     v = params["vision_encoder"]
@@ -549,17 +631,12 @@ def _check_cross(params: dict) -> None:
                 raise ConfigError(f"{kind}: name {key!r} must match {NAME} (it becomes a path and a word of "
                                   f"a stage's shell command)")
     for enc in sorted({s.get("encoder") for s in params["stores"]["video"].values() if isinstance(s, dict)}):
-        if enc in VISION_ENCODERS and enc not in v["stages"]:
+        if isinstance(enc, str) and enc not in v["stages"]:
             raise ConfigError(f"vision_encoder.stages has no entry for {enc!r}, which stores.video embeds "
                               f"(has {sorted(v['stages'])})")
-    weighted = sorted(set(VISION_ENCODERS) - {"pixels"})
-    named = {w for spec in VISION_TABLE.values() for w in spec.weights}
     for enc, w in v["weights"].items():
-        if enc not in weighted:
-            raise ConfigError(f"vision_encoder.weights.{enc}: unknown encoder; known: {weighted}")
-        if w in named and w not in VISION_TABLE[enc].weights:  # another encoder's weights name
-            raise ConfigError(f"vision_encoder.weights.{enc} = {w!r}: {enc} takes "
-                              f"{', '.join([*VISION_TABLE[enc].weights, 'none'])} or a state-dict file")
+        check_vision_name(enc, f"vision_encoder.weights.{enc}")
+        _check_weights(enc, w)
     if not params["stores"]["video"]:
         raise ConfigError("stores.video is empty: name at least the store the main model reads, "
                           "<encoder>_<context>: {encoder: ..., context: ...}")
@@ -567,14 +644,14 @@ def _check_cross(params: dict) -> None:
         where = f"stores.video.{key}"
         if not isinstance(store, dict) or sorted(store) != ["context", "encoder"]:
             raise ConfigError(f"{where} = {store!r}: expected {{encoder: ..., context: ...}}")
-        _value(store["encoder"], str, f"{where}.encoder", {"choices": choices("vision_encoder", "name")})
+        check_vision_name(_value(store["encoder"], str, f"{where}.encoder", {}), f"{where}.encoder")
         _value(store["context"], str, f"{where}.context", {"choices": choices("vision_encoder", "context")})
         # dvc.yaml writes video_<key>.zarr; train, evaluate and ablate read video_<encoder>_<context>.zarr.
         if key != video_store_key(store["encoder"], store["context"]):
             raise ConfigError(f"{where}: the key must be {video_store_key(store['encoder'], store['context'])} "
                               f"(<encoder>_<context>: the stores are read by that name)")
     have = {(s["encoder"], s["context"]) for s in params["stores"]["video"].values()}
-    missing = sorted({e for e, _ in have if e != "pixels"} - set(v["weights"]))
+    missing = sorted({e for e, _ in have} - set(v["weights"]))
     if missing:
         raise ConfigError(f"vision_encoder.weights = {v['weights']!r}: no entry for {missing}, which stores.video "
                           f"embeds (a state-dict file, none, or the encoder's named weights)")
@@ -606,6 +683,13 @@ def _check_cross(params: dict) -> None:
             if enc not in have:
                 raise ConfigError(f"ablations.{name} reads the {enc[0]}/{enc[1]} video store, which stores.video "
                                   f"does not build; add {{encoder: {enc[0]}, context: {enc[1]}}} to it")
+    texts = {params["text_encoder"]["name"]} | {
+        str((ov or {}).get("text_encoder.name", ab["base"].get("text_encoder.name", params["text_encoder"]["name"])))
+        for ov in ab["variants"].values() if isinstance(ov, dict)}
+    lacking = sorted(t for t in texts if t.startswith("hf-") and t not in params["text_encoder"]["weights"])
+    if lacking:
+        raise ConfigError(f"text_encoder.weights has no entry for {lacking}, which the main model or an ablation "
+                          f"variant reads: hub@<revision> or a save_pretrained folder")
 
 
 def validate(params: Any, cross: bool = True) -> dict:

@@ -1,6 +1,7 @@
 """Frozen vision encoders returning multi-scale feature maps, built from the encoder table
 (constants.VISION_TABLE): swin3d_t and r3d_18 (torchvideo.py), efficientnet_lite0/1/2 (per
-frame, ImageNet weights: frame.py), pixels (pixels.py). `load_video_encoder` is the one entry;
+frame, ImageNet weights: frame.py), pixels (pixels.py), timm-<architecture> (timmnet.py) and
+hf-<org>--<repo> (hf.py). `load_video_encoder` is the one entry;
 VideoEncoder the one interface (preprocessing, context frames, autocast) every stage shares.
 """
 
@@ -12,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from affordtissue.constants import VISION_TABLE
+from affordtissue.constants import vision_spec
 from affordtissue.encoders.common import context_clip, preprocess
 from affordtissue.io.amp import autocast, resolve_amp
 
@@ -29,7 +30,7 @@ class VideoEncoder(nn.Module):
         amp = resolve_amp(amp, device)  # auto -> bf16 | fp16 | none for this device
         self.backbone = backbone.to(device).eval().requires_grad_(False)
         self.name, self.stages, self.amp = name, list(stages), amp
-        self.t0_patch = VISION_TABLE[name].t0_patch
+        self.t0_patch = vision_spec(name).t0_patch
         self.device = torch.device(device)
         self.mean, self.std = tuple(mean), tuple(std)
         self.info = {
@@ -41,7 +42,7 @@ class VideoEncoder(nn.Module):
                 + (f"; clip context: the target frame fills the last temporal patch ({self.t0_patch} "
                    f"frames; the oldest {self.t0_patch - 1} context frame(s) dropped)" if self.t0_patch > 1 else "")
             ),
-            "t0_patch": self.t0_patch,
+            "t0_patch": self.t0_patch, **({"input": info["input"]} if "input" in info else {}),
             "mean": list(self.mean), "std": list(self.std),
         }
         self.eval()
@@ -74,13 +75,13 @@ def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int 
     is the dtype used, info["amp_requested"] what was asked."""
     import torchvision
 
-    spec = VISION_TABLE.get(name)
-    if spec is None:
-        raise ValueError(f"unknown video encoder {name!r}; choose one of {list(VISION_TABLE)}")
+    spec = vision_spec(name)  # ValueError listing the table for an unknown name
+    if spec.strides is None and stages is None:
+        raise ValueError(f"{name}: name the stages (a timm- or hf- model's are its own)")
     stages = sorted(int(s) for s in (spec.strides if stages is None else stages))
-    bad = [s for s in stages if s not in spec.strides]
+    bad = [s for s in stages if spec.strides is not None and s not in spec.strides]
     if bad or not stages:
-        raise ValueError(f"{name}: stages {stages} not available; choose from {list(spec.strides)}")
+        raise ValueError(f"{name}: stages {stages} not available; choose from {list(spec.strides or [])}")
     backbone, info, (mean, std), total = _builder(spec.module)(name, weights, stages, seed)
     info.update({"torchvision": torchvision.__version__, "torch": torch.__version__, "seed": int(seed),
                  "params_full": total})
@@ -99,6 +100,10 @@ def _builder(module: str):
         from affordtissue.encoders.frame import build
     elif module == "pixels":
         from affordtissue.encoders.pixels import build
+    elif module == "timm":
+        from affordtissue.encoders.timmnet import build
+    elif module == "hf":
+        from affordtissue.encoders.hf import build
     else:
         raise ValueError(f"encoder table names module {module!r}, which encoders/ does not have")
     return build

@@ -70,10 +70,10 @@ def wheel_weights_path(name: str) -> Path:
 
 def live_weights_sha256(encoder: str, weights: str) -> str | None:
     """The sha256 of the weights file `vision_encoder.weights.<encoder>` names on this machine
-    (a state-dict file, or the installed wheel's for `imagenet`): what a store built from it
-    records as `weights_sha256`. None where there is no file here to hash (none, torchvision
-    names: their cached files are hash-checked by name when loaded; a machine that trains on
-    pulled stores without the file)."""
+    (a state-dict file, an hf- save_pretrained folder's weight files, or the installed wheel's for
+    `imagenet`): what a store built from it records as `weights_sha256`. None where there is no
+    file here to hash (none; torchvision, timm and Hugging Face hub names, whose cached files the
+    loaders check; a machine that trains on pulled stores without the file)."""
     if encoder == "pixels" or weights == "none":
         return None
     if weights == IMAGENET and encoder in WHEELS:
@@ -83,4 +83,7 @@ def live_weights_sha256(encoder: str, weights: str) -> str | None:
             return None
     else:
         path = Path(weights)
+    if path.is_dir():  # an hf- save_pretrained folder: its weight files, as the store hashed them
+        files = sorted(path.glob("*.safetensors")) or sorted(path.glob("*.bin"))
+        return file_sha256(files) if files else None
     return file_sha256(path) if path.is_file() else None

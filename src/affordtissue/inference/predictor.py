@@ -48,8 +48,9 @@ from affordtissue.model.decoders import output_size
 log = logging.getLogger(__name__)
 
 # What must agree between the store a checkpoint was trained on and the live encoder.
-VISION_KEYS = ("encoder", "weights_sha256", "state_sha256", "stages", "amp", "mean", "std")
-TEXT_KEYS = ("encoder", "weights_sha256", "revision", "dim")
+# hub_id / hub_revision: a timm- or hf- model's id and the commit its files came from.
+VISION_KEYS = ("encoder", "hub_id", "hub_revision", "weights_sha256", "state_sha256", "stages", "amp", "mean", "std")
+TEXT_KEYS = ("encoder", "hub_id", "hub_revision", "weights_sha256", "revision", "dim")
 
 
 class PredictError(ValueError):
@@ -193,7 +194,8 @@ class AffordancePredictor:
                                                       labels=("live", "checkpoint"))]
         text_source = siglip2_model or (ts.get("weights") if ts.get("encoder") == "siglip2" else "")
         revision = ts.get("revision") if ts.get("encoder") == "siglip2" and ts.get("revision") != "local folder" else None
-        tenc = load_text_encoder(ts["encoder"], text_source or "", device, revision=revision)
+        hf_text = (siglip2_model or ts.get("weights")) if str(ts["encoder"]).startswith("hf-") else None
+        tenc = load_text_encoder(ts["encoder"], text_source or "", device, revision=revision, weights=hf_text)
         problems += ["text " + d for d in differences(tenc.info, {k: ts[k] for k in TEXT_KEYS if k in ts and k in tenc.info},
                                                     labels=("live", "checkpoint"))]
         if problems:

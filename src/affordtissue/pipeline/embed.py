@@ -36,7 +36,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from affordtissue.config import choices, device_of, load_params
+from affordtissue.config import check_text_name, check_vision_name, choices, device_of, load_params
 from affordtissue.constants import PAIRS, STORES_DIR, store_path, text_store_path
 from affordtissue.data.compat import differences
 from affordtissue.data.store_build import finish_build, plan_build, write_failed
@@ -67,7 +67,7 @@ def _clip_fields(clip_cfg) -> dict:
 
 
 def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: str, surgery: str,
-                     template: str, batch_size: int, device="cpu") -> dict:
+                     template: str, batch_size: int, device="cpu", weights: dict | None = None) -> dict:
     """Encode every prompt variant x pair (prompt_row order) into a text store; returns its attrs.
 
     Keyword names are TextEncoderConfig's fields: `embed_text_store(out, **asdict(cfg), device=d)`.
@@ -76,7 +76,8 @@ def embed_text_store(out_path, name: str, siglip2_model: str, siglip2_revision: 
     from affordtissue.encoders.text import load_text_encoder
 
     prompts, keys = all_prompts(template, surgery)
-    enc = load_text_encoder(name, siglip2_model, device, batch_size, revision=siglip2_revision)
+    enc = load_text_encoder(name, siglip2_model, device, batch_size, revision=siglip2_revision,
+                            weights=(weights or {}).get(name))
     t0 = time.perf_counter()
     emb = enc.encode(prompts)
     if emb.shape != (len(prompts), enc.info["dim"]) or not np.isfinite(emb).all():
@@ -108,9 +109,15 @@ def video_store_attrs(encoder, clips_shape, samples_attrs: dict, context: str, c
                       shapes) -> dict:
     """Everything a video store records about how it was made (no progress fields)."""
     info = encoder.info
-    # A weights file's name is its revision (torchvision's carry a hash prefix); else the library's.
-    revision = Path(info["weights_file"]).name if "weights_file" in info else f"torchvision {info['torchvision']}"
-    return {
+    # A weights file's name is its revision (torchvision's carry a hash prefix); else the library's;
+    # a timm- or hf- model's is its hub id at the commit its files came from.
+    if "hub_id" in info:
+        revision = info["revision"]
+    else:
+        revision = Path(info["weights_file"]).name if "weights_file" in info else f"torchvision {info['torchvision']}"
+    hub = {k: info[k] for k in ("hub_id", "hub_revision", "revision_requested", "weight_files", "timm",
+                                "transformers", "native_strides", "input") if k in info}
+    return {**hub,
         "encoder": info["encoder"], "weights": info["weights"], "weights_sha256": info["weights_sha256"],
         "state_sha256": info["state_sha256"], "revision": revision,
         "torchvision": info["torchvision"], "seed": info["seed"], "params": info["params"],
@@ -253,7 +260,7 @@ def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--out-dir", help="build every text store the params need here (<name>.zarr each; "
                                      "config.text_encoders_needed), removing any other")
-    p.add_argument("--encoder", choices=choices("text_encoder", "name"), help="build one store (with --out)")
+    p.add_argument("--encoder", help="build one store (with --out): siglip2, minilm, none or hf-<org>--<repo>")
     p.add_argument("--out", help="store path of --encoder's store")
 
 
@@ -268,6 +275,8 @@ def text_store_current(path: Path, cfg) -> bool:
     want = {"encoder": cfg.name, "template": cfg.template, "surgery": cfg.surgery}
     if cfg.name == "siglip2":
         want.update(weights=cfg.siglip2_model, revision_requested=cfg.siglip2_revision)
+    if cfg.name.startswith("hf-"):
+        want.update(weights=cfg.weights_for(cfg.name))
     if differences(attrs, want):
         return False
     try:
@@ -310,7 +319,7 @@ def run_embed_text(args) -> int:
         return 0
     if not (args.encoder and args.out):
         raise ValueError("give --out-dir, or --encoder and --out")
-    cfg = replace(params.text_encoder, name=args.encoder)
+    cfg = replace(params.text_encoder, name=check_text_name(args.encoder, "--encoder"))
     embed_text_store(args.out, **asdict(cfg), device=device_of(params))
     return 0
 
@@ -318,7 +327,7 @@ def run_embed_text(args) -> int:
 def add_embed_video_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", default="params.yaml")
     p.add_argument("--samples", default="data/decoded/samples.h5", help="decoded HDF5 store")
-    p.add_argument("--encoder", choices=choices("vision_encoder", "name"), help="default: vision_encoder.name")
+    p.add_argument("--encoder", help="default: vision_encoder.name (a VISION_TABLE name, timm-<arch>, hf-<org>--<repo>)")
     p.add_argument("--context", choices=choices("vision_encoder", "context"), help="default: vision_encoder.context")
     p.add_argument("--out", help=f"store path (default {STORES_DIR}/video_<encoder>_<context>.zarr)")
 
@@ -330,7 +339,7 @@ def run_embed_video(args) -> int:
         logging.getLogger("affordtissue").setLevel(logging.WARNING)
     params = load_params(args.params)
     cfg, clip = params.vision_encoder, params.clip
-    name, context = args.encoder or cfg.name, args.context or cfg.context
+    name, context = check_vision_name(args.encoder or cfg.name, "--encoder"), args.context or cfg.context
     embed_video_store(
         args.samples, args.out or store_path(STORES_DIR, "video", name, context), name=name,
         weights=cfg.weights_for(name), stages=cfg.stages_for(name), seed=cfg.seed, context=context,
