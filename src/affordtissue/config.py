@@ -614,7 +614,9 @@ def _check_weights(enc: str, w) -> None:
     if entry == "timm-":
         if w.startswith("hub@"):
             raise ConfigError(f"{where} = {w!r}: a timm- encoder takes hub (its default pretrained tag), "
-                              f"hub:<tag>, a state-dict file or none")
+                              f"hub:<tag>, hf://<org>/<repo>/<file>@<revision>, a state-dict file or none")
+        if w.startswith("hf://") and (w.count("/") < 4 or "@" not in w):
+            raise ConfigError(f"{where} = {w!r}: expected hf://<org>/<repo>/<file>@<revision>")
         return
     if w in named and w not in VISION_TABLE[entry].weights or w == "hub" or w.startswith("hub:"):
         raise ConfigError(f"{where} = {w!r}: {enc} takes "

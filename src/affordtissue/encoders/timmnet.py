@@ -10,9 +10,12 @@ is not ceil(px / stride) (patch 14) is resized bilinearly to it; the store's `na
 `preprocessing` say so.
 
 Weights: none (seeded random init), a state-dict file in timm's key names (a classifier-less one
-too), or `hub` / `hub:<tag>`: timm's pretrained weights from the Hugging Face hub (timm/<arch>.<tag>),
-fetched into the Hugging Face cache unless offline; the store records the file's sha256 and the
-commit it came from. Mean and std are the architecture's pretrained_cfg.
+too), `hub` / `hub:<tag>`: timm's pretrained weights from the Hugging Face hub (timm/<arch>.<tag>),
+or `hf://<org>/<repo>/<file>@<revision>`: a checkpoint file of any hub repository for this
+architecture (a surgical backbone's), both fetched into the Hugging Face cache unless offline and
+loaded through timm's pretrained path (the architecture's checkpoint filter: MAE-style keys, a
+position table of another size); the store records the file's sha256 and the commit it came from.
+Mean and std are the architecture's pretrained_cfg.
 """
 
 from __future__ import annotations
@@ -37,6 +40,11 @@ from affordtissue.encoders.weights import (
 log = logging.getLogger(__name__)
 
 
+def is_hub(weights: str) -> bool:
+    """Whether timm weights are fetched: hub, hub:<tag>, hf://..."""
+    return weights == "hub" or weights.startswith(("hub:", "hf://"))
+
+
 def _vit_like(arch: str) -> bool:
     """Whether timm builds `arch` with a patch grid of any size (ViT, EVA, DeiT...)."""
     import timm
@@ -46,12 +54,35 @@ def _vit_like(arch: str) -> bool:
     return hasattr(probe, "dynamic_img_size")
 
 
+def hub_file(weights: str) -> tuple[str, str, str | None]:
+    """(repo id, file, revision) of `hf://<org>/<repo>/<file>@<revision>`."""
+    rest, _, rev = weights[len("hf://"):].partition("@")
+    parts = rest.split("/")
+    if len(parts) < 3 or not all(parts):
+        raise ValueError(f"{weights!r}: expected hf://<org>/<repo>/<file>@<revision>")
+    return "/".join(parts[:2]), "/".join(parts[2:]), rev or None
+
+
+def _download(repo: str, files, revision: str | None, what: str) -> Path:
+    from huggingface_hub import hf_hub_download
+
+    cache, err = hf_cache_dir(), None
+    for filename in files:
+        try:
+            return Path(hf_hub_download(repo, filename, revision=revision, cache_dir=cache,
+                                        local_files_only=offline()))
+        except Exception as e:  # LocalEntryNotFoundError, EntryNotFoundError, connection errors
+            err = e
+    how = (f"{offline_reason()}: on a connected machine run `{FETCH_COMMAND}`, then copy {cache} here"
+           if offline() else "the download failed (set AFFORDTISSUE_OFFLINE=1 on machines without a connection)")
+    raise EncoderWeightsMissing(f"{what} weights: {repo} ({', '.join(files)} at {revision or 'main'}) is not in the "
+                                f"Hugging Face cache {cache} and {how} ({type(err).__name__})")
+
+
 def fetch_timm(arch: str, tag: str | None) -> tuple[Path, str, str]:
     """(weights file, commit, hub id) of timm's pretrained `arch`.`tag` in the Hugging Face cache,
     downloaded there unless offline (EncoderWeightsMissing naming FETCH_COMMAND otherwise)."""
     import timm
-    from huggingface_hub import hf_hub_download
-
     full = f"{arch}.{tag}" if tag else arch
     try:
         with torch.device("meta"):
@@ -62,17 +93,17 @@ def fetch_timm(arch: str, tag: str | None) -> tuple[Path, str, str]:
     if not hub_id:
         raise EncoderWeightsMissing(f"timm {full}: its pretrained weights are not on the Hugging Face hub "
                                     f"(pretrained_cfg has no hf_hub_id); give a state-dict file instead")
-    cache, err = hf_cache_dir(), None
-    for filename in ("model.safetensors", "pytorch_model.bin"):
-        try:
-            path = Path(hf_hub_download(hub_id, filename, cache_dir=cache, local_files_only=offline()))
-            return path, path.parent.name, hub_id
-        except Exception as e:  # LocalEntryNotFoundError, EntryNotFoundError, connection errors
-            err = e
-    how = (f"{offline_reason()}: on a connected machine run `{FETCH_COMMAND}`, then copy {cache} here"
-           if offline() else "the download failed (set AFFORDTISSUE_OFFLINE=1 on machines without a connection)")
-    raise EncoderWeightsMissing(f"timm {full} weights: {hub_id} is not in the Hugging Face cache {cache} and {how} "
-                                f"({type(err).__name__})")
+    path = _download(hub_id, ("model.safetensors", "pytorch_model.bin"), None, f"timm {full}")
+    return path, path.parent.name, hub_id
+
+
+def fetch_weights(arch: str, weights: str) -> tuple[Path, str, str]:
+    """(file, commit, hub id) of timm weights hub | hub:<tag> | hf://<org>/<repo>/<file>@<revision>."""
+    if weights.startswith("hf://"):
+        repo, filename, rev = hub_file(weights)
+        path = _download(repo, (filename,), rev, f"timm {arch}")
+        return path, path.parent.name if path.parent.parent.name == "snapshots" else rev, repo
+    return fetch_timm(arch, weights.split(":", 1)[1] if ":" in weights else None)
 
 
 def load_timm_state(net: nn.Module, sd: dict, where: str) -> None:
@@ -101,9 +132,9 @@ def build_timm(name: str, weights: str, seed: int):
         if weights == "none":
             net = timm.create_model(arch, pretrained=False, **kw)
             info.update(weights="none", weights_sha256=f"random-init seed {seed}", hub_revision="random init")
-        elif weights == "hub" or weights.startswith("hub:"):
-            tag = weights.split(":", 1)[1] if ":" in weights else None
-            path, commit, hub_id = fetch_timm(arch, tag)
+        elif is_hub(weights):
+            tag = weights.split(":", 1)[1] if weights.startswith("hub:") else None
+            path, commit, hub_id = fetch_weights(arch, weights)
             net = timm.create_model(f"{arch}.{tag}" if tag else arch, pretrained=True,
                                     pretrained_cfg_overlay={"file": str(path), "source": "file"}, **kw)
             info.update(weights=weights, weights_file=str(path), weights_sha256=file_sha256(path),

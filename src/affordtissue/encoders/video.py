@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from affordtissue.constants import vision_spec
+from affordtissue.constants import vision_entry, vision_spec
 from affordtissue.encoders.common import context_clip, preprocess
 from affordtissue.io.amp import autocast, resolve_amp
 
@@ -90,6 +90,23 @@ def load_video_encoder(name: str, weights: str = "none", stages=None, seed: int 
     log.info("video encoder %s: weights %s (%s); %s parameters used of %s; stages %s",
              name, info["weights"], info["weights_sha256"][:24], f"{enc.info['params']:,}", f"{total:,}", stages)
     return enc
+
+
+def check_weights(name: str, weights: str) -> None:
+    """Where encoder `name`'s hub weights must be fetched and may not (offline, not cached), one
+    line (EncoderWeightsMissing) naming the fetch command: the embed stage asks before it reads
+    or embeds anything."""
+    entry = vision_entry(name)
+    if entry == "hf-":
+        from affordtissue.encoders.hf import resolve
+
+        resolve(name, weights, f"vision_encoder.weights.{name}")
+    elif entry == "timm-":
+        from affordtissue.constants import hub_model
+        from affordtissue.encoders.timmnet import fetch_weights, is_hub
+
+        if is_hub(weights):
+            fetch_weights(hub_model(name), weights)
 
 
 def _builder(module: str):

@@ -296,6 +296,11 @@ def embed_text_stores(params: dict, out_dir) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = params.text_encoder
     names = text_encoders_needed(params)
+    for name in names:  # hf- weights not here: one line before any encoding
+        if name.startswith("hf-"):
+            from affordtissue.encoders.hf import resolve
+
+            resolve(name, cfg.weights_for(name), f"text_encoder.weights.{name}")
     paths = []
     for name in names:
         path, c = text_store_path(out_dir, name), replace(cfg, name=name)
@@ -340,6 +345,9 @@ def run_embed_video(args) -> int:
     params = load_params(args.params)
     cfg, clip = params.vision_encoder, params.clip
     name, context = check_vision_name(args.encoder or cfg.name, "--encoder"), args.context or cfg.context
+    from affordtissue.encoders.video import check_weights
+
+    check_weights(name, cfg.weights_for(name))  # hub weights not here: one line before any work
     embed_video_store(
         args.samples, args.out or store_path(STORES_DIR, "video", name, context), name=name,
         weights=cfg.weights_for(name), stages=cfg.stages_for(name), seed=cfg.seed, context=context,

@@ -9,7 +9,10 @@ On a connected machine this fills the two caches the encoders read:
 - the SigLIP 2 text model (text_encoder.siglip2_model at text_encoder.siglip2_revision) when
   text_encoder.name or an ablation variant is siglip2, into the Hugging Face cache
   (HF_HUB_CACHE, or HF_HOME/hub), loaded once through the same code as the embed stage so a
-  later offline load finds every file it needs.
+  later offline load finds every file it needs;
+- timm- encoders with weights hub / hub:<tag> (timm's pretrained file, timm/<arch>.<tag>) and hf-
+  vision or text encoders with weights hub@<revision> (their snapshot at that revision), into the
+  Hugging Face cache.
 
 For a machine without internet, copy those folders there and set AFFORDTISSUE_OFFLINE=1. With
 the switch already on, this command only checks that the caches hold everything.
@@ -39,9 +42,16 @@ def wanted(params: dict) -> list[dict]:
              if enc in used and ve.weights_for(enc) in spec.weights]
     out = [{"kind": "torchvision", "encoder": e, "weights": w} for e, m, w in named if m == "torchvideo"]
     out += [{"kind": "wheel", "encoder": e, "weights": w} for e, m, w in named if m == "frame"]
-    if "siglip2" in text_encoders_needed(params):
-        te = params.text_encoder
+    hub = sorted((e, ve.weights_for(e)) for e in used if e.startswith(("timm-", "hf-")))
+    out += [{"kind": "timm", "encoder": e, "weights": w} for e, w in hub
+            if e.startswith("timm-") and (w == "hub" or w.startswith(("hub:", "hf://")))]
+    out += [{"kind": "hf", "encoder": e, "weights": w} for e, w in hub if e.startswith("hf-") and w.startswith("hub@")]
+    te = params.text_encoder
+    needed = text_encoders_needed(params)
+    if "siglip2" in needed:
         out.append({"kind": "siglip2", "model": te.siglip2_model, "revision": te.siglip2_revision})
+    out += [{"kind": "hf-text", "encoder": n, "weights": te.weights_for(n)} for n in needed
+            if n.startswith("hf-") and te.weights_for(n).startswith("hub@")]
     return out
 
 
@@ -60,6 +70,27 @@ def fetch(item: dict, progress: bool = True) -> dict:
         path = wheel_weights_path(item["encoder"])
         return {**item, "path": str(path), "sha256": file_sha256(path),
                 "note": "installed with the project: nothing to fetch"}
+    if item["kind"] == "timm":
+        from affordtissue.constants import hub_model
+        from affordtissue.encoders.timmnet import fetch_weights
+
+        path, commit, hub_id = fetch_weights(hub_model(item["encoder"]), item["weights"])
+        return {**item, "path": str(path), "commit": commit, "hub_id": hub_id, "sha256": file_sha256(path),
+                "cache": str(path.parents[3])}
+    if item["kind"] in ("hf", "hf-text"):
+        from affordtissue.constants import hf_cache_dir
+        from affordtissue.encoders.hf import load_model, record, resolve
+
+        param = f"{'text' if item['kind'] == 'hf-text' else 'vision'}_encoder.weights.{item['encoder']}"
+        where = resolve(item["encoder"], item["weights"], param)
+        if item["kind"] == "hf-text":
+            from affordtissue.encoders.text import load_hf_text
+
+            rec = load_hf_text(item["encoder"], item["weights"], "cpu").info  # the tokenizer too
+        else:
+            rec = record(where, load_model(where, param)[0], item["weights"])
+        return {**item, "path": str(where["folder"]), "commit": rec["hub_revision"], "hub_id": rec["hub_id"],
+                "sha256": rec["weights_sha256"], "files": rec["weight_files"], "cache": str(hf_cache_dir())}
     from affordtissue.encoders.text import hf_cache_dir, load_siglip2
 
     if Path(item["model"]).is_dir():
@@ -76,6 +107,9 @@ def describe(r: dict) -> str:
         return f"{r['encoder']} {r['weights']} -> {r['path']} (sha256 {r['sha256'][:16]}...)"
     if r["kind"] == "wheel":
         return f"{r['encoder']} {r['weights']} -> {r['path']} (sha256 {r['sha256'][:16]}...; {r['note']})"
+    if r["kind"] in ("timm", "hf", "hf-text"):
+        return (f"{r['encoder']} {r['weights']}: {r['hub_id']} (commit {r['commit']}) -> {r['path']} "
+                f"(sha256 {r['sha256'][:16]}...)")
     if "note" in r:
         return f"siglip2 {r['model']} -> {r['path']} ({r['note']})"
     return (f"siglip2 {r['model']} @ {r['revision'] or 'default branch'} (commit {r['commit']}) -> {r['path']} "
