@@ -50,7 +50,8 @@ def timm_file(arch, path, seed=0):
     from safetensors.torch import save_file
 
     torch.manual_seed(seed)
-    save_file(timm.create_model(arch).state_dict(), str(path))
+    sd = timm.create_model(arch).state_dict()
+    save_file(sd, str(path)) if str(path).endswith(".safetensors") else torch.save(sd, path)
     return path
 
 
@@ -223,3 +224,76 @@ def test_the_embed_video_stage_reads_only_its_own_encoders_weights_and_stages():
     assert "vision_encoder.weights.${item.encoder}" in params and "vision_encoder.stages.${item.encoder}" in params
     assert "vision_encoder.weights" not in params and "vision_encoder.stages" not in params
     json.dumps(params)
+
+
+# ---- through DVC ----
+
+@pytest.mark.slow
+def test_backbones_by_name_embed_train_evaluate_and_predict_through_dvc(tiny_project, tmp_path):
+    """A timm CNN, a timm ViT and a VideoMAE-style model as extra video stores (local weights), a
+    BERT-style text encoder as an ablation variant's: one `dvc repro` on a copy of the tiny
+    project embeds only the new stores, trains the main model on the timm CNN's store and every
+    variant on its own; `affordtissue predict` runs the checkpoint live; and the predictor refuses
+    a checkpoint whose encoder id, revision or weights hash differs from the live encoder's."""
+    import copy
+
+    import yaml
+    import zarr
+    from test_pipeline import dvc, ran_stages, run
+
+    from affordtissue import cli
+    from affordtissue.data.manifest import load_manifest
+    from affordtissue.data.prompts import all_prompts
+    from affordtissue.inference.predictor import AffordancePredictor, CheckpointMismatch
+    from affordtissue.model.checkpoint import load_checkpoint, save_checkpoint
+
+    proj = tiny_project.copy_to(tmp_path / "proj")
+    w = tmp_path / "weights"
+    w.mkdir()
+    p = yaml.safe_load((proj / "params.yaml").read_text())
+    encoders = {"timm-test_resnet": (timm_file("test_resnet", w / "resnet.safetensors"), [2, 3]),
+                "timm-test_vit": (timm_file("test_vit", w / "vit.pth"), [3]),
+                "hf-tiny--videomae": (tiny_videomae(w / "videomae"), [3])}
+    for name, (weights, stages) in encoders.items():
+        p["stores"]["video"][f"{name}_clip"] = {"encoder": name, "context": "clip"}
+        p["vision_encoder"]["weights"][name] = str(weights)
+        p["vision_encoder"]["stages"][name] = stages
+    bert = tiny_bert(w / "bert", all_prompts(p["text_encoder"]["template"], p["text_encoder"]["surgery"])[0])
+    p["text_encoder"]["weights"] = {"hf-tiny--bert": str(bert)}
+    p["vision_encoder"]["name"] = "timm-test_resnet"
+    p["ablations"]["variants"] = {"vit": {"vision_encoder.name": "timm-test_vit"},
+                                  "videomae": {"vision_encoder.name": "hf-tiny--videomae"},
+                                  "bert": {"text_encoder.name": "hf-tiny--bert"}}
+    (proj / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
+    t = time.perf_counter()
+    log = run([dvc(), "repro", "train", "evaluate", "ablate"], proj)
+    ran = ran_stages(log)
+    assert {"embed_text", "train", "evaluate", "ablate@vit", "ablate@videomae", "ablate@bert",
+            *(f"embed_video@{n}_clip" for n in encoders)} <= ran, log[-3000:]
+    assert "embed_video@efficientnet_lite0_clip" not in ran  # the existing store stays cached
+    seconds = time.perf_counter() - t
+
+    attrs = dict(zarr.open_group(str(proj / "data/embeddings/video_hf-tiny--videomae_clip.zarr"), mode="r").attrs)
+    assert attrs["hub_id"] == "tiny/videomae" and attrs["hub_revision"] == "local folder"
+    assert attrs["weights_sha256"] == file_sha256(sorted((w / "videomae").glob("*.safetensors")))
+    text = dict(zarr.open_group(str(proj / "data/embeddings/text/hf-tiny--bert.zarr"), mode="r").attrs)
+    assert text["hub_id"] == "tiny/bert" and "masked mean" in text["preprocessing"]
+    for variant in ("vit", "videomae", "bert"):
+        m = json.loads((proj / f"metrics/ablations/{variant}.json").read_text())
+        assert 0 <= m["mean"]["pck@0.1"] <= 1 and m["seeds"] == 1, m
+    assert json.loads((proj / "metrics/full.json").read_text())["overall"]["n"] > 0
+
+    ckpt = proj / "models/full/model.safetensors"
+    ev = load_manifest(proj / "data/imported/manifest.csv", root=proj / "data/synthetic")[0]
+    assert cli.main(["predict", "--checkpoint", str(ckpt), "--video", str(ev.video), "--tool", ev.tool,
+                     "--action", ev.action, "--frames", "5", "--out", str(tmp_path / "out"), "--overlay", "none"]) == 0
+    assert (tmp_path / "out" / "heatmaps.npy").exists()
+
+    model, model_args, meta = load_checkpoint(ckpt)
+    for key, value in (("hub_id", "other/model"), ("hub_revision", "f" * 40), ("weights_sha256", "0" * 64)):
+        m = copy.deepcopy(meta)
+        m["video_store"][key] = value
+        save_checkpoint(tmp_path / "tampered.safetensors", model, model_args, m)
+        with pytest.raises(CheckpointMismatch, match=f"vision {key}: live .*, checkpoint '{value}'"):
+            AffordancePredictor.from_checkpoint(tmp_path / "tampered.safetensors")
+    print(f"dvc repro of the new encoders: {seconds:.1f}s")
