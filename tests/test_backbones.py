@@ -284,7 +284,7 @@ def test_backbones_by_name_embed_train_evaluate_and_predict_through_dvc(tiny_pro
     assert json.loads((proj / "metrics/full.json").read_text())["overall"]["n"] > 0
 
     ckpt = proj / "models/full/model.safetensors"
-    ev = load_manifest(proj / "data/imported/manifest.csv", root=proj / "data/synthetic")[0]
+    ev = load_manifest(proj / "data/imported/manifest.csv", root=proj / "data/synthetic", own_files=True)[0]
     assert cli.main(["predict", "--checkpoint", str(ckpt), "--video", str(ev.video), "--tool", ev.tool,
                      "--action", ev.action, "--frames", "5", "--out", str(tmp_path / "out"), "--overlay", "none"]) == 0
     assert (tmp_path / "out" / "heatmaps.npy").exists()
