@@ -88,12 +88,13 @@ def one_line_error(kind, fn, match):
 
 def test_the_generic_timm_path_on_the_lite_wheel_gives_the_builtin_efficientnet_lite0_values(tmp_path):
     """timm-tf_efficientnet_lite0 given the wheel's weights (in timm's key names) is the built-in
-    efficientnet_lite0: the same network, stages, statistics and float16 store values."""
+    efficientnet_lite0: the same network, stages and statistics, and float16 store values within
+    three float16 steps (the built-in folds BatchNorm into its convolutions: another sum order)."""
     import timm
     from safetensors.torch import save_file
 
     from affordtissue.encoders.common import read_state_dict
-    from affordtissue.encoders.frame import map_by_position, network_order
+    from affordtissue.encoders.frame import fp16_steps, map_by_position, network_order
     from affordtissue.encoders.weights import wheel_weights_path
 
     net = timm.create_model("tf_efficientnet_lite0")
@@ -106,7 +107,8 @@ def test_the_generic_timm_path_on_the_lite_wheel_gives_the_builtin_efficientnet_
     x = clips(2, 4, 48)
     for a, b in zip(builtin.embed(x), generic.embed(x)):
         assert a.shape == b.shape
-        assert np.array_equal(a.numpy().astype(np.float16), b.numpy().astype(np.float16))
+        a16, b16 = a.numpy().astype(np.float16), b.numpy().astype(np.float16)
+        assert float(fp16_steps(a16, b16).max()) <= 3.0 and np.mean(a16 == b16) > 0.95
 
 
 def test_a_timm_vit_gives_its_patch_grid_and_a_patch14_grid_is_resized_to_the_stride_grid():

@@ -87,3 +87,24 @@ def test_stage_grids_and_time_pooling(size, stages, grids):
         stack = torch.stack([p[k][:, : f.shape[1] // 2] for p in per_frame], 2)   # (B, C, T, h, w)
         torch.testing.assert_close(f, pool_time(stack), rtol=1e-4, atol=1e-4)
     assert enc.info["mean"] == [0.5] * 3 and enc.info["t0_patch"] == 1
+
+
+@pytest.mark.parametrize("size,stages", [(112, [2, 3]), (224, [3, 4])])
+def test_folded_channels_last_features_are_timms_within_fp16_rounding(size, stages):
+    """LiteStages folds BatchNorm into the convolutions and runs channels-last (about 2x faster,
+    benchmarks/bench_lite.py); the store's float16 values stay within three float16 steps of timm's
+    modules run as built, the same network computed in another order."""
+    from affordtissue.encoders.frame import LiteStages, fp16_steps
+
+    enc = load_video_encoder("efficientnet_lite0", "imagenet", stages, seed=0)
+    net, _, _ = build_lite("efficientnet_lite0", "imagenet", 0)
+    plain = LiteStages(net, stages, fold=False, memory_format=torch.contiguous_format).eval()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in enc.backbone.modules())
+    clips = np.random.default_rng(1).integers(0, 256, (2, 4, size, size, 3), dtype=np.uint8)
+    fast = enc.embed(clips)
+    with torch.inference_mode():
+        ref = plain(preprocess(clips, enc.mean, enc.std))
+    for f, r in zip(fast, ref):
+        f16, r16 = f.numpy().astype(np.float16), r.numpy().astype(np.float16)
+        assert float(fp16_steps(f16, r16).max()) <= 3.0
+        assert np.mean(f16 == r16) > 0.95

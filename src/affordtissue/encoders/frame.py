@@ -117,21 +117,63 @@ def build_lite(name: str, weights: str, seed: int):
     return net, info, (LITE_MEAN, LITE_STD)
 
 
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """`module` (eval mode) with every BatchNorm that directly follows a convolution folded into
+    that convolution's weight and bias; a timm BatchNormAct2d leaves its activation in its place.
+    The same function in one convolution instead of a convolution and a normalisation pass."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    children = list(module.named_children())
+    for (name, child), (next_name, nxt) in zip(children, children[1:]):
+        if isinstance(child, nn.Conv2d) and type(nxt) in (nn.BatchNorm2d, *_bn_act()):
+            setattr(module, name, fuse_conv_bn_eval(child, nxt))
+            rest = [m for m in (getattr(nxt, "drop", None), getattr(nxt, "act", None)) if m is not None]
+            setattr(module, next_name, nn.Sequential(*rest) if rest else nn.Identity())
+    for _, child in module.named_children():
+        fold_batchnorm(child)
+    return module
+
+
+def _bn_act() -> tuple:
+    from timm.layers.norm_act import BatchNormAct2d
+
+    return (BatchNormAct2d,)
+
+
+def fp16_steps(a, b):
+    """|a - b| of two float16 feature maps in float16 steps (ulps) of the larger value, each value
+    taken at least 1/1000 of the map's largest magnitude (near zero a step is far below any
+    change the decoder sees). Folding BatchNorm changes the float32 sums' order: the store's values
+    move by at most a step or two (tests/test_frame_encoders.py)."""
+    import numpy as np
+
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    floor = 1e-3 * max(float(np.abs(a).max()), float(np.abs(b).max()), 1e-30)
+    size = np.maximum(np.maximum(np.abs(a), np.abs(b)), floor).astype(np.float16)
+    return np.abs(a - b) / np.spacing(size).astype(np.float32)
+
+
 class LiteStages(nn.Module):
     """A timm EfficientNet-Lite run frame by frame up to the last wanted stage; each stage's
-    (B*T, C, h, w) map is pooled over the clip's T frames: (B, 2C, h, w)."""
+    (B*T, C, h, w) map is pooled over the clip's T frames: (B, 2C, h, w). The frames run in
+    channels-last layout, which oneDNN's depthwise and 1x1 convolutions take without reorders,
+    with BatchNorm folded into the convolutions (`fold_batchnorm`)."""
 
-    def __init__(self, net, stages):
+    def __init__(self, net, stages, fold: bool = True, memory_format=torch.channels_last):
         super().__init__()
         self.pool = pool_time
         self.stages = list(stages)
+        self.memory_format = memory_format
+        net = fold_batchnorm(net.eval()) if fold else net
         self.stem = nn.Sequential(net.conv_stem, net.bn1)
         self.blocks = net.blocks[: max(BLOCK[s] for s in stages) + 1]
         self.take = {BLOCK[s]: s for s in stages}
+        self.to(memory_format=memory_format)
 
     def forward(self, x):
         b, c, t, h, w = x.shape
-        x = self.stem(x.permute(0, 2, 1, 3, 4).reshape(b * t, c, h, w))    # (B*T, 32, H/2, W/2)
+        x = x.permute(0, 2, 1, 3, 4).reshape(b * t, c, h, w).contiguous(memory_format=self.memory_format)
+        x = self.stem(x)                                                   # (B*T, 32, H/2, W/2)
         out = {}
         for i, block in enumerate(self.blocks):
             x = block(x)                                                   # (B*T, C, h, w)
@@ -144,5 +186,6 @@ class LiteStages(nn.Module):
 def build(name: str, weights: str, stages, seed: int):
     """(backbone returning `stages`, weights info, (mean, std), parameters of the full network)."""
     net, info, norm = build_lite(name, weights, seed)
-    info["state_sha256"] = state_sha256(net)
-    return LiteStages(net, stages), info, norm, sum(p.numel() for p in net.parameters())
+    info["state_sha256"] = state_sha256(net)  # of the weights as loaded, before folding
+    total = sum(p.numel() for p in net.parameters())
+    return LiteStages(net, stages), info, norm, total
