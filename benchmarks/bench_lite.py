@@ -28,6 +28,9 @@ import time
 
 import numpy as np
 import torch
+
+# benchmarks/ is the script's folder (sys.path[0])
+from bench_encoders import matmul_gflops
 from torch.utils.flop_counter import FlopCounterMode
 
 from affordtissue.encoders import frame
@@ -36,17 +39,6 @@ from affordtissue.encoders.video import load_video_encoder
 SIZES = {"112 px, stages [2, 3]": (112, [2, 3]), "224 px, stages [3, 4]": (224, [3, 4])}
 LEVERS = {"main": (False, torch.contiguous_format), "channels_last": (False, torch.channels_last),
           "fold": (True, torch.contiguous_format), "fold+channels_last": (True, torch.channels_last)}
-
-
-def matmul_gflops(n: int = 2048, seconds: float = 2.0) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    torch.matmul(a, b)
-    best, end = 0.0, time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        t0 = time.perf_counter()
-        torch.matmul(a, b)
-        best = max(best, 2 * n ** 3 / (time.perf_counter() - t0) / 1e9)
-    return best
 
 
 def copy_gbs(mb: int = 256, seconds: float = 2.0) -> float:
@@ -102,7 +94,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     out = {"cpu": platform.processor() or platform.machine(), "capability": torch.backends.cpu.get_cpu_capability(),
            "threads": args.threads, "torch": torch.__version__,
-           "matmul_gflops": round(matmul_gflops(), 1), "copy_gbs": round(copy_gbs(), 1), "sizes": {}}
+           "matmul_gflops": round(matmul_gflops(torch.float32, 2048), 1), "copy_gbs": round(copy_gbs(), 1), "sizes": {}}
     print(f"CPU capability {out['capability']}, {args.threads} threads, torch {torch.__version__}")
     print(f"roofline: fp32 matmul {out['matmul_gflops']} GFLOP/s, copy {out['copy_gbs']} GB/s")
     levers = dict(LEVERS, **({"compile": (True, torch.channels_last)} if args.compile else {}))
@@ -116,7 +108,7 @@ def main() -> None:
         ref = flops_enc.embed(clips)
         rows = {}
         print(f"\n{label}: {gflop_frame:.3f} GFLOP a frame, batches of {args.batch} clips x 8 frames")
-        print(f"| lever | frames/s best | median | x main | GFLOP/s | % of matmul | equal (fp16) | max diff | max ulp |")
+        print("| lever | frames/s best | median | x main | GFLOP/s | % of matmul | equal (fp16) | max diff | max ulp |")
         print("|---|---|---|---|---|---|---|---|---|")
         for name, (fold, fmt) in levers.items():
             t0 = time.perf_counter()

@@ -22,7 +22,13 @@ from pathlib import Path
 
 import yaml
 
-from affordtissue.config import ConfigError, apply_overrides, load_params, thaw, validate
+from affordtissue.config import (
+    ConfigError,
+    apply_overrides,
+    load_params,
+    thaw,
+    validate,
+)
 
 log = logging.getLogger(__name__)
 
