@@ -632,10 +632,13 @@ def _check_cross(params: dict) -> None:
             if not isinstance(key, str) or not re.fullmatch(NAME, key):
                 raise ConfigError(f"{kind}: name {key!r} must match {NAME} (it becomes a path and a word of "
                                   f"a stage's shell command)")
-    for enc in sorted({s.get("encoder") for s in params["stores"]["video"].values() if isinstance(s, dict)}):
-        if isinstance(enc, str) and enc not in v["stages"]:
-            raise ConfigError(f"vision_encoder.stages has no entry for {enc!r}, which stores.video embeds "
-                              f"(has {sorted(v['stages'])})")
+    for key, store in params["stores"]["video"].items():
+        enc = store.get("encoder") if isinstance(store, dict) else None
+        if isinstance(enc, str):
+            check_vision_name(enc, f"stores.video.{key}.encoder")  # a misspelt name before its missing entries
+            if enc not in v["stages"]:
+                raise ConfigError(f"vision_encoder.stages has no entry for {enc!r}, which stores.video embeds "
+                                  f"(has {sorted(v['stages'])})")
     for enc, w in v["weights"].items():
         check_vision_name(enc, f"vision_encoder.weights.{enc}")
         _check_weights(enc, w)
