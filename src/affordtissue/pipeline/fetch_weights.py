@@ -91,7 +91,8 @@ def fetch(item: dict, progress: bool = True) -> dict:
             rec = record(where, load_model(where, param)[0], item["weights"])
         return {**item, "path": str(where["folder"]), "commit": rec["hub_revision"], "hub_id": rec["hub_id"],
                 "sha256": rec["weights_sha256"], "files": rec["weight_files"], "cache": str(hf_cache_dir())}
-    from affordtissue.encoders.text import hf_cache_dir, load_siglip2
+    from affordtissue.constants import hf_cache_dir
+    from affordtissue.encoders.text import load_siglip2
 
     if Path(item["model"]).is_dir():
         return {**item, "path": str(Path(item["model"])), "note": "local folder: nothing to fetch"}
