@@ -19,6 +19,11 @@ importer:
   tools: {hook: hook, grasper: grasper, scissors: scissors, clipper: clipper}
   actions: {dissect: dissect, dissecting: dissect, grasp: grasp, grasping: grasp, clip: clip, clipping: clip,
             cut: cut, cutting: cut}
+  # Concurrent-action events: frames during an action, labelled with the region its onset uses
+  # (synthetic and contract clips: the contact polygon on the action's frames; CholecT50: the
+  # tip box of each labelled frame), as extra training samples whose context ends there. Train
+  # split only: test samples stay strictly before the onset.
+  concurrent: true
   affordtissue:                # the AffordTissue contract (index CSV + clip JSONs + mp4 clips or frame folders)
     reroot: auto               # auto (strip the prefix the index's absolute paths share) | that prefix, replaced by data.root
     prefer: mp4                # mp4 | frames: the clip medium when an index row names both

@@ -18,6 +18,8 @@ clip.px: [224, 224]
 model.patch: 4
 model.head: linear               # DiT's per-token unpatchify, as the paper
 train.lr: 1.0e-4
+# The paper trains on pre-onset frames only: no concurrent-action samples.
+importer.concurrent: false
 # The paper's loss: BCE + soft IoU, without the spatial cross-entropy this benchmark adds.
 loss.spatial_ce: 0.0
 train.epochs: 100

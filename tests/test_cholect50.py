@@ -10,10 +10,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from conftest import repo_params
 
 from affordtissue.cli import main as cli_main
 from affordtissue.config import apply_overrides, section
+from affordtissue.constants import PAIRS
 from affordtissue.data.importers.cholect50 import (
     action_onsets,
     import_cholect50,
@@ -33,7 +35,7 @@ def settings(**over) -> dict:
     c = p.importer.cholect50
     return {"anticipation_s": c.anticipation_s, "quiet_s": c.quiet_s, "missing_frames": "hold", "splits": {},
             "on_bad_label_file": c.on_bad_label_file, "tools": p.importer.tool_names(),
-            "actions": p.importer.action_names(), **over}
+            "actions": p.importer.action_names(), "concurrent": False, **over}
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "realdata"  # beside the checkout
 SAMPLE, DEV = SHARED / "cholect50-sample", SHARED / "cholect50-dev"
@@ -93,6 +95,39 @@ def test_no_event_can_see_a_label_of_its_own_action(tmp_path):
                 seen.append((e.event_id, f))
     assert len(events) >= 25 and not seen
     assert {e.case_id for e in events} == {"VID68", "VID70", "VID73"}
+
+
+@needs_dev
+def test_concurrent_events_are_every_labelled_row_of_train_videos(tmp_path):
+    """importer.concurrent: one event per label row of a pair on a frame on disk, its target that
+    frame and its tip box, its onset the action's; the test video gives none; the onset events
+    are those of the import without them."""
+    split = {"VID68": "train", "VID70": "train", "VID73": "test"}
+    import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "a.csv", **settings(anticipation_s=5, splits=split))
+    import_cholect50(DEV / "labels", DEV / "videos", tmp_path / "b.csv",
+                     **settings(anticipation_s=5, splits=split, concurrent=True))
+    plain = load_manifest(tmp_path / "a.csv", root=DEV / "videos")
+    both = load_manifest(tmp_path / "b.csv", root=DEV / "videos")
+    assert [e for e in both if e.kind == "onset"] == plain
+    conc = [e for e in both if e.kind == "concurrent"]
+    assert {e.case_id for e in conc} == {"VID68", "VID70"} and all(e.split == "train" for e in conc)
+    ids = {"grasper": 0, "hook": 2, "scissors": 3, "clipper": 4, "grasp": 0, "dissect": 2, "clip": 4, "cut": 5}
+    want = 0
+    for v in ("VID68", "VID70"):
+        lf = read_label_file(DEV / "labels" / f"{v}.json")
+        on_disk = {int(p.stem) for p in (DEV / "videos" / v).glob("*.png")}
+        pairs = {(ids[t], ids[a]) for a, t in PAIRS}
+        want += sum(1 for f, rows in lf.frames.items() if f in on_disk for r in rows
+                    if (int(r[1]), int(r[7])) in pairs and min(r[3:7]) >= 0 and int(r[0]) >= 0)
+    assert len(conc) == want > 100
+    onsets = set()
+    for v in ("VID68", "VID70"):
+        lf = read_label_file(DEV / "labels" / f"{v}.json")
+        on_disk = sorted(int(p.stem) for p in (DEV / "videos" / v).glob("*.png"))
+        onsets |= {(v, on.instrument, on.verb, on.frame) for on in action_onsets(lf.frames, 15, on_disk)}
+    for e in conc:
+        assert e.first_frame == e.last_frame == e.annot_frame >= e.onset_frame
+        assert (e.case_id, ids[e.tool], ids[e.action], e.onset_frame) in onsets
 
 
 @needs_dev

@@ -33,11 +33,11 @@ REPO = Path(__file__).resolve().parents[1]
 IMPORTER = load_params(REPO / "params.yaml").importer
 
 
-def read(index, root, **settings):
+def read(index, root, concurrent=False, **settings):
     import dataclasses
 
     cfg = dataclasses.replace(IMPORTER.affordtissue, **settings)
-    return import_contract(index, root, cfg, IMPORTER.tool_names(), IMPORTER.action_names())
+    return import_contract(index, root, cfg, IMPORTER.tool_names(), IMPORTER.action_names(), concurrent)
 
 
 @pytest.fixture(scope="module")
@@ -252,15 +252,20 @@ def test_a_failed_import_leaves_the_previous_one_whole(copy, tmp_path):
 
 
 def assert_causal(samples: Path, events) -> set:
-    """Every decoded sample's context frames and target frame lie before its event's action start,
-    the target in the event's target range and annotated; returns the event ids seen."""
+    """Every decoded sample's context frames and target frame lie before its event's action start
+    (a concurrent event's: from its onset on, and only in the train split), the target in the
+    event's target range and annotated; returns the event ids seen."""
     by_id = {e.event_id: e for e in events}
     with h5py.File(samples, "r") as f:
         ids = [s.decode() for s in f["index/event_id"][:]]
+        splits = [s.decode() for s in f["index/split"][:]]
         t0, onset, ctx = f["index/t0"][:], f["index/onset"][:], f["frame_indices"][:]
-    for eid, t, o, c in zip(ids, t0, onset, ctx):
+    for eid, split, t, o, c in zip(ids, splits, t0, onset, ctx):
         e = by_id[eid]
-        assert c.max() <= t < o == e.onset_frame, eid  # no context or target frame at or after the action
+        if e.kind == "concurrent":
+            assert split == "train" and c.max() <= t and o == e.onset_frame <= t, eid
+        else:  # no context or target frame at or after the action
+            assert c.max() <= t < o == e.onset_frame, eid
         assert e.first_frame <= t <= e.last_frame, eid
         track = load_track(e)
         assert track is None or labelled_frames(track)[t], eid
@@ -269,6 +274,23 @@ def assert_causal(samples: Path, events) -> set:
 
 def test_decoded_synthetic_samples_are_causal(tiny_run):
     assert assert_causal(tiny_run.samples, tiny_run.events) == {e.event_id for e in tiny_run.events}
+
+
+def test_synthetic_concurrent_events_are_the_action_frames_of_train_events(tiny_run):
+    """importer.concurrent (on in params.yaml): each train clip with its polygon in view after the
+    onset gives `<id>-c`, target frames from the onset on, the same track; no held-out case has one."""
+    by_id = {e.event_id: e for e in tiny_run.events}
+    conc = [e for e in tiny_run.events if e.kind == "concurrent"]
+    assert conc and all(e.split == "train" for e in conc)
+    held_out = {e.case_id for e in tiny_run.events if e.split != "train"}
+    assert not {e.case_id for e in conc} & held_out
+    for e in conc:
+        base = by_id[e.event_id.removesuffix("-c")]
+        assert e.onset_frame == base.onset_frame <= e.first_frame <= e.last_frame
+        assert (e.tool, e.action, e.case_id, e.video) == (base.tool, base.action, base.case_id, base.video)
+        track = load_track(e)
+        np.testing.assert_array_equal(track, load_track(base))
+        assert labelled_frames(track)[e.first_frame] and labelled_frames(track)[e.last_frame]
 
 
 DEV = REPO.parent / "shared" / "realdata" / "cholect50-dev"

@@ -30,7 +30,8 @@ def contract(folder):
     from affordtissue.config import load_params
 
     imp = load_params(Path(__file__).resolve().parents[1] / "params.yaml").importer
-    got = import_contract(Path(folder) / "index.csv", folder, imp.affordtissue, imp.tool_names(), imp.action_names())
+    got = import_contract(Path(folder) / "index.csv", folder, imp.affordtissue, imp.tool_names(), imp.action_names(),
+                         concurrent=False)
     return got.events, got.tracks, got.tips
 
 
@@ -107,7 +108,10 @@ def test_target_polygon_inside_frame_at_every_pre_action_frame(built):
         n, _, _ = timing(cfg_of("synth", **TINY))
         assert track.dtype == np.float32 and track.shape == (n, 4, 2)
         np.testing.assert_array_equal(track[e.annot_frame], np.asarray(e.keypoints, np.float32))
-        assert np.isnan(track[:e.first_frame]).all() and np.isnan(track[e.onset_frame + 1:]).all()
+        assert np.isnan(track[:e.first_frame]).all()
+        post = track[e.onset_frame + 1:]  # the action's frames: annotated where the polygon is in view
+        seen = ~np.isnan(post).any(axis=(1, 2))
+        assert (post[seen] >= 0).all() and (post[seen][..., 0] <= e.width).all() and (post[seen][..., 1] <= e.height).all()
         pre = track[e.first_frame:e.onset_frame + 1]
         assert (pre[..., 0] >= 0).all() and (pre[..., 0] <= e.width).all()
         assert (pre[..., 1] >= 0).all() and (pre[..., 1] <= e.height).all()

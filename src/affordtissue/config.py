@@ -129,6 +129,7 @@ class ImporterConfig:
 
     tools: dict = _f()          # source name (case and spacing ignored) -> tool
     actions: dict = _f()        # source name -> action
+    concurrent: bool = _f()     # also import concurrent-action events (training frames during actions)
     affordtissue: dict = _f()   # ContractImportConfig
     cholect50: dict = _f()      # Cholect50ImportConfig
 

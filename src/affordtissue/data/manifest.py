@@ -26,6 +26,7 @@ Fields (CSV keypoints are JSON text):
 | track | optional: a .npy (n_frames, 4, 2) of the keypoints in every frame's coordinates, or a .npz holding that array under the event's id; a frame whose row is all NaN has no annotation and is no target frame |
 | tips | optional: a .npy (n_frames, 2) of the acting tool's tip (x, y px) per frame, NaN where unknown, or a .npz holding it under the event's id (the safety monitor's evaluation reads it) |
 | split | optional: train / val / test; assigned by case when the column is absent |
+| kind | optional: `onset` (the default: target frames before the onset) or `concurrent`: a frame during the action, labelled with the same kind of region (target frames in [first_frame, last_frame], from onset_frame on); training data only, never scored |
 """
 
 from __future__ import annotations
@@ -43,9 +44,10 @@ from affordtissue.constants import ACTIONS, PAIRS, SPLITS, TOOLS
 
 FIELDS = (
     "event_id", "case_id", "source", "video", "fps", "width", "height", "tool", "action",
-    "onset_frame", "first_frame", "last_frame", "annot_frame", "keypoints", "track", "tips", "split",
+    "onset_frame", "first_frame", "last_frame", "annot_frame", "keypoints", "track", "tips", "split", "kind",
 )
-OPTIONAL = ("last_frame", "track", "tips", "split")
+OPTIONAL = ("last_frame", "track", "tips", "split", "kind")
+KINDS = ("onset", "concurrent")
 
 
 class ManifestError(ValueError):
@@ -71,6 +73,7 @@ class Event:
     tips: str = ""      # absolute path or ""
     split: str = ""
     last_frame: int | None = None   # last target frame; None: onset_frame - 1
+    kind: str = "onset"             # onset | concurrent (manifest docstring)
 
     def __post_init__(self):
         if self.last_frame is None:
@@ -173,17 +176,27 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
     onset, first, annot = num("onset_frame", int), num("first_frame", int), num("annot_frame", int)
     if first < 0:
         raise _err(path, i, "first_frame", f"must be >= 0, got {first}")
-    if onset <= first:
+    kind = str(raw.get("kind") or "onset")
+    if kind not in KINDS:
+        raise _err(path, i, "kind", f"unknown kind {kind!r}; valid: {', '.join(KINDS)}")
+    if kind == "onset" and onset <= first:
         raise _err(path, i, "onset_frame",
                    f"onset {onset} is not after the first pre-action frame {first}")
+    if kind == "concurrent" and first < onset:
+        raise _err(path, i, "first_frame", f"a concurrent event's target frames start at the onset or later; "
+                                           f"first_frame {first} is before onset_frame {onset}")
     if annot < 0:
         raise _err(path, i, "annot_frame", f"must be >= 0, got {annot}")
     last = onset - 1
+    if kind == "concurrent" and raw.get("last_frame") in (None, ""):
+        raise _err(path, i, "last_frame", "missing value (a concurrent event names its last target frame)")
     if raw.get("last_frame") not in (None, ""):
         last = num("last_frame", int)
-        if not first <= last < onset:
+        if kind == "onset" and not first <= last < onset:
             raise _err(path, i, "last_frame", f"last target frame {last} is not in [first_frame {first}, "
                                               f"onset_frame {onset})")
+        if kind == "concurrent" and last < first:
+            raise _err(path, i, "last_frame", f"last target frame {last} is before first_frame {first}")
 
     kp = raw["keypoints"]
     if isinstance(kp, str):
@@ -220,11 +233,13 @@ def _parse_row(path: Path, i: int, raw: dict, root: _Root | None = None) -> Even
     split = str(raw.get("split") or "")
     if split and split not in SPLITS:
         raise _err(path, i, "split", f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
+    if kind == "concurrent" and split not in ("", "train"):
+        raise _err(path, i, "split", f"a concurrent event is training data; split {split!r} would score it")
     return Event(
         event_id=str(raw["event_id"]), case_id=str(raw["case_id"]), source=str(raw["source"]),
         video=str(video), fps=fps, width=width, height=height, tool=tool, action=action,
         onset_frame=onset, first_frame=first, last_frame=last, annot_frame=annot, keypoints=pts,
-        track=track, tips=tips, split=split,
+        track=track, tips=tips, split=split, kind=kind,
     )
 
 
@@ -288,7 +303,13 @@ def load_manifest(path: str | Path, split_seed: int = 0, split_fractions: dict |
         fr = split_fractions or {"train": 0.6, "val": 0.2, "test": 0.2}
         mapping = assign_splits([e.case_id for e in events], split_seed, fr)
         events = [replace(e, split=mapping[e.case_id]) for e in events]
-    return events
+    return training_only(events)
+
+
+def training_only(events: list[Event]) -> list[Event]:
+    """`events` less the concurrent events outside the train split (they are training data only:
+    a held-out case contributes no frame of its actions)."""
+    return [e for e in events if e.kind == "onset" or e.split in ("", "train")]
 
 
 def write_manifest(events: list[Event], path: str | Path) -> None:
@@ -306,7 +327,8 @@ def write_manifest(events: list[Event], path: str | Path) -> None:
                 row["video"] = os.path.relpath(e.video, base)
                 row["track"] = os.path.relpath(e.track, base) if e.track else ""
                 row["tips"] = os.path.relpath(e.tips, base) if e.tips else ""
-                row["last_frame"] = "" if e.last_frame == e.onset_frame - 1 else e.last_frame
+                row["last_frame"] = "" if e.last_frame == e.onset_frame - 1 and e.kind == "onset" else e.last_frame
+                row["kind"] = "" if e.kind == "onset" else e.kind
                 row["keypoints"] = json.dumps([[round(x, 2), round(y, 2)] for x, y in e.keypoints])
                 row["fps"] = f"{e.fps:g}"
                 w.writerow(row)

@@ -3,7 +3,9 @@
 The store layout is `samples.py`'s. Per event (docs/design.md 3):
 - target frames t0 in the pre-action range [first_frame, onset) (the rules: sampling.py): `sampling.train_frames`
   random draws for train events (the cache turns "random target frames" into K draws), and
-  deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`);
+  deterministic, early-biased quantiles for val (`val_frames`) and test (`eval_frames`); a
+  concurrent event (manifest `kind`, train only) draws `train_frames` of its frames during the
+  action, each a sample whose context ends there (t0 >= onset in the index);
 - the context: `clip.frames` frames at `clip.stride` ending at t0, start-padded with the first
   frame, resized by `io.video.preprocess_frames` (the predictor's resize). A video whose samples
   were padded gets one warning naming it, the padded frames and samples, and, when the whole
@@ -151,9 +153,11 @@ def _manifest_rows(path) -> dict:
 
 
 def target_candidates(ev: Event, track: np.ndarray | None) -> list[int]:
-    """The event's possible target frames: [first_frame, last_frame] (last_frame < onset), less the
-    frames its track leaves without an annotation."""
-    frames = range(ev.first_frame, min(ev.last_frame, ev.onset_frame - 1) + 1)
+    """The event's possible target frames: [first_frame, last_frame] (an onset event's end before
+    its onset; a concurrent event's from the onset on), less the frames its track leaves without
+    an annotation."""
+    end = ev.last_frame if ev.kind == "concurrent" else min(ev.last_frame, ev.onset_frame - 1)
+    frames = range(ev.first_frame, end + 1)
     if track is None:
         return list(frames)
     labelled = labelled_frames(track)
@@ -172,7 +176,15 @@ def plan_rows(events: list[Event], *, clip_frames: int, clip_stride: int, train_
     for pos, ev in enumerate(events):
         candidates = target_candidates(ev, tracks.get(ev.event_id))
         length = len(candidates)
-        if length < min_pre_action:
+        if ev.kind == "concurrent" and ev.split != "train":
+            raise DecodeError(f"{_where(manifest, row_numbers, ev)}: a concurrent event in split {ev.split!r}; "
+                              f"concurrent events are training data only")
+        if ev.kind == "concurrent" and length == 0:
+            skipped.append({"event_id": ev.event_id, "reason": "no_target_frame",
+                            "detail": f"concurrent event {ev.event_id}: no annotated frame in [{ev.first_frame}, "
+                                      f"{ev.last_frame}]"})
+            continue
+        if ev.kind == "onset" and length < min_pre_action:
             which = "frames"
             if ev.event_id in tracks or ev.last_frame != ev.onset_frame - 1:
                 which = f"target frames (annotated frames in [{ev.first_frame}, {ev.last_frame}])"

@@ -54,6 +54,6 @@ def run(args) -> int:
         quiet_s=cfg.quiet_s if args.quiet_s is None else args.quiet_s,
         missing_frames=params.decode.missing_frames if args.missing_frames is None else args.missing_frames,
         splits=dict(cfg.splits) if splits is None else splits, on_bad_label_file=cfg.on_bad_label_file,
-        tools=imp.tool_names(), actions=imp.action_names())
+        tools=imp.tool_names(), actions=imp.action_names(), concurrent=imp.concurrent)
     print(format_summary(summary))
     return 0

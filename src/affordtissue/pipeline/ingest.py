@@ -27,7 +27,7 @@ from pathlib import Path
 
 from affordtissue.config import Params, load_params
 from affordtissue.data.importers import Imported, write_import
-from affordtissue.data.manifest import assign_splits, load_manifest
+from affordtissue.data.manifest import assign_splits, load_manifest, training_only
 
 log = logging.getLogger(__name__)
 
@@ -42,26 +42,34 @@ def read_source(params: Params) -> Imported:
 
     data, imp = params.data, params.importer
     if data.source in ("synthetic", "affordtissue"):
-        return import_contract(data.input, data.root, imp.affordtissue, imp.tool_names(), imp.action_names())
+        return import_contract(data.input, data.root, imp.affordtissue, imp.tool_names(), imp.action_names(),
+                               concurrent=imp.concurrent)
     if data.source == "cholect50":
         cfg = imp.cholect50
         return read_cholect50(data.input, data.root, anticipation_s=cfg.anticipation_s, quiet_s=cfg.quiet_s,
                               missing_frames=params.decode.missing_frames, splits=dict(cfg.splits),
                               on_bad_label_file=cfg.on_bad_label_file, tools=imp.tool_names(),
-                              actions=imp.action_names())
+                              actions=imp.action_names(), concurrent=imp.concurrent)
     # A ready manifest: validated as decode would, splits left as it has them (none: assigned below).
     events = load_manifest(data.input, root=data.root, keep_splits=True)
     return Imported(events, summary={"source": "manifest", "manifest": str(data.input), "events": len(events)})
 
 
 def with_splits(imported: Imported, params: Params) -> Imported:
-    """`imported` with every event's split: the source's, or by case from the split params."""
-    if any(e.split for e in imported.events):
-        return imported
-    split = params.split
-    by_case = assign_splits([e.case_id for e in imported.events], split.seed, dict(split.fractions))
-    events = [dataclasses.replace(e, split=by_case[e.case_id]) for e in imported.events]
-    return dataclasses.replace(imported, events=events, summary={**imported.summary, "splits_from": "split params"})
+    """`imported` with every event's split: the source's, or by case from the split params; the
+    concurrent events of val and test cases dropped (counted as `concurrent_dropped`)."""
+    summary = dict(imported.summary)
+    events = imported.events
+    if not any(e.split for e in events):
+        split = params.split
+        by_case = assign_splits([e.case_id for e in events], split.seed, dict(split.fractions))
+        events = [dataclasses.replace(e, split=by_case[e.case_id]) for e in events]
+        summary["splits_from"] = "split params"
+    kept = training_only(events)
+    if any(e.kind == "concurrent" for e in events):
+        summary["concurrent_events"] = sum(e.kind == "concurrent" for e in kept)
+        summary["concurrent_dropped"] = len(events) - len(kept)
+    return dataclasses.replace(imported, events=kept, summary=summary)
 
 
 def import_source(params: Params, out_dir) -> tuple[list, dict]:

@@ -278,11 +278,13 @@ def clip_annotation(plan, tool: str, action: str, start: int, first: int, onset:
                     width: int, height: int) -> dict:
     """The event's clip JSON of the contract (frame indices of the case's source video: the clip's
     frame t is start + t): the target keypoints as contact points on every frame of
-    [first, onset] (the onset's too: where the action starts), the acting tool's tip on every
-    frame where it lies in the view."""
+    [first, onset] (the onset's too: where the action starts) and on the action's frames after it
+    where the polygon lies in the view (the importer's concurrent events), the acting tool's tip
+    on every frame where it lies in the view."""
     points = []
     for t in range(n):
-        if first <= t <= onset:
+        inside = bool(((plan.track[t] >= 0) & (plan.track[t] <= (width, height))).all())
+        if first <= t <= onset or (t > onset and inside):
             points += [{"frameIndex": start + t, "type": "contact", "x": float(x), "y": float(y)}
                        for x, y in plan.track[t].astype(np.float32)]
         x, y = plan.acting.tip[t].astype(np.float32)

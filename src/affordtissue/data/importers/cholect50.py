@@ -32,6 +32,7 @@ Manifest fields: case_id = video id (VIDxx), video = the frames folder, fps from
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -43,7 +44,7 @@ from pathlib import Path
 from affordtissue.config import normal_name
 from affordtissue.constants import PAIR_NAMES, PAIRS, SPLITS
 from affordtissue.data.importers.contract import Imported
-from affordtissue.data.manifest import Event, load_manifest, write_manifest
+from affordtissue.data.manifest import Event, load_manifest, training_only, write_manifest
 from affordtissue.io.atomic import replacing
 from affordtissue.io.video import FrameSource, VideoReadError, scan_frame_folder
 
@@ -144,6 +145,51 @@ def _box(row) -> tuple | None:
     return None if min(bx, by, bw, bh) < 0 or bw <= 0 or bh <= 0 else (bx, by, bw, bh)
 
 
+def _box_polygon(row, width: int, height: int) -> tuple | str:
+    """The row's tip box as 4 corners in pixels (clipped to the frame), or the reason it has none."""
+    box = _box(row)
+    if box is None:
+        return "no_tip_box"
+    bx, by, bw, bh = box
+    x1, x2 = (min(max(v * width, 0.0), width) for v in (bx, bx + bw))
+    y1, y2 = (min(max(v * height, 0.0), height) for v in (by, by + bh))
+    if x2 - x1 < 1 or y2 - y1 < 1:
+        return "box_outside_frame"
+    return ((x1, y1), (x2, y1), (x2, y2), (x1, y2))
+
+
+def _concurrent_events(lf: LabelFile, onsets: list, on_disk: set, folder: Path, width: int, height: int,
+                       tools: dict, actions: dict, split: str) -> list[Event]:
+    """A concurrent event per label row of a mapped pair on a labelled frame on disk: target frame
+    and annotated frame that frame, the region its tip box, the onset that of the action it
+    continues (the latest onset of its instrument and verb at or before it)."""
+    starts: dict[tuple[int, int], list[int]] = {}
+    for on in onsets:
+        starts.setdefault((on.instrument, on.verb), []).append(on.frame)
+    out, ids = [], Counter()
+    for f in sorted(lf.frames):
+        if f not in on_disk:
+            continue
+        for row in lf.frames[f]:
+            triplet, inst_id, verb_id = int(row[0]), int(row[1]), int(row[7])
+            if min(triplet, inst_id, verb_id) < 0:
+                continue
+            tool = tools.get(normal_name(lf.instruments.get(inst_id, str(inst_id))))
+            action = actions.get(normal_name(lf.verbs.get(verb_id, str(verb_id))))
+            keypoints = _box_polygon(row, width, height)
+            if (action, tool) not in PAIRS or isinstance(keypoints, str):
+                continue
+            onset = max(o for o in starts[(inst_id, verb_id)] if o <= f)
+            base = f"{lf.video_id}-{f:06d}-{action}-{tool}-t{triplet}-c"
+            ids[base] += 1
+            out.append(Event(
+                event_id=base if ids[base] == 1 else f"{base}{ids[base]}", case_id=lf.video_id,
+                source="cholect50", video=str(folder.resolve()), fps=lf.fps, width=width, height=height,
+                tool=tool, action=action, onset_frame=onset, first_frame=f, last_frame=f, annot_frame=f,
+                keypoints=keypoints, split=split, kind="concurrent"))
+    return out
+
+
 def action_onsets(frames: dict, quiet: int, on_disk=None) -> list[Onset]:
     """Onsets of (instrument, verb) actions: each labelled frame f with no label of the same
     instrument and verb from `f - quiet` on, with every such row of that frame.
@@ -201,7 +247,7 @@ def _label_paths(labels) -> list[Path]:
 
 def read_cholect50(labels, frames_root: str | Path, *, anticipation_s: float, quiet_s: float,
                    missing_frames: str, splits: dict, on_bad_label_file: str, tools: dict,
-                   actions: dict) -> Imported:
+                   actions: dict, concurrent: bool) -> Imported:
     """CholecT50 action events (module docstring) as an `Imported` (no tracks, no tips).
 
     `labels`: label JSON files and/or folders holding them (searched recursively). Every JSON
@@ -213,6 +259,8 @@ def read_cholect50(labels, frames_root: str | Path, *, anticipation_s: float, qu
     imported ({}: the pipeline's split params assign them). `quiet_s`: seconds without a label of
     an instrument's verb before its onset (at least `anticipation_s`). `tools`, `actions`: the
     vocabulary, {config.normal_name(name): tool or action}; other names are counted as unmapped.
+    `concurrent` (params importer.concurrent): also a concurrent event per labelled row of a pair
+    on a frame on disk (`_concurrent_events`), training data for the frames during actions.
     """
     if not (math.isfinite(anticipation_s) and anticipation_s > 0):
         raise ValueError(f"anticipation_s must be a positive number, got {anticipation_s}")
@@ -281,15 +329,9 @@ def read_cholect50(labels, frames_root: str | Path, *, anticipation_s: float, qu
             if not (first_frame < onset <= last):
                 skipped["no_pre_action_on_disk"] += 1
                 continue
-            box = _box(on.row)
-            if box is None:
-                skipped["no_tip_box"] += 1
-                continue
-            bx, by, bw, bh = box
-            x1, x2 = (min(max(v * width, 0.0), width) for v in (bx, bx + bw))
-            y1, y2 = (min(max(v * height, 0.0), height) for v in (by, by + bh))
-            if x2 - x1 < 1 or y2 - y1 < 1:
-                skipped["box_outside_frame"] += 1
+            keypoints = _box_polygon(on.row, width, height)
+            if isinstance(keypoints, str):
+                skipped[keypoints] += 1
                 continue
             base = f"{lf.video_id}-{onset:06d}-{action}-{tool}-t{on.triplet}"
             ids[base] += 1
@@ -297,12 +339,16 @@ def read_cholect50(labels, frames_root: str | Path, *, anticipation_s: float, qu
             events.append(Event(
                 event_id=eid, case_id=lf.video_id, source="cholect50", video=str(folder.resolve()),
                 fps=lf.fps, width=width, height=height, tool=tool, action=action, onset_frame=onset,
-                first_frame=first_frame, annot_frame=onset,
-                keypoints=((x1, y1), (x2, y1), (x2, y2), (x1, y2)),
+                first_frame=first_frame, annot_frame=onset, keypoints=keypoints,
                 split=splits.get(lf.video_id, "")))
             per_pair[f"{action}-{tool}"] += 1
+        if concurrent:
+            n_conc = len(events)
+            events += _concurrent_events(lf, onsets, on_disk, folder, width, height, tools, actions,
+                                         splits.get(lf.video_id, ""))
+            summary["concurrent_events"] = summary.get("concurrent_events", 0) + len(events) - n_conc
 
-    summary["events"] = len(events)
+    summary["events"] = sum(e.kind == "onset" for e in events)
     summary["events_per_pair"] = {p: per_pair.get(p, 0) for p in PAIR_NAMES}
     summary["skipped"] = dict(sorted(skipped.items()))
     summary["anticipation_s"] = anticipation_s
@@ -317,6 +363,7 @@ def import_cholect50(labels, frames_root: str | Path, out_manifest: str | Path, 
     """`read_cholect50(labels, frames_root, **settings)` written as the manifest `out_manifest`
     (validated before it replaces a previous one); returns the summary."""
     imported = read_cholect50(labels, frames_root, **settings)
+    imported = dataclasses.replace(imported, events=training_only(imported.events))
     out_manifest = Path(out_manifest)
     out_manifest.parent.mkdir(parents=True, exist_ok=True)
     with replacing(out_manifest) as tmp:

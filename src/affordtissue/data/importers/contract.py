@@ -34,6 +34,7 @@ the clip and the field.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -264,11 +265,14 @@ def _points(doc: dict, jat: str, start: int, end: int, width: int, height: int) 
     return contacts, tipped
 
 
-def import_contract(index, root, settings: ContractImportConfig, tools: dict, actions: dict) -> Imported:
+def import_contract(index, root, settings: ContractImportConfig, tools: dict, actions: dict,
+                    concurrent: bool) -> Imported:
     """Read an index CSV, its clip JSONs and clips (under `root`) into events (module docstring).
 
     `settings`: params importer.affordtissue; `tools`, `actions`: the vocabulary as
     {config.normal_name(source name): tool or action} (ImporterConfig.tool_names/action_names).
+    `concurrent` (params importer.concurrent): a clip with contact points from its onset on (to
+    action_range.end where given) also gives a concurrent event `<event id>-c` on those frames.
     """
     index, root = Path(index), Path(root)
     if not root.is_dir():
@@ -374,10 +378,25 @@ def import_contract(index, root, settings: ContractImportConfig, tools: dict, ac
             keypoints=tuple((float(x), float(y)) for x, y in track[annot]),
             split=split if settings.splits == "index" else "", last_frame=last))
         per_pair[f"{action}-{tool}"] += 1
-    summary = {"source": "affordtissue", "index": str(index), "clips": len(rows), "events": len(events),
+        if concurrent:
+            act_end = doc["action_range"].get("end")
+            stop = (act_end if isinstance(act_end, int) and not isinstance(act_end, bool) else end) - start
+            during = [t for t in sorted(contacts) if onset <= t <= stop]
+            if not during:
+                skipped["concurrent:no_contact_from_onset"] += 1
+                continue
+            tracks[f"{eid}-c"] = track
+            events.append(dataclasses.replace(
+                events[-1], event_id=f"{eid}-c", first_frame=during[0], last_frame=during[-1],
+                annot_frame=during[0], keypoints=tuple((float(x), float(y)) for x, y in track[during[0]]),
+                kind="concurrent"))
+    summary = {"source": "affordtissue", "index": str(index), "clips": len(rows),
+               "events": sum(e.kind == "onset" for e in events),
                "cases": len({e.case_id for e in events}),
                "events_per_pair": {p: per_pair.get(p, 0) for p in PAIR_NAMES},
                "skipped": dict(sorted(skipped.items()))}
+    if concurrent:
+        summary["concurrent_events"] = sum(e.kind == "concurrent" for e in events)
     if not events:
         raise ContractError(f"{index}: no events imported from {len(rows)} clips (skipped: {summary['skipped']})")
     return Imported(events, tracks, tips, summary)
