@@ -249,3 +249,11 @@ ablations:
     no_previous_frames: {vision_encoder.context: frame}
     no_tool: {prompt.drop: [tool]}
     pixels_control: {vision_encoder.name: pixels}
+
+# `affordtissue lovo` (leave-one-video-out on real videos, docs/real-data.md).
+lovo:
+  # name -> overrides of train.*, loss.*, model.*, decoder or importer.concurrent: with two or more,
+  # each outer fold picks one by inner leave-one-video-out on its own training videos (nested);
+  # {}: the params as they are.
+  recipes: {}
+  select_metric: pck@0.1       # what the inner folds compare, pooled over their frames and the seeds

@@ -98,8 +98,14 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path, monkeypatch):
         assert fold["samples"] == {"train": int((split == "train").sum()), "val": 0, "test": int((split == "test").sum())}
         assert not any("#test" in r["sample_id"] for r in json.loads(
             (tmp_path / "work" / vid / "fold.json").read_text())["records"]["model"]["0"])
+        # concurrent samples (importer.concurrent in params.yaml) train, never test; the tool-now prior scores
+        assert fold["concurrent_samples"] > 0 and "tool_now" in fold and fold["tool_now_fallback"] <= n
+        assert not lovo.concurrent_rows(roles)[split == "test"].any()
     pooled = doc["pooled"]
     assert pooled["model"]["seeds"]["1"]["overall"]["n"] == pooled["pair_prior"]["overall"]["n"] == n_test
+    iv = pooled["intervals"]["model"]["pck@0.1"]
+    assert iv["frames"] == n_test and iv["lo"] <= iv["mean"] <= iv["hi"]
+    assert set(pooled["paired"]) == {"pair_prior", "centre_prior", "tool_now"}
     assert metrics <= set(pooled["model"]["mean"])
     md = (tmp_path / "out" / "lovo.md").read_text()
     assert "## Pooled" in md and all(f"Held out {v}" in md for v in CUT) and "pair prior" in md
@@ -113,6 +119,30 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path, monkeypatch):
     assert _lovo(labels, videos, tmp_path / "work2", tmp_path / "out2", "--videos", "VID70") == 0
     again = json.loads((tmp_path / "out2" / "lovo.json").read_text())
     assert again["folds"]["VID70"] == doc["folds"]["VID70"]
+
+
+@pytest.mark.slow
+@needs_dev
+def test_nested_selection_never_sees_the_held_out_video(tmp_path):
+    """Two recipes: the outer fold VID70 runs both, and picks one by inner folds on VID68 and
+    VID73 alone (each held out in turn); the model rows are the chosen recipe's."""
+    labels, videos = _few_frames(tmp_path / "data")
+    recipes = "lovo.recipes={pre_onset: {importer.concurrent: false}, concurrent: {importer.concurrent: true}}"
+    assert _lovo(labels, videos, tmp_path / "work", tmp_path / "out", "--videos", "VID70", "-S", recipes) == 0
+    doc = json.loads((tmp_path / "out" / "lovo.json").read_text())
+    sel = doc["selection"]["folds"]["VID70"]
+    assert set(sel["inner"]) == {"pre_onset", "concurrent"} and sel["chosen"] in sel["inner"]
+    best = max(sel["inner"].values())
+    assert sel["inner"][sel["chosen"]] == best and doc["folds"]["VID70"]["recipe"] == sel["chosen"]
+    assert doc["folds"]["VID70"]["model"] == doc["recipes"][sel["chosen"]]["folds"]["VID70"]["model"]
+    for w, other in (("VID68", "VID73"), ("VID73", "VID68")):
+        for r in sel["inner"]:
+            inner = json.loads((tmp_path / "work" / "VID70" / f"inner-{w}-{r}.json").read_text())["doc"]
+            assert inner["test_video"] == [w] and inner["train_videos"] == [other]
+            assert (inner["concurrent_samples"] > 0) == (r == "concurrent")
+    assert doc["recipes"]["pre_onset"]["folds"]["VID70"]["model"] != doc["recipes"]["concurrent"]["folds"]["VID70"]["model"]
+    md = (tmp_path / "out" / "lovo.md").read_text()
+    assert "## Nested selection" in md and "## Every recipe on the outer folds" in md
 
 
 def _targets():

@@ -397,6 +397,31 @@ class AblationsConfig:
     variants: dict = _f()
 
 
+# What a LOVO recipe may change: training choices over the same decoded and embedded roles store.
+RECIPE_KEYS = ("train.", "loss.", "model.", "decoder", "importer.concurrent")
+
+
+@dataclass(frozen=True)
+class LovoConfig:
+    """`affordtissue lovo`'s recipe grid: each name's overrides (RECIPE_KEYS only); with two or
+    more, each outer fold picks one by leave-one-video-out on its own training videos
+    (`select_metric` pooled over the inner folds and seeds). {}: the params as they are."""
+
+    recipes: dict = _f()
+    select_metric: str = _f(choices=("pck@0.1", "pck@0.05", "dice", "assd", "hd"))
+
+    def __post_init__(self):
+        for name, over in self.recipes.items():
+            if not isinstance(name, str) or not re.fullmatch(NAME, name):
+                raise ConfigError(f"lovo.recipes: name {name!r} must match {NAME} (it names a results file)")
+            if not isinstance(over, dict):
+                raise ConfigError(f"lovo.recipes.{name} = {over!r}: expected a mapping of dotted keys")
+            bad = sorted(k for k in over if not str(k).startswith(RECIPE_KEYS))
+            if bad:
+                raise ConfigError(f"lovo.recipes.{name}: keys {bad} would change the decoded or embedded store; "
+                                  f"a recipe sets only {', '.join(RECIPE_KEYS)}")
+
+
 SECTIONS: dict[str, type] = {
     "data": DataConfig,
     "importer": ImporterConfig,
@@ -418,6 +443,7 @@ SECTIONS: dict[str, type] = {
     "eval": EvalConfig,
     "cache": CacheConfig,
     "ablations": AblationsConfig,
+    "lovo": LovoConfig,
 }
 # Top-level scalars (`dvc exp run -S decoder=cross_attn`), with their rules.
 TOP_LEVEL = {

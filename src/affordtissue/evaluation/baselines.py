@@ -62,8 +62,9 @@ def pair_prior(index: SampleIndex, train_rows, size) -> np.ndarray:
     return out
 
 
-def centre_prior(h: int, w: int, sigma_frac) -> np.ndarray:
-    """(h, w) float32 Gaussian with peak 1 at the centre of an (h, w) map.
+def centre_prior(h: int, w: int, sigma_frac, at=(0.5, 0.5)) -> np.ndarray:
+    """(h, w) float32 Gaussian with peak 1 at the centre of an (h, w) map (or at `at`, (x, y) as
+    fractions of the width and height).
 
     sigma_frac: sigma as a fraction of the frame, a float or (of_height, of_width). Per axis,
     because the (h, w) map is stretched to each frame's (H, W): sigma/H and sigma/W of the
@@ -74,8 +75,8 @@ def centre_prior(h: int, w: int, sigma_frac) -> np.ndarray:
         raise ValueError(f"sigma_frac must be positive, got {sigma_frac!r}")
     xs = np.arange(w, dtype=np.float64) + 0.5
     ys = np.arange(h, dtype=np.float64) + 0.5
-    gx = np.exp(-((xs - w / 2) ** 2) / (2 * (fx * w) ** 2))
-    gy = np.exp(-((ys - h / 2) ** 2) / (2 * (fy * h) ** 2))
+    gx = np.exp(-((xs - float(at[0]) * w) ** 2) / (2 * (fx * w) ** 2))
+    gy = np.exp(-((ys - float(at[1]) * h) ** 2) / (2 * (fy * h) ** 2))
     return (gy[:, None] * gx[None, :]).astype(np.float32)
 
 

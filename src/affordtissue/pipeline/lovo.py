@@ -119,14 +119,16 @@ def roles_manifest(events, path) -> list[Path]:
     path = Path(path)
     train = [dataclasses.replace(e, split="train") for e in events]
     test = [dataclasses.replace(e, split="test", event_id=e.event_id + TEST_ROLE, case_id=e.case_id + TEST_ROLE)
-            for e in events]
+            for e in events if e.kind == "onset"]  # concurrent events are training data only
     side = []
     for name, load in (("track", load_track), ("tips", load_tips)):
         arrays = {}
         for e in events:
             if getattr(e, name):
                 a = load(e)
-                arrays[e.event_id] = arrays[e.event_id + TEST_ROLE] = a
+                arrays[e.event_id] = a
+                if e.kind == "onset":
+                    arrays[e.event_id + TEST_ROLE] = a
         if arrays:
             side.append(path.parent / f"roles_{'tracks' if name == 'track' else 'tips'}.npz")
             save_npz(side[-1], arrays)
@@ -141,21 +143,32 @@ def own_cases(index) -> np.ndarray:
     return np.array([c.removesuffix(TEST_ROLE) for c in index.columns["case_id"].astype(str)])
 
 
-def fold_splits(index, held_out: str) -> np.ndarray:
+def concurrent_rows(index) -> np.ndarray:
+    """Rows of concurrent-action samples (target frame at or after the onset)."""
+    return np.asarray(index.columns["t0"]) >= np.asarray(index.columns["onset"])
+
+
+def fold_splits(index, held_out: str, train_videos=None, concurrent: bool = True) -> np.ndarray:
     """The split of each row of the roles store in the fold that holds `held_out` out: its
-    test-role rows `test`, the other videos' training-role rows `train`, every other row ''."""
+    test-role rows `test`, the training-role rows of `train_videos` (default: every other video)
+    `train` (less the concurrent samples unless `concurrent`), every other row ''."""
     test_role = np.char.endswith(index.columns["case_id"].astype(str), TEST_ROLE)
-    held = own_cases(index) == held_out
+    case = own_cases(index)
+    held = case == held_out
+    trains = ~held if train_videos is None else np.isin(case, list(train_videos)) & ~held
+    if not concurrent:
+        trains &= ~concurrent_rows(index)
     out = np.full(len(test_role), "", dtype="<U5")
     out[test_role & held] = "test"
-    out[~test_role & ~held] = "train"
+    out[~test_role & trains] = "train"
     return out
 
 
-def fold_view(data, held_out: str):
+def fold_view(data, held_out: str, train_videos=None, concurrent: bool = True):
     """The cache `data` of the roles store as the fold holding `held_out` out sees it: the same
     features, the split column replaced by `fold_splits` and the case ids by the videos'."""
-    cols = {**data.index.columns, "split": fold_splits(data.index, held_out), "case_id": own_cases(data.index)}
+    cols = {**data.index.columns, "split": fold_splits(data.index, held_out, train_videos, concurrent),
+            "case_id": own_cases(data.index)}
     return dataclasses.replace(data, index=dataclasses.replace(data.index, columns=cols))
 
 
@@ -198,8 +211,32 @@ def _read_fold(path: Path, key: str):
 # ----------------------------------------------------------------------------- one fold
 
 
-def _priors(index, rule, size):
-    """(name -> per-frame records) of the two priors on the test rows, built from the train rows."""
+def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_frac, size) -> tuple[np.ndarray, int]:
+    """The "where the tool is now" prior on the `test` rows: a Gaussian (the centre prior's sigma)
+    at the centre of the acting instrument's labelled tip box on the last context frame where
+    that instrument is labelled (any verb); the pair prior where no context frame has it.
+    `positions`: `cholect50.tool_positions`. Returns (maps, rows that fell back to the pair prior)."""
+    from affordtissue.evaluation.baselines import centre_prior
+
+    h, w = (int(v) for v in size)
+    out = np.empty((len(test), h, w), np.float32)
+    fallback = 0
+    for k, row in enumerate(test):
+        video = own_cases(index)[row]
+        where = positions.get(video, {}).get(str(index.columns["tool"][row]), {})
+        frame = next((int(f) for f in index.frame_indices[row][::-1] if int(f) in where), None)
+        if frame is None:
+            out[k] = pair_maps[int(index.columns["pair"][row])]
+            fallback += 1
+        else:
+            out[k] = centre_prior(h, w, sigma_frac, at=where[frame])
+    return out, fallback
+
+
+def _priors(index, rule, size, positions=None):
+    """(name -> per-frame records) of the priors on the test rows, built from the onset training
+    rows (never the concurrent ones: every recipe is compared with the same priors); with
+    `positions` (CholecT50 labels) also `tool_now` (`tool_now_maps`), and its fallback count."""
     from affordtissue.evaluation.baselines import (
         centre_prior,
         mean_sigma_frac,
@@ -208,22 +245,28 @@ def _priors(index, rule, size):
     from affordtissue.evaluation.metrics import score_frames
 
     train = index.select("train", views=False)
+    train = train[~concurrent_rows(index)[train]]
     test = index.select("test", views=False)
     h, w = (int(v) for v in size)
     pairs = index.columns["pair"][test]
+    pair_maps, frac = pair_prior(index, train, (h, w)), mean_sigma_frac(index, train)
     preds = {
-        "pair_prior": pair_prior(index, train, (h, w))[pairs],
-        "centre_prior": np.broadcast_to(centre_prior(h, w, mean_sigma_frac(index, train)), (len(test), h, w)),
+        "pair_prior": pair_maps[pairs],
+        "centre_prior": np.broadcast_to(centre_prior(h, w, frac), (len(test), h, w)),
     }
+    fallback = None
+    if positions is not None:
+        preds["tool_now"], fallback = tool_now_maps(index, test, positions, pair_maps, frac, (h, w))
     out = {}
     for name, p in preds.items():
         recs = score_frames(p, index.polygons[test], index.centroids[test], index.sigmas[test],
                             index.frame_size[test], threshold=rule.threshold, relative=rule.relative)
         for r, row in zip(recs, test):
             r["sample_id"] = str(index.columns["sample_id"][row])
+            r["event_id"] = str(index.columns["event_id"][row])
             r["pair"] = int(index.columns["pair"][row])
         out[name] = recs
-    return out
+    return out, fallback
 
 
 def embed_roles(params: dict, manifest, work: Path, device):
@@ -256,15 +299,20 @@ def _counts(index) -> dict:
 
 
 def _own_ids(records: list[dict]) -> list[dict]:
-    """Records with the test role's suffix taken off their sample ids (the event's own id)."""
+    """Records with the test role's suffix taken off their sample and event ids (the event's own)."""
     for r in records:
         event, sep, rest = r["sample_id"].partition("@")
         r["sample_id"] = event.removesuffix(TEST_ROLE) + sep + rest
+        if "event_id" in r:
+            r["event_id"] = r["event_id"].removesuffix(TEST_ROLE)
     return records
 
 
-def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[dict, dict, dict]:
-    """Train every seed and score one fold on its rows of the roles cache (`fold_view`).
+def run_fold(params: dict, roles_data, held_out: str, seeds, device, train_videos=None, positions=None,
+             priors: bool = True) -> tuple[dict, dict, dict]:
+    """Train every seed and score one fold on its rows of the roles cache (`fold_view`): trained
+    on `train_videos` (default: every other video), concurrent samples as
+    params.importer.concurrent says; with `priors`, the priors scored on the same frames.
 
     Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
     from affordtissue.data.regions import RegionRule
@@ -273,7 +321,7 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
     from affordtissue.pipeline.train import train_decoder
 
     timings = {}
-    data = fold_view(roles_data, held_out)
+    data = fold_view(roles_data, held_out, train_videos, params.importer.concurrent)
     index, rule = data.index, RegionRule.from_config(params.eval)
     counts = _counts(index)
     # The split is the video: no held-out video's row may be a training row (checked, not assumed).
@@ -281,6 +329,8 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
     test_cases = sorted(str(c) for c in set(index.columns["case_id"][index.select("test")]))
     if set(train_cases) & set(test_cases) or test_cases != [held_out] or not train_cases:
         raise RuntimeError(f"{index.path}: fold {held_out} split leaks (train {train_cases}, test {test_cases})")
+    if not params.importer.concurrent and concurrent_rows(index)[index.select("train")].any():
+        raise RuntimeError(f"{index.path}: fold {held_out} trains on concurrent samples with importer.concurrent off")
 
     eval_cfg = params.eval
     records, per_seed, timings["train_s"] = {"model": {}}, {}, {}
@@ -297,19 +347,27 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device) -> tuple[di
         log.info("fold %s seed %d: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f (%.1f s)",
                  ",".join(test_cases), s, o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"],
                  timings["train_s"][str(s)])
-    prior_recs = {name: _own_ids(r) for name, r in _priors(index, rule, params.targets.px).items()}
+    prior_recs, fallback = {}, None
+    if priors:
+        got, fallback = _priors(index, rule, params.targets.px, positions)
+        prior_recs = {name: _own_ids(r) for name, r in got.items()}
     records.update(prior_recs)
     for name, r in prior_recs.items():
         o = summarize(r, [x["pair"] for x in r])["overall"]
         log.info("fold %s %s: pck@0.1 %.3f pck@0.05 %.3f assd %.1f hd %.1f dice %.3f", ",".join(test_cases), name,
                  o["pck@0.1"], o["pck@0.05"], o["assd"], o["hd"], o["dice"])
+    train_rows = index.select("train")
     doc = {
         "train_videos": train_cases, "test_video": test_cases,
         "samples": {k: int(n) for k, n in counts["samples"].items()},
+        "concurrent_samples": int(concurrent_rows(index)[train_rows].sum()),
         "events": {k: int(n) for k, n in counts["events"].items()},
         "model": {"seeds": per_seed, **aggregate(per_seed)},
         **{name: summarize(r, [x["pair"] for x in r]) for name, r in prior_recs.items()},
     }
+    if fallback is not None:
+        doc["tool_now_fallback"] = int(fallback)
+    doc.update(event_intervals(records, seeds))
     return doc, _plain(records), timings
 
 
@@ -325,19 +383,46 @@ def _plain(obj):
 # ----------------------------------------------------------------------------- pooling and report
 
 
+# The verdicts: the model against each prior on one metric, by a paired bootstrap over events.
+PAIRED = {"pair_prior": "pck@0.1", "centre_prior": "assd", "tool_now": "pck@0.1"}
+
+
+def event_intervals(records: dict, seeds) -> dict:
+    """{"intervals": {scorer: {metric: bootstrap_mean}}, "paired": {prior: {metric: paired_bootstrap}}}
+    over the events of `records` ({"model": {seed: records}, prior: records}); the model's
+    per-frame value is its mean over the seeds (`intervals.seed_mean_records`)."""
+    from affordtissue.evaluation.intervals import bootstrap_mean, paired_bootstrap, seed_mean_records
+
+    out: dict = {"intervals": {}, "paired": {}}
+    model = {m: seed_mean_records({str(s): records["model"][str(s)] for s in seeds}, m) for m in ("pck@0.1", "assd")}
+    out["intervals"]["model"] = {m: bootstrap_mean(model[m], m) for m in model}
+    for name, recs in records.items():
+        if name == "model":
+            continue
+        out["intervals"][name] = {m: bootstrap_mean(recs, m) for m in model}
+        m = PAIRED[name]
+        out["paired"][name] = {m: paired_bootstrap(model[m], recs, m)}
+    return out
+
+
 def pooled(fold_records: list[dict], seeds) -> dict:
-    """Every fold's held-out frames scored together: the model per seed (and mean, sd), the priors."""
+    """Every fold's held-out frames scored together: the model per seed (and mean, sd), the
+    priors, and the event-bootstrap intervals and paired verdicts (`event_intervals`)."""
     from affordtissue.evaluation.metrics import summarize
 
     out = {}
     per_seed = {}
+    merged: dict = {"model": {}}
     for s in seeds:
         recs = [r for fr in fold_records for r in fr["model"][str(s)]]
+        merged["model"][str(s)] = recs
         per_seed[str(s)] = summarize(recs, [r["pair"] for r in recs])
     out["model"] = {"seeds": per_seed, **aggregate(per_seed)}
-    for name in PRIORS:
+    for name in [n for n in fold_records[0] if n != "model"]:
         recs = [r for fr in fold_records for r in fr[name]]
+        merged[name] = recs
         out[name] = summarize(recs, [r["pair"] for r in recs])
+    out.update(event_intervals(merged, seeds))
     return out
 
 
@@ -349,51 +434,105 @@ def _cell(m: str, mean, sd=None) -> str:
 
 
 def verdict(block: dict) -> list[str]:
-    """The two questions: model PCK@0.1 above the pair prior beyond the seed spread; ASSD below
-    the centre prior."""
+    """The questions, each by a paired bootstrap over the block's events (model minus prior; the
+    seed sd beside): PCK@0.1 above the per-pair prior (and the tool-now prior where there is
+    one), ASSD below the centre prior."""
+    from affordtissue.evaluation.intervals import interval_text
+
     mean, sd = block["model"]["mean"], block["model"]["std"]
-    pp, cp = block["pair_prior"]["overall"], block["centre_prior"]["overall"]
-    d = mean["pck@0.1"] - pp["pck@0.1"]
-    beyond = d > 2 * sd["pck@0.1"] if d > 0 else False
-    lines = [f"- PCK@0.1: model {mean['pck@0.1']:.3f} ± {sd['pck@0.1']:.3f} vs per-pair prior {pp['pck@0.1']:.3f} "
-             f"({d:+.3f}): " + ("above it beyond twice the seed sd" if beyond else
-                                "above it, but within twice the seed sd" if d > 0 else "not above it")]
-    da = mean["assd"] - cp["assd"]
-    lines.append(f"- ASSD: model {mean['assd']:.1f} ± {sd['assd']:.1f} px vs centre prior {cp['assd']:.1f} px "
-                 f"({da:+.1f}): " + ("below it" + (" beyond twice the seed sd" if -da > 2 * sd["assd"] else
-                                                   ", within twice the seed sd") if da < 0 else "not below it"))
+    lines = []
+    for name, m in PAIRED.items():
+        if name not in block.get("paired", {}):
+            continue
+        d = block["paired"][name][m]
+        good = "above" if m not in LOWER_IS_BETTER else "below"
+        said = ("{g} it: the paired 95% interval excludes 0" if d["verdict"] == good else
+                "not {g} it: the paired 95% interval holds 0" if d["verdict"] == "within" else
+                "worse: the paired 95% interval lies on the wrong side of 0").format(g=good)
+        f = "{:.3f}" if m not in ("assd", "hd") else "{:.1f}"
+        lines.append(f"- {m.upper() if m != 'assd' else 'ASSD'}: model {f.format(mean[m])} ± {f.format(sd[m])} (seed sd) "
+                     f"vs {name.replace('_', ' ')} {f.format(block[name]['overall'][m])}: difference "
+                     f"{f.format(d['diff'])} {interval_text(d, 3 if m not in ('assd', 'hd') else 1)} over "
+                     f"{d['events']} events ({d['frames']} frames): {said}")
     return lines
+
+
+def _interval_cells(block: dict, name: str) -> str:
+    from affordtissue.evaluation.intervals import interval_text
+
+    iv = block.get("intervals", {}).get(name)
+    if not iv:
+        return "| | |"
+    return f"| {interval_text(iv['pck@0.1'])} | {interval_text(iv['assd'], 1)} |"
 
 
 def report_md(doc: dict) -> str:
     seeds, clip, loss = doc["seeds"], doc["config"]["clip"], doc["config"]["loss"]
-    head = "| | n | " + " | ".join(METRICS) + " |\n|---|---|" + "---|" * len(METRICS)
+    head = ("| | events | frames | " + " | ".join(METRICS) + " | PCK@0.1 95% CI | ASSD 95% CI |\n|---|---|---|"
+            + "---|" * (len(METRICS) + 2))
+    recipes = doc.get("recipes", {})
     lines = ["# Leave-one-video-out results", "",
              f"Videos: {', '.join(doc['videos'])}. Each fold trains on the other videos (no validation "
              f"split) and scores the held-out one; the model row is the mean ± sd over seeds "
-             f"{', '.join(map(str, seeds))}; the priors are built from the fold's training frames. "
+             f"{', '.join(map(str, seeds))}; the priors are built from the fold's training frames "
+             "(pre-onset samples only). "
              "PCK in [0, 1] (higher is better); ASSD and HD in original-frame pixels (lower is better); "
-             "`empty`: share of frames with an empty predicted region.", "",
+             "`empty`: share of frames with an empty predicted region. The 95% intervals resample the "
+             "events (2,000 draws; the frames of one event move together), the model's frames at their "
+             "mean over the seeds; the verdicts are paired bootstraps over the same events.", "",
              f"Model: {doc['config']['decoder']} decoder, vision {doc['config']['vision_encoder']} "
              f"({doc['config']['vision_weights']}), text {doc['config']['text_encoder']}; clip "
              f"{clip['frames']} frames at stride {clip['stride']}, {clip['px'][0]}x{clip['px'][1]} px; "
-             f"{doc['config']['epochs']} epochs; loss {LossConfig(**loss).describe()}. \"Beyond the seed spread\": "
-             "the difference exceeds twice the seed sd.", ""]
+             f"{doc['config']['epochs']} epochs; loss {LossConfig(**loss).describe()}.", ""]
+    if len(recipes) > 1:
+        sel = doc["selection"]
+        lines += ["## Nested selection", "",
+                  f"Recipes: " + "; ".join(f"`{r}` {json.dumps(o['overrides'])}" for r, o in recipes.items())
+                  + f". Each outer fold picks the recipe with the best {sel['metric']} over inner "
+                  "leave-one-video-out folds on its own training videos (pooled over their frames and "
+                  "the seeds); the held-out video never takes part in the choice. The model rows below "
+                  "are each fold's chosen recipe.", "",
+                  "| held out | " + " | ".join(f"inner {sel['metric']}: {r}" for r in recipes) + " | chosen |",
+                  "|---|" + "---|" * (len(recipes) + 1)]
+        for v, f in sel["folds"].items():
+            lines.append(f"| {v} | " + " | ".join(_cell(sel['metric'], f["inner"][r]) for r in recipes)
+                         + f" | {f['chosen']} |")
+        lines += ["", "## Every recipe on the outer folds (pooled)", "",
+                  "| recipe | events | frames | PCK@0.1 | 95% CI | ASSD px | 95% CI | vs per-pair prior (PCK@0.1) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        from affordtissue.evaluation.intervals import interval_text
+        for r, o in recipes.items():
+            b = o["pooled"]
+            iv, d = b["intervals"]["model"], b["paired"]["pair_prior"]["pck@0.1"]
+            lines.append(f"| {r} | {iv['pck@0.1']['events']} | {iv['pck@0.1']['frames']} | "
+                         f"{_cell('pck@0.1', b['model']['mean']['pck@0.1'], b['model']['std']['pck@0.1'])} | "
+                         f"{interval_text(iv['pck@0.1'])} | {_cell('assd', b['model']['mean']['assd'], b['model']['std']['assd'])} | "
+                         f"{interval_text(iv['assd'], 1)} | {d['diff']:+.3f} {interval_text(d)} {d['verdict']} |")
+        lines.append("")
 
     def block(title: str, b: dict) -> list[str]:
         m = b["model"]
         n = next(iter(m["seeds"].values()))["overall"]["n"]
+        ev = b.get("intervals", {}).get("model", {}).get("pck@0.1", {}).get("events", "")
         rows = [f"## {title}", "", head,
-                f"| model | {n} | " + " | ".join(_cell(k, m["mean"][k], m["std"][k]) for k in METRICS) + " |"]
-        for name in PRIORS:
-            o = b[name]["overall"]
-            rows.append(f"| {name.replace('_', ' ')} | {o['n']} | " + " | ".join(_cell(k, o[k]) for k in METRICS) + " |")
+                f"| model | {ev} | {n} | " + " | ".join(_cell(k, m["mean"][k], m["std"][k]) for k in METRICS)
+                + " " + _interval_cells(b, "model")]
+        for name in [p for p in (*PRIORS, "tool_now") if p in b]:
+            o = b[name]
+            rows.append(f"| {name.replace('_', ' ')} | {ev} | {o['overall']['n']} | "
+                        + " | ".join(_cell(k, o["overall"][k]) for k in METRICS) + " " + _interval_cells(b, name))
         return rows + [""] + verdict(b) + [""]
 
     lines += block("Pooled (every held-out frame)", doc["pooled"])
     for v, f in doc["folds"].items():
         lines += block(f"Held out {v} (train {', '.join(f['train_videos'])}; "
-                       f"{f['samples']['train']} train, {f['samples']['test']} test samples)", f)
+                       f"{f['samples']['train']} train samples ({f.get('concurrent_samples', 0)} concurrent), "
+                       f"{f['samples']['test']} test samples)", f)
+    if "tool_now" in doc["pooled"]:
+        lines += ["The tool-now prior: a Gaussian (the centre prior's sigma) at the acting instrument's "
+                  "labelled tip box on the last context frame where it is labelled (any verb); the per-pair "
+                  f"prior where none is ({sum(f.get('tool_now_fallback', 0) for f in doc['folds'].values())} "
+                  "of the held-out frames).", ""]
     per_pair = doc["pooled"]["model"]["seeds"]
     lines += ["## Pooled PCK@0.1 per pair (model: mean over seeds)", "", "| pair | n | model | pair prior | centre prior |",
               "|---|---|---|---|---|"]
@@ -409,8 +548,34 @@ def report_md(doc: dict) -> str:
 # ----------------------------------------------------------------------------- the command
 
 
+def recipe_grid(params) -> dict:
+    """{recipe name: its params} of lovo.recipes ({}: one recipe, `params`, the params as they are)."""
+    from affordtissue.config import Params
+
+    recipes = dict(params.lovo.recipes) or {"params": {}}
+    return {name: Params(apply_overrides(params, dict(over))) for name, over in recipes.items()}
+
+
+def _cached_fold(path: Path, key: str, run):
+    """A fold's (doc, records, timings) from `path` when made with `key`, else `run()` saved there."""
+    done = _read_fold(path, key)
+    if done is not None:
+        log.info("lovo: %s is done with these params and seeds; kept", path)
+        return done["doc"], done["records"], done["timings"], True
+    t = time.perf_counter()
+    doc, recs, tim = run()
+    tim["fold_s"] = round(time.perf_counter() - t, 2)
+    write_json(path, {"key": key, "doc": doc, "records": recs, "timings": tim})
+    return doc, recs, tim, False
+
+
 def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
-    """The whole LOVO evaluation; returns the metrics document (also written to out/lovo.json)."""
+    """The whole LOVO evaluation; returns the metrics document (also written to out/lovo.json).
+
+    With two or more `lovo.recipes`, each outer fold (held-out video V) runs every recipe on
+    V, and picks one by inner leave-one-video-out on its training videos only (each inner fold
+    holds one of them out and trains on the rest; `lovo.select_metric` pooled over the inner
+    folds' frames and the seeds); the model rows are the chosen recipes' (nested selection)."""
     from affordtissue.config import Params
     from affordtissue.data.importers import write_import
     from affordtissue.pipeline.ingest import read_source
@@ -422,39 +587,75 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
     work, out = Path(work), Path(out)
     t_all = time.perf_counter()
     params = Params(params) if not isinstance(params, Params) else params
+    grid = recipe_grid(params)
+    # One import for every recipe: with concurrent events when any recipe trains on them.
+    wants = any(p.importer.concurrent for p in grid.values())
+    imp_params = Params(apply_overrides(params, {"importer.concurrent": wants}))
     manifest = work / "import" / "manifest.csv"
-    events = write_import(manifest.parent, read_source(params), params.data.root)
-    log.info("lovo: %d events imported into %s", len(events), manifest)
-    cases = sorted({e.case_id for e in events})
+    events = write_import(manifest.parent, read_source(imp_params), params.data.root)
+    log.info("lovo: %d events imported into %s (%d concurrent)", len(events), manifest,
+             sum(e.kind == "concurrent" for e in events))
+    cases = sorted({e.case_id for e in events if e.kind == "onset"})
     folds = sorted(videos) if videos else cases
     unknown = sorted(set(folds) - set(cases))
     if unknown:
         raise ValueError(f"lovo: --videos {unknown} have no imported events (videos: {cases})")
     if len(cases) < 2:
         raise ValueError(f"{manifest}: LOVO needs at least two videos with events, got {cases}")
+    if len(grid) > 1 and len(cases) < 3:
+        raise ValueError(f"lovo.recipes: choosing among {len(grid)} recipes by inner folds needs at least three "
+                         f"videos (an outer fold's training videos are held out in turn), got {cases}")
+    positions = None
+    if params.data.source == "cholect50":
+        from affordtissue.data.importers.cholect50 import tool_positions
+
+        positions = tool_positions(params.data.input, params.importer.tool_names())
     device = device_of(params)
     roles = manifest.parent / "roles.csv"  # the roles' tracks and tips beside it: the decode of its folder reads them
     side = roles_manifest(events, roles)
-    fold_docs, fold_records, timings = {}, [], {"import_s": round(time.perf_counter() - t_all, 2), "folds": {}}
-    roles_data = None
+    frames = {e.video for e in events}
+    timings = {"import_s": round(time.perf_counter() - t_all, 2), "folds": {}}
+    state = {"data": None}
+
+    def data():  # every video decoded and embedded once, when a fold needs it
+        if state["data"] is None:
+            state["data"], timings["roles"] = embed_roles(imp_params, roles, work, device)
+        return state["data"]
+
+    fold_docs, chosen_records, selection = {}, [], {"metric": params.lovo.select_metric, "folds": {}}
+    per_recipe = {r: {"docs": {}, "records": []} for r in grid}
+    lower = params.lovo.select_metric in LOWER_IS_BETTER
     for k, v in enumerate(folds):
         log.info("lovo: fold %d/%d, holding out %s", k + 1, len(folds), v)
-        t = time.perf_counter()
-        fdir = work / v
-        key = fold_key(params, seeds, [roles, *side], {e.video for e in events}, held_out=v)
-        done = _read_fold(fdir / "fold.json", key)
-        if done is not None:
-            log.info("lovo: fold %s is done with these params and seeds (%s); kept", v, fdir / "fold.json")
-            doc, recs, tim = done["doc"], done["records"], done["timings"]
+        fdir, trains = work / v, [c for c in cases if c != v]
+        timings["folds"][v] = {}
+        for r, rp in grid.items():
+            name = "fold.json" if len(grid) == 1 else f"fold-{r}.json"
+            key = fold_key(rp, seeds, [roles, *side], frames, held_out=v)
+            doc, recs, tim, _ = _cached_fold(fdir / name, key, lambda rp=rp: run_fold(
+                rp, data(), v, seeds, device, trains, positions))
+            per_recipe[r]["docs"][v], timings["folds"][v][r] = doc, tim
+            per_recipe[r]["records"].append(recs)
+        inner = {}
+        if len(grid) > 1:
+            for r, rp in grid.items():
+                recs = []
+                for w in trains:
+                    key = fold_key(rp, seeds, [roles, *side], frames, held_out=f"{v}/inner/{w}")
+                    _, rec, tim, _ = _cached_fold(fdir / f"inner-{w}-{r}.json", key, lambda rp=rp, w=w: run_fold(
+                        rp, data(), w, seeds, device, [c for c in trains if c != w], priors=False))
+                    timings["folds"][v][f"inner-{w}-{r}"] = tim
+                    recs.append(rec)
+                inner[r] = pooled(recs, seeds)["model"]["mean"][params.lovo.select_metric]
+            best = (min if lower else max)(inner.values())
+            pick = next(r for r in grid if inner[r] == best)  # ties: the first recipe listed
+            log.info("lovo: fold %s: inner %s %s -> %s", v, params.lovo.select_metric,
+                     {r: round(x, 4) for r, x in inner.items()}, pick)
         else:
-            if roles_data is None:  # every video decoded and embedded once, when a fold needs it
-                roles_data, timings["roles"] = embed_roles(params, roles, work, device)
-                t = time.perf_counter()
-            doc, recs, tim = run_fold(params, roles_data, v, seeds, device)
-            tim["fold_s"] = round(time.perf_counter() - t, 2)
-            write_json(fdir / "fold.json", {"key": key, "doc": doc, "records": recs, "timings": tim})
-        fold_docs[v], timings["folds"][v] = doc, tim
-        fold_records.append(recs)
+            pick = next(iter(grid))
+        selection["folds"][v] = {"inner": inner, "chosen": pick}
+        fold_docs[v] = {**per_recipe[pick]["docs"][v], "recipe": pick}
+        chosen_records.append(per_recipe[pick]["records"][-1])
     vcfg, tcfg = params.vision_encoder, params.train
     doc = {
         "videos": folds, "seeds": [int(s) for s in seeds], "source": params.data.source,
@@ -468,9 +669,16 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
                    "model": dataclasses.asdict(params.model),
                    "loss": dataclasses.asdict(params.loss),
                    "epochs": tcfg.epochs, "select_metric": tcfg.select_metric},
-        "pooled": pooled(fold_records, seeds),
+        "pooled": pooled(chosen_records, seeds),
         "folds": fold_docs,
     }
+    if len(grid) > 1:
+        doc["selection"] = selection
+        doc["recipes"] = {r: {"overrides": dict(params.lovo.recipes[r]),
+                              "pooled": pooled(per_recipe[r]["records"], seeds),
+                              "folds": {v: {"model": d["model"], "intervals": d["intervals"], "paired": d["paired"]}
+                                        for v, d in per_recipe[r]["docs"].items()}}
+                          for r in grid}
     doc = json.loads(json.dumps(doc))  # tuples -> lists: what is written is what is returned
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "lovo.json", doc)

@@ -31,7 +31,7 @@ __all__ = ["Imported", "write_import"]
 
 def write_import(out_dir, imported: Imported, root) -> list:
     """Write `imported` as the folder `out_dir` (module docstring), atomically; returns the events
-    as the written manifest gives them back (validated, paths resolved)."""
+    as the written manifest gives them back (validated, paths resolved, splits as written)."""
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     with replacing(out, folder=True) as tmp:
@@ -47,4 +47,4 @@ def write_import(out_dir, imported: Imported, root) -> list:
         write_manifest(events, tmp / "manifest.csv")
         (tmp / "summary.json").write_text(json.dumps(imported.summary, indent=1, sort_keys=True) + "\n")
         load_manifest(tmp / "manifest.csv", root=root, own_files=True)  # the pipeline's validator, before the rename
-    return load_manifest(out / "manifest.csv", root=root, own_files=True)
+    return load_manifest(out / "manifest.csv", root=root, own_files=True, keep_splits=True)

@@ -41,6 +41,8 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from affordtissue.config import normal_name
 from affordtissue.constants import PAIR_NAMES, PAIRS, SPLITS
 from affordtissue.data.importers.contract import Imported
@@ -217,6 +219,27 @@ def action_onsets(frames: dict, quiet: int, on_disk=None) -> list[Onset]:
             if key not in last_seen or last_seen[key] < shown(f - quiet):
                 out += [Onset(f, tuple(r)) for r in rs]
             last_seen[key] = f
+    return out
+
+
+def tool_positions(labels, tools: dict) -> dict:
+    """{video id: {tool: {frame: (x, y)}}}: where each mapped instrument's tip box is centred on
+    each labelled frame (any verb), as fractions of the frame (the mean where it has two rows):
+    the "where the tool is now" reference of `affordtissue lovo`."""
+    out: dict = {}
+    for path in _label_paths(labels):
+        lf = read_label_file(path)
+        acc: dict = {}
+        for f, rows in lf.frames.items():
+            for row in rows:
+                tool = tools.get(normal_name(lf.instruments.get(int(row[1]), str(row[1]))))
+                box = _box(row)
+                if tool is None or box is None or int(row[1]) < 0:
+                    continue
+                bx, by, bw, bh = box
+                acc.setdefault(tool, {}).setdefault(f, []).append((bx + bw / 2, by + bh / 2))
+        out[lf.video_id] = {t: {f: tuple(np.mean(v, axis=0).tolist()) for f, v in frames.items()}
+                            for t, frames in acc.items()}
     return out
 
 
