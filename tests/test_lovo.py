@@ -26,7 +26,7 @@ needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID68.json").exists(),
 CUT = {"VID68": 75, "VID70": 190, "VID73": 300}
 TINY = ["clip.px=[32,32]", "clip.frames=4", "targets.px=[16,16]", "model.dim=32", "model.depth=1",
         "model.heads=2", "model.text_hidden=32", "train.epochs=2", "train.batch_size=8",
-        "vision_encoder.amp=bf16", "device=cpu", "vision_encoder.stages.efficientnet_lite0=[2,3]"]
+        "vision_encoder.amp=bf16", "device=cpu", "vision_encoder.stages.efficientnet_lite0=[2,3]", "lovo.recipes={}"]
 
 
 def _few_frames(dst: Path) -> tuple[Path, Path]:
