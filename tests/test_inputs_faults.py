@@ -377,3 +377,28 @@ def test_a_npz_track_without_the_events_array_is_one_line_not_a_traceback(tmp_pa
                      "--out", str(tmp_path / "s.h5")]) == 2
     err = capsys.readouterr().err
     assert "t.npz: the archive holds no array named 'e1'" in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("fields,said", [
+    ({"kind": "during"}, "field 'kind': unknown kind 'during'; valid: onset, concurrent"),
+    ({"kind": "concurrent", "split": "train", "first_frame": "35", "last_frame": ""},
+     "field 'last_frame': missing value (a concurrent event names its last target frame)"),
+    ({"kind": "concurrent", "split": "train", "last_frame": "36"},
+     "field 'first_frame': a concurrent event's target frames start at the onset or later"),
+    ({"kind": "concurrent", "split": "test", "first_frame": "35", "last_frame": "36"},
+     "field 'split': a concurrent event is training data; split 'test' would score it"),
+])
+def test_bad_concurrent_rows_are_named(tmp_path, fields, said):
+    m = _csv_with(tmp_path, **fields)
+    with pytest.raises(ManifestError) as info:
+        load_manifest(m)
+    assert str(info.value).startswith(f"{m}: row 2: {said}")
+
+
+def test_a_concurrent_row_reads_back_and_the_split_params_keep_it_in_train(tmp_path):
+    m = _csv_with(tmp_path, kind="concurrent", split="", first_frame="35", last_frame="37")
+    (e,) = load_manifest(m, keep_splits=True)
+    assert (e.kind, e.first_frame, e.last_frame, e.onset_frame) == ("concurrent", 35, 37, 35)
+    # assigned to a held-out split by case, it is dropped: no held-out case contributes one
+    got = load_manifest(m, split_fractions={"train": 0.0, "val": 0.0, "test": 1.0})
+    assert got == []
