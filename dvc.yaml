@@ -364,6 +364,7 @@ stages:
     - src/affordtissue/io/cores.py
     - src/affordtissue/io/heap.py
     - src/affordtissue/io/prefetch.py
+    - src/affordtissue/io/tables.py
     - src/affordtissue/io/video.py
     - src/affordtissue/model/__init__.py
     - src/affordtissue/model/checkpoint.py

@@ -11,8 +11,6 @@ by the `monitor` stage (pipeline/monitor.py).
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import logging
 import math
 
@@ -38,7 +36,8 @@ from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import read_clips
 from affordtissue.data.targets import gaussian_heatmap, resize_heatmap
 from affordtissue.evaluation.scoring import evaluate_model
-from affordtissue.io.atomic import replacing, write_json, write_text
+from affordtissue.io.atomic import replacing, write_json
+from affordtissue.io.tables import write_csv
 from affordtissue.io.video import FrameSource
 from affordtissue.model.checkpoint import (
     check_expectations,
@@ -96,17 +95,6 @@ def pck_by_time(records, bin_s: float = 0.25) -> list[dict]:
     return [{"s_before_onset": b, "pck_0_1": round(float(np.mean([r["pck@0.1"] for r in rs])), 6),
              "pck_0_05": round(float(np.mean([r["pck@0.05"] for r in rs])), 6), "n": len(rs)}
             for b, rs in sorted(bins.items())]
-
-
-def write_csv(path, rows: list[dict], columns=None) -> None:
-    """Rows of dicts as CSV (floats rounded to 6 decimals), written atomically."""
-    columns = list(columns or rows[0])
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()})
-    write_text(path, buf.getvalue())
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
