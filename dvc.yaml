@@ -471,7 +471,10 @@ stages:
         cache: false
 
   baselines:
-    cmd: python stages/baselines.py --params params.yaml --samples data/decoded/samples.h5 --out metrics/baselines.json
+    # Per-frame records of both priors (baselines_frames.csv): the report's paired event bootstrap.
+    cmd: >-
+      python stages/baselines.py --params params.yaml --samples data/decoded/samples.h5 --out metrics/baselines.json
+      --frames-out metrics/baselines_frames.csv
     deps:
     - data/decoded/samples.h5
     - stages/baselines.py
@@ -490,11 +493,15 @@ stages:
     - src/affordtissue/io/__init__.py
     - src/affordtissue/io/atomic.py
     - src/affordtissue/io/cores.py
+    - src/affordtissue/io/tables.py
     - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/baselines.py
     params:
     - targets
     - eval
+    outs:
+    - metrics/baselines_frames.csv:
+        cache: false
     metrics:
     - metrics/baselines.json:
         cache: false

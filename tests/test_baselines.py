@@ -1,6 +1,7 @@
 """affordtissue.evaluation.baselines (priors), affordtissue.evaluation.external (the external adapter), both commands,
 and affordtissue.evaluation.figures."""
 
+import csv
 import json
 
 import cv2
@@ -138,14 +139,23 @@ def write_params(path, threshold=0.5):
 def test_baselines_command(tmp_path):
     write_store(tmp_path / "s.h5")
     write_params(tmp_path / "p.yaml")
-    out = tmp_path / "m" / "baselines.json"
+    out, frames = tmp_path / "m" / "baselines.json", tmp_path / "m" / "baselines_frames.csv"
     assert cli.main(["baselines", "--params", str(tmp_path / "p.yaml"), "--samples", str(tmp_path / "s.h5"),
-                     "--out", str(out)]) == 0
+                     "--out", str(out), "--frames-out", str(frames)]) == 0
     res = json.loads(out.read_text())
     assert set(res) == {"pair_prior", "centre_prior"}
     for s in res.values():
         assert s["overall"]["n"] == 3 and list(s["per_pair"]) == list(PAIR_NAMES)
         assert 0 <= s["overall"]["dice"] <= 1 and s["overall"]["hd"] > 0
+    # Every test frame of both priors, evaluate's CSV layout; their means are the summaries'.
+    with open(frames, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[:4] == ["baseline", "sample_id", "event_id", "pair"] and "pck@0.1" in rows[0]
+    for name, s in res.items():
+        mine = [r for r in rows if r["baseline"] == name]
+        assert [r["sample_id"] for r in mine] == ["s4", "s5", "s6"]
+        assert [r["pair"] for r in mine] == [PAIR_NAMES[k] for k in (4, 5, 0)]
+        assert np.mean([float(r["assd"]) for r in mine]) == pytest.approx(s["overall"]["assd"], abs=1e-5)
     assert not list(out.parent.glob(".*tmp"))
 
 

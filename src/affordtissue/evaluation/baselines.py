@@ -87,14 +87,20 @@ def mean_sigma_frac(index: SampleIndex, rows) -> tuple[float, float]:
     return float((sig / hw[:, 0]).mean()), float((sig / hw[:, 1]).mean())
 
 
-def _score(index: SampleIndex, rows, preds, rule: RegionRule) -> dict:
+def _score(index: SampleIndex, rows, preds, rule: RegionRule) -> tuple[dict, list[dict]]:
+    """(summary, per-frame records with sample_id, event_id and pair) of predictions on `rows`."""
+    ids = [str(s) for s in index.columns["sample_id"][rows]]
     records = score_frames(preds, index.polygons[rows], index.centroids[rows], index.sigmas[rows],
-                           index.frame_size[rows], threshold=rule.threshold, relative=rule.relative)
-    return summarize(records, index.columns["pair"][rows])
+                           index.frame_size[rows], threshold=rule.threshold, relative=rule.relative, names=ids)
+    pairs = index.columns["pair"][rows]
+    frames = [{"sample_id": sid, "event_id": str(ev), "pair": PAIR_NAMES[int(p)], **r}
+              for sid, ev, p, r in zip(ids, index.columns["event_id"][rows], pairs, records)]
+    return summarize(records, pairs), frames
 
 
-def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test") -> dict:
-    """{"pair_prior": summary, "centre_prior": summary} on a split's view-0 samples."""
+def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test") -> tuple[dict, dict]:
+    """({"pair_prior": summary, "centre_prior": summary}, {name: per-frame records}) on a split's
+    view-0 samples (the frames evaluate scores, in its order)."""
     train = index.select("train", views=False)
     test = index.select(split, views=False)
     if len(train) == 0 or len(test) == 0:
@@ -107,7 +113,8 @@ def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test"
     log.info("baselines: %d train / %d test view-0 samples; heatmaps %dx%d; centre sigma %.3f H, %.3f W",
              len(train), len(test), h, w, *frac)
     pairs = index.columns["pair"][test]
-    return {
+    scored = {
         "pair_prior": _score(index, test, prior[pairs], rule),
         "centre_prior": _score(index, test, np.broadcast_to(centre, (len(test), h, w)), rule),
     }
+    return {k: s for k, (s, _) in scored.items()}, {k: f for k, (_, f) in scored.items()}
