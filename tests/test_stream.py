@@ -323,6 +323,11 @@ def test_ablation_seeds_in_two_workers_equal_the_serial_run(tiny_run, sharded):
         doc["run"].pop("train_s")  # wall time
     assert list(parallel) == ["0", "1"] and parallel == serial
     assert serial["0"]["overall"] != serial["1"]["overall"]
+    # Each seed's document keeps its per-frame PCK@0.1 and ASSD, the same frames for every seed.
+    frames = serial["0"]["frames"]
+    assert list(frames[0]) == ["sample_id", "event_id", "pck@0.1", "assd"] and len(frames) == serial["0"]["overall"]["n"]
+    assert [f["sample_id"] for f in frames] == [f["sample_id"] for f in serial["1"]["frames"]]
+    assert np.mean([f["pck@0.1"] for f in frames]) == pytest.approx(serial["0"]["overall"]["pck@0.1"], abs=1e-6)
     for s in ("0", "1"):
         a, b = serial_default[s]["overall"], parallel[s]["overall"]
         assert a.keys() == b.keys() and all(abs(a[k] - b[k]) <= 1e-4 * max(1.0, abs(a[k])) for k in a), (a, b)

@@ -39,11 +39,22 @@ from affordtissue.pipeline.train import train_decoder
 log = logging.getLogger(__name__)
 
 
+# Per-frame fields each seed's document keeps (under "frames"): what the report's paired event
+# bootstrap of a variant against the full model reads.
+FRAME_FIELDS = ("sample_id", "event_id", "pck@0.1", "assd")
+
+
+def frame_records(records: list[dict]) -> list[dict]:
+    """The FRAME_FIELDS of each per-frame record (floats rounded to 6 decimals)."""
+    return [{k: round(r[k], 6) if isinstance(r[k], float) else r[k] for k in FRAME_FIELDS} for r in records]
+
+
 def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str, device=None,
                 with_records: bool = False, data=None):
-    """Train and score one variant; returns the metrics document written for it (and, with
-    `with_records`, the per-frame records as a second value). `data`: the variant's cache, already
-    loaded (`load_cache`; the seed does not change what it holds), else it is loaded here."""
+    """Train and score one variant; returns the metrics document written for it, its per-frame
+    PCK@0.1 and ASSD under "frames" (and, with `with_records`, the full per-frame records as a
+    second value). `data`: the variant's cache, already loaded (`load_cache`; the seed does not
+    change what it holds), else it is loaded here."""
     p = variant_params(params, variant, seed)
     t_cfg, v_cfg, prompt = p.text_encoder, p.vision_encoder, p.prompt
     train_cfg = p.train
@@ -66,6 +77,7 @@ def run_variant(params: dict, variant: str, seed: int, samples: str, stores: str
         "context": v_cfg.context, "prompt_drop": list(prompt.drop), "use_views": train_cfg.use_views,
         "best_epoch": best["epoch"], "train_s": round(train_s, 2),
     }
+    summary["frames"] = frame_records(records)
     o = summary["overall"]
     log.info("%s seed %d: pck@0.1 %.3f dice %.3f hd %.1f (%.1f s)", variant, seed, o["pck@0.1"], o["dice"], o["hd"], train_s)
     return (summary, records) if with_records else summary
@@ -127,7 +139,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", default="data/decoded/samples.h5")
     p.add_argument("--stores", default=STORES_DIR)
     p.add_argument("--out", required=True, help="metrics file: the mean and sd over seeds")
-    p.add_argument("--runs-out", required=True, help="per-seed results (overall, per pair, the run)")
+    p.add_argument("--runs-out", required=True, help="per-seed results (overall, per pair, the run, per-frame PCK@0.1 and ASSD)")
 
 
 def run(args) -> int:
