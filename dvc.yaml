@@ -586,6 +586,7 @@ stages:
     - metrics/full.json
     - metrics/full_frames.csv
     - metrics/baselines.json
+    - metrics/baselines_frames.csv
     - metrics/ablations
     - metrics/ablation_runs
     - metrics/external
@@ -619,6 +620,7 @@ stages:
     - src/affordtissue/evaluation/__init__.py
     - src/affordtissue/evaluation/figures.py
     - src/affordtissue/evaluation/html.py
+    - src/affordtissue/evaluation/intervals.py
     - src/affordtissue/evaluation/report.py
     - src/affordtissue/inference/__init__.py
     - src/affordtissue/inference/monitor_score.py

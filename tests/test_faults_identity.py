@@ -133,7 +133,7 @@ def test_1_report_whose_params_change_while_it_runs_writes_nothing(tmp_path, mon
     monkeypatch.setattr(report, "ablations_md", lambda *a: "ablations")
     args = SimpleNamespace(params=str(params), metrics=str(tmp_path / "metrics"), figures=str(tmp_path / "f"),
                            results=str(tmp_path / "results.md"), ablations=str(tmp_path / "ablations.md"),
-                           chart=str(tmp_path / "chart.csv"))
+                           chart=str(tmp_path / "chart.csv"), frames=str(tmp_path / "metrics" / "full_frames.csv"))
     with pytest.raises(ParamsChanged, match=r"ablations.seeds: was \[0, 1, 2\], now \[0\]"):
         report_stage.write_reports(args)
     assert not (tmp_path / "results.md").exists() and not (tmp_path / "ablations.md").exists()

@@ -371,3 +371,121 @@ def test_results_name_a_cross_attention_main_model_and_the_ablation_base_apart()
     # the same decoder: no such note
     ablations["full"]["runs"]["0"]["run"] = model
     assert "is not the ablation matrix's base" not in results_md(full, None, ablations, {}, "figures")
+
+
+# ---- event-bootstrap intervals in the reports (evaluation.report with evaluation.intervals) ----
+
+
+def _frames(pck, assd):
+    """Per-frame records of events e0.. with pck[i, k], assd[i, k] on frame k of event i."""
+    return [{"sample_id": f"e{i}@{k}", "event_id": f"e{i}", "pck@0.1": float(pck[i, k]), "assd": float(assd[i, k])}
+            for i in range(pck.shape[0]) for k in range(pck.shape[1])]
+
+
+def _shift(records, metric, by):
+    return [dict(r, **{metric: r[metric] + by}) for r in records]
+
+
+def _runs_doc(per_seed, mean_pck, run):
+    block = {**dict.fromkeys(METRIC_KEYS, 0.5), "pck@0.1": mean_pck, "n": len(next(iter(per_seed.values())))}
+    return {"seeds": [int(s) for s in per_seed], "overrides": {}, "mean": block,
+            "std": {**dict.fromkeys(METRIC_KEYS, 0.02), "assd": 0.75},
+            "runs": {s: {"run": run, "frames": f} for s, f in per_seed.items()}}
+
+
+RUN = {"text_encoder": "minilm", "text_weights": "x", "vision_encoder": "pixels", "vision_weights": "y",
+       "context": "clip", "parameters": 10, "decoder": "adaln"}
+
+
+def test_results_show_event_intervals_and_paired_verdicts_against_the_priors():
+    from affordtissue.evaluation.intervals import bootstrap_mean
+    from affordtissue.evaluation.report import results_md
+
+    rng = np.random.default_rng(3)
+    pck, assd = (rng.random((20, 4)) < 0.7).astype(float), rng.uniform(5, 30, (20, 4))
+    main = _frames(pck, assd)
+    # Known answers: the pair prior 0.2 below the model in PCK@0.1 on every frame, the centre prior
+    # 5 px above it in ASSD: each paired interval is that constant exactly.
+    frames = {"main": main, "pair_prior": _shift(main, "pck@0.1", -0.2), "centre_prior": _shift(main, "assd", 5.0)}
+    seeds = {"0": _frames(pck, assd), "1": _frames(1 - pck, assd + 1)}
+    ablations = {"full": _runs_doc(seeds, 0.5, RUN)}
+    full = {"overall": {**dict.fromkeys(METRIC_KEYS, 0.5), "n": 80}, "per_pair": {}, "model": RUN}
+    md = results_md(full, None, ablations, {}, "figures", frames)
+    assert "## Uncertainty over events" in md and "2,000 bootstrap resamples of the test events" in md
+    rows = {line.split(" | ")[0][2:]: line for line in md.split("## Uncertainty over events")[1].splitlines()
+            if line.startswith("| ") and "|---" not in line}
+    b = bootstrap_mean(main, "pck@0.1")
+    main_row = next(v for k, v in rows.items() if k.startswith("main model"))
+    assert main_row.startswith("| main model") and f"| 20 | 80 | {b['mean']:.3f} [{b['lo']:.3f}, {b['hi']:.3f}] |" in main_row
+    assert main_row.endswith("| – |")
+    # the ablation base: each frame the mean over its seeds (0.5 on every frame here), its seed sd beside it
+    base_row = next(v for k, v in rows.items() if k.startswith("ablation base"))
+    assert "| 20 | 80 | 0.500 [0.500, 0.500] |" in base_row and base_row.endswith("| 0.020 / 0.8 |")
+    assert {"pair prior baseline", "centre prior baseline"} <= set(rows)
+    assert ("Main model minus pair prior, PCK@0.1 (higher is better), paired over the same 20 events (80 frames): "
+            "+0.200 [0.200, 0.200]: **above** 0.") in md
+    assert "Main model minus centre prior, ASSD px (lower is better)" in md and "-5.0 [-5.0, -5.0]: **below** 0." in md
+    # every row of the section's table has the header's cells
+    table = [line for line in md.split("## Uncertainty over events")[1].split("\n\n")[2].splitlines()]
+    assert len({line.count("|") for line in table}) == 1 and len(table) == 6
+    # without per-frame records: said, no table
+    bare = results_md(full, None, {}, {}, "figures")
+    assert "No per-frame records of the main model" in bare and "PCK@0.1 [95%]" not in bare
+
+
+def test_ablation_verdicts_are_paired_event_bootstraps_of_seed_means():
+    from affordtissue.evaluation.report import ablations_md
+
+    rng = np.random.default_rng(5)
+    pck, assd = (rng.random((18, 4)) < 0.6).astype(float), rng.uniform(5, 30, (18, 4))
+    full_seeds = {"0": _frames(pck, assd), "1": _frames(np.clip(pck + rng.normal(0, 0.3, pck.shape), 0, 1), assd)}
+    # no_tool: the full model minus 0.1 on every frame of every seed, so its seed mean is too: the
+    # interval is exactly -0.1 and the verdict worse.
+    worse = {s: _shift(f, "pck@0.1", -0.1) for s, f in full_seeds.items()}
+    # no_action: the full model plus per-frame noise of mean 0: the interval holds 0, within.
+    noise = rng.normal(0, 0.05, (18, 4))
+    noise -= noise.mean()
+    same = {s: [dict(r, **{"pck@0.1": r["pck@0.1"] + float(noise.flat[i])}) for i, r in enumerate(f)]
+            for s, f in full_seeds.items()}
+    ablations = {"full": _runs_doc(full_seeds, 0.6, RUN), "no_tool": _runs_doc(worse, 0.5, RUN),
+                 "no_action": _runs_doc(same, 0.6, RUN),
+                 "no_language": {**_runs_doc(worse, 0.3, RUN), "runs": {"0": {"run": RUN}}}}  # from before frames
+    md = ablations_md(ablations)
+    assert "paired over 18 test events (72 frames)" in md and "each frame's value first averaged over the seeds" in md
+    row = {line.split(" | ")[0][2:]: line for line in md.splitlines() if "| this run |" in line}
+    assert row["w/o tool in prompt"].endswith("| -0.100 [-0.100, -0.100] below (worse) | yes, worse |")
+    assert "within |" in row["w/o action in prompt"] and row["w/o action in prompt"].endswith("| no (within spread) |")
+    assert row["w/o language"].endswith("| no per-frame records | yes, worse |")
+    for table in md.split("## ")[1:4]:
+        lines = [line for line in table.splitlines() if line.startswith("|")]
+        assert lines[0].endswith("| PCK@0.1 vs full [95%] | PCK@0.1 beyond seed spread |")
+        assert len({line.count("|") for line in lines}) == 1, table
+    # a variant that scored other frames than the full model cannot be paired: the error names it
+    ablations["no_tool"] = _runs_doc({s: f[:-4] for s, f in worse.items()}, 0.5, RUN)
+    with pytest.raises(ValueError, match=r"ablation_runs/no_tool.json scored other frames than ablation_runs/full.json"):
+        ablations_md(ablations)
+
+
+def test_the_report_pairs_the_priors_frames_with_evaluates_by_sample_id(tmp_path):
+    from affordtissue.io.tables import write_csv
+    from affordtissue.pipeline.report import load_frames
+
+    rng = np.random.default_rng(0)
+    main = [dict(r, pair="p") for r in _frames((rng.random((5, 2)) < 0.5).astype(float), rng.uniform(5, 9, (5, 2)))]
+    priors = [dict(r, baseline=name) for name in ("pair_prior", "centre_prior") for r in main[::-1]]
+    write_csv(tmp_path / "full_frames.csv", main)
+    write_csv(tmp_path / "baselines_frames.csv", priors)
+    frames = load_frames(tmp_path / "full_frames.csv", tmp_path / "baselines_frames.csv")
+    assert set(frames) == {"main", "pair_prior", "centre_prior"}
+    assert [r["sample_id"] for r in frames["pair_prior"]] == [r["sample_id"] for r in main]  # in evaluate's order
+    assert frames["centre_prior"][0]["assd"] == pytest.approx(main[0]["assd"], abs=1e-6)
+    assert load_frames(tmp_path / "none.csv", tmp_path / "baselines_frames.csv") == {}
+    assert set(load_frames(tmp_path / "full_frames.csv", tmp_path / "none.csv")) == {"main"}
+    write_csv(tmp_path / "baselines_frames.csv", priors[1:])  # the pair prior lacks a frame
+    with pytest.raises(ValueError, match=r"baselines_frames.csv \(pair_prior\) scored other frames than .*full_frames.csv"
+                                         r" \(9 against 10\): 1 of .* missing \['e4@1'\]"):
+        load_frames(tmp_path / "full_frames.csv", tmp_path / "baselines_frames.csv")
+    bad = [dict(r, assd="x") if i == 3 else r for i, r in enumerate(main)]
+    write_csv(tmp_path / "full_frames.csv", bad)
+    with pytest.raises(ValueError, match=r"full_frames.csv: line 5: field 'assd' = 'x': not a number"):
+        load_frames(tmp_path / "full_frames.csv", tmp_path / "none.csv")

@@ -57,6 +57,8 @@ def test_the_page_is_self_contained_and_holds_tables_figures_and_strips(report):
     # The tables of results.md and ablations.md, the predictions figure, and the strips.
     assert "<table>" in text and "main model (<code>adaln</code> decoder" in text and "seed of <code>train.seed</code>" in text
     assert "Per tool-action pair (main model)" in text and "No <code>full</code> variant was run." in text
+    # the main model's event interval, from evaluate's per-frame CSV (no priors' CSV here: no verdicts)
+    assert "Uncertainty over events" in text and "PCK@0.1 [95%]" in text and "Main model minus" not in text
     assert 'alt="predictions"' in text and "predictions.png not found" not in text
     assert "contact_sheet.png not found" in text  # the tiny run draws no contact sheet: said, not a broken <img>
     from affordtissue.pipeline.report import pick_events

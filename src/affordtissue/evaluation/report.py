@@ -1,4 +1,5 @@
-"""reports/results.md and reports/ablations.md: this run next to the paper's tables."""
+"""reports/results.md and reports/ablations.md: this run next to the paper's tables, with 95%
+intervals from a bootstrap over test events (`intervals`) beside the seed spreads."""
 
 from __future__ import annotations
 
@@ -6,6 +7,14 @@ import json
 from pathlib import Path
 
 from affordtissue.constants import PAIR_NAMES
+from affordtissue.evaluation.intervals import (
+    BOOTSTRAP_DRAWS,
+    LEVEL,
+    bootstrap_mean,
+    interval_text,
+    paired_bootstrap,
+    seed_mean_records,
+)
 
 METRICS = ("dice", "pck@0.05", "pck@0.1", "hd", "assd")
 HEADER = "| Dice | PCK@0.05 | PCK@0.1 | HD px | ASSD px |"
@@ -56,6 +65,51 @@ TABLES = (
 def read_metrics(path):
     p = Path(path)
     return json.loads(p.read_text()) if p.exists() else None
+
+
+# The per-frame metrics the event bootstrap reads (metrics/*_frames.csv, ablate's "frames").
+INTERVAL_METRICS = ("pck@0.1", "assd")
+DIGITS = {"pck@0.1": 3, "assd": 1}
+LABEL = {"pck@0.1": "PCK@0.1", "assd": "ASSD px"}
+
+
+def align_frames(ref: list[dict], other: list[dict], ref_name: str, other_name: str) -> list[dict]:
+    """`other`'s records in `ref`'s sample_id order; a ValueError naming both when they scored
+    other frames (the paired bootstrap needs the same frames of the same events)."""
+    by_id = {r["sample_id"]: r for r in other}
+    ids = [r["sample_id"] for r in ref]
+    missing, extra = [i for i in ids if i not in by_id], sorted(set(by_id) - set(ids))
+    if missing or extra or len(by_id) != len(other) or len(set(ids)) != len(ids):
+        raise ValueError(f"{other_name} scored other frames than {ref_name} ({len(other)} against {len(ref)}): "
+                         f"{len(missing)} of {ref_name}'s missing {missing[:3]}, {len(extra)} not in it {extra[:3]}"
+                         + ("; a sample_id repeats" if len(by_id) != len(other) or len(set(ids)) != len(ids) else ""))
+    out = [by_id[i] for i in ids]
+    bad = [r["sample_id"] for r, o in zip(ref, out) if r["event_id"] != o["event_id"]]
+    if bad:
+        raise ValueError(f"{other_name} puts {len(bad)} frames in other events than {ref_name} (e.g. {bad[0]!r})")
+    return out
+
+
+def seed_mean_frames(doc: dict, name: str) -> list[dict] | None:
+    """Per frame of an ablate runs document, each of INTERVAL_METRICS averaged over its seeds;
+    None when its runs hold no "frames" (written before ablate recorded them)."""
+    runs = doc.get("runs") or {}
+    if not runs or any("frames" not in r for r in runs.values()):
+        return None
+    per_seed = {s: r["frames"] for s, r in runs.items()}
+    try:
+        cols = [seed_mean_records(per_seed, m) for m in INTERVAL_METRICS]
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{name}: runs.<seed>.frames: {e}") from None
+    return [{**first, **{m: c[i][m] for m, c in zip(INTERVAL_METRICS, cols)}} for i, first in enumerate(cols[0])]
+
+
+def _interval_cell(block: dict, metric: str) -> str:
+    return f"{_fmt(block['mean'], metric)} {interval_text(block, DIGITS[metric])}"
+
+
+def _diff_text(d: dict, metric: str) -> str:
+    return f"{d['diff']:+.{DIGITS[metric]}f} {interval_text(d, DIGITS[metric])}"
 
 
 def _rel(v, ref):
@@ -135,7 +189,44 @@ def base_label(ablation_full: dict) -> str:
     return f"ablation base ({what}`ablations.base`), {len(ablation_full['seeds'])} seeds mean ± sd"
 
 
-def results_md(full: dict, baselines: dict | None, ablations: dict, externals: dict, figures: str) -> str:
+def uncertainty_lines(full: dict, ablations: dict, frames: dict | None) -> list[str]:
+    """The "Uncertainty over events" section: per row n and the event-bootstrap interval of
+    PCK@0.1 and ASSD, and the main model's paired verdicts against the priors.
+
+    frames: {"main": evaluate's per-frame records, "pair_prior"/"centre_prior": the priors', in
+    the main model's frame order (`align_frames`)}; a missing entry leaves its row out."""
+    frames = frames or {}
+    pct = f"{LEVEL:.0%}"
+    lines = ["## Uncertainty over events", ""]
+    if "main" not in frames:
+        return lines + ["No per-frame records of the main model (evaluate's metrics/full_frames.csv): no intervals.", ""]
+    lines += [f"{pct} intervals: percentiles of {BOOTSTRAP_DRAWS:,} bootstrap resamples of the test events (all frames",
+              "of a drawn event together: its frames are not independent). The ablation base's per-frame values",
+              "are the means over its seeds; its seed sd stays beside them.", "",
+              f"| model | events | frames | PCK@0.1 [{pct}] | ASSD px [{pct}] | seed sd PCK@0.1 / ASSD |",
+              "|---|---|---|---|---|---|"]
+    rows = [(main_label(full), frames["main"], None)]
+    if "full" in ablations and (base := seed_mean_frames(ablations["full"], "ablation_runs/full.json")) is not None:
+        sd = ablations["full"]["std"]
+        rows.append((base_label(ablations["full"]), base, f"{_fmt(sd['pck@0.1'], 'pck@0.1')} / {_fmt(sd['assd'], 'assd')}"))
+    rows += [(f"{k.replace('_', ' ')} baseline", frames[k], None) for k in ("pair_prior", "centre_prior") if k in frames]
+    for label, recs, sd in rows:
+        b = {m: bootstrap_mean(recs, m) for m in INTERVAL_METRICS}
+        lines.append(f"| {label} | {b['pck@0.1']['events']} | {b['pck@0.1']['frames']} | "
+                     f"{_interval_cell(b['pck@0.1'], 'pck@0.1')} | {_interval_cell(b['assd'], 'assd')} | {sd or '–'} |")
+    verdicts = []
+    for prior, metric, note in (("pair_prior", "pck@0.1", "higher is better"), ("centre_prior", "assd", "lower is better")):
+        if prior not in frames:
+            continue
+        d = paired_bootstrap(frames["main"], frames[prior], metric)
+        verdicts.append(f"- Main model minus {prior.replace('_', ' ')}, {LABEL[metric]} ({note}), paired over the same "
+                        f"{d['events']} events ({d['frames']} frames): {_diff_text(d, metric)}: **{d['verdict']}** 0.")
+    return lines + ([""] + verdicts if verdicts else []) + [""]
+
+
+def results_md(full: dict, baselines: dict | None, ablations: dict, externals: dict, figures: str,
+               frames: dict | None = None) -> str:
+    """frames: the per-frame records of the event intervals (`uncertainty_lines`)."""
     o = full["overall"]
     lines = ["# Results", "",
              "Paper: AffordTissue, Table 2, **real data** (103 videos). This run: **the data this",
@@ -158,7 +249,8 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
         lines += ["", f"The main model ({describe_run(full)}) is not the ablation matrix's base "
                   f"({describe_run(_base_run(ablations['full']))}, `ablations.base` in params.yaml): "
                   "the two rows are different models."]
-    lines += ["", "SIM (histogram intersection, higher is better), NSS (higher) and KLD (lower) are the",
+    lines += [""] + uncertainty_lines(full, ablations, frames)
+    lines += ["SIM (histogram intersection, higher is better), NSS (higher) and KLD (lower) are the",
               "saliency metrics of the affordance-hotspot literature (docs/metrics.md); the paper reports",
               "none of them (–).", "", f"Test frames: {o['n']}; empty predicted regions: {o.get('empty', 0):.3f} of frames "
               "(each scored the image diagonal). Normalised by the image diagonal: "
@@ -175,24 +267,46 @@ def results_md(full: dict, baselines: dict | None, ablations: dict, externals: d
     return "\n".join(lines)
 
 
+ABLATION_VERDICT = {"below": "below (worse)", "within": "within", "above": "above (better)"}
+
+
+def paired_cell(doc: dict, full_frames: list[dict] | None, name: str) -> str:
+    """The variant minus the full model in PCK@0.1, the paired event bootstrap of their seed-mean
+    per-frame values: 'diff [lo, hi] verdict'."""
+    mine = seed_mean_frames(doc, name)
+    if mine is None or full_frames is None:
+        return "no per-frame records"
+    d = paired_bootstrap(align_frames(full_frames, mine, "ablation_runs/full.json", name), full_frames, "pck@0.1")
+    return f"{_diff_text(d, 'pck@0.1')} {ABLATION_VERDICT[d['verdict']]}"
+
+
 def ablations_md(ablations: dict) -> str:
     full = ablations.get("full")
+    pct = f"{LEVEL:.0%}"
     lines = ["# Ablations", "",
              "Each row: the paper's numbers (real data) with the relative change against the paper's",
              "full model, and this run's (mean ± sd over seeds) with the relative change against this",
-             "run's full model. 'Beyond spread' compares the PCK@0.1 difference with the sum of both",
-             "seed spreads.", ""]
+             f"run's full model. 'Vs full' is the variant's PCK@0.1 minus the full model's and its {pct} interval",
+             f"from a paired bootstrap over the test events ({BOOTSTRAP_DRAWS:,} resamples of the same events for",
+             "both, each frame's value first averaged over the seeds): below, within or above 0. 'Beyond seed",
+             "spread' compares the PCK@0.1 difference of the seed means with the sum of both seed sds.", ""]
     if full is None:
         return "\n".join(lines + ["No `full` variant was run.", ""])
+    full_frames = seed_mean_frames(full, "ablation_runs/full.json")
+    if full_frames is None:
+        n_text = "no per-frame records of the full model: no paired intervals"
+    else:
+        b = bootstrap_mean(full_frames, "pck@0.1")
+        n_text = f"paired over {b['events']} test events ({b['frames']} frames)"
     lines += [f"Full model here: {describe_run(full['runs'][next(iter(full['runs']))])}; "
-              f"seeds {full['seeds']}.", ""]
+              f"seeds {full['seeds']}; {n_text}.", ""]
     paper_full = paper_values("full model")
     full_run = full["runs"][next(iter(full["runs"]))]["run"]
     for title, variants in TABLES:
-        lines += [f"## {title}", "", "| variant | source " + HEADER + " PCK@0.1 beyond spread |",
-                  "|---|---|---|---|---|---|---|---|"]
-        lines.append("| full model | paper " + row_cells(paper_full) + " |")
-        lines.append("| full model | this run " + row_cells(full["mean"], std=full["std"]) + " |")
+        lines += [f"## {title}", "", "| variant | source " + HEADER + f" PCK@0.1 vs full [{pct}] | PCK@0.1 beyond seed spread |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        lines.append("| full model | paper " + row_cells(paper_full) + " | |")
+        lines.append("| full model | this run " + row_cells(full["mean"], std=full["std"]) + " | |")
         for v in variants:
             doc = ablations.get(v)
             prow = VARIANT_ROW.get(v)
@@ -200,12 +314,13 @@ def ablations_md(ablations: dict) -> str:
             if doc is None and v == "text_minilm" and full_run.get("text_encoder") == "minilm":
                 doc, label = full, f"{label} (= the full model here, which uses MiniLM)"
             if prow:
-                lines.append(f"| {label} | paper " + row_cells(paper_values(prow), paper_full) + " |")
+                lines.append(f"| {label} | paper " + row_cells(paper_values(prow), paper_full) + " | |")
             if doc is None:
-                lines.append(f"| {label} | this run | not run | | | | | |")
+                lines.append(f"| {label} | this run | not run | | | | | | |")
                 continue
             cells = row_cells(doc["mean"], full["mean"], doc["std"])
-            lines.append(f"| {label} | this run " + cells + f" {beyond_noise(doc, full, 'pck@0.1')} |")
+            lines.append(f"| {label} | this run " + cells + f" {paired_cell(doc, full_frames, f'ablation_runs/{v}.json')} | "
+                         f"{beyond_noise(doc, full, 'pck@0.1')} |")
         lines.append("")
     lines += ["## Variants", "", "| variant | overrides | decoder params | text | vision |", "|---|---|---|---|---|"]
     for v, doc in ablations.items():

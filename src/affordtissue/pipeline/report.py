@@ -1,6 +1,9 @@
 """The `report` stage: reports/results.md and reports/ablations.md (`evaluation.report`), and
 with `--html` one self-contained page, reports/index.html (`evaluation.html`).
 
+The event intervals read evaluate's per-frame CSV (`--frames`), the baselines' (in `--metrics`:
+baselines_frames.csv, paired with evaluate's by sample_id) and the ablate runs' "frames".
+
 The page holds the two reports' tables and figures, and for `--strip-events` test events (the
 events evaluate scored, from its per-frame CSV, one per tool-action pair first) a strip of
 `--strip-frames` frames before the onset with the predicted heatmap, its region, the annotated
@@ -40,7 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--html", default=None, help="also write the self-contained page here (reports/index.html)")
     p.add_argument("--checkpoint", default="models/full/model.safetensors", help="the model the strips run")
     p.add_argument("--manifest", default="data/imported/manifest.csv", help="the import stage's manifest: the events' videos and tips")
-    p.add_argument("--frames", default="metrics/full_frames.csv", help="evaluate's per-frame results: the test events")
+    p.add_argument("--frames", default="metrics/full_frames.csv",
+                   help="evaluate's per-frame results: the test events and the main model's event intervals")
     p.add_argument("--strip-events", type=int, default=4, help="events shown as strips (0: none)")
     p.add_argument("--strip-frames", type=int, default=6, help="frames per strip")
 
@@ -59,6 +63,39 @@ def pick_events(frames_csv, n: int) -> list[str]:
     while len(out) < n and any(k < len(by_pair[p]) for p in order):
         out += [by_pair[p][k] for p in order if k < len(by_pair[p])][:n - len(out)]
         k += 1
+    return out
+
+
+def read_frames(path) -> list[dict]:
+    """The rows of a per-frame CSV (evaluate's, baselines'), the report's INTERVAL_METRICS as floats."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for line, r in enumerate(rows, start=2):
+        for k in ("sample_id", "event_id", *md_report.INTERVAL_METRICS):
+            if r.get(k) in (None, ""):
+                raise ValueError(f"{path}: line {line}: field {k!r} is missing")
+        for k in md_report.INTERVAL_METRICS:
+            try:
+                r[k] = float(r[k])
+            except ValueError:
+                raise ValueError(f"{path}: line {line}: field {k!r} = {r[k]!r}: not a number") from None
+    return rows
+
+
+def load_frames(frames_csv, baselines_csv) -> dict:
+    """{"main": evaluate's per-frame records, and per prior of the baselines CSV (its `baseline`
+    column) its records in the main model's frame order}; a file that is not there is left out."""
+    if not Path(frames_csv).exists():
+        return {}
+    out = {"main": read_frames(frames_csv)}
+    if Path(baselines_csv).exists():
+        by_prior: dict[str, list[dict]] = {}
+        for line, r in enumerate(read_frames(baselines_csv), start=2):
+            if not r.get("baseline"):
+                raise ValueError(f"{baselines_csv}: line {line}: field 'baseline' is missing")
+            by_prior.setdefault(r["baseline"], []).append(r)
+        for name, recs in by_prior.items():
+            out[name] = md_report.align_frames(out["main"], recs, str(frames_csv), f"{baselines_csv} ({name})")
     return out
 
 
@@ -170,7 +207,9 @@ def write_reports(args) -> dict:
     externals = {p.stem: md_report.read_metrics(p) for p in sorted((m / "external").glob("*.json"))}
     externals = {k: next(iter(v.values())) if len(v) == 1 and "overall" not in v else v for k, v in externals.items()}
     figures = os.path.relpath(args.figures, Path(args.results).parent)
-    docs = {"results": md_report.results_md(full, md_report.read_metrics(m / "baselines.json"), ablations, externals, figures),
+    frames = load_frames(args.frames, m / "baselines_frames.csv")
+    docs = {"results": md_report.results_md(full, md_report.read_metrics(m / "baselines.json"), ablations, externals,
+                                            figures, frames),
             "ablations": md_report.ablations_md(ablations)}
     check_unchanged(params, "reports")
     write_text(args.results, docs["results"])
