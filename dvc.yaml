@@ -364,6 +364,7 @@ stages:
     - src/affordtissue/io/cores.py
     - src/affordtissue/io/heap.py
     - src/affordtissue/io/prefetch.py
+    - src/affordtissue/io/tables.py
     - src/affordtissue/io/video.py
     - src/affordtissue/model/__init__.py
     - src/affordtissue/model/checkpoint.py
@@ -470,7 +471,10 @@ stages:
         cache: false
 
   baselines:
-    cmd: python stages/baselines.py --params params.yaml --samples data/decoded/samples.h5 --out metrics/baselines.json
+    # Per-frame records of both priors (baselines_frames.csv): the report's paired event bootstrap.
+    cmd: >-
+      python stages/baselines.py --params params.yaml --samples data/decoded/samples.h5 --out metrics/baselines.json
+      --frames-out metrics/baselines_frames.csv
     deps:
     - data/decoded/samples.h5
     - stages/baselines.py
@@ -489,11 +493,15 @@ stages:
     - src/affordtissue/io/__init__.py
     - src/affordtissue/io/atomic.py
     - src/affordtissue/io/cores.py
+    - src/affordtissue/io/tables.py
     - src/affordtissue/pipeline/__init__.py
     - src/affordtissue/pipeline/baselines.py
     params:
     - targets
     - eval
+    outs:
+    - metrics/baselines_frames.csv:
+        cache: false
     metrics:
     - metrics/baselines.json:
         cache: false
@@ -578,6 +586,7 @@ stages:
     - metrics/full.json
     - metrics/full_frames.csv
     - metrics/baselines.json
+    - metrics/baselines_frames.csv
     - metrics/ablations
     - metrics/ablation_runs
     - metrics/external
@@ -611,6 +620,7 @@ stages:
     - src/affordtissue/evaluation/__init__.py
     - src/affordtissue/evaluation/figures.py
     - src/affordtissue/evaluation/html.py
+    - src/affordtissue/evaluation/intervals.py
     - src/affordtissue/evaluation/report.py
     - src/affordtissue/inference/__init__.py
     - src/affordtissue/inference/monitor_score.py
