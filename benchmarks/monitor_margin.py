@@ -1,16 +1,20 @@
-"""Choose the safety monitor's margin without the test split: false stops on the nominal events of
-one split (default val) and stops on veering clips of another unseen synthetic case, per margin.
+"""Choose the safety monitor's rule without the test split: false stops on the nominal events of
+one split (default val) and stops on veering clips of another unseen synthetic case, per setting
+of the margin, the stop's trigger time and the heading cone.
 
     python benchmarks/monitor_margin.py [--params params.yaml] [--split val] [--case 1100]
-        [--margins 0 0.02 0.04 0.06 0.08 0.10 0.12]
+        [--margins 0.02 0.04 0.06 0.08] [--triggers-s 0.12 0.24 0.36] [--ratios 0.5 0.25 0]
 
 A margin is a fraction of the frame diagonal: a tip that near the predicted region counts as
-inside it (MonitorConfig.margin_frac). The committed checkpoint's predictor runs once per refresh
-frame (its heatmaps are cached across margins: only the monitor's rule differs). Reads the import
-stage's manifest and data.root; never the test split, nor the veers the monitor stage scores
-(case 1000). Prints one row per margin and the choice: the smallest margin whose false-stop rate
-is at most --target with every veer stopped before contact, or where none is, the margin with
-the fewest false stops among those that stop every veer (ties: the smaller margin).
+inside it (MonitorConfig.margin_frac); the trigger is the time of consecutive violating frames
+that raises a stop (MonitorConfig.trigger_frames at the clip's fps); the ratio is the share of
+its motion a tip must gain on the region to count as closing in (MonitorConfig.min_closing_ratio;
+0.5: heading within about 60 degrees of it, 0: any heading that does not recede). The committed
+checkpoint's predictor runs once per refresh frame (its heatmaps are cached across settings: only
+the monitor's rule differs). Reads the import stage's manifest and data.root; never the test
+split, nor the veers the monitor stage scores (case 1000). Prints one row per setting and the
+choice: among the settings that stop every veer before contact, the fewest false stops (ties:
+the fewer frames to stop, then the order given).
 """
 
 from __future__ import annotations
@@ -57,8 +61,9 @@ def main() -> int:
     ap.add_argument("--manifest", default="data/imported/manifest.csv")
     ap.add_argument("--split", default="val")
     ap.add_argument("--case", type=int, default=1100, help="synthetic case of the selection's veering clips")
-    ap.add_argument("--margins", type=float, nargs="+", default=[0, 0.02, 0.04, 0.06, 0.08, 0.10, 0.12])
-    ap.add_argument("--target", type=float, default=0.1, help="false-stop rate to reach")
+    ap.add_argument("--margins", type=float, nargs="+", default=[0.02, 0.04, 0.06, 0.08])
+    ap.add_argument("--triggers-s", type=float, nargs="+", default=[0.12, 0.24, 0.36])
+    ap.add_argument("--ratios", type=float, nargs="+", default=[0.5, 0.25, 0.0])
     args = ap.parse_args()
     if args.split == "test":
         ap.error("the margin is chosen without the test split")
@@ -72,30 +77,37 @@ def main() -> int:
         veers = load_veers(Path(tmp) / "veers" / "veers.json")
         print(f"{len(events)} nominal {args.split} events with a tip track, {len(veers)} veering clips of case "
               f"{args.case}", flush=True)
-        print("| margin (x diagonal) | false stops | rate | veers stopped before contact | frames to stop (mean) | s |")
-        print("|---|---|---|---|---|---|")
-        chosen, rows = None, []
+        print("| margin (x diagonal) | trigger s | closing ratio | false stops | rate | veers stopped before contact "
+              "| frames to stop (mean) | s |")
+        print("|---|---|---|---|---|---|---|---|")
+        rows = []
         for m in args.margins:
-            t0 = time.perf_counter()
-            cfg = lambda fps: replace(monitor_config(fps), margin_frac=m)  # noqa: E731
-            nominal = [score_nominal(predictor, e, t, config=cfg(e.fps), missing_frames=missing) for e, t in events]
-            vs = [score_veer(predictor, v, config=cfg(v["fps"])) for v in veers]
-            fs = sum(r["false_stop"] for r in nominal)
-            stopped = sum(r["stopped_before_contact"] and not r["stopped_before_start"] for r in vs)
-            fts = [r["frames_to_stop"] for r in vs if r["frames_to_stop"] is not None]
-            rate = fs / max(1, len(nominal))
-            print(f"| {m:.2f} | {fs}/{len(nominal)} | {rate:.3f} | {stopped}/{len(vs)} | "
-                  f"{sum(fts) / max(1, len(fts)):.1f} | {time.perf_counter() - t0:.0f} |", flush=True)
-            rows.append((m, rate, stopped == len(vs)))
-            if chosen is None and rate <= args.target and stopped == len(vs):
-                chosen = m
-    if chosen is not None:
-        print(f"chosen margin: {chosen} (the smallest with false-stop rate <= {args.target} and every veer stopped)")
-        return 0
-    safe = [(rate, m) for m, rate, all_stopped in rows if all_stopped]
-    print(f"no margin reaches a false-stop rate <= {args.target} with every veer stopped; "
-          + (f"chosen margin: {min(safe)[1]} (the fewest false stops, {min(safe)[0]:.3f}, with every veer stopped)"
-             if safe else "no margin stops every veer"))
+            for trig in args.triggers_s:
+                for ratio in args.ratios:
+                    t0 = time.perf_counter()
+
+                    def cfg(fps, m=m, trig=trig, ratio=ratio):
+                        return replace(monitor_config(fps), margin_frac=m, min_closing_ratio=ratio,
+                                       trigger_frames=max(2, round(trig * float(fps))))
+
+                    nominal = [score_nominal(predictor, e, t, config=cfg(e.fps), missing_frames=missing) for e, t in events]
+                    vs = [score_veer(predictor, v, config=cfg(v["fps"])) for v in veers]
+                    fs = sum(r["false_stop"] for r in nominal)
+                    stopped = sum(r["stopped_before_contact"] and not r["stopped_before_start"] for r in vs)
+                    fts = [r["frames_to_stop"] for r in vs if r["frames_to_stop"] is not None]
+                    mean_fts = sum(fts) / max(1, len(fts))
+                    print(f"| {m:.2f} | {trig:.2f} | {ratio:.2f} | {fs}/{len(nominal)} | {fs / max(1, len(nominal)):.3f} | "
+                          f"{stopped}/{len(vs)} | {mean_fts:.1f} | {time.perf_counter() - t0:.0f} |", flush=True)
+                    rows.append({"margin": m, "trigger_s": trig, "ratio": ratio, "false_stops": fs,
+                                 "all_stopped": stopped == len(vs), "frames_to_stop": mean_fts})
+    safe = [r for r in rows if r["all_stopped"]]
+    if not safe:
+        print("no setting stops every veer before contact")
+        return 1
+    best = min(safe, key=lambda r: (r["false_stops"], r["frames_to_stop"]))
+    print(f"chosen: margin {best['margin']}, trigger {best['trigger_s']} s, closing ratio {best['ratio']} "
+          f"({best['false_stops']}/{len(events)} false stops, every veer stopped, {best['frames_to_stop']:.1f} "
+          "frames to stop on average)")
     return 0
 
 
