@@ -287,3 +287,19 @@ def test_non_finite_importer_settings_are_refused_by_params(tmp_path, capsys):
                    "--frames-root", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "importer.cholect50.quiet_s = nan: expected a finite number" in err[0]
+
+
+def test_tool_positions_are_the_tip_box_centres_of_every_verb(tmp_path):
+    """lovo's "tool now" reference: per mapped instrument and labelled frame, its tip box's centre
+    as fractions of the frame (two rows: their mean), any verb; unmapped instruments and rows
+    without a box are left out."""
+    from affordtissue.data.importers.cholect50 import tool_positions
+
+    ann = {"5": [_row(7, 0, 1, 0, (0.1, 0.2, 0.2, 0.4)), _row(7, 0, 0, 0, (0.5, 0.2, 0.2, 0.4))],  # grasper x2
+           "6": [_row(60, 2, 2, 0, (0.6, 0.6, 0.2, 0.2)), _row(28, 1, 3, 0, (0.0, 0.0, 0.5, 0.5))],  # hook; bipolar
+           "7": [_row(60, 2, 2, 0, (-1, -1, -1, -1))]}                                              # no box
+    (tmp_path / "VID01.json").write_text(json.dumps({"video": 1, "fps": 1, "annotations": ann}))
+    got = tool_positions(tmp_path, settings()["tools"])
+    assert set(got) == {"VID01"} and set(got["VID01"]) == {"grasper", "hook"}
+    assert got["VID01"]["grasper"] == {5: pytest.approx((0.4, 0.4))}
+    assert got["VID01"]["hook"] == {6: pytest.approx((0.7, 0.7))}

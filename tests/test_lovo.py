@@ -210,3 +210,26 @@ def test_lovo_reads_the_affordtissue_contract_with_the_import_stages_params(tmp_
     assert fold["test_video"] == ["heichole_1"] and "heichole_1" not in fold["train_videos"]
     assert fold["samples"]["test"] == 1  # the one clip of that case, annotated on one frame
     assert (tmp_path / "work" / "import" / "tracks.npz").exists()
+
+
+def test_tool_now_prior_is_the_last_labelled_context_frame_else_the_pair_prior():
+    """Known answers: row 0's hook is labelled on context frames 3 and 5 -> a Gaussian at frame
+    5's tip; row 1's grasper is never labelled in its context -> its pair's prior map."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from affordtissue.evaluation.baselines import centre_prior
+    from affordtissue.pipeline import lovo
+
+    index = SimpleNamespace(
+        columns={"case_id": np.array(["V1#test", "V1#test"]), "tool": np.array(["hook", "grasper"]),
+                 "pair": np.array([0, 3])},
+        frame_indices=np.array([[2, 3, 4, 5], [2, 3, 4, 5]]))
+    positions = {"V1": {"hook": {3: (0.1, 0.1), 5: (0.78125, 0.3125), 9: (0.5, 0.5)}, "grasper": {8: (0.2, 0.2)}}}
+    pair_maps = np.random.default_rng(0).random((6, 8, 16)).astype(np.float32)
+    maps, fallback = lovo.tool_now_maps(index, np.array([0, 1]), positions, pair_maps, (0.1, 0.1), (8, 16))
+    assert fallback == 1
+    np.testing.assert_array_equal(maps[0], centre_prior(8, 16, (0.1, 0.1), at=(0.78125, 0.3125)))
+    assert np.unravel_index(maps[0].argmax(), maps[0].shape) == (2, 12)   # the pixels whose centres are (12.5, 2.5)
+    np.testing.assert_array_equal(maps[1], pair_maps[3])
