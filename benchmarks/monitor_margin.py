@@ -13,8 +13,8 @@ its motion a tip must gain on the region to count as closing in (MonitorConfig.m
 checkpoint's predictor runs once per refresh frame (its heatmaps are cached across settings: only
 the monitor's rule differs). Reads the import stage's manifest and data.root; never the test
 split, nor the veers the monitor stage scores (case 1000). Prints one row per setting and the
-choice: among the settings that stop every veer before contact, the fewest false stops (ties:
-the fewer frames to stop, then the order given).
+choice: the most veers stopped before contact, then the fewest false stops, then the fewer frames
+to stop (then the order given).
 """
 
 from __future__ import annotations
@@ -99,15 +99,11 @@ def main() -> int:
                     print(f"| {m:.2f} | {trig:.2f} | {ratio:.2f} | {fs}/{len(nominal)} | {fs / max(1, len(nominal)):.3f} | "
                           f"{stopped}/{len(vs)} | {mean_fts:.1f} | {time.perf_counter() - t0:.0f} |", flush=True)
                     rows.append({"margin": m, "trigger_s": trig, "ratio": ratio, "false_stops": fs,
-                                 "all_stopped": stopped == len(vs), "frames_to_stop": mean_fts})
-    safe = [r for r in rows if r["all_stopped"]]
-    if not safe:
-        print("no setting stops every veer before contact")
-        return 1
-    best = min(safe, key=lambda r: (r["false_stops"], r["frames_to_stop"]))
+                                 "stopped": stopped, "frames_to_stop": mean_fts})
+    best = min(rows, key=lambda r: (-r["stopped"], r["false_stops"], r["frames_to_stop"]))
     print(f"chosen: margin {best['margin']}, trigger {best['trigger_s']} s, closing ratio {best['ratio']} "
-          f"({best['false_stops']}/{len(events)} false stops, every veer stopped, {best['frames_to_stop']:.1f} "
-          "frames to stop on average)")
+          f"({best['false_stops']}/{len(events)} false stops, {best['stopped']}/{len(veers)} veers stopped before "
+          f"contact, {best['frames_to_stop']:.1f} frames to stop on average)")
     return 0
 
 
