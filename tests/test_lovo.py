@@ -233,3 +233,9 @@ def test_tool_now_prior_is_the_last_labelled_context_frame_else_the_pair_prior()
     np.testing.assert_array_equal(maps[0], centre_prior(8, 16, (0.1, 0.1), at=(0.78125, 0.3125)))
     assert np.unravel_index(maps[0].argmax(), maps[0].shape) == (2, 12)   # the pixels whose centres are (12.5, 2.5)
     np.testing.assert_array_equal(maps[1], pair_maps[3])
+    # a sparse folder: frames 4 and 5 are not on disk and show frame 3, where the grasper is not
+    # labelled, nor the hook's last label (5) is shown: the hook's Gaussian sits at frame 3's tip
+    maps, fallback = lovo.tool_now_maps(index, np.array([0, 1]), positions, pair_maps, (0.1, 0.1), (8, 16),
+                                        on_disk={"V1": [1, 2, 3, 8, 9]})
+    assert fallback == 1
+    np.testing.assert_array_equal(maps[0], centre_prior(8, 16, (0.1, 0.1), at=(0.1, 0.1)))

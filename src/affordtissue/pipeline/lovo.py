@@ -211,20 +211,32 @@ def _read_fold(path: Path, key: str):
 # ----------------------------------------------------------------------------- one fold
 
 
-def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_frac, size) -> tuple[np.ndarray, int]:
+def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_frac, size,
+                  on_disk: dict | None = None) -> tuple[np.ndarray, int]:
     """The "where the tool is now" prior on the `test` rows: a Gaussian (the centre prior's sigma)
     at the centre of the acting instrument's labelled tip box on the last context frame where
     that instrument is labelled (any verb); the pair prior where no context frame has it.
-    `positions`: `cholect50.tool_positions`. Returns (maps, rows that fell back to the pair prior)."""
+    `positions`: `cholect50.tool_positions`; `on_disk`: {video: sorted frame numbers on disk}, for
+    a sparse folder where a context frame shows the last earlier frame on disk (its labels are
+    that frame's). Returns (maps, rows that fell back to the pair prior)."""
+    import bisect
+
     from affordtissue.evaluation.baselines import centre_prior
 
     h, w = (int(v) for v in size)
     out = np.empty((len(test), h, w), np.float32)
     fallback = 0
+    cases = own_cases(index)
     for k, row in enumerate(test):
-        video = own_cases(index)[row]
+        video = cases[row]
         where = positions.get(video, {}).get(str(index.columns["tool"][row]), {})
-        frame = next((int(f) for f in index.frame_indices[row][::-1] if int(f) in where), None)
+        disk = (on_disk or {}).get(video)
+
+        def shown(f: int, disk=disk) -> int:
+            i = bisect.bisect_right(disk, f) if disk else 0
+            return disk[i - 1] if disk and i else f
+
+        frame = next((shown(int(f)) for f in index.frame_indices[row][::-1] if shown(int(f)) in where), None)
         if frame is None:
             out[k] = pair_maps[int(index.columns["pair"][row])]
             fallback += 1
@@ -233,7 +245,7 @@ def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_fra
     return out, fallback
 
 
-def _priors(index, rule, size, positions=None):
+def _priors(index, rule, size, positions=None, on_disk=None):
     """(name -> per-frame records) of the priors on the test rows, built from the onset training
     rows (never the concurrent ones: every recipe is compared with the same priors); with
     `positions` (CholecT50 labels) also `tool_now` (`tool_now_maps`), and its fallback count."""
@@ -256,7 +268,7 @@ def _priors(index, rule, size, positions=None):
     }
     fallback = None
     if positions is not None:
-        preds["tool_now"], fallback = tool_now_maps(index, test, positions, pair_maps, frac, (h, w))
+        preds["tool_now"], fallback = tool_now_maps(index, test, positions, pair_maps, frac, (h, w), on_disk)
     out = {}
     for name, p in preds.items():
         recs = score_frames(p, index.polygons[test], index.centroids[test], index.sigmas[test],
@@ -309,7 +321,7 @@ def _own_ids(records: list[dict]) -> list[dict]:
 
 
 def run_fold(params: dict, roles_data, held_out: str, seeds, device, train_videos=None, positions=None,
-             priors: bool = True) -> tuple[dict, dict, dict]:
+             priors: bool = True, on_disk=None) -> tuple[dict, dict, dict]:
     """Train every seed and score one fold on its rows of the roles cache (`fold_view`): trained
     on `train_videos` (default: every other video), concurrent samples as
     params.importer.concurrent says; with `priors`, the priors scored on the same frames.
@@ -349,7 +361,7 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device, train_video
                  timings["train_s"][str(s)])
     prior_recs, fallback = {}, None
     if priors:
-        got, fallback = _priors(index, rule, params.targets.px, positions)
+        got, fallback = _priors(index, rule, params.targets.px, positions, on_disk)
         prior_recs = {name: _own_ids(r) for name, r in got.items()}
     records.update(prior_recs)
     for name, r in prior_recs.items():
@@ -605,11 +617,14 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
     if len(grid) > 1 and len(cases) < 3:
         raise ValueError(f"lovo.recipes: choosing among {len(grid)} recipes by inner folds needs at least three "
                          f"videos (an outer fold's training videos are held out in turn), got {cases}")
-    positions = None
+    positions = on_disk = None
     if params.data.source == "cholect50":
         from affordtissue.data.importers.cholect50 import tool_positions
+        from affordtissue.io.video import scan_frame_folder
 
         positions = tool_positions(params.data.input, params.importer.tool_names())
+        on_disk = {e.case_id: scan_frame_folder(e.video, params.decode.missing_frames)[0]
+                   for e in events if Path(e.video).is_dir()}
     device = device_of(params)
     roles = manifest.parent / "roles.csv"  # the roles' tracks and tips beside it: the decode of its folder reads them
     side = roles_manifest(events, roles)
@@ -633,7 +648,7 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
             name = "fold.json" if len(grid) == 1 else f"fold-{r}.json"
             key = fold_key(rp, seeds, [roles, *side], frames, held_out=v)
             doc, recs, tim, _ = _cached_fold(fdir / name, key, lambda rp=rp: run_fold(
-                rp, data(), v, seeds, device, trains, positions))
+                rp, data(), v, seeds, device, trains, positions, on_disk=on_disk))
             per_recipe[r]["docs"][v], timings["folds"][v][r] = doc, tim
             per_recipe[r]["records"].append(recs)
         inner = {}
