@@ -283,7 +283,8 @@ def test_monitor_score_on_the_tiny_runs_events_and_veers_with_the_true_region(ti
 
     H_, W_ = tiny_run.configs["synth"].height, tiny_run.configs["synth"].width
     nominal = []
-    for ev in tiny_run.events:
+    events = [e for e in tiny_run.events if e.kind == "onset"]  # nominal approaches (no concurrent events)
+    for ev in events:
         track = load_track(ev)  # annotated on [first_frame, onset]: other frames hold the nearest annotation
         annotated = np.flatnonzero(labelled_frames(track))
         nearest = annotated[np.abs(np.arange(len(track))[:, None] - annotated[None]).argmin(axis=1)]
@@ -295,12 +296,12 @@ def test_monitor_score_on_the_tiny_runs_events_and_veers_with_the_true_region(ti
         veers.append(score_veer(TruthRegion(np.load(v["track"]), (H_, W_), ClipSpec(4, 2, (8, 8))), v))
     s = MonitorScore(nominal, veers).summary()
     # unknown: the frames where the acting tool's tip is out of view (the contract records no tip there)
-    hidden = [~np.isfinite(load_tips(e)[e.first_frame:e.onset_frame]).all(axis=1) for e in tiny_run.events]
-    assert s["nominal_events"] == len(tiny_run.events) and s["false_stops"] == 0
+    hidden = [~np.isfinite(load_tips(e)[e.first_frame:e.onset_frame]).all(axis=1) for e in events]
+    assert s["nominal_events"] == len(events) and s["false_stops"] == 0
     assert s["unknown_share"] == pytest.approx(np.concatenate(hidden).mean(), abs=1e-3)
     assert s["veer_events"] == 6 and s["veers_stopped"] == 6  # every veer of every pair is stopped ...
     assert all(not r["stopped_before_start"] and r["frames_to_stop"] > 0 for r in veers)  # ... after it starts
-    ev = tiny_run.events[0]
+    ev = events[0]
     assert nominal[0]["frames"] == ev.onset_frame - ev.first_frame
 
 

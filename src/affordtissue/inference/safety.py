@@ -70,9 +70,12 @@ log = logging.getLogger(__name__)
 
 STATUSES = ("inside", "outside", "unknown")
 ENGAGE_FRAC = 0.15  # default engage_px as a fraction of the frame diagonal
-# for_fps's margin_frac: chosen on the validation events and veering clips of another unseen
-# case, never the test split (benchmarks/monitor_margin.py; docs/safety-monitor.md).
-MARGIN_FRAC = 0.04
+# for_fps's margin_frac, trigger time and heading cone: chosen together on the validation events
+# and the veering clips of another unseen case, never the test split (benchmarks/monitor_margin.py;
+# docs/safety-monitor.md).
+MARGIN_FRAC = 0.01
+TRIGGER_S = 0.24
+CLOSING_RATIO = 0.0
 
 
 @dataclass(frozen=True)
@@ -106,14 +109,14 @@ class MonitorConfig:
 
     @classmethod
     def for_fps(cls, fps: float, **overrides) -> "MonitorConfig":
-        """Windows in seconds rather than frames: closing over 0.2 s, stop after 0.12 s of
+        """Windows in seconds rather than frames: closing over 0.2 s, stop after TRIGGER_S of
         violations, cleared after 0.2 s of safe frames (each at least 2 frames), predictions
-        smoothed over 0.8 s, and the MARGIN_FRAC tolerance; 25 fps gives the defaults but the
-        smoothing and the margin."""
+        smoothed over 0.8 s, the MARGIN_FRAC tolerance and the CLOSING_RATIO heading cone (0: a
+        tip that does not recede from the region is closing in)."""
         f = float(fps)
-        base = {"closing_window": max(2, round(0.2 * f)), "trigger_frames": max(2, round(0.12 * f)),
+        base = {"closing_window": max(2, round(0.2 * f)), "trigger_frames": max(2, round(TRIGGER_S * f)),
                 "clear_frames": max(2, round(0.2 * f)), "smooth_frames": max(1.0, 0.8 * f),
-                "margin_frac": MARGIN_FRAC}
+                "margin_frac": MARGIN_FRAC, "min_closing_ratio": CLOSING_RATIO}
         return cls(**{**base, **overrides})
 
     @property
