@@ -42,7 +42,9 @@ vision_encoder.stages.swin3d_t: [3, 4]
 ablations.variants.pixels_control: {vision_encoder.name: pixels, model.patch: 4}
 # `affordtissue lovo` chooses per outer fold between training on pre-onset samples only and adding
 # the concurrent-action samples (every labelled tip box during an action), by inner
-# leave-one-video-out on that fold's training videos (docs/real-data.md).
+# leave-one-video-out on that fold's training videos (docs/real-data.md). Over all three
+# development videos pre-onset training scored higher, so the pipeline preset trains without them.
+importer.concurrent: false
 lovo.recipes:
   pre_onset: {importer.concurrent: false}
   concurrent: {importer.concurrent: true}

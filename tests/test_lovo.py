@@ -26,7 +26,8 @@ needs_dev = pytest.mark.skipif(not (DEV / "labels" / "VID68.json").exists(),
 CUT = {"VID68": 75, "VID70": 190, "VID73": 300}
 TINY = ["clip.px=[32,32]", "clip.frames=4", "targets.px=[16,16]", "model.dim=32", "model.depth=1",
         "model.heads=2", "model.text_hidden=32", "train.epochs=2", "train.batch_size=8",
-        "vision_encoder.amp=bf16", "device=cpu", "vision_encoder.stages.efficientnet_lite0=[2,3]", "lovo.recipes={}"]
+        "vision_encoder.amp=bf16", "device=cpu", "vision_encoder.stages.efficientnet_lite0=[2,3]", "lovo.recipes={}",
+        "importer.concurrent=true"]
 
 
 def _few_frames(dst: Path) -> tuple[Path, Path]:
@@ -47,10 +48,10 @@ def _few_frames(dst: Path) -> tuple[Path, Path]:
 
 def _lovo(labels, videos, work, out, *extra) -> int:
     args = ["lovo", "--labels", str(labels), "--frames-root", str(videos), "--params", str(REPO / "params.yaml"),
-            "--preset", "cholect50", "--seeds", "0", "1", "--work", str(work), "--out", str(out), *extra]
+            "--preset", "cholect50", "--seeds", "0", "1", "--work", str(work), "--out", str(out)]
     for s in TINY:
         args += ["-S", s]
-    return cli_main(args)
+    return cli_main(args + list(extra))  # a test's own -S after TINY's
 
 
 @pytest.mark.slow

@@ -158,7 +158,8 @@ def test_own_manifest_from_a_cholect50_video_runs_end_to_end(tmp_path):
     run([str(Path(sys.executable).with_name("affordtissue")), "import-cholect50",
          "--labels", str(DEV / "labels" / "VID70.json"), "--frames-root", str(DEV / "videos"),
          "--out", "data/cholect50/manifest.csv", "--anticipation-s", "5"], proj)
-    events = (proj / "data/cholect50/manifest.csv").read_text().count("cholect50,")
+    rows = (proj / "data/cholect50/manifest.csv").read_text().splitlines()[1:]
+    events = sum("cholect50," in r and not r.endswith(",concurrent") for r in rows)  # onset events
     log = run([dvc(), "repro"], proj)
     assert {"import", "decode", "train", "evaluate", "baselines", "report"} <= ran_stages(log)
     assert not (proj / "data/synthetic/videos").exists()  # nothing synthetic was rendered

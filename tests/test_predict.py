@@ -100,8 +100,8 @@ def test_region_polygon():
     assert np.allclose(low, poly)
 
 
-def predict_cli(tiny_run, tmp_path, *extra, video=None, out="out"):
-    ev = tiny_run.events[0]
+def predict_cli(tiny_run, tmp_path, *extra, video=None, out="out", event=None):
+    ev = event or tiny_run.events[0]
     argv = ["predict", "--checkpoint", str(tiny_run.checkpoint), "--video", str(video or ev.video),
             "--tool", ev.tool, "--action", ev.action, "--out", str(tmp_path / out), *extra]
     return cli.main(argv)
@@ -361,7 +361,7 @@ def test_predicts_region_is_the_region_evaluate_scored(tiny_run, tmp_path):
     ev = next(x for x in tiny_run.events if x.event_id == idx.columns["event_id"][r])
     t0 = int(idx.columns["t0"][r])
     pred = resize_heatmap(probs[0], ev.height, ev.width)
-    assert predict_cli(tiny_run, tmp_path, "--frames", str(t0), "--overlay", "none", video=ev.video) == 0
+    assert predict_cli(tiny_run, tmp_path, "--frames", str(t0), "--overlay", "none", event=ev) == 0
     doc = json.loads((tmp_path / "out" / "regions.json").read_text())
     (rec,) = doc["frames"]
     assert doc["threshold_mode"] == scored.mode and doc["threshold"] == scored.threshold

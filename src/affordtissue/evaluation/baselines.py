@@ -18,7 +18,7 @@ from affordtissue.constants import PAIR_NAMES
 from affordtissue.data.regions import RegionRule
 from affordtissue.data.samples import SampleIndex
 from affordtissue.data.targets import resize_heatmap
-from affordtissue.evaluation.metrics import score_frames, summarize
+from affordtissue.evaluation.metrics import pre_onset, score_frames, summarize
 
 log = logging.getLogger(__name__)
 
@@ -101,9 +101,10 @@ def _score(index: SampleIndex, rows, preds, rule: RegionRule) -> tuple[dict, lis
 
 def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test") -> tuple[dict, dict]:
     """({"pair_prior": summary, "centre_prior": summary}, {name: per-frame records}) on a split's
-    view-0 samples (the frames evaluate scores, in its order)."""
-    train = index.select("train", views=False)
-    test = index.select(split, views=False)
+    view-0 pre-onset samples (the frames evaluate scores, in its order), built from the train
+    split's (`metrics.pre_onset`: concurrent-action samples neither build nor score a prior)."""
+    train = pre_onset(index, index.select("train", views=False))
+    test = pre_onset(index, index.select(split, views=False))
     if len(train) == 0 or len(test) == 0:
         raise ValueError(f"{index.path}: baselines need train and {split} samples "
                          f"(view 0: {len(train)} train, {len(test)} {split})")

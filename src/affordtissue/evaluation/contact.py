@@ -48,7 +48,7 @@ def contact_sheet(events, path, meta: dict | None = None, before_s=BEFORE_S, mis
     Videos of other sizes than the first row's are scaled to its width."""
     meta = meta or {}
     rows = []
-    for e in pick_events(events, meta):
+    for e in pick_events([e for e in events if e.kind == "onset"], meta):  # pre-onset frames only
         idx = [min(max(e.first_frame, e.onset_frame - int(round(s * e.fps))), e.last_frame) for s in before_s]
         frames = read_frames(e.video, idx, missing_frames)
         track = load_track(e)

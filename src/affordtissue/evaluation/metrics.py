@@ -267,6 +267,13 @@ def score_frames(
     return records
 
 
+def pre_onset(index, rows) -> np.ndarray:
+    """`rows` of a sample index less the concurrent-action samples (target frame at or after the
+    onset): training data, never scored and never a prior's."""
+    rows = np.asarray(rows, dtype=np.int64)
+    return rows[np.asarray(index.columns["t0"])[rows] < np.asarray(index.columns["onset"])[rows]]
+
+
 def _mean_block(recs: list[dict]) -> dict:
     block = {k: (round(float(np.mean([r[k] for r in recs])), 6) if recs else None) for k in METRIC_KEYS}
     block["n"] = len(recs)

@@ -31,8 +31,11 @@ def score_rows(probs: np.ndarray, data: CachedData | StreamedData, rows, rule: R
 
 def evaluate_model(model, data: CachedData | StreamedData, device, rule: RegionRule, batch_size: int = 64,
                    split: str = "test", fps: dict | None = None):
-    """(summary, per-frame records, probabilities, rows) of a decoder on a split's view-0 samples."""
-    rows = data.index.select(split, views=False)
+    """(summary, per-frame records, probabilities, rows) of a decoder on a split's view-0 pre-onset
+    samples (a concurrent-action sample, t0 at or after its onset, is training data, never scored)."""
+    from affordtissue.evaluation.metrics import pre_onset
+
+    rows = pre_onset(data.index, data.index.select(split, views=False))
     if len(rows) == 0:
         raise ValueError(f"{data.index.path}: no {split} samples to evaluate")
     probs = torch.sigmoid(predict_logits(model, data, rows, device, batch_size)).numpy()

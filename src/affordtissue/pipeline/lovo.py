@@ -254,10 +254,9 @@ def _priors(index, rule, size, positions=None, on_disk=None):
         mean_sigma_frac,
         pair_prior,
     )
-    from affordtissue.evaluation.metrics import score_frames
+    from affordtissue.evaluation.metrics import pre_onset, score_frames
 
-    train = index.select("train", views=False)
-    train = train[~concurrent_rows(index)[train]]
+    train = pre_onset(index, index.select("train", views=False))
     test = index.select("test", views=False)
     h, w = (int(v) for v in size)
     pairs = index.columns["pair"][test]

@@ -382,8 +382,7 @@ def import_contract(index, root, settings: ContractImportConfig, tools: dict, ac
             act_end = doc["action_range"].get("end")
             stop = (act_end if isinstance(act_end, int) and not isinstance(act_end, bool) else end) - start
             during = [t for t in sorted(contacts) if onset <= t <= stop]
-            if not during:
-                skipped["concurrent:no_contact_from_onset"] += 1
+            if not during:  # no contact point from the onset on: no concurrent event
                 continue
             tracks[f"{eid}-c"] = track
             events.append(dataclasses.replace(
