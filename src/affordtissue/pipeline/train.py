@@ -184,10 +184,12 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         history.append(rec)
         if live is not None:
             # What a user compares across runs: losses and validation metrics. The lr schedule and
-            # the epoch's wall time would show as a change on every `dvc metrics diff`.
+            # the epoch's wall time would show as a change on every `dvc metrics diff`. Names
+            # without '@' and '.': DVC's plot templates read them as syntax (no smoothed line).
             for k, v in rec.items():
                 if k not in ("epoch", "best", "lr", "epoch_s"):
-                    live.log_metric(k if k.startswith("val_") else f"train/{k}", v)
+                    name = k.replace("@", "_").replace(".", "_")
+                    live.log_metric(name if k.startswith("val_") else f"train/{name}", v)
             live.next_step()
         log.info("epoch %d/%d: %s", epoch + 1, train_cfg.epochs, ", ".join(
             f"{k} {v:.4g}" for k, v in rec.items() if k not in ("epoch", "best") and isinstance(v, float)))
