@@ -29,7 +29,12 @@ reads works the same way, e.g. `--preset '' -S data.source=affordtissue -S data.
    are built from the fold's training rows (`baselines.pair_prior`, `baselines.centre_prior`)
    and scored on the same held-out frames with the same metrics (`metrics.score_frames`);
 4. pool: per seed the held-out frames of every fold scored together (each frame by the model of
-   the fold that held its video out), and the mean and sd over seeds.
+   the fold that held its video out), and the mean and sd over seeds, with 95% intervals from a
+   bootstrap over the held-out events and paired verdicts against the priors (`event_intervals`).
+
+With two or more `lovo.recipes` each outer fold also runs inner folds on its own training videos
+to pick a recipe (nested selection, `evaluate_lovo`); concurrent-action events (train role only)
+enter a fold's training rows when its recipe's `importer.concurrent` is on.
 
 Outputs: `<out>/lovo.json` (per fold and pooled: the model per seed and its mean and sd, the two
 priors; the params it ran with and the folds' train/test videos), `<out>/lovo.md` (the tables),
