@@ -9,7 +9,7 @@ A margin is a fraction of the frame diagonal: a tip that near the predicted regi
 inside it (MonitorConfig.margin_frac); the trigger is the time of consecutive violating frames
 that raises a stop (MonitorConfig.trigger_frames at the clip's fps); the ratio is the share of
 its motion a tip must gain on the region to count as closing in (MonitorConfig.min_closing_ratio;
-0.5: heading within about 60 degrees of it, 0: any heading that does not recede). The committed
+0.5: heading within about 60 degrees of it, 0: any heading that gains min_closing_px). The committed
 checkpoint's predictor runs once per refresh frame (its heatmaps are cached across settings: only
 the monitor's rule differs). Reads the import stage's manifest and data.root; never the test
 split, nor the veers the monitor stage scores (case 1000). Prints one row per setting and the

@@ -111,8 +111,8 @@ class MonitorConfig:
     def for_fps(cls, fps: float, **overrides) -> "MonitorConfig":
         """Windows in seconds rather than frames: closing over 0.2 s, stop after TRIGGER_S of
         violations, cleared after 0.2 s of safe frames (each at least 2 frames), predictions
-        smoothed over 0.8 s, the MARGIN_FRAC tolerance and the CLOSING_RATIO heading cone (0: a
-        tip that does not recede from the region is closing in)."""
+        smoothed over 0.8 s, the MARGIN_FRAC tolerance and the CLOSING_RATIO heading cone (0: none;
+        gaining min_closing_px on the region over the window is closing in, whatever the heading)."""
         f = float(fps)
         base = {"closing_window": max(2, round(0.2 * f)), "trigger_frames": max(2, round(TRIGGER_S * f)),
                 "clear_frames": max(2, round(0.2 * f)), "smooth_frames": max(1.0, 0.8 * f),
