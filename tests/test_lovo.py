@@ -57,6 +57,7 @@ def _lovo(labels, videos, work, out, *extra) -> int:
 @pytest.mark.slow
 @needs_dev
 def test_lovo_command_end_to_end_holds_each_video_out(tmp_path, monkeypatch):
+    from affordtissue.evaluation.metrics import concurrent_rows
     from affordtissue.pipeline import decode, embed, lovo
 
     calls = {"decode": 0, "embed_video": 0}
@@ -101,7 +102,7 @@ def test_lovo_command_end_to_end_holds_each_video_out(tmp_path, monkeypatch):
             (tmp_path / "work" / vid / "fold.json").read_text())["records"]["model"]["0"])
         # concurrent samples (importer.concurrent in params.yaml) train, never test; the tool-now prior scores
         assert fold["concurrent_samples"] > 0 and "tool_now" in fold and fold["tool_now_fallback"] <= n
-        assert not lovo.concurrent_rows(roles)[split == "test"].any()
+        assert not concurrent_rows(roles)[split == "test"].any()
     pooled = doc["pooled"]
     assert pooled["model"]["seeds"]["1"]["overall"]["n"] == pooled["pair_prior"]["overall"]["n"] == n_test
     iv = pooled["intervals"]["model"]["pck@0.1"]

@@ -267,11 +267,16 @@ def score_frames(
     return records
 
 
+def concurrent_rows(index) -> np.ndarray:
+    """Per row of a sample index, whether it is a concurrent-action sample (target frame at or
+    after the onset): training data, never scored and never a prior's."""
+    return np.asarray(index.columns["t0"]) >= np.asarray(index.columns["onset"])
+
+
 def pre_onset(index, rows) -> np.ndarray:
-    """`rows` of a sample index less the concurrent-action samples (target frame at or after the
-    onset): training data, never scored and never a prior's."""
+    """`rows` of a sample index less the concurrent-action samples (`concurrent_rows`)."""
     rows = np.asarray(rows, dtype=np.int64)
-    return rows[np.asarray(index.columns["t0"])[rows] < np.asarray(index.columns["onset"])[rows]]
+    return rows[~concurrent_rows(index)[rows]]
 
 
 def _mean_block(recs: list[dict]) -> dict:

@@ -148,15 +148,12 @@ def own_cases(index) -> np.ndarray:
     return np.array([c.removesuffix(TEST_ROLE) for c in index.columns["case_id"].astype(str)])
 
 
-def concurrent_rows(index) -> np.ndarray:
-    """Rows of concurrent-action samples (target frame at or after the onset)."""
-    return np.asarray(index.columns["t0"]) >= np.asarray(index.columns["onset"])
-
-
 def fold_splits(index, held_out: str, train_videos=None, concurrent: bool = True) -> np.ndarray:
     """The split of each row of the roles store in the fold that holds `held_out` out: its
     test-role rows `test`, the training-role rows of `train_videos` (default: every other video)
     `train` (less the concurrent samples unless `concurrent`), every other row ''."""
+    from affordtissue.evaluation.metrics import concurrent_rows
+
     test_role = np.char.endswith(index.columns["case_id"].astype(str), TEST_ROLE)
     case = own_cases(index)
     held = case == held_out
@@ -241,7 +238,7 @@ def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_fra
             i = bisect.bisect_right(disk, f) if disk else 0
             return disk[i - 1] if disk and i else f
 
-        frame = next((shown(int(f)) for f in index.frame_indices[row][::-1] if shown(int(f)) in where), None)
+        frame = next((g for g in (shown(int(f)) for f in index.frame_indices[row][::-1]) if g in where), None)
         if frame is None:
             out[k] = pair_maps[int(index.columns["pair"][row])]
             fallback += 1
@@ -332,7 +329,7 @@ def run_fold(params: dict, roles_data, held_out: str, seeds, device, train_video
 
     Returns (fold document, {"model": {seed: records}, "pair_prior": records, ...}, timings)."""
     from affordtissue.data.regions import RegionRule
-    from affordtissue.evaluation.metrics import summarize
+    from affordtissue.evaluation.metrics import concurrent_rows, summarize
     from affordtissue.evaluation.scoring import evaluate_model
     from affordtissue.pipeline.train import train_decoder
 
@@ -577,12 +574,12 @@ def _cached_fold(path: Path, key: str, run):
     done = _read_fold(path, key)
     if done is not None:
         log.info("lovo: %s is done with these params and seeds; kept", path)
-        return done["doc"], done["records"], done["timings"], True
+        return done["doc"], done["records"], done["timings"]
     t = time.perf_counter()
     doc, recs, tim = run()
     tim["fold_s"] = round(time.perf_counter() - t, 2)
     write_json(path, {"key": key, "doc": doc, "records": recs, "timings": tim})
-    return doc, recs, tim, False
+    return doc, recs, tim
 
 
 def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
@@ -651,7 +648,7 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
         for r, rp in grid.items():
             name = "fold.json" if len(grid) == 1 else f"fold-{r}.json"
             key = fold_key(rp, seeds, [roles, *side], frames, held_out=v)
-            doc, recs, tim, _ = _cached_fold(fdir / name, key, lambda rp=rp: run_fold(
+            doc, recs, tim = _cached_fold(fdir / name, key, lambda rp=rp: run_fold(
                 rp, data(), v, seeds, device, trains, positions, on_disk=on_disk))
             per_recipe[r]["docs"][v], timings["folds"][v][r] = doc, tim
             per_recipe[r]["records"].append(recs)
@@ -661,7 +658,7 @@ def evaluate_lovo(work, out, params: dict, seeds, videos=None) -> dict:
                 recs = []
                 for w in trains:
                     key = fold_key(rp, seeds, [roles, *side], frames, held_out=f"{v}/inner/{w}")
-                    _, rec, tim, _ = _cached_fold(fdir / f"inner-{w}-{r}.json", key, lambda rp=rp, w=w: run_fold(
+                    _, rec, tim = _cached_fold(fdir / f"inner-{w}-{r}.json", key, lambda rp=rp, w=w: run_fold(
                         rp, data(), w, seeds, device, [c for c in trains if c != w], priors=False))
                     timings["folds"][v][f"inner-{w}-{r}"] = tim
                     recs.append(rec)
