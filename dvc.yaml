@@ -176,9 +176,11 @@ stages:
   embed_text:
     # One store per text encoder the params need (the main model's and every ablation's): derived
     # from params, so `dvc exp run -S text_encoder.name=siglip2` builds the store it trains on.
-    # persist: current stores are kept and verified, not re-encoded.
-    cmd: python stages/embed_text.py --params params.yaml --out-dir data/embeddings/text
+    # persist: current stores are kept and verified, not re-encoded. data/weights holds every
+    # weights file or folder the params name (--weights-dir refuses one elsewhere): DVC sees it change.
+    cmd: python stages/embed_text.py --params params.yaml --out-dir data/embeddings/text --weights-dir data/weights
     deps:
+    - data/weights
     - stages/embed_text.py
     - src/affordtissue/__init__.py
     - src/affordtissue/cli.py
@@ -218,12 +220,16 @@ stages:
         persist: true
 
   embed_video:
+    # One store per stores.video entry; data/weights as for embed_text (a changed file there reruns
+    # every video store, since DVC cannot name one entry's weights file per stage).
     foreach: ${stores.video}
     do:
       cmd: >-
         ${embed.launcher} stages/embed_video.py --params params.yaml --samples data/decoded/samples.h5
         --encoder ${item.encoder} --context ${item.context} --out data/embeddings/video_${key}.zarr
+        --weights-dir data/weights
       deps:
+      - data/weights
       - data/decoded/samples.h5
       - stages/embed_video.py
       - src/affordtissue/__init__.py

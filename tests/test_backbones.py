@@ -228,13 +228,21 @@ def test_the_embed_video_stage_reads_only_its_own_encoders_weights_and_stages():
     json.dumps(params)
 
 
+def _outs(proj) -> dict:
+    """Each stage's recorded outputs in the project's dvc.lock."""
+    import yaml
+
+    return {k: v.get("outs") for k, v in yaml.safe_load((proj / "dvc.lock").read_text())["stages"].items()}
+
+
 # ---- through DVC ----
 
 @pytest.mark.slow
 def test_backbones_by_name_embed_train_evaluate_and_predict_through_dvc(tiny_project, tmp_path):
     """A timm CNN, a timm ViT and a VideoMAE-style model as extra video stores (local weights), a
     BERT-style text encoder as an ablation variant's: one `dvc repro` on a copy of the tiny
-    project embeds only the new stores, trains the main model on the timm CNN's store and every
+    project embeds the new stores (and the existing one again, byte for byte: the weights folder
+    changed), trains the main model on the timm CNN's store and every
     variant on its own; `affordtissue predict` runs the checkpoint live; and the predictor refuses
     a checkpoint whose encoder id, revision or weights hash differs from the live encoder's."""
     import copy
@@ -250,8 +258,7 @@ def test_backbones_by_name_embed_train_evaluate_and_predict_through_dvc(tiny_pro
     from affordtissue.model.checkpoint import load_checkpoint, save_checkpoint
 
     proj = tiny_project.copy_to(tmp_path / "proj")
-    w = tmp_path / "weights"
-    w.mkdir()
+    w = proj / "data" / "weights"  # the embed stages' dependency: they refuse weights elsewhere
     p = yaml.safe_load((proj / "params.yaml").read_text())
     encoders = {"timm-test_resnet": (timm_file("test_resnet", w / "resnet.safetensors"), [2, 3]),
                 "timm-test_vit": (timm_file("test_vit", w / "vit.pth"), [3]),
@@ -267,12 +274,15 @@ def test_backbones_by_name_embed_train_evaluate_and_predict_through_dvc(tiny_pro
                                   "videomae": {"vision_encoder.name": "hf-tiny--videomae"},
                                   "bert": {"text_encoder.name": "hf-tiny--bert"}}
     (proj / "params.yaml").write_text(yaml.safe_dump(p, sort_keys=False))
+    lock_before = _outs(proj)
     t = time.perf_counter()
     log = run([dvc(), "repro", "train", "evaluate", "ablate"], proj)
     ran = ran_stages(log)
     assert {"embed_text", "train", "evaluate", "ablate@vit", "ablate@videomae", "ablate@bert",
             *(f"embed_video@{n}_clip" for n in encoders)} <= ran, log[-3000:]
-    assert "embed_video@efficientnet_lite0_clip" not in ran  # the existing store stays cached
+    # new files in data/weights rerun the existing store too (one folder is every embed stage's
+    # dependency); it comes out byte for byte the same
+    assert lock_before["embed_video@efficientnet_lite0_clip"] == _outs(proj)["embed_video@efficientnet_lite0_clip"]
     seconds = time.perf_counter() - t
 
     attrs = dict(zarr.open_group(str(proj / "data/embeddings/video_hf-tiny--videomae_clip.zarr"), mode="r").attrs)

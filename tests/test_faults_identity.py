@@ -4,7 +4,8 @@ CholecT50 importer, is tests/test_cholect50.py's).
 1. a params file changed while a stage ran: train / evaluate / ablate refuse to write; evaluate
    compares the checkpoint's record with params.yaml; the DVC race (`dvc exp run -S` refused
    while `dvc repro train` runs) leaves no dvc.lock entry for the wrong params.
-2. the vision weights' file is part of the stores' identity (a state-dict file, the wheel's .pth).
+2. the vision weights' file is part of the stores' identity (a state-dict file, the wheel's .pth),
+   and of the DVC embed stages' (data/weights, a dependency; a weights file elsewhere refused).
 3. the decoded samples' fingerprint covers the frames' bytes: re-decoded pixels rebuild a store.
 4. .dvcignore holds the store builds' working names: a killed embed changes no dependency.
 6. a checkpoint with a non-finite weight is refused at load.
@@ -243,6 +244,79 @@ def test_2_a_changed_weights_file_makes_the_store_stale(tiny_run, tmp_path, caps
     assert main(argv) == 0  # the embed stage rebuilds it for the new file
     assert read_attrs(store)["weights_sha256"] == file_sha256(weights) != before
     load_cache(samples, stores, **cache_sections(load_params(params)))
+
+
+def test_2_the_embed_stages_refuse_a_weights_file_outside_their_weights_folder(tiny_run, tmp_path, capsys):
+    from test_embed import write_decoded
+
+    from affordtissue.cli import main
+
+    weights = _lite_weights(tmp_path)  # tmp_path/w/lite0.pth
+    wdir = tmp_path / "data" / "weights"
+    wdir.mkdir(parents=True)
+    params, stores = _project(tiny_run, tmp_path, **{"vision_encoder.name": "efficientnet_lite0",
+                                                     "vision_encoder.weights.efficientnet_lite0": str(weights)})
+    samples = write_decoded(tmp_path / "samples.h5")
+    store = stores / "video_efficientnet_lite0_clip.zarr"
+    argv = ["embed-video", "--params", str(params), "--samples", str(samples), "--out", str(store),
+            "--weights-dir", str(wdir)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"vision_encoder.weights.efficientnet_lite0 = {str(weights)!r} lies outside {wdir}" in err
+    assert not store.exists()
+
+
+def test_2_require_tracked_takes_names_and_paths_under_the_folder(tmp_path):
+    from affordtissue.encoders.weights import require_tracked
+
+    wdir = tmp_path / "data" / "weights"
+    (wdir / "hf-folder").mkdir(parents=True)
+    (wdir / "a.pth").write_bytes(b"x")
+    (tmp_path / "b.pth").write_bytes(b"y")
+    for ok in ("none", "imagenet", "hub@main", "KINETICS400_V1", str(wdir / "a.pth"), str(wdir / "hf-folder"),
+               str(wdir / "missing.pth")):  # a missing file is the loader's error, naming it
+        require_tracked(ok, "p", wdir)
+    for bad in (str(tmp_path / "b.pth"), str(wdir / ".." / ".." / "b.pth"), str(tmp_path)):
+        with pytest.raises(ValueError, match=r"p = .* lies outside .*weights, the folder the DVC embed stages depend on"):
+            require_tracked(bad, "p", wdir)
+
+
+def test_2_a_changed_weights_file_makes_dvc_list_the_embed_stages(tmp_path, monkeypatch):
+    """The repository's own embed stages, recorded by `dvc commit` over placeholder inputs: a
+    weights file under data/weights rewritten afterwards makes `dvc status` list both."""
+    from dvc.repo import Repo
+
+    pipeline = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    for name in ("embed_text", "embed_video"):
+        stage = pipeline[name].get("do", pipeline[name])
+        assert "data/weights" in stage["deps"] and "--weights-dir data/weights" in " ".join(stage["cmd"].split())
+    root = tmp_path / "repo"
+    for name in ("dvc.yaml", "params.yaml", "stages", "src", "data/weights"):
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree if (REPO / name).is_dir() else shutil.copy)(REPO / name, root / name)
+    weights = root / "data" / "weights" / "lite0.pth"
+    weights.write_bytes(b"weights one")
+    _set(root / "params.yaml", **{"vision_encoder.weights.efficientnet_lite0": "data/weights/lite0.pth"})
+    key = f"{yaml.safe_load((root / 'params.yaml').read_text())['vision_encoder']['name']}_clip"
+    for placeholder in ("data/decoded/samples.h5", f"data/embeddings/video_{key}.zarr/zarr.json",
+                        "data/embeddings/text/minilm.zarr/zarr.json"):
+        (root / placeholder).parent.mkdir(parents=True, exist_ok=True)
+        (root / placeholder).write_text("{}")
+    monkeypatch.chdir(root)
+    repo = Repo.init(str(root), no_scm=True)
+    targets = ["embed_text", f"embed_video@{key}"]
+    try:
+        repo.config["core"]["analytics"] = False
+        for t in targets:
+            repo.commit(t, force=True)
+        repo._reset()
+        assert repo.status(targets) == {}
+        weights.write_bytes(b"weights two")  # same name, other bytes
+        repo._reset()
+        changed = repo.status(targets)
+        assert changed == {t: [{"changed deps": {"data/weights": "modified"}}] for t in targets}, changed
+    finally:
+        repo.close()
 
 
 def test_2_and_9_the_wheel_file_is_checked_by_its_name_and_a_missing_one_is_named(tmp_path, monkeypatch):

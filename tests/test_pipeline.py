@@ -42,7 +42,7 @@ def tiny_params() -> dict:
 def make_project(tmp: Path, params: dict) -> Path:
     proj = tmp / "proj"
     proj.mkdir()
-    for name in ("dvc.yaml", "stages", "src", "metrics/external", "presets"):
+    for name in ("dvc.yaml", "stages", "src", "metrics/external", "presets", "data/weights"):
         src = ROOT / name
         (proj / name).parent.mkdir(parents=True, exist_ok=True)
         (shutil.copytree if src.is_dir() else shutil.copy)(src, proj / name)
@@ -212,13 +212,12 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_projec
 
     p = tiny_params()
     proj = tiny_project.copy_to(tmp_path / "proj")
-    weights = tmp_path / "weights"
-    weights.mkdir()
+    weights = proj / "data" / "weights"  # the embed stages' dependency: they refuse weights elsewhere
     torch.manual_seed(0)
     torch.save(swin3d_t().state_dict(), weights / "swin3d_t.pth")
     torch.save(r3d_18().state_dict(), weights / "r3d_18.pth")
-    _tiny_siglip2_folder(tmp_path / "siglip2", all_prompts(p["text_encoder"]["template"], p["text_encoder"]["surgery"])[0])
-    stand_in = [f"text_encoder.siglip2_model={tmp_path / 'siglip2'}",
+    _tiny_siglip2_folder(weights / "siglip2", all_prompts(p["text_encoder"]["template"], p["text_encoder"]["surgery"])[0])
+    stand_in = [f"text_encoder.siglip2_model={weights / 'siglip2'}",
                 f"vision_encoder.weights={{swin3d_t:{weights / 'swin3d_t.pth'},r3d_18:{weights / 'r3d_18.pth'}}}",
                 "clip.frames=4", "clip.stride=2", "clip.px=[32,32]", "model.patch=8", "train.epochs=2",
                 "ablations.seeds=[0]"]

@@ -49,6 +49,7 @@ from affordtissue.data.stores import (
 )
 from affordtissue.encoders import code_version
 from affordtissue.encoders.common import MIN_FRAMES
+from affordtissue.encoders.weights import require_tracked
 from affordtissue.io.distributed import (
     RankFailed,
     Ranks,
@@ -262,6 +263,12 @@ def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
                                      "config.text_encoders_needed), removing any other")
     p.add_argument("--encoder", help="build one store (with --out): siglip2, minilm, none or hf-<org>--<repo>")
     p.add_argument("--out", help="store path of --encoder's store")
+    add_weights_dir_argument(p)
+
+
+def add_weights_dir_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights-dir", help="refuse a weights file or folder outside this folder (the DVC "
+                                         "stages pass the one dvc.yaml lists as their dependency)")
 
 
 def text_store_current(path: Path, cfg) -> bool:
@@ -287,9 +294,19 @@ def text_store_current(path: Path, cfg) -> bool:
     return True
 
 
-def embed_text_stores(params: dict, out_dir) -> list[Path]:
+def require_text_tracked(cfg, name: str, weights_dir) -> None:
+    """Text encoder `name`'s local weights (a siglip2 model folder, an hf- save_pretrained folder)
+    under `weights_dir` (weights.require_tracked)."""
+    if name == "siglip2":
+        require_tracked(cfg.siglip2_model, "text_encoder.siglip2_model", weights_dir)
+    elif name.startswith("hf-"):
+        require_tracked(cfg.weights_for(name), f"text_encoder.weights.{name}", weights_dir)
+
+
+def embed_text_stores(params: dict, out_dir, weights_dir=None) -> list[Path]:
     """Every text store the params need (config.text_encoders_needed) in `out_dir`, building
-    only those missing, stale or damaged, and removing stores no longer needed."""
+    only those missing, stale or damaged, and removing stores no longer needed; a weights folder
+    outside `weights_dir` (when given) is refused first."""
     from affordtissue.config import text_encoders_needed
 
     out_dir = Path(out_dir)
@@ -297,6 +314,8 @@ def embed_text_stores(params: dict, out_dir) -> list[Path]:
     cfg = params.text_encoder
     names = text_encoders_needed(params)
     for name in names:  # hf- weights not here: one line before any encoding
+        if weights_dir is not None:
+            require_text_tracked(cfg, name, weights_dir)
         if name.startswith("hf-"):
             from affordtissue.encoders.hf import resolve
 
@@ -320,11 +339,13 @@ def run_embed_text(args) -> int:
     if args.out_dir:
         if args.encoder or args.out:
             raise ValueError("--out-dir builds every needed store; --encoder/--out build one")
-        embed_text_stores(params, args.out_dir)
+        embed_text_stores(params, args.out_dir, args.weights_dir)
         return 0
     if not (args.encoder and args.out):
         raise ValueError("give --out-dir, or --encoder and --out")
     cfg = replace(params.text_encoder, name=check_text_name(args.encoder, "--encoder"))
+    if args.weights_dir is not None:
+        require_text_tracked(cfg, cfg.name, args.weights_dir)
     embed_text_store(args.out, **asdict(cfg), device=device_of(params))
     return 0
 
@@ -335,6 +356,7 @@ def add_embed_video_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder", help="default: vision_encoder.name (a VISION_TABLE name, timm-<arch>, hf-<org>--<repo>)")
     p.add_argument("--context", choices=choices("vision_encoder", "context"), help="default: vision_encoder.context")
     p.add_argument("--out", help=f"store path (default {STORES_DIR}/video_<encoder>_<context>.zarr)")
+    add_weights_dir_argument(p)
 
 
 def run_embed_video(args) -> int:
@@ -347,6 +369,8 @@ def run_embed_video(args) -> int:
     name, context = check_vision_name(args.encoder or cfg.name, "--encoder"), args.context or cfg.context
     from affordtissue.encoders.video import check_weights
 
+    if args.weights_dir is not None:
+        require_tracked(cfg.weights_for(name), f"vision_encoder.weights.{name}", args.weights_dir)
     check_weights(name, cfg.weights_for(name))  # hub weights not here: one line before any work
     embed_video_store(
         args.samples, args.out or store_path(STORES_DIR, "video", name, context), name=name,
