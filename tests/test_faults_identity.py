@@ -267,7 +267,7 @@ def test_2_the_embed_stages_refuse_a_weights_file_outside_their_weights_folder(t
 
 
 def test_2_require_tracked_takes_names_and_paths_under_the_folder(tmp_path):
-    from affordtissue.encoders.weights import require_tracked
+    from affordtissue.pipeline.embed import require_tracked
 
     wdir = tmp_path / "data" / "weights"
     (wdir / "hf-folder").mkdir(parents=True)

@@ -37,20 +37,6 @@ def offline_reason() -> str:
     return f"downloads are off ({', '.join(f'{k}=1' for k in on)})" if on else "downloads are on"
 
 
-def require_tracked(value: str, param: str, weights_dir) -> None:
-    """A weights value that names a file or folder on disk must lie under `weights_dir`, the folder
-    dvc.yaml lists as a dependency of the embed stages: DVC hashes what is there, so an overwritten
-    weights file reruns them. Names (none, imagenet, hub forms) and missing paths pass here; the
-    loaders judge those."""
-    path = Path(value)
-    if value in ("none", IMAGENET) or not path.exists():
-        return
-    root = os.path.abspath(weights_dir)
-    if os.path.commonpath([os.path.abspath(path), root]) != root:
-        raise ValueError(
-            f"{param} = {value!r} lies outside {weights_dir}, the folder the DVC embed stages depend "
-            f"on, so DVC would not see the file change: move it under {weights_dir}/ and name it there "
-            f"(e.g. {Path(weights_dir) / path.name})")
 
 
 def file_sha256(paths) -> str:

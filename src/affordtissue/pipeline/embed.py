@@ -28,6 +28,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import shutil
 import time
 from dataclasses import asdict, replace
@@ -49,7 +50,7 @@ from affordtissue.data.stores import (
 )
 from affordtissue.encoders import code_version
 from affordtissue.encoders.common import MIN_FRAMES
-from affordtissue.encoders.weights import require_tracked
+from affordtissue.encoders.weights import IMAGENET
 from affordtissue.io.distributed import (
     RankFailed,
     Ranks,
@@ -264,6 +265,22 @@ def add_embed_text_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder", help="build one store (with --out): siglip2, minilm, none or hf-<org>--<repo>")
     p.add_argument("--out", help="store path of --encoder's store")
     add_weights_dir_argument(p)
+
+
+def require_tracked(value: str, param: str, weights_dir) -> None:
+    """A weights value that names a file or folder on disk must lie under `weights_dir`, the folder
+    dvc.yaml lists as a dependency of the embed stages: DVC hashes what is there, so an overwritten
+    weights file reruns them. Names (none, imagenet, hub forms) and missing paths pass here; the
+    loaders judge those."""
+    path = Path(value)
+    if value in ("none", IMAGENET) or not path.exists():
+        return
+    root = os.path.abspath(weights_dir)
+    if os.path.commonpath([os.path.abspath(path), root]) != root:
+        raise ValueError(
+            f"{param} = {value!r} lies outside {weights_dir}, the folder the DVC embed stages depend "
+            f"on, so DVC would not see the file change: move it under {weights_dir}/ and name it there "
+            f"(e.g. {Path(weights_dir) / path.name})")
 
 
 def add_weights_dir_argument(p: argparse.ArgumentParser) -> None:
