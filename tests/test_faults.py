@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -880,8 +881,11 @@ def test_a_pickled_object_as_weights_is_one_line(tiny_run, tmp_path, capsys, con
     else:
         torch.save({"w": torch.zeros(2), "epoch": 3}, weights)
     params, _ = _project(tiny_run, tmp_path, **{"vision_encoder.weights.swin3d_t": str(weights)})
-    assert main(["embed-video", "--params", str(params), "--samples", str(tiny_run.samples), "--encoder", "swin3d_t",
-                 "--context", "clip", "--out", str(tmp_path / "v.zarr")]) == 2
+    with warnings.catch_warnings(record=True) as shown:  # what a user's terminal prints, pytest aside
+        warnings.simplefilter("always")
+        assert main(["embed-video", "--params", str(params), "--samples", str(tiny_run.samples), "--encoder",
+                     "swin3d_t", "--context", "clip", "--out", str(tmp_path / "v.zarr")]) == 2
+    assert not [str(w.message) for w in shown if "pickle" in str(w.message)], [str(w.message) for w in shown]
     err = capsys.readouterr().err
     assert err.startswith("affordtissue embed-video: error: ") and len(err.strip().splitlines()) == 1, err
     assert f"{weights}: " in err and ("a pickled object" in err if content == "pickle" else "holds a dict" in err)

@@ -4,6 +4,7 @@ reading a state-dict file and hashing a module's weights."""
 from __future__ import annotations
 
 import hashlib
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -78,8 +79,11 @@ def read_state_dict(path: Path) -> dict:
 
             sd = load_file(str(path))
         else:
-            # weights_only refuses pickled objects other than tensors and plain containers
-            sd = torch.load(path, map_location="cpu", weights_only=True)
+            # weights_only refuses pickled objects other than tensors and plain containers; its
+            # warning about the pickle protocol would print above the one-line error below
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+                sd = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         raise ValueError(f"{path}: a pickled object, not a state dict of tensors (save one with "
                          f"torch.save(model.state_dict(), path))") from None
