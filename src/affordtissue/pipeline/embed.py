@@ -313,7 +313,7 @@ def text_store_current(path: Path, cfg) -> bool:
 
 def require_text_tracked(cfg, name: str, weights_dir) -> None:
     """Text encoder `name`'s local weights (a siglip2 model folder, an hf- save_pretrained folder)
-    under `weights_dir` (weights.require_tracked)."""
+    under `weights_dir` (require_tracked)."""
     if name == "siglip2":
         require_tracked(cfg.siglip2_model, "text_encoder.siglip2_model", weights_dir)
     elif name.startswith("hf-"):
