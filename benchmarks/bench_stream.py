@@ -45,13 +45,18 @@ def params_for(budget_mb: float, epochs: int) -> dict:
         "text_encoder.name": "none", "vision_encoder.name": "swin3d_t", "vision_encoder.context": "clip"})
 
 
-def write_index(path: Path, n: int, seed: int = 0) -> str:
+def write_index(path: Path, n: int, params, seed: int = 0) -> str:
     """A decoded index of n rows (samples.py layout without clips): 60% train (views 0 and 1),
-    10% val, 30% test. Returns its fingerprint."""
+    10% val, 30% test, recording `params`' decode sections as decode does. Returns its fingerprint."""
+    from dataclasses import asdict
+
     import h5py
 
+    from affordtissue.config import DECODE_SECTIONS
+    from affordtissue.data.compat import jsonable
+
     from affordtissue.constants import PAIR_NAMES
-    from affordtissue.data.samples import INT_COLUMNS, STR_COLUMNS, fingerprint
+    from affordtissue.data.samples import INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
 
     rng = np.random.default_rng(seed)
     u = np.arange(n) / n
@@ -78,16 +83,20 @@ def write_index(path: Path, n: int, seed: int = 0) -> str:
         f["polygons"], f["centroids"] = polys, polys.mean(1)
         f["frame_size"] = np.tile(np.array([H, W], np.int32), (n, 1))
         f["frame_indices"] = np.zeros((n, 8), np.int32)
-        f.attrs.update({"params": json.dumps({"bench": "stream"}), "code_version": "bench", "fingerprint": fp,
+        decoded = jsonable({name: asdict(getattr(params, name)) for name in DECODE_SECTIONS})
+        f.attrs.update({"layout": LAYOUT, "params": json.dumps(decoded), "code_version": "bench", "fingerprint": fp,
                         "event_fps": json.dumps({f"e{i}": 25.0 for i in range(n // 8 + 1)})})
     return fp
 
 
 def write_video_store(path: Path, n: int, attrs: dict, seed: int = 0) -> None:
-    """A complete, verified video store of random float16 features at SHAPES."""
-    from affordtissue.data.stores import create_video_store, record_blocks
+    """A complete, verified video store of random float16 features at SHAPES, built as embed
+    builds one: at `<path>.partial`, a checksum record per block, then store_build.finish_build."""
+    from affordtissue.data.store_build import finish_build
+    from affordtissue.data.stores import create_video_store, partial_path, record_block
 
-    g = create_video_store(path, n, SHAPES, attrs)
+    work = partial_path(path)
+    g = create_video_store(work, n, SHAPES, attrs)
     rows = int(g.attrs["shard_rows"])
     rng = np.random.default_rng(seed)
     for start in range(0, n, rows):
@@ -95,8 +104,8 @@ def write_video_store(path: Path, n: int, attrs: dict, seed: int = 0) -> None:
         for k, sh in SHAPES.items():
             g[k][start:stop] = rng.standard_normal((stop - start, *sh), np.float32).astype(np.float16)
         g["written"][start:stop] = True
-        record_blocks(g, path, start // rows, [*SHAPES, "written"])
-    g.attrs["complete"] = True
+        record_block(g, work, start // rows, [*SHAPES, "written"])
+    finish_build(Path(path), work, [*SHAPES, "written"], -(-n // rows))
 
 
 def build(work: Path, n: int) -> tuple[Path, Path]:
@@ -113,8 +122,8 @@ def build(work: Path, n: int) -> tuple[Path, Path]:
         return samples, stores
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    fp = write_index(samples, n)
     params = params_for(MEMORY_MB, 1)
+    fp = write_index(samples, n, params)
     attrs = {**video_expectation(params.vision_encoder, params.clip, "swin3d_t", "clip"), "fingerprint": fp, "amp": "none",
              "code_version": "bench"}
     write_video_store(stores / "video_swin3d_t_clip.zarr", n, attrs)
