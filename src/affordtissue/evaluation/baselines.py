@@ -88,7 +88,7 @@ def mean_sigma_frac(index: SampleIndex, rows) -> tuple[float, float]:
     return float((sig / hw[:, 0]).mean()), float((sig / hw[:, 1]).mean())
 
 
-def _score(index: SampleIndex, rows, preds, rule: RegionRule) -> tuple[dict, list[dict]]:
+def score_rows(index: SampleIndex, rows, preds, rule: RegionRule) -> tuple[dict, list[dict]]:
     """(summary, per-frame records with sample_id, event_id and pair) of predictions on `rows`."""
     ids = [str(s) for s in index.columns["sample_id"][rows]]
     records = score_frames(preds, index.polygons[rows], index.centroids[rows], index.sigmas[rows],
@@ -116,7 +116,7 @@ def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test"
              len(train), len(test), h, w, *frac)
     pairs = index.columns["pair"][test]
     scored = {
-        "pair_prior": _score(index, test, prior[pairs], rule),
-        "centre_prior": _score(index, test, np.broadcast_to(centre, (len(test), h, w)), rule),
+        "pair_prior": score_rows(index, test, prior[pairs], rule),
+        "centre_prior": score_rows(index, test, np.broadcast_to(centre, (len(test), h, w)), rule),
     }
     return {k: s for k, (s, _) in scored.items()}, {k: f for k, (_, f) in scored.items()}

@@ -248,37 +248,22 @@ def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_fra
 
 
 def _priors(index, rule, size, positions=None, on_disk=None):
-    """(name -> per-frame records) of the priors on the test rows, built from the onset training
-    rows (never the concurrent ones: every recipe is compared with the same priors); with
-    `positions` (CholecT50 labels) also `tool_now` (`tool_now_maps`), and its fallback count."""
-    from affordtissue.evaluation.baselines import (
-        centre_prior,
-        mean_sigma_frac,
-        pair_prior,
-    )
-    from affordtissue.evaluation.metrics import pre_onset, score_frames
+    """(name -> per-frame records) of the priors on the test rows: the baselines stage's own
+    (`baselines.score_priors`, built from the onset training rows, never the concurrent ones, so
+    every recipe is compared with the same priors); with `positions` (CholecT50 labels) also
+    `tool_now` (`tool_now_maps`), and its fallback count."""
+    from affordtissue.evaluation.baselines import mean_sigma_frac, pair_prior, score_priors, score_rows
+    from affordtissue.evaluation.metrics import pre_onset
 
-    train = pre_onset(index, index.select("train", views=False))
-    test = index.select("test", views=False)
-    h, w = (int(v) for v in size)
-    pairs = index.columns["pair"][test]
-    pair_maps, frac = pair_prior(index, train, (h, w)), mean_sigma_frac(index, train)
-    preds = {
-        "pair_prior": pair_maps[pairs],
-        "centre_prior": np.broadcast_to(centre_prior(h, w, frac), (len(test), h, w)),
-    }
+    _, out = score_priors(index, size, rule, split="test")
     fallback = None
     if positions is not None:
-        preds["tool_now"], fallback = tool_now_maps(index, test, positions, pair_maps, frac, (h, w), on_disk)
-    out = {}
-    for name, p in preds.items():
-        recs = score_frames(p, index.polygons[test], index.centroids[test], index.sigmas[test],
-                            index.frame_size[test], threshold=rule.threshold, relative=rule.relative)
-        for r, row in zip(recs, test):
-            r["sample_id"] = str(index.columns["sample_id"][row])
-            r["event_id"] = str(index.columns["event_id"][row])
-            r["pair"] = int(index.columns["pair"][row])
-        out[name] = recs
+        train = pre_onset(index, index.select("train", views=False))
+        test = pre_onset(index, index.select("test", views=False))
+        h, w = (int(v) for v in size)
+        maps, fallback = tool_now_maps(index, test, positions, pair_prior(index, train, (h, w)),
+                                       mean_sigma_frac(index, train), (h, w), on_disk)
+        out["tool_now"] = score_rows(index, test, maps, rule)[1]
     return out, fallback
 
 
