@@ -271,9 +271,9 @@ def require_tracked(value: str, param: str, weights_dir) -> None:
     """A weights value that names a file or folder on disk must lie under `weights_dir`, the folder
     dvc.yaml lists as a dependency of the embed stages: DVC hashes what is there, so an overwritten
     weights file reruns them. Names (none, imagenet, hub forms) and missing paths pass here; the
-    loaders judge those."""
+    loaders judge those. No `weights_dir` (the CLI without --weights-dir): no rule."""
     path = Path(value)
-    if value in ("none", IMAGENET) or not path.exists():
+    if weights_dir is None or value in ("none", IMAGENET) or not path.exists():
         return
     root = os.path.abspath(weights_dir)
     if os.path.commonpath([os.path.abspath(path), root]) != root:
@@ -331,8 +331,7 @@ def embed_text_stores(params: dict, out_dir, weights_dir=None) -> list[Path]:
     cfg = params.text_encoder
     names = text_encoders_needed(params)
     for name in names:  # hf- weights not here: one line before any encoding
-        if weights_dir is not None:
-            require_text_tracked(cfg, name, weights_dir)
+        require_text_tracked(cfg, name, weights_dir)
         if name.startswith("hf-"):
             from affordtissue.encoders.hf import resolve
 
@@ -361,8 +360,7 @@ def run_embed_text(args) -> int:
     if not (args.encoder and args.out):
         raise ValueError("give --out-dir, or --encoder and --out")
     cfg = replace(params.text_encoder, name=check_text_name(args.encoder, "--encoder"))
-    if args.weights_dir is not None:
-        require_text_tracked(cfg, cfg.name, args.weights_dir)
+    require_text_tracked(cfg, cfg.name, args.weights_dir)
     embed_text_store(args.out, **asdict(cfg), device=device_of(params))
     return 0
 
@@ -386,8 +384,7 @@ def run_embed_video(args) -> int:
     name, context = check_vision_name(args.encoder or cfg.name, "--encoder"), args.context or cfg.context
     from affordtissue.encoders.video import check_weights
 
-    if args.weights_dir is not None:
-        require_tracked(cfg.weights_for(name), f"vision_encoder.weights.{name}", args.weights_dir)
+    require_tracked(cfg.weights_for(name), f"vision_encoder.weights.{name}", args.weights_dir)
     check_weights(name, cfg.weights_for(name))  # hub weights not here: one line before any work
     embed_video_store(
         args.samples, args.out or store_path(STORES_DIR, "video", name, context), name=name,
