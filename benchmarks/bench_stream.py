@@ -53,9 +53,8 @@ def write_index(path: Path, n: int, params, seed: int = 0) -> str:
     import h5py
 
     from affordtissue.config import DECODE_SECTIONS
-    from affordtissue.data.compat import jsonable
-
     from affordtissue.constants import PAIR_NAMES
+    from affordtissue.data.compat import jsonable
     from affordtissue.data.samples import INT_COLUMNS, LAYOUT, STR_COLUMNS, fingerprint
 
     rng = np.random.default_rng(seed)
