@@ -217,6 +217,9 @@ def test_the_paper_preset_runs_end_to_end_on_a_tiny_offline_stand_in(tiny_projec
     torch.save(swin3d_t().state_dict(), weights / "swin3d_t.pth")
     torch.save(r3d_18().state_dict(), weights / "r3d_18.pth")
     _tiny_siglip2_folder(weights / "siglip2", all_prompts(p["text_encoder"]["template"], p["text_encoder"]["surgery"])[0])
+    # 250 MB of state dicts: tracked by DVC as data/weights/README.md advises, not staged into git
+    # by `dvc exp run`
+    run([dvc(), "add", "data/weights/swin3d_t.pth", "data/weights/r3d_18.pth"], proj)
     stand_in = [f"text_encoder.siglip2_model={weights / 'siglip2'}",
                 f"vision_encoder.weights={{swin3d_t:{weights / 'swin3d_t.pth'},r3d_18:{weights / 'r3d_18.pth'}}}",
                 "clip.frames=4", "clip.stride=2", "clip.px=[32,32]", "model.patch=8", "train.epochs=2",
