@@ -69,6 +69,25 @@ def test_1_check_unchanged_names_each_changed_key(tmp_path):
     _set(path, **{"train.epochs": 3, "decoder": "cross_attn"})
     with pytest.raises(ParamsChanged, match=r"decoder: was 'adaln', now 'cross_attn'; train.epochs: was 12, now 3"):
         check_unchanged(params)
+    with pytest.raises(ParamsChanged, match="train.epochs: was 12, now 3"):
+        check_unchanged(params, quick=True)  # the edit changed the file's mtime and size
+
+
+def test_1_the_quick_check_reads_the_file_only_when_its_stat_changed(tmp_path):
+    import os
+
+    from affordtissue.config import ParamsChanged, check_unchanged, load_params
+
+    path = _params_with(tmp_path, lambda p: None)
+    params = load_params(path)
+    st = path.stat()
+    text = path.read_text()
+    assert "epochs: 12" in text
+    path.write_text(text.replace("epochs: 12", "epochs: 13", 1))  # same size, same inode
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    check_unchanged(params, quick=True)  # the stat is as loaded: not read
+    with pytest.raises(ParamsChanged, match="train.epochs: was 12, now 13"):
+        check_unchanged(params)  # the full check reads it
 
 
 def test_1_train_whose_params_change_while_it_runs_writes_nothing(tiny_run, tmp_path, capsys, monkeypatch):
@@ -157,8 +176,8 @@ def _dvc_env() -> dict:
 @pytest.mark.slow
 def test_1_a_refused_dvc_exp_run_during_repro_train_records_no_wrong_params(tiny_run, tmp_path):
     """The issue's race, with the train stage alone over the tiny run's caches: `dvc exp run -S
-    train.epochs=3` fails (the repro holds DVC's lock) but rewrites params.yaml; train then fails
-    naming the key, and dvc.lock records nothing."""
+    train.epochs=3` fails (the repro holds DVC's lock) but rewrites params.yaml; train then stops
+    at that epoch's end (not after its 400 epochs) naming the key, and dvc.lock records nothing."""
     from conftest import tiny_params
     from test_pipeline import dvc, make_project
 
@@ -187,7 +206,6 @@ def test_1_a_refused_dvc_exp_run_during_repro_train_records_no_wrong_params(tiny
         refused = subprocess.run([dvc(), "exp", "run", "-S", "train.epochs=3"], cwd=proj, env=env,
                                  capture_output=True, text=True, timeout=300)
         assert refused.returncode != 0, refused.stdout + refused.stderr
-        assert repro.poll() is None, "train ended before the params changed: raise train.epochs"
         changed = yaml.safe_load((proj / "params.yaml").read_text())["train"]["epochs"]
         if changed == 400:  # a DVC that refuses before it writes: the same edit, by hand
             _set(proj / "params.yaml", **{"train.epochs": 3})
@@ -195,7 +213,9 @@ def test_1_a_refused_dvc_exp_run_during_repro_train_records_no_wrong_params(tiny
     finally:
         if repro.poll() is None:
             repro.kill()
+    # "changed while this run ran": the edit came while train ran, and train stopped there
     assert repro.returncode != 0 and "train.epochs: was 400, now 3" in out, out[-3000:]
+    assert "changed while this run ran" in out and "epoch 400/400" not in out, out[-3000:]
     lock = proj / "dvc.lock"
     assert not lock.exists() or "train" not in (yaml.safe_load(lock.read_text()) or {}).get("stages", {})
     assert not (proj / "models/full/model.safetensors").exists()

@@ -750,14 +750,24 @@ def load_params(path: str | Path = "params.yaml") -> "Params":
     path = Path(path)
     if not path.exists():
         raise ConfigError(f"params file not found: {path}")
+    signature = _file_signature(path)  # taken before the read: an edit after it shows as a change
     params = _read_yaml(path)
     try:
         loaded = Params(validate(params))
         check_device(loaded.device)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
-    loaded.__dict__["_source"] = (path, thaw(loaded))
+    loaded.__dict__["_source"] = (path, thaw(loaded), signature)
     return loaded
+
+
+def _file_signature(path: Path):
+    """(inode, size, mtime in ns) of a file, None when it is gone."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
 
 
 class _DuplicateKey(ValueError):
@@ -797,14 +807,17 @@ def _dotted(value, where: str = "") -> dict:
     return {where: value}
 
 
-def params_changed(params: "Params") -> list[str]:
+def params_changed(params: "Params", quick: bool = False) -> list[str]:
     """'key: was X, now Y' for every dotted key whose value in the params file on disk differs from
     what `load_params` read at the start of the run (an edit, or a `dvc exp run -S` in the same
-    workspace, while it ran); [] when none does."""
+    workspace, while it ran); [] when none does. `quick`: [] without reading the file while its
+    inode, size and mtime are those it had when loaded (a check cheap enough for every epoch)."""
     source = params.__dict__.get("_source")
     if source is None:
         return []
-    path, start = source
+    path, start, signature = source
+    if quick and _file_signature(path) == signature:
+        return []
     try:
         now = _read_yaml(path) if path.exists() else None
     except ConfigError as e:
@@ -821,10 +834,11 @@ class ParamsChanged(ConfigError):
     were not made with."""
 
 
-def check_unchanged(params: "Params", what: str = "outputs") -> None:
+def check_unchanged(params: "Params", what: str = "outputs", quick: bool = False) -> None:
     """ParamsChanged naming each key when the params file changed since `load_params` read it; a
-    stage calls it before it writes (or renames into place) its outputs."""
-    changed = params_changed(params)
+    stage calls it before it writes (or renames into place) its outputs, and a long one (`quick`,
+    see params_changed) between steps, to stop as soon as its outputs could no longer be written."""
+    changed = params_changed(params, quick)
     if changed:
         path = params.__dict__["_source"][0]
         raise ParamsChanged(f"{path} changed while this run ran ({'; '.join(changed)}); its {what} were made with "

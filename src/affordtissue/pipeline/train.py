@@ -108,8 +108,9 @@ def selection_score(rec: dict, select_metric: str) -> float:
 
 
 def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: ModelConfig, loss_cfg: LossConfig,
-                  train_cfg: TrainConfig, device, live=None, seed: int | None = None):
-    """Train a decoder; returns (best model, model args, history list of per-epoch dicts)."""
+                  train_cfg: TrainConfig, device, live=None, seed: int | None = None, after_epoch=None):
+    """Train a decoder; returns (best model, model args, history list of per-epoch dicts).
+    `after_epoch()` runs after each epoch (an exception from it stops training)."""
     seed = train_cfg.seed if seed is None else seed
     torch.manual_seed(seed)
     rows_tr = train_rows(data.index, train_cfg.use_views)
@@ -193,6 +194,8 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
             live.next_step()
         log.info("epoch %d/%d: %s", epoch + 1, train_cfg.epochs, ", ".join(
             f"{k} {v:.4g}" for k, v in rec.items() if k not in ("epoch", "best") and isinstance(v, float)))
+        if after_epoch is not None:
+            after_epoch()
     if best_state is None:  # every epoch's selection score was NaN
         raise TrainingDiverged(f"{data.index.path}: no epoch has a finite train.select_metric "
                                f"{train_cfg.select_metric!r} score; no checkpoint written")
@@ -231,9 +234,10 @@ def run(args) -> int:
     data = load_cache(args.samples, args.stores, **cache_sections(params))
     with live_logger(args.live) as live:  # moved into place after the checkpoint is written
         t0 = time.perf_counter()
+        # params.yaml edited while this trains (see below): stop at the epoch's end, not the run's
         model, model_args, history = train_decoder(
-            data, params.decoder, params.model, params.loss, train_cfg, device,
-            live=live)
+            data, params.decoder, params.model, params.loss, train_cfg, device, live=live,
+            after_epoch=lambda: check_unchanged(params, "checkpoint and training curves", quick=True))
         log.info("trained in %.1f s (%d epochs)", time.perf_counter() - t0, len(history))
         if live is not None:
             live.end()
