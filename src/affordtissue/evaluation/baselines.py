@@ -11,6 +11,7 @@ External models (Molmo, Qwen, SAM3 in the paper) are scored by `external`.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -99,24 +100,43 @@ def score_rows(index: SampleIndex, rows, preds, rule: RegionRule) -> tuple[dict,
     return summarize(records, pairs), frames
 
 
-def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test") -> tuple[dict, dict]:
-    """({"pair_prior": summary, "centre_prior": summary}, {name: per-frame records}) on a split's
-    view-0 pre-onset samples (the frames evaluate scores, in its order), built from the train
-    split's (`metrics.pre_onset`: concurrent-action samples neither build nor score a prior)."""
+@dataclass(frozen=True)
+class PriorMaps:
+    """The priors of a split's view-0 pre-onset samples, built from the train split's."""
+
+    train: np.ndarray                 # the rows they are built from
+    test: np.ndarray                  # the rows they score, in evaluate's order
+    pair: np.ndarray                  # (6, h, w): pair_prior
+    centre: np.ndarray                # (h, w): centre_prior
+    sigma_frac: tuple[float, float]   # mean_sigma_frac of the train rows
+
+
+def prior_maps(index: SampleIndex, size, split: str = "test") -> PriorMaps:
+    """The priors of `split` (`metrics.pre_onset`: concurrent-action samples neither build nor
+    are scored by a prior)."""
     train = pre_onset(index, index.select("train", views=False))
     test = pre_onset(index, index.select(split, views=False))
     if len(train) == 0 or len(test) == 0:
         raise ValueError(f"{index.path}: baselines need train and {split} samples "
                          f"(view 0: {len(train)} train, {len(test)} {split})")
     h, w = (int(v) for v in size)
-    prior = pair_prior(index, train, (h, w))
     frac = mean_sigma_frac(index, train)
-    centre = centre_prior(h, w, frac)
     log.info("baselines: %d train / %d test view-0 samples; heatmaps %dx%d; centre sigma %.3f H, %.3f W",
              len(train), len(test), h, w, *frac)
-    pairs = index.columns["pair"][test]
+    return PriorMaps(train, test, pair_prior(index, train, (h, w)), centre_prior(h, w, frac), frac)
+
+
+def score_maps(index: SampleIndex, maps: PriorMaps, rule: RegionRule) -> tuple[dict, dict]:
+    """({"pair_prior": summary, "centre_prior": summary}, {name: per-frame records}) of `maps`."""
+    test = maps.test
     scored = {
-        "pair_prior": score_rows(index, test, prior[pairs], rule),
-        "centre_prior": score_rows(index, test, np.broadcast_to(centre, (len(test), h, w)), rule),
+        "pair_prior": score_rows(index, test, maps.pair[index.columns["pair"][test]], rule),
+        "centre_prior": score_rows(index, test, np.broadcast_to(maps.centre, (len(test), *maps.centre.shape)), rule),
     }
     return {k: s for k, (s, _) in scored.items()}, {k: f for k, (_, f) in scored.items()}
+
+
+def score_priors(index: SampleIndex, size, rule: RegionRule, split: str = "test") -> tuple[dict, dict]:
+    """score_maps of prior_maps: both priors on a split's view-0 pre-onset samples (the frames
+    evaluate scores, in its order), built from the train split's."""
+    return score_maps(index, prior_maps(index, size, split), rule)

@@ -249,21 +249,17 @@ def tool_now_maps(index, test, positions: dict, pair_maps: np.ndarray, sigma_fra
 
 def _priors(index, rule, size, positions=None, on_disk=None):
     """(name -> per-frame records) of the priors on the test rows: the baselines stage's own
-    (`baselines.score_priors`, built from the onset training rows, never the concurrent ones, so
+    (`baselines.prior_maps`, built from the onset training rows, never the concurrent ones, so
     every recipe is compared with the same priors); with `positions` (CholecT50 labels) also
-    `tool_now` (`tool_now_maps`), and its fallback count."""
-    from affordtissue.evaluation.baselines import mean_sigma_frac, pair_prior, score_priors, score_rows
-    from affordtissue.evaluation.metrics import pre_onset
+    `tool_now` (`tool_now_maps`, on the same rows), and its fallback count."""
+    from affordtissue.evaluation.baselines import prior_maps, score_maps, score_rows
 
-    _, out = score_priors(index, size, rule, split="test")
+    maps = prior_maps(index, size, split="test")
+    _, out = score_maps(index, maps, rule)
     fallback = None
     if positions is not None:
-        train = pre_onset(index, index.select("train", views=False))
-        test = pre_onset(index, index.select("test", views=False))
-        h, w = (int(v) for v in size)
-        maps, fallback = tool_now_maps(index, test, positions, pair_prior(index, train, (h, w)),
-                                       mean_sigma_frac(index, train), (h, w), on_disk)
-        out["tool_now"] = score_rows(index, test, maps, rule)[1]
+        now, fallback = tool_now_maps(index, maps.test, positions, maps.pair, maps.sigma_frac, size, on_disk)
+        out["tool_now"] = score_rows(index, maps.test, now, rule)[1]
     return out, fallback
 
 
