@@ -271,6 +271,11 @@ def test_the_prompt_prior_is_the_untrained_prediction(decoder, head):
         want = data.heatmaps[torch.as_tensor(mine)].double().mean(0) if len(mine) else data.heatmaps[train].double().mean(0)
         assert torch.allclose(means[r].double(), want, atol=1e-6), r
     assert torch.allclose(means[5].double(), data.heatmaps[train].double().mean(0), atol=1e-6)  # no sample of prompt 5
+    # rows with one embedding (prompt.drop, text encoder none) share the mean of all their samples
+    same = dataclasses.replace(data, text_table=torch.cat([data.text_table[:1].repeat(2, 1), data.text_table[2:]]))
+    both = train[np.isin(data.text_rows[train], [0, 1])]
+    for r in (0, 1):
+        assert torch.allclose(prompt_means(same)[r].double(), data.heatmaps[torch.as_tensor(both)].double().mean(0), atol=1e-6)
 
     model = build_decoder(decoder, feat_channels=[8, 8], feat_grids=[[14, 14], [7, 7]], text_dim=6, prior="prompt",
                           prior_prompts=6, **dict(TINY, tokens="coarse", head=head))

@@ -91,18 +91,21 @@ def _diverged(data, what: str, epoch: int, step: int, steps: int, lr: float, row
 
 
 def prompt_means(data: CachedData | StreamedData) -> torch.Tensor:
-    """(P, h, w): the mean target of each prompt row's training samples, the view-0 pre-onset
-    ones the pair prior baseline averages (`baselines.prior_maps`; every view-0 train row when
-    none is pre-onset); a prompt without samples takes the mean over all of them."""
+    """(P, h, w): for each row of the text table, the mean target of the training samples whose
+    prompt has that row's embedding (rows with equal embeddings, as `prompt.drop` and text encoder
+    `none` make, share one mean, so the decoder's nearest-prompt match cannot tell them apart);
+    the view-0 pre-onset rows the pair prior baseline averages (`baselines.prior_maps`; every
+    view-0 train row when none is pre-onset); a prompt without samples takes the mean of all."""
     from affordtissue.evaluation.metrics import pre_onset
 
     view0 = data.index.select("train", views=False)
     rows = pre_onset(data.index, view0)
     rows = rows if len(rows) else view0
-    target, prompt = data.targets(rows).double(), data.text_rows[rows]
+    _, group = torch.unique(data.text_table, dim=0, return_inverse=True)  # (P,) embedding group of each row
+    target = data.targets(rows).double()
+    mine = group[torch.as_tensor(data.text_rows[rows], dtype=torch.long)]
     overall = target.mean(0)
-    means = torch.stack([target[torch.as_tensor(prompt == r)].mean(0) if (prompt == r).any() else overall
-                         for r in range(int(data.text_table.shape[0]))])
+    means = torch.stack([target[mine == g].mean(0) if bool((mine == g).any()) else overall for g in group.tolist()])
     return means.float()
 
 
