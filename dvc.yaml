@@ -297,8 +297,6 @@ stages:
     - src/affordtissue/data/targets.py
     - src/affordtissue/encoders/__init__.py
     - src/affordtissue/encoders/weights.py
-    - src/affordtissue/evaluation/__init__.py
-    - src/affordtissue/evaluation/metrics.py
     - src/affordtissue/io/__init__.py
     - src/affordtissue/io/amp.py
     - src/affordtissue/io/atomic.py

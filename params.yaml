@@ -169,10 +169,6 @@ model:
   # cross-attention readout against the text (model/decoders.py). docs/localisation.md measures
   # the heads and the readout; docs/results.md, "The blend head", the seams.
   head: blend
-  # none | prompt: add each prompt's mean training target to the logits as a fixed bias
-  # (logit of the mean), so the decoder starts as the per-pair prior and learns the correction
-  # from the video (model/decoders.py; docs/real-data.md measures it on real frames).
-  prior: none
 
 loss:                          # bce x BCE + soft_iou x (1 - soft IoU) (the paper's) + spatial_ce x CE
   bce: 1.0

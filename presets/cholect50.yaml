@@ -40,14 +40,11 @@ loss.spatial_ce: 1.0
 # variant's decoder outputs targets.px (config.check_token_grid).
 vision_encoder.stages.swin3d_t: [3, 4]
 ablations.variants.pixels_control: {vision_encoder.name: pixels, model.patch: 4}
-# `affordtissue lovo` chooses per outer fold among training on pre-onset samples only, adding
-# the concurrent-action samples (every labelled tip box during an action), and pre-onset samples
-# with the prompt prior (the decoder learns a correction to each pair's mean training target), by
-# inner leave-one-video-out on that fold's training videos (docs/real-data.md). Over all three
-# development videos pre-onset training scored higher than concurrent, so the pipeline preset
-# trains without them.
+# `affordtissue lovo` chooses per outer fold between training on pre-onset samples only and adding
+# the concurrent-action samples (every labelled tip box during an action), by inner
+# leave-one-video-out on that fold's training videos (docs/real-data.md). Over all three
+# development videos pre-onset training scored higher, so the pipeline preset trains without them.
 importer.concurrent: false
 lovo.recipes:
   pre_onset: {importer.concurrent: false}
   concurrent: {importer.concurrent: true}
-  prompt_prior: {importer.concurrent: false, model.prior: prompt}

@@ -252,57 +252,6 @@ def test_tiny_batch_overfits(head):
     assert max(h.get("val_pck@0.1", 0) for h in hist) >= 0.8
 
 
-@pytest.mark.parametrize("head", HEADS)
-@pytest.mark.parametrize("decoder", sorted(DECODERS))
-def test_the_prompt_prior_is_the_untrained_prediction(decoder, head):
-    """model.prior prompt: before any step the decoder predicts each prompt's mean pre-onset
-    training target (the output layers start at zero); a text a float16 step away from a
-    prompt's takes that prompt's prior; a prompt without training samples takes the mean of all."""
-    from affordtissue.pipeline.train import prompt_means
-
-    data = tiny_data()
-    data.index.columns["t0"][:3] = 1  # three concurrent-action samples: not in the prior
-    data.index.columns["pair"][data.index.columns["pair"] == 5] = 4
-    data.text_rows[:] = data.index.columns["pair"]
-    means = prompt_means(data)
-    train = np.flatnonzero(data.index.columns["split"] == "train")[3:]
-    for r in range(5):
-        mine = train[data.text_rows[train] == r]
-        want = data.heatmaps[torch.as_tensor(mine)].double().mean(0) if len(mine) else data.heatmaps[train].double().mean(0)
-        assert torch.allclose(means[r].double(), want, atol=1e-6), r
-    assert torch.allclose(means[5].double(), data.heatmaps[train].double().mean(0), atol=1e-6)  # no sample of prompt 5
-    # rows with one embedding (prompt.drop, text encoder none) share the mean of all their samples
-    same = dataclasses.replace(data, text_table=torch.cat([data.text_table[:1].repeat(2, 1), data.text_table[2:]]))
-    both = train[np.isin(data.text_rows[train], [0, 1])]
-    for r in (0, 1):
-        assert torch.allclose(prompt_means(same)[r].double(), data.heatmaps[torch.as_tensor(both)].double().mean(0), atol=1e-6)
-
-    model = build_decoder(decoder, feat_channels=[8, 8], feat_grids=[[14, 14], [7, 7]], text_dim=6, prior="prompt",
-                          prior_prompts=6, **dict(TINY, tokens="coarse", head=head))
-    model.set_prior(data.text_table, means)
-    feats = [torch.randn(6, 8, 14, 14), torch.randn(6, 8, 7, 7)]
-    text = data.text_table.half().float() + 1e-3 * torch.randn(6, 6)
-    with torch.no_grad():
-        p = torch.sigmoid(model(feats, text))
-    assert torch.allclose(p, means.clamp(1e-4, 1 - 1e-4), atol=1e-5)
-    with pytest.raises(ValueError, match="do not match"):
-        model.set_prior(data.text_table[:5], means[:5])
-
-
-def test_a_prompt_prior_decoder_trains_and_its_checkpoint_keeps_the_prior(tmp_path):
-    data = tiny_data()
-    model, args, hist = train_decoder(data, "adaln", cfg_of("model", **TINY, prior="prompt"), cfg_of("loss"),
-                                      cfg_of("train", epochs=3, batch_size=8, lr=3e-3), "cpu")
-    assert args["prior"] == "prompt" and args["prior_prompts"] == 6
-    assert hist[-1]["train_loss"] < hist[0]["train_loss"]
-    path = tmp_path / "m.safetensors"
-    save_checkpoint(path, model, args, {})
-    loaded, _, _ = load_checkpoint(path)
-    assert torch.equal(loaded.prior_logit, model.prior_logit) and float(loaded.prior_logit.abs().sum()) > 0
-    rows = np.arange(len(data.index))
-    assert torch.equal(predict_logits(model, data, rows, "cpu"), predict_logits(loaded, data, rows, "cpu"))
-
-
 def test_same_seed_gives_same_weights():
     data = tiny_data()
     cfg = cfg_of("train", epochs=2, batch_size=8, lr=1e-3)

@@ -332,7 +332,6 @@ class ModelConfig:
     tokens: str = _f(choices=("fine", "coarse"))
     patch: int = _f(min=1)
     head: str = _f(choices=("linear", "blend", "skip"))
-    prior: str = _f(choices=("none", "prompt"))
 
     def __post_init__(self):
         if self.dim % self.heads:

@@ -8,9 +8,7 @@ tokens attend to a few tokens made from the text embedding, and a cross-attentio
 (`HEADS`, chosen by `model.head`): `linear` is DiT's per-token unpatchify; `blend` maps each
 token to a block twice the patch wide and overlap-adds the blocks under a tent window, so
 neighbouring tokens blend and the token grid leaves no seams in the map; `skip` upsamples the
-coarse tokens with the finest stored feature stage. With `model.prior: prompt` the logits add
-each prompt's mean training target as a fixed bias (`_Decoder.set_prior`): the decoder starts as
-the per-prompt prior and learns only what the video adds to it.
+coarse tokens with the finest stored feature stage.
 """
 
 from __future__ import annotations
@@ -254,9 +252,6 @@ class TextReadout(nn.Module):
 
 
 HEADS = ("linear", "blend", "skip")
-# none | prompt: the logits add logit(the prompt's mean training target) (`_Decoder.set_prior`)
-PRIORS = ("none", "prompt")
-PRIOR_EPS = 1e-4  # the prior's means are clamped to [eps, 1 - eps] before the logit
 
 
 def tent_window(patch: int) -> torch.Tensor:
@@ -274,11 +269,8 @@ class _Decoder(nn.Module):
     written with the linear head."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", prior="none",
-                 prior_prompts=0):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear"):
         super().__init__()
-        if prior not in PRIORS:
-            raise ValueError(f"unknown prior {prior!r}; choose one of {list(PRIORS)}")
         if head not in HEADS:
             raise ValueError(f"unknown head {head!r}; choose one of {list(HEADS)}")
         if head == "blend" and patch % 2:
@@ -295,41 +287,8 @@ class _Decoder(nn.Module):
             factor = self.embed.fold[0] if self.embed.fold else 1  # finest stage's grid / token grid
             self.skip_head = SkipHead(dim, int(feat_channels[0]), factor, patch, max(16, dim // 2),
                                       cond=self.conditions_head)
-        self.prior_kind = prior
-        if prior == "prompt":
-            if not prior_prompts or feat_grids is None:
-                raise ValueError("prior 'prompt' needs prior_prompts (the text table's rows) and feat_grids")
-            size = output_size(feat_grids, tokens, patch)
-            # set_prior fills them from the training targets; saved and loaded with the weights
-            self.register_buffer("prior_text", torch.zeros(prior_prompts, text_dim))
-            self.register_buffer("prior_logit", torch.zeros(prior_prompts, *size))
 
     conditions_head = False
-
-    def set_prior(self, text_table: torch.Tensor, means: torch.Tensor) -> None:
-        """The prompt prior: `means` (P, h, w), each prompt's mean training target (a
-        probability per pixel), added to the logits as logit(mean) for the prompt of `text_table`
-        (P, D) nearest each sample's text embedding. The output layers start at zero, so before
-        training the decoder predicts each prompt's mean target, and training learns the
-        correction from the video."""
-        if self.prior_kind != "prompt":
-            raise ValueError(f"this decoder was built with prior {self.prior_kind!r}")
-        if tuple(text_table.shape) != tuple(self.prior_text.shape) or tuple(means.shape) != tuple(self.prior_logit.shape):
-            raise ValueError(f"prior: text table {tuple(text_table.shape)} and means {tuple(means.shape)} do not match "
-                             f"{tuple(self.prior_text.shape)} and {tuple(self.prior_logit.shape)}")
-        self.prior_text.copy_(text_table.float())
-        self.prior_logit.copy_(torch.logit(means.float().clamp(PRIOR_EPS, 1 - PRIOR_EPS)))
-
-    def add_prior(self, logits: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-        """`logits` plus the prior of each sample's prompt (none: as they are)."""
-        if self.prior_kind == "none":
-            return logits
-        row = torch.cdist(text.float(), self.prior_text).argmin(1)
-        return logits + self.prior_logit[row].to(logits.dtype)
-
-    def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
-        """(N, h*patch, w*patch) logits: the decoder's own, plus the prompt prior when built with one."""
-        return self.add_prior(self.decode(feats, text), text)
 
     def skip_output(self, x, h, w, feats, c=None):
         return self.skip_head(x, h, w, feats[0], c)  # (N, h*patch, w*patch)
@@ -360,10 +319,9 @@ class AdaLNDecoder(_Decoder):
     conditions_head = True
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", prior="none",
-                 prior_prompts=0):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear"):
         super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
-                         feat_grids, tokens, head, prior, prior_prompts)
+                         feat_grids, tokens, head)
         self.blocks = nn.ModuleList(AdaLNBlock(dim, heads, mlp_ratio) for _ in range(depth))
         self.final = AdaLNFinal(dim, self.block) if head in ("linear", "blend") else None
         self.initialize_weights()
@@ -379,7 +337,7 @@ class AdaLNDecoder(_Decoder):
             nn.init.zeros_(self.final.linear.weight)
             nn.init.zeros_(self.final.linear.bias)
 
-    def decode(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
         h, w = self.embed.grid(feats)
         x = self.embed(feats)          # (N, h*w, D)
         c = self.text(text)            # (N, D)
@@ -400,10 +358,9 @@ class CrossAttnDecoder(_Decoder):
     (docs/localisation.md)."""
 
     def __init__(self, feat_channels, text_dim, dim=128, depth=3, heads=4, mlp_ratio=2.0,
-                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", prior="none",
-                 prior_prompts=0, text_tokens=4):
+                 text_hidden=256, patch=4, feat_grids=None, tokens="fine", head="linear", text_tokens=4):
         super().__init__(feat_channels, text_dim, dim, depth, heads, mlp_ratio, text_hidden, patch,
-                         feat_grids, tokens, head, prior, prior_prompts)
+                         feat_grids, tokens, head)
         self.text_tokens = text_tokens
         self.text = TextProjection(text_dim, text_hidden, dim * text_tokens)
         self.blocks = nn.ModuleList(CrossAttnBlock(dim, heads, mlp_ratio) for _ in range(depth))
@@ -422,7 +379,7 @@ class CrossAttnDecoder(_Decoder):
                 nn.init.zeros_(lin.weight)
                 nn.init.zeros_(lin.bias)
 
-    def decode(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: list[torch.Tensor], text: torch.Tensor) -> torch.Tensor:
         h, w = self.embed.grid(feats)
         x = self.embed(feats)                                          # (N, h*w, D)
         ctx = self.text(text).reshape(text.shape[0], self.text_tokens, -1)  # (N, K, D)

@@ -90,25 +90,6 @@ def _diverged(data, what: str, epoch: int, step: int, steps: int, lr: float, row
                             f"{what}; lr {lr:.4g}; batch {shown}; {inputs}; no checkpoint written")
 
 
-def prompt_means(data: CachedData | StreamedData) -> torch.Tensor:
-    """(P, h, w): for each row of the text table, the mean target of the training samples whose
-    prompt has that row's embedding (rows with equal embeddings, as `prompt.drop` and text encoder
-    `none` make, share one mean, so the decoder's nearest-prompt match cannot tell them apart);
-    the view-0 pre-onset rows the pair prior baseline averages (`baselines.prior_maps`; every
-    view-0 train row when none is pre-onset); a prompt without samples takes the mean of all."""
-    from affordtissue.evaluation.metrics import pre_onset
-
-    view0 = data.index.select("train", views=False)
-    rows = pre_onset(data.index, view0)
-    rows = rows if len(rows) else view0
-    _, group = torch.unique(data.text_table, dim=0, return_inverse=True)  # (P,) embedding group of each row
-    target = data.targets(rows).double()
-    mine = group[torch.as_tensor(data.text_rows[rows], dtype=torch.long)]
-    overall = target.mean(0)
-    means = torch.stack([target[mine == g].mean(0) if bool((mine == g).any()) else overall for g in group.tolist()])
-    return means.float()
-
-
 def train_rows(index: SampleIndex, use_views: bool) -> np.ndarray:
     return index.select("train", views=use_views)
 
@@ -138,8 +119,6 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
         raise ValueError(f"{data.index.path}: no training samples")
     model_args = dict(decoder=decoder, feat_channels=data.feat_channels, feat_grids=data.feat_grids,
                       text_dim=int(data.text_table.shape[1]), **asdict(model_cfg))
-    if model_cfg.prior != "none":
-        model_args["prior_prompts"] = int(data.text_table.shape[0])
     out_size = output_size(data.feat_grids, model_cfg.tokens, model_cfg.patch)
     if data.target_size != out_size:
         raise ValueError(
@@ -147,8 +126,6 @@ def train_decoder(data: CachedData | StreamedData, decoder: str, model_cfg: Mode
             f"{out_size} (feature grid {token_grid(data.feat_grids, model_cfg.tokens)} x model.patch {model_cfg.patch}); set targets.px to {list(out_size)}")
     model = build_decoder(**model_args).to(device)
     model.text.set_prompt_stats(data.text_table[np.unique(data.text_rows[rows_tr])])
-    if model_cfg.prior == "prompt":
-        model.set_prior(data.text_table, prompt_means(data).to(device))
     log.info("decoder %s: %d trainable parameters; %d train samples (views %s), %d val; autocast %s",
              decoder, count_parameters(model), len(rows_tr), train_cfg.use_views, len(rows_va),
              resolve_amp(train_cfg.amp, device))
