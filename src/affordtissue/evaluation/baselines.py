@@ -104,7 +104,6 @@ def score_rows(index: SampleIndex, rows, preds, rule: RegionRule) -> tuple[dict,
 class PriorMaps:
     """The priors of a split's view-0 pre-onset samples, built from the train split's."""
 
-    train: np.ndarray                 # the rows they are built from
     test: np.ndarray                  # the rows they score, in evaluate's order
     pair: np.ndarray                  # (6, h, w): pair_prior
     centre: np.ndarray                # (h, w): centre_prior
@@ -123,7 +122,7 @@ def prior_maps(index: SampleIndex, size, split: str = "test") -> PriorMaps:
     frac = mean_sigma_frac(index, train)
     log.info("baselines: %d train / %d test view-0 samples; heatmaps %dx%d; centre sigma %.3f H, %.3f W",
              len(train), len(test), h, w, *frac)
-    return PriorMaps(train, test, pair_prior(index, train, (h, w)), centre_prior(h, w, frac), frac)
+    return PriorMaps(test, pair_prior(index, train, (h, w)), centre_prior(h, w, frac), frac)
 
 
 def score_maps(index: SampleIndex, maps: PriorMaps, rule: RegionRule) -> tuple[dict, dict]:
